@@ -1,0 +1,352 @@
+"""The robot's configuration: pydantic models, one section per plugin, loaded from YAML.
+
+Every model forbids unknown keys, so a typo is an error rather than a silently ignored
+setting. ``ROBOTD_<SECTION>__<FIELD>=value`` environment variables override the file (the
+value is parsed as YAML, so ``ROBOTD_NET__PEERS='[]'`` works). Errors come back as
+``FILE: dotted.path: message`` lines (:class:`ConfigError`), which the CLI prints before it
+exits with status 78 (EX_CONFIG) so that systemd does not restart a daemon that cannot work.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+EX_CONFIG = 78
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LidarConfig(Section):
+    port: str = "/dev/rplidar"
+    baud: int = Field(115200, gt=0)
+    model: Literal["A1", "A2", "A3"] = "A1"
+    mount_x: float = 0.0
+    """Lidar position on the base, metres forward of base_link."""
+    mount_y: float = 0.0
+    mount_yaw_deg: float = 0.0
+    """Yaw of the lidar's 0° direction in base_link, counter-clockwise degrees."""
+    range_min: float = Field(0.15, ge=0.0)
+    range_max: float = Field(12.0, gt=0.0)
+    motor_pwm: int = Field(660, ge=0, le=1023)
+    sample_timeout_s: float = Field(1.0, gt=0.0)
+    reconnect_max_s: float = Field(5.0, gt=0.0)
+
+
+class BaseConfig(Section):
+    port: str = "/dev/kobuki"
+    baud: int = Field(115200, gt=0)
+    deadman_s: float = Field(0.6, gt=0.0)
+    """Stop the base when no fresh velocity command arrived for this long."""
+    link_timeout_s: float = Field(0.1, gt=0.0)
+    max_v: float = Field(0.7, gt=0.0)
+    max_omega: float = Field(math.pi, gt=0.0)
+    use_gyro_heading: bool = True
+    reconnect_max_s: float = Field(5.0, gt=0.0)
+
+
+class DevicesConfig(Section):
+    lidar: LidarConfig = LidarConfig()
+    base: BaseConfig = BaseConfig()
+
+
+class SlamConfig(Section):
+    """gmapping with slam_gmapping's parameter names and defaults (ROS wiki)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    particles: int = Field(30, ge=1, le=1000)
+    delta: float = Field(0.05, gt=0.0)
+    xmin: float = -10.0
+    ymin: float = -10.0
+    xmax: float = 10.0
+    ymax: float = 10.0
+    maxUrange: float = Field(8.0, gt=0.0)  # noqa: N815 - slam_gmapping's name
+    maxRange: float = Field(12.0, gt=0.0)  # noqa: N815
+    sigma: float = 0.05
+    kernelSize: int = Field(1, ge=0)  # noqa: N815
+    lstep: float = 0.05
+    astep: float = 0.05
+    iterations: int = Field(5, ge=0)
+    lsigma: float = 0.075
+    ogain: float = 3.0
+    lskip: int = Field(0, ge=0)
+    minimumScore: float = 0.0  # noqa: N815
+    srr: float = 0.1
+    srt: float = 0.2
+    str: float = 0.1
+    stt: float = 0.2
+    linearUpdate: float = 1.0  # noqa: N815
+    angularUpdate: float = 0.5  # noqa: N815
+    temporalUpdate: float = -1.0  # noqa: N815
+    resampleThreshold: float = 0.5  # noqa: N815
+    llsamplerange: float = 0.01
+    llsamplestep: float = 0.01
+    lasamplerange: float = 0.005
+    lasamplestep: float = 0.005
+    occ_thresh: float = 0.25
+    map_update_interval: float = Field(5.0, gt=0.0)
+    seed: int = 0
+
+
+class ControllerConfig(Section):
+    """Gains of the circular controller, eqs. 3.1-3.8."""
+
+    rate_hz: float = Field(10.0, gt=0.0)
+    speed: float = Field(0.15, gt=0.0)
+    """|v| along the circle, m/s."""
+    p_or: float = 1.5
+    p_dist: float = 2.0
+    i_dist: float = 0.05
+    i_limit: float = Field(2.0, gt=0.0)
+    """Anti-windup: |I_dist · Σε| never exceeds this (rad/s)."""
+    p_radius: float = 1.5
+    radius_speed: float = Field(0.1, gt=0.0)
+    align_tol_deg: float = Field(5.0, gt=0.0)
+    d_tol: float = Field(0.05, gt=0.0)
+    theta_tol_deg: float = Field(1.0, gt=0.0)
+    max_omega: float = Field(1.5, gt=0.0)
+
+
+class GuardsConfig(Section):
+    """The obstacle guards of §3.2.2."""
+
+    robot_radius: float = Field(0.18, gt=0.0)
+    margin: float = Field(0.05, ge=0.0)
+    erode_cells: int = Field(1, ge=0)
+    occupied_threshold: int = Field(65, ge=0, le=100)
+    lookahead: float = Field(0.1, gt=0.0)
+    sector_deg: float = Field(40.0, gt=0.0, le=360.0)
+    sector_range: float = Field(0.45, gt=0.0)
+    sector_min_points: int = Field(3, ge=1)
+
+
+class SafetyConfig(Section):
+    backoff_distance: float = Field(0.10, ge=0.0)
+    backoff_speed: float = Field(0.1, gt=0.0)
+    teleop_timeout_s: float = Field(0.5, gt=0.0)
+    controller_timeout_s: float = Field(0.5, gt=0.0)
+
+
+class NavConfig(Section):
+    controller: ControllerConfig = ControllerConfig()
+    guards: GuardsConfig = GuardsConfig()
+    safety: SafetyConfig = SafetyConfig()
+    center: tuple[float, float] | None = None
+    """Scene centre in the map frame, if known at start (else set by ``robotd ctl center``)."""
+    goals: list[tuple[float, float]] = Field(default_factory=list)
+    """(d metres, θ degrees) goals to visit in order once the centre is known."""
+    circle_steps: int = Field(0, ge=0)
+    """If > 0 and no goals are given, one full circle in this many steps."""
+    circumvent_offset: float = Field(0.4, gt=0.0)
+    control_socket: str = "robotd.sock"
+    """Unix socket for ``robotd ctl``, relative to state_dir unless absolute."""
+
+
+class PeerAddress(Section):
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    host: str
+    port: int = Field(gt=0, lt=65536)
+
+
+class NetConfig(Section):
+    listen_host: str = "0.0.0.0"
+    listen_port: int = Field(47100, gt=0, lt=65536)
+    peers: list[PeerAddress] = Field(default_factory=list)
+    key_file: Path | None = None
+    """Fleet key for HMAC-SHA256; kept out of the YAML itself."""
+    period_s: float = Field(2.0, gt=0.0)
+    max_frame_bytes: int = Field(4 * 1024 * 1024, gt=1024)
+    reconnect_min_s: float = Field(0.5, gt=0.0)
+    reconnect_max_s: float = Field(10.0, gt=0.0)
+
+
+class MergeConfig(Section):
+    method: Literal["similarity", "hough"] = "similarity"
+    roi_size: float = Field(5.7, gt=0.0)
+    nu_min: float = Field(0.45, ge=0.0, le=1.0)
+    n_min: int = Field(150, ge=0)
+    coarse_step_deg: float = Field(1.0, gt=0.0)
+    fine_step_deg: float = Field(0.1, gt=0.0)
+    fine_span_deg: float = Field(1.0, gt=0.0)
+    translation_search: float = Field(0.10, ge=0.0)
+    translation_step: float = Field(0.05, gt=0.0)
+    contradict_confirmations: int = Field(2, ge=1)
+
+
+class RecordConfig(Section):
+    directory: Path = Path("recordings")
+    """Relative to state_dir unless absolute."""
+    max_file_mb: float = Field(256.0, gt=0.0)
+    topics: list[str] = Field(
+        default_factory=lambda: [
+            "scan",
+            "odom",
+            "pose",
+            "map",
+            "peer_state",
+            "merge",
+            "nav_status",
+        ]
+    )
+
+
+class LiveConfig(Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8765, gt=0, lt=65536)
+
+
+class LogConfig(Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["auto", "console", "json"] = "auto"
+
+
+DEFAULT_PIPELINE = [
+    "kobuki",
+    "rplidar",
+    "slam",
+    "safety",
+    "center",
+    "nav",
+    "planner",
+    "ctl",
+    "peers",
+    "merge",
+]
+
+
+class RobotConfig(Section):
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    state_dir: Path = Path("/var/lib/robotd")
+    pipeline: list[str] = Field(default_factory=lambda: list(DEFAULT_PIPELINE))
+    critical: list[str] = Field(default_factory=lambda: ["safety", "kobuki"])
+    """Plugins whose failure stops the base and the daemon (systemd restarts it)."""
+    devices: DevicesConfig = DevicesConfig()
+    slam: SlamConfig = SlamConfig()
+    nav: NavConfig = NavConfig()
+    net: NetConfig = NetConfig()
+    merge: MergeConfig = MergeConfig()
+    record: RecordConfig = RecordConfig()
+    live: LiveConfig = LiveConfig()
+    log: LogConfig = LogConfig()
+    plugins: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    """Config sections of third-party plugins, validated by each plugin's own model."""
+
+    @field_validator("pipeline")
+    @classmethod
+    def _unique(cls, names: list[str]) -> list[str]:
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"plugins listed twice: {', '.join(dupes)}")
+        return names
+
+    @model_validator(mode="after")
+    def _peers_are_others(self) -> RobotConfig:
+        names = [p.name for p in self.net.peers]
+        if self.name in names:
+            raise ValueError(f"net.peers lists the robot itself ({self.name})")
+        if len(set(names)) != len(names):
+            raise ValueError("net.peers lists a peer twice")
+        return self
+
+    def resolve(self, path: Path) -> Path:
+        """A path of the config taken relative to ``state_dir``."""
+        return path if path.is_absolute() else self.state_dir / path
+
+
+class ConfigError(Exception):
+    """A config that cannot be used; ``lines`` are ``FILE: dotted.path: message``."""
+
+    def __init__(self, lines: list[str]) -> None:
+        super().__init__("\n".join(lines))
+        self.lines = lines
+
+
+def _set_path(tree: dict[str, Any], path: list[str], value: Any) -> None:
+    node = tree
+    for key in path[:-1]:
+        child = node.get(key)
+        if not isinstance(child, dict):
+            child = {}
+            node[key] = child
+        node = child
+    node[path[-1]] = value
+
+
+def env_overrides(environ: Mapping[str, str]) -> list[tuple[list[str], Any]]:
+    """``ROBOTD_A__B=v`` becomes (['a', 'b'], yaml(v)). ``ROBOTD_CONFIG`` is not a field."""
+    out = []
+    for key, raw in sorted(environ.items()):
+        if not key.startswith("ROBOTD_") or key == "ROBOTD_CONFIG":
+            continue
+        path = [p.lower() for p in key[len("ROBOTD_") :].split("__") if p]
+        if not path:
+            continue
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+        out.append((path, value))
+    return out
+
+
+def _format_loc(loc: tuple[int | str, ...]) -> str:
+    parts: list[str] = []
+    for item in loc:
+        if isinstance(item, int):
+            parts.append(f"[{item}]")
+        else:
+            parts.append(("." if parts else "") + item)
+    return "".join(parts) or "(top level)"
+
+
+def parse_config(
+    data: Any, source: str = "<config>", environ: Mapping[str, str] | None = None
+) -> RobotConfig:
+    """Validate a parsed YAML document (plus environment overrides) into a RobotConfig."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError([f"{source}: (top level): expected a mapping, got {type(data).__name__}"])
+    for path, value in env_overrides(os.environ if environ is None else environ):
+        _set_path(data, path, value)
+    try:
+        return RobotConfig.model_validate(data)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            msg = err["msg"]
+            if err["type"] == "extra_forbidden":
+                msg = "unknown key"
+            lines.append(f"{source}: {_format_loc(tuple(err['loc']))}: {msg}")
+        raise ConfigError(lines) from None
+
+
+def load_config(path: str | Path, environ: Mapping[str, str] | None = None) -> RobotConfig:
+    """Read and validate a YAML config; every problem is reported as a ConfigError line."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: file not found"]) from None
+    except IsADirectoryError:
+        raise ConfigError([f"{path}: is a directory, not a config file"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "?"
+        raise ConfigError([f"{path}: {where}: YAML syntax error: {exc.problem}"]) from None
+    except yaml.YAMLError as exc:
+        raise ConfigError([f"{path}: YAML error: {exc}"]) from None
+    return parse_config(data, str(path), environ)

@@ -1,0 +1,1 @@
+"""Serial device drivers: pure codecs (bytes to messages) and thin async clients."""

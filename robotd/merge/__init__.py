@@ -1,0 +1,1 @@
+"""Map merging about the shared scene centre (§3.3)."""

@@ -1,0 +1,283 @@
+"""The messages plugins exchange on the bus, and the typed topics that carry them.
+
+Messages are frozen dataclasses: a subscriber may keep one as long as it likes, and nobody
+can change it under its feet. Arrays inside them are treated as read-only by convention
+(producers hand over fresh arrays and never touch them again).
+
+Times are ``time.monotonic()`` seconds on the robot (``stamp``); clocks of different robots
+are never compared.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from robotd.bus import Topic
+from robotd.frames import FrameTree, Pose2D
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+Int8Array = npt.NDArray[np.int8]
+UInt8Array = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, eq=False)
+class Scan:
+    """One lidar revolution in the robot frame (base_link): angles counter-clockwise, radians.
+
+    ``valid`` is False for samples the device flagged invalid (distance 0) or that fall
+    outside [range_min, range_max]; their ``ranges`` entry is meaningless.
+    """
+
+    stamp: float
+    angles: FloatArray
+    ranges: FloatArray
+    valid: BoolArray
+    quality: UInt8Array
+    range_min: float
+    range_max: float
+    scan_time: float  # seconds one revolution took
+
+    def __len__(self) -> int:
+        return int(self.angles.shape[0])
+
+    def points(self) -> FloatArray:
+        """Valid returns as (N, 2) points in base_link."""
+        a, r = self.angles[self.valid], self.ranges[self.valid]
+        return np.column_stack((r * np.cos(a), r * np.sin(a)))
+
+
+@dataclass(frozen=True, slots=True)
+class Odometry:
+    """Dead-reckoned pose of base_link in the odom frame, and the body velocities."""
+
+    stamp: float
+    pose: Pose2D
+    v: float
+    omega: float
+
+
+class BumperBits(enum.IntFlag):
+    RIGHT = 0x01
+    CENTRE = 0x02
+    LEFT = 0x04
+
+
+class WheelDropBits(enum.IntFlag):
+    RIGHT = 0x01
+    LEFT = 0x02
+
+
+class CliffBits(enum.IntFlag):
+    RIGHT = 0x01
+    CENTRE = 0x02
+    LEFT = 0x04
+
+
+@dataclass(frozen=True, slots=True)
+class Bumper:
+    """Contact and floor sensors of the base, as of one feedback packet."""
+
+    stamp: float
+    bumper: BumperBits = BumperBits(0)
+    cliff: CliffBits = CliffBits(0)
+    wheel_drop: WheelDropBits = WheelDropBits(0)
+
+    @property
+    def pressed(self) -> bool:
+        return bool(self.bumper)
+
+    @property
+    def hazard(self) -> bool:
+        """Anything that must stop the base."""
+        return bool(self.bumper or self.cliff or self.wheel_drop)
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyGrid:
+    """ROS ``nav_msgs/OccupancyGrid`` conventions: int8, -1 unknown, 0..100 occupancy,
+    ``origin`` = pose of cell (0, 0)'s corner in the map frame, row-major, rows along +y.
+
+    ``version`` increases whenever the producer's map changed, so consumers can skip work.
+    """
+
+    stamp: float
+    resolution: float
+    origin: Pose2D
+    data: Int8Array
+    version: int = 0
+
+    @property
+    def height(self) -> int:
+        return int(self.data.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.data.shape[1])
+
+
+@dataclass(frozen=True, slots=True)
+class PoseStamped:
+    """A pose of ``child`` in ``frame`` (SLAM publishes base_link in map)."""
+
+    stamp: float
+    pose: Pose2D
+    frame: str = "map"
+    child: str = "base_link"
+
+
+@dataclass(frozen=True, slots=True)
+class SceneCenter:
+    """The operator's scene centre, in the map frame (the report's clicked point)."""
+
+    stamp: float
+    x: float
+    y: float
+
+
+@dataclass(frozen=True, eq=False)
+class PeerState:
+    """What a peer told us last, validated (§3.2.3): its map, centre and poses.
+
+    ``center`` is in the peer's map frame; ``pose`` and ``depart`` are in the peer's centre
+    frame. ``received`` is our monotonic clock when it arrived.
+    """
+
+    name: str
+    received: float
+    seq: int
+    center: tuple[float, float] | None
+    pose: Pose2D | None
+    depart: Pose2D | None
+    map: OccupancyGrid | None
+    connected: bool = True
+
+    def age(self, now: float) -> float:
+        return now - self.received
+
+
+@dataclass(frozen=True, slots=True)
+class MergeResult:
+    """A merge hypothesis about the shared centre (§3.3).
+
+    ``rotations`` maps a peer name to the angle (radians, counter-clockwise) that brings the
+    peer's centre frame into ours: ``p_ours = R(angle) p_peer`` about the centre.
+    ``accepted`` is the verdict on this hypothesis; ``current`` is the merge the robot uses
+    now (the last accepted one still standing), which a rejection never unsets.
+    """
+
+    stamp: float
+    accepted: bool
+    rotations: dict[str, float]
+    scores: dict[str, float]
+    method: str
+    order: str
+    compute_ms: float
+    current: dict[str, float] | None = None
+    depart_owner: str | None = None
+
+
+class VelocitySource(enum.IntEnum):
+    """Priorities of the velocity mux: a higher value wins."""
+
+    CONTROLLER = 10
+    TELEOP = 20
+    SAFETY = 30
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityCommand:
+    """Body velocities for the base: v (m/s) forward, omega (rad/s) counter-clockwise."""
+
+    stamp: float
+    v: float
+    omega: float
+    source: VelocitySource = VelocitySource.CONTROLLER
+
+    @classmethod
+    def stop(cls, stamp: float, source: VelocitySource = VelocitySource.SAFETY) -> VelocityCommand:
+        return cls(stamp, 0.0, 0.0, source)
+
+
+@dataclass(frozen=True, slots=True)
+class NavGoal:
+    """A target position on the circles (§3.2.1): distance to the centre and angle θ from
+    the depart point (radians, the report's sign rule). ``speed`` sets |v| along the circle;
+    ``direction`` +1 goes counter-clockwise (θ increasing), -1 clockwise, 0 the shorter way.
+    """
+
+    stamp: float
+    d: float
+    theta: float
+    speed: float | None = None
+    direction: int = 0
+    goal_id: int = 0
+
+
+class NavState(enum.Enum):
+    IDLE = "idle"
+    MOVING = "moving"
+    REACHED = "reached"
+    BLOCKED = "blocked"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True, slots=True)
+class NavStatus:
+    stamp: float
+    state: NavState
+    d: float = math.nan
+    theta: float = math.nan
+    goal_id: int = 0
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceStatus:
+    """A driver's link state; the daemon is READY once every device is up."""
+
+    stamp: float
+    device: str
+    up: bool
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEvent:
+    """What the safety layer did and why (bumper press, cliff, wheel drop)."""
+
+    stamp: float
+    kind: str
+    detail: str = ""
+    active: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class Frames:
+    """A snapshot of the robot's frame tree (Fig. 3.10)."""
+
+    stamp: float
+    tree: FrameTree = field(default_factory=FrameTree)
+
+
+# The topics. One name, one message type.
+SCAN: Topic[Scan] = Topic("scan", Scan)
+ODOM: Topic[Odometry] = Topic("odom", Odometry)
+BUMPER: Topic[Bumper] = Topic("bumper", Bumper)
+POSE: Topic[PoseStamped] = Topic("pose", PoseStamped)
+MAP: Topic[OccupancyGrid] = Topic("map", OccupancyGrid)
+CENTER: Topic[SceneCenter] = Topic("center", SceneCenter)
+PEER_STATE: Topic[PeerState] = Topic("peer_state", PeerState)
+MERGE: Topic[MergeResult] = Topic("merge", MergeResult)
+CMD_VEL: Topic[VelocityCommand] = Topic("cmd_vel", VelocityCommand)
+BASE_CMD: Topic[VelocityCommand] = Topic("base_cmd", VelocityCommand)
+NAV_GOAL: Topic[NavGoal] = Topic("nav_goal", NavGoal)
+NAV_STATUS: Topic[NavStatus] = Topic("nav_status", NavStatus)
+DEVICE: Topic[DeviceStatus] = Topic("device", DeviceStatus)
+SAFETY: Topic[SafetyEvent] = Topic("safety", SafetyEvent)
+FRAMES: Topic[Frames] = Topic("frames", Frames)

@@ -1,0 +1,164 @@
+"""Plugins: the unit of the pipeline. A plugin has a name, a config section and ``run(ctx)``.
+
+Built-in plugins are named in :data:`BUILTIN` (imported lazily, so a robot that does not
+run the simulator never imports it); third-party ones register under the ``robotd.plugins``
+entry-point group and carry their own pydantic ``config_model``, validated from
+``RobotConfig.plugins[name]`` when the daemon is built.
+
+A plugin talks to the others only through the bus in its context.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import importlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+import structlog
+from pydantic import BaseModel, ValidationError
+
+from robotd.bus import Bus
+from robotd.config import ConfigError, RobotConfig
+from robotd.messages import DEVICE, DeviceStatus
+
+R = TypeVar("R")
+
+ENTRY_POINT_GROUP = "robotd.plugins"
+
+BUILTIN: dict[str, str] = {
+    "kobuki": "robotd.drivers.kobuki:KobukiPlugin",
+    "rplidar": "robotd.drivers.rplidar:RplidarPlugin",
+    "slam": "robotd.slam.plugin:SlamPlugin",
+    "safety": "robotd.nav.safety:SafetyPlugin",
+    "center": "robotd.center:CenterPlugin",
+    "nav": "robotd.nav.plugin:NavPlugin",
+    "planner": "robotd.nav.planner:PlannerPlugin",
+    "ctl": "robotd.nav.ctl:ControlSocketPlugin",
+    "peers": "robotd.net.peers:PeersPlugin",
+    "merge": "robotd.merge.worker:MergePlugin",
+    "record": "robotd.record.plugin:RecordPlugin",
+    "live": "robotd.record.live:LivePlugin",
+}
+
+
+@dataclass
+class PluginContext:
+    """What the daemon hands a plugin: the bus, the config, a logger and shared executors."""
+
+    name: str
+    bus: Bus
+    robot: RobotConfig
+    log: Any
+    threads: concurrent.futures.ThreadPoolExecutor
+    processes: Callable[[], concurrent.futures.Executor]
+    healthy: bool = True
+    health_reason: str = ""
+    started: float = field(default_factory=time.monotonic)
+
+    @property
+    def state_dir(self) -> Path:
+        return self.robot.state_dir
+
+    def device(self, device: str, up: bool, detail: str = "") -> None:
+        """Report a device link state (the daemon sends READY=1 once all are up)."""
+        self.bus.publish(DEVICE, DeviceStatus(time.monotonic(), device, up, detail))
+
+    def set_health(self, ok: bool, reason: str = "") -> None:
+        """Mark this plugin (un)healthy; the systemd watchdog is fed only while all are."""
+        self.healthy, self.health_reason = ok, reason
+
+    async def in_thread(self, fn: Callable[..., R], *args: Any) -> R:
+        """Run CPU work (a numba ``nogil`` kernel) on the daemon's thread pool."""
+        return await asyncio.get_running_loop().run_in_executor(self.threads, fn, *args)
+
+    async def in_process(self, fn: Callable[..., R], *args: Any) -> R:
+        """Run CPU work in the daemon's process pool (``fn`` and args must pickle)."""
+        return await asyncio.get_running_loop().run_in_executor(self.processes(), fn, *args)
+
+
+class Plugin:
+    """Base class of every plugin.
+
+    Subclasses set ``name``, read their section of the robot config in ``__init__`` and
+    implement ``run``. ``run`` should loop until cancelled; if it raises, the daemon logs the
+    traceback and restarts it with backoff (or stops the robot if the plugin is critical).
+    """
+
+    name: ClassVar[str]
+    config_model: ClassVar[type[BaseModel] | None] = None
+    """Third-party plugins: the model of their section in ``RobotConfig.plugins``."""
+    devices: ClassVar[tuple[str, ...]] = ()
+    """Devices this plugin brings up; READY=1 waits for all of them."""
+    shutdown_stage: ClassVar[int] = 0
+    """Stage 0 stops first (consumers, controllers), then 1 (drivers), so the base's last
+    command is a stop."""
+
+    def __init__(self, robot: RobotConfig) -> None:
+        self.robot = robot
+        self.config: BaseModel | None = None
+        if self.config_model is not None:
+            section = robot.plugins.get(self.name, {})
+            try:
+                self.config = self.config_model.model_validate(section)
+            except ValidationError as exc:
+                raise ConfigError(
+                    [
+                        f"plugins.{self.name}.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
+                        for e in exc.errors()
+                    ]
+                ) from None
+
+    async def run(self, ctx: PluginContext) -> None:
+        raise NotImplementedError
+
+    def emergency_stop(self) -> None:
+        """Best-effort, synchronous stop of any actuator this plugin drives.
+
+        Called by the daemon when a critical plugin failed and the bus can no longer be
+        trusted to carry a stop command. Must not raise and must return quickly.
+        """
+
+
+class UnknownPlugin(LookupError):
+    pass
+
+
+def _import(path: str) -> type[Plugin]:
+    module_name, _, attr = path.partition(":")
+    module = importlib.import_module(module_name)
+    cls = getattr(module, attr)
+    if not (isinstance(cls, type) and issubclass(cls, Plugin)):
+        raise TypeError(f"{path} is not a robotd Plugin class")
+    return cls
+
+
+def available_plugins() -> dict[str, str]:
+    """Every plugin name the pipeline may use, and where it comes from."""
+    found = dict(BUILTIN)
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(ep.name, ep.value)
+    return found
+
+
+def load_plugin(name: str) -> type[Plugin]:
+    """The plugin class for a pipeline name: a built-in first, then an entry point."""
+    if name in BUILTIN:
+        return _import(BUILTIN[name])
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name == name:
+            cls = ep.load()
+            if not (isinstance(cls, type) and issubclass(cls, Plugin)):
+                raise TypeError(f"entry point {ep.value} is not a robotd Plugin class")
+            return cls
+    known = ", ".join(sorted(available_plugins()))
+    raise UnknownPlugin(f"no plugin named {name!r} (known: {known})")
+
+
+def get_logger(name: str) -> Any:
+    return structlog.get_logger("robotd").bind(plugin=name)
