@@ -51,6 +51,7 @@ class Subscription(Generic[T]):
         self._bus = bus
         self._items: collections.deque[T] = collections.deque()
         self._waiter: asyncio.Future[None] | None = None
+        self._wakers: list[asyncio.Event] = []
         self._closed = False
 
     def _deliver(self, msg: T) -> None:
@@ -65,6 +66,8 @@ class Subscription(Generic[T]):
         waiter = self._waiter
         if waiter is not None and not waiter.done():
             waiter.set_result(None)
+        for event in self._wakers:
+            event.set()
 
     def pending(self) -> int:
         return len(self._items)
@@ -91,6 +94,8 @@ class Subscription(Generic[T]):
             return
         self._closed = True
         self._bus._remove(self)
+        for event in self._wakers:
+            event.set()
         if self._waiter is not None and not self._waiter.done():
             self._waiter.set_result(None)
 
@@ -109,6 +114,34 @@ class Subscription(Generic[T]):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+async def select(*subs: Subscription[Any]) -> AsyncIterator[tuple[Subscription[Any], Any]]:
+    """Wait on several subscriptions at once, yielding ``(subscription, message)`` pairs.
+
+    Subscriptions are served round-robin so a busy topic cannot starve a quiet one.
+    """
+    event = asyncio.Event()
+    for sub in subs:
+        sub._wakers.append(event)
+    try:
+        start = 0
+        while True:
+            for i in range(len(subs)):
+                sub = subs[(start + i) % len(subs)]
+                msg = sub.get_nowait()
+                if msg is not None:
+                    start = (start + i + 1) % len(subs)
+                    yield sub, msg
+                    break
+            else:
+                if all(s._closed for s in subs):
+                    return
+                event.clear()
+                await event.wait()
+    finally:
+        for sub in subs:
+            sub._wakers.remove(event)
 
 
 class SubscriptionClosed(Exception):

@@ -55,7 +55,8 @@ class Pose2D:
         p = np.asarray(points, dtype=np.float64)
         c, s = math.cos(self.theta), math.sin(self.theta)
         rot = np.array([[c, -s], [s, c]])
-        return p @ rot.T + np.array([self.x, self.y])
+        out: FloatArray = p @ rot.T + np.array([self.x, self.y])
+        return out
 
     def as_array(self) -> FloatArray:
         return np.array([self.x, self.y, self.theta])

@@ -79,14 +79,19 @@ class CliffBits(enum.IntFlag):
     LEFT = 0x04
 
 
+NO_BUMPER = BumperBits(0)
+NO_CLIFF = CliffBits(0)
+NO_WHEEL_DROP = WheelDropBits(0)
+
+
 @dataclass(frozen=True, slots=True)
 class Bumper:
     """Contact and floor sensors of the base, as of one feedback packet."""
 
     stamp: float
-    bumper: BumperBits = BumperBits(0)
-    cliff: CliffBits = CliffBits(0)
-    wheel_drop: WheelDropBits = WheelDropBits(0)
+    bumper: BumperBits = NO_BUMPER
+    cliff: CliffBits = NO_CLIFF
+    wheel_drop: WheelDropBits = NO_WHEEL_DROP
 
     @property
     def pressed(self) -> bool:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,28 +30,22 @@ class _SlowCallbacks(logging.Handler):
 
 
 @pytest.fixture(autouse=True)
-def no_blocking_loop() -> Iterator[None]:
+async def no_blocking_loop() -> AsyncIterator[None]:
     """Fail a test whose coroutines block the event loop for more than SLOW_CALLBACK_S.
 
-    CPU work belongs in a thread or a process; this catches it landing on the loop.
+    CPU work belongs in a thread or a process; asyncio's debug mode reports any callback
+    that holds the loop longer than ``slow_callback_duration``, and this turns that into a
+    failure.
     """
+    loop = asyncio.get_running_loop()
+    loop.set_debug(True)
+    loop.slow_callback_duration = SLOW_CALLBACK_S
     handler = _SlowCallbacks()
     logger = logging.getLogger("asyncio")
     logger.addHandler(handler)
-    policy_loop_factory = asyncio.get_event_loop_policy()
-    original_new = policy_loop_factory.new_event_loop
-
-    def new_loop() -> asyncio.AbstractEventLoop:
-        loop = original_new()
-        loop.slow_callback_duration = SLOW_CALLBACK_S
-        loop.set_debug(True)
-        return loop
-
-    policy_loop_factory.new_event_loop = new_loop  # type: ignore[method-assign]
     try:
         yield
     finally:
-        policy_loop_factory.new_event_loop = original_new  # type: ignore[method-assign]
         logger.removeHandler(handler)
     if handler.records:
         pytest.fail("event loop blocked:\n" + "\n".join(handler.records))
@@ -82,7 +76,9 @@ def make_ctx() -> Iterator[Callable[..., PluginContext]]:
 
     bus = Bus()
 
-    def make(robot: RobotConfig, name: str = "test", shared_bus: Bus | None = None) -> PluginContext:
+    def make(
+        robot: RobotConfig, name: str = "test", shared_bus: Bus | None = None
+    ) -> PluginContext:
         return PluginContext(
             name=name,
             bus=shared_bus or bus,

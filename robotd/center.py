@@ -1,0 +1,149 @@
+"""The centre broadcaster (the report's center_broadcaster node, §3.2.4, Fig. 3.10).
+
+It owns the robot's frame tree: ``map → center`` at the operator's scene centre (same
+rotation as ``map``), ``center → depart`` (the reference point θ = 0, set where the robot was
+when the centre became known), ``map → base_link`` from SLAM, and for each peer
+``center → center/<peer>`` rotated by the merge in use (zero until the first accepted
+merge), with ``base_link/<peer>`` and ``depart/<peer>`` under it as the peer reported them.
+After the first accepted merge every robot adopts the depart point of the merge's
+``depart_owner``, so that (d, θ) names the same place on every robot.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from robotd.bus import Subscription, select
+from robotd.frames import (
+    BASE_LINK,
+    CENTER,
+    DEPART,
+    MAP,
+    FrameTree,
+    Pose2D,
+    depart_pose,
+    peer_frame,
+)
+from robotd.messages import (
+    CENTER as CENTER_TOPIC,
+)
+from robotd.messages import (
+    FRAMES,
+    MERGE,
+    PEER_STATE,
+    POSE,
+    Frames,
+    MergeResult,
+    PeerState,
+    PoseStamped,
+    SceneCenter,
+)
+from robotd.plugins import Plugin, PluginContext
+
+
+@dataclass
+class CenterState:
+    """Pure state of the broadcaster; each ``on_*`` returns whether the tree changed."""
+
+    robot: str
+    center: tuple[float, float] | None = None
+    own_depart_map: Pose2D | None = None
+    """Our own depart point, in the map frame (kept so a recentre keeps its place)."""
+    base_in_map: Pose2D | None = None
+    peers: dict[str, PeerState] = field(default_factory=dict)
+    rotations: dict[str, float] = field(default_factory=dict)
+    depart_owner: str | None = None
+
+    def on_center(self, msg: SceneCenter) -> bool:
+        self.center = (msg.x, msg.y)
+        self._maybe_set_depart()
+        return True
+
+    def on_pose(self, msg: PoseStamped) -> bool:
+        self.base_in_map = msg.pose
+        self._maybe_set_depart()
+        return True
+
+    def on_peer(self, msg: PeerState) -> bool:
+        self.peers[msg.name] = msg
+        return True
+
+    def on_merge(self, msg: MergeResult) -> bool:
+        if msg.current is None:
+            return False
+        self.rotations = dict(msg.current)
+        if msg.depart_owner is not None:
+            self.depart_owner = msg.depart_owner
+        return True
+
+    def _maybe_set_depart(self) -> None:
+        if self.own_depart_map is None and self.center and self.base_in_map is not None:
+            center = Pose2D(self.center[0], self.center[1], 0.0)
+            robot_in_center = center.inverse() @ self.base_in_map
+            self.own_depart_map = center @ depart_pose(robot_in_center)
+
+    def depart_in_center(self) -> Pose2D | None:
+        """The depart point in use: the owner's once a merge named one, else our own."""
+        owner = self.depart_owner
+        if owner and owner != self.robot and owner in self.rotations:
+            peer = self.peers.get(owner)
+            if peer is not None and peer.depart is not None:
+                return Pose2D(0.0, 0.0, self.rotations[owner]) @ peer.depart
+        if self.own_depart_map is None or self.center is None:
+            return None
+        center = Pose2D(self.center[0], self.center[1], 0.0)
+        own = center.inverse() @ self.own_depart_map
+        # Re-aim at the (possibly re-clicked) centre, keeping the point where it was.
+        return depart_pose(own)
+
+    def tree(self) -> FrameTree:
+        tree = FrameTree()
+        if self.base_in_map is not None:
+            tree = tree.with_edge(MAP, BASE_LINK, self.base_in_map)
+        if self.center is None:
+            return tree
+        tree = tree.with_edge(MAP, CENTER, Pose2D(self.center[0], self.center[1], 0.0))
+        depart = self.depart_in_center()
+        if depart is not None:
+            tree = tree.with_edge(CENTER, DEPART, depart)
+        for name, peer in sorted(self.peers.items()):
+            peer_center = peer_frame(CENTER, name)
+            tree = tree.with_edge(
+                CENTER, peer_center, Pose2D(0.0, 0.0, self.rotations.get(name, 0.0))
+            )
+            if peer.pose is not None:
+                tree = tree.with_edge(peer_center, peer_frame(BASE_LINK, name), peer.pose)
+            if peer.depart is not None:
+                tree = tree.with_edge(peer_center, peer_frame(DEPART, name), peer.depart)
+        return tree
+
+
+class CenterPlugin(Plugin):
+    name = "center"
+
+    async def run(self, ctx: PluginContext) -> None:
+        state = CenterState(self.robot.name)
+        bus = ctx.bus
+        centers = bus.subscribe(CENTER_TOPIC, "queue", 8, name="center", replay_latest=True)
+        poses = bus.subscribe(POSE, "latest", name="center", replay_latest=True)
+        peers = bus.subscribe(PEER_STATE, "queue", 32, name="center")
+        merges = bus.subscribe(MERGE, "queue", 8, name="center")
+        handlers: dict[Subscription[Any], Callable[[Any], bool]] = {
+            centers: state.on_center,
+            poses: state.on_pose,
+            peers: state.on_peer,
+            merges: state.on_merge,
+        }
+        if self.robot.nav.center is not None and bus.latest(CENTER_TOPIC) is None:
+            x, y = self.robot.nav.center
+            bus.publish(CENTER_TOPIC, SceneCenter(time.monotonic(), x, y))
+        try:
+            async for sub, msg in select(*handlers):
+                if handlers[sub](msg):
+                    bus.publish(FRAMES, Frames(time.monotonic(), state.tree()))
+        finally:
+            for sub in handlers:
+                sub.close()

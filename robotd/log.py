@@ -1,0 +1,86 @@
+"""structlog set-up: readable lines on a terminal, JSON with syslog priorities under journald.
+
+Under systemd, stderr goes to the journal, which reads a ``<N>`` prefix as the line's
+syslog priority (SyslogLevelPrefix=, on by default); ``JOURNAL_STREAM`` tells us we are there.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from collections.abc import Callable, MutableMapping
+from typing import Any, TextIO
+
+import structlog
+
+SYSLOG_PRIORITY = {"critical": 2, "error": 3, "warning": 4, "info": 6, "debug": 7}
+
+Processor = Callable[[Any, str, MutableMapping[str, Any]], Any]
+
+
+def under_journald(stream: TextIO) -> bool:
+    """True when ``stream`` is the journal's stream socket (systemd sets JOURNAL_STREAM)."""
+    value = os.environ.get("JOURNAL_STREAM", "")
+    dev, _, inode = value.partition(":")
+    if not (dev and inode):
+        return False
+    try:
+        st = os.fstat(stream.fileno())
+    except (OSError, ValueError):
+        return False
+    return f"{st.st_dev}:{st.st_ino}" == value
+
+
+class _PrefixedJSON:
+    """Render JSON and put the syslog priority in front, for journald."""
+
+    def __init__(self) -> None:
+        self._json = structlog.processors.JSONRenderer(sort_keys=False)
+
+    def __call__(self, logger: Any, method: str, event_dict: MutableMapping[str, Any]) -> str:
+        level = str(event_dict.get("level", method))
+        priority = SYSLOG_PRIORITY.get(level, 6)
+        rendered = self._json(logger, method, event_dict)
+        text = rendered.decode() if isinstance(rendered, bytes) else rendered
+        return f"<{priority}>{text}"
+
+
+def configure_logging(
+    level: str = "info",
+    fmt: str = "auto",
+    stream: TextIO | None = None,
+    extra_processors: tuple[Processor, ...] = (),
+) -> None:
+    """Configure structlog (and the stdlib root logger, for libraries) once per process.
+
+    ``fmt``: ``console`` (coloured when a TTY), ``json`` (journald-style prefixed JSON) or
+    ``auto`` (json under journald, console otherwise). ``extra_processors`` run before the
+    renderer (the recorder taps log events there).
+    """
+    out = stream or sys.stderr
+    if fmt == "auto":
+        fmt = "json" if under_journald(out) else "console"
+    renderer: Processor
+    if fmt == "json":
+        renderer = _PrefixedJSON()
+        timestamper = structlog.processors.TimeStamper(fmt="iso", utc=True)
+    else:
+        renderer = structlog.dev.ConsoleRenderer(colors=out.isatty())
+        timestamper = structlog.processors.TimeStamper(fmt="%H:%M:%S.%f", utc=False)
+    numeric = logging.getLevelNamesMapping()[level.upper()]
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            timestamper,
+            structlog.processors.StackInfoRenderer(),
+            structlog.processors.format_exc_info,
+            *extra_processors,
+            renderer,
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(numeric),
+        logger_factory=structlog.PrintLoggerFactory(file=out),
+        cache_logger_on_first_use=False,
+    )
+    logging.basicConfig(level=max(numeric, logging.INFO), stream=out, force=True)
