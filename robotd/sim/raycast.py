@@ -1,0 +1,167 @@
+"""Ray casting and disc clearance against segments and circles, numba kernels + references.
+
+Segments are rows ``x1, y1, x2, y2, label``, circles ``cx, cy, r, label`` (see
+:mod:`robotd.sim.scene`). Each compiled kernel has a plain numpy reference below it, written
+differently (vectorised over all primitives), which the tests use to check the kernel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+FloatArray = npt.NDArray[np.float64]
+
+_PARALLEL_EPS = 1e-12
+
+
+@njit(cache=True, nogil=True)
+def cast_rays(
+    ox: FloatArray, oy: FloatArray, angle: FloatArray, segs: FloatArray, circles: FloatArray
+) -> FloatArray:
+    """Distance along each ray (origin ``ox, oy``, world angle ``angle``) to the first hit.
+
+    ``inf`` where the ray hits nothing. A ray starting inside a circle ignores that circle,
+    and hits with t <= 0 are behind the origin.
+    """
+    n = ox.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        dx = math.cos(angle[i])
+        dy = math.sin(angle[i])
+        best = math.inf
+        for j in range(segs.shape[0]):
+            ex = segs[j, 2] - segs[j, 0]
+            ey = segs[j, 3] - segs[j, 1]
+            den = dx * ey - dy * ex
+            if abs(den) < _PARALLEL_EPS:
+                continue
+            wx = segs[j, 0] - ox[i]
+            wy = segs[j, 1] - oy[i]
+            t = (wx * ey - wy * ex) / den
+            u = (wx * dy - wy * dx) / den
+            if t > 0.0 and 0.0 <= u <= 1.0 and t < best:
+                best = t
+        for j in range(circles.shape[0]):
+            fx = circles[j, 0] - ox[i]
+            fy = circles[j, 1] - oy[i]
+            c = fx * fx + fy * fy - circles[j, 2] * circles[j, 2]
+            if c <= 0.0:
+                continue
+            b = fx * dx + fy * dy
+            disc = b * b - c
+            if disc < 0.0:
+                continue
+            t = b - math.sqrt(disc)
+            if t > 0.0 and t < best:
+                best = t
+        out[i] = best
+    return out
+
+
+def cast_rays_reference(
+    ox: FloatArray, oy: FloatArray, angle: FloatArray, segs: FloatArray, circles: FloatArray
+) -> FloatArray:
+    """numpy reference of :func:`cast_rays`: all rays against all primitives at once."""
+    o = np.stack([ox, oy], axis=1)[:, None, :]
+    d = np.stack([np.cos(angle), np.sin(angle)], axis=1)[:, None, :]
+    best = np.full(len(ox), np.inf)
+    if len(segs):
+        p = segs[None, :, 0:2]
+        e = segs[None, :, 2:4] - p
+        w = p - o
+
+        def cross(a: FloatArray, b: FloatArray) -> FloatArray:
+            return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+        den = cross(d, e)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = cross(w, e) / den
+            u = cross(w, d) / den
+        ok = (np.abs(den) >= _PARALLEL_EPS) & (t > 0) & (u >= 0) & (u <= 1)
+        best = np.minimum(best, np.where(ok, t, np.inf).min(axis=1))
+    if len(circles):
+        f = circles[None, :, 0:2] - o
+        r = circles[None, :, 2]
+        c = (f**2).sum(axis=2) - r**2
+        b = (f * d).sum(axis=2)
+        disc = b**2 - c
+        with np.errstate(invalid="ignore"):
+            t = b - np.sqrt(disc)
+        ok = (c > 0) & (disc >= 0) & (t > 0)
+        best = np.minimum(best, np.where(ok, t, np.inf).min(axis=1))
+    return best
+
+
+@njit(cache=True, nogil=True)
+def disc_clearance(
+    x: float, y: float, radius: float, segs: FloatArray, circles: FloatArray
+) -> tuple[float, int, float, float]:
+    """Gap between a disc and the nearest primitive: (gap, label, contact x, contact y).
+
+    The gap is negative when the disc overlaps; the contact point is the nearest point of
+    the obstacle (its direction from the disc centre decides the bumper). Label -1 and an
+    infinite gap when there is nothing.
+    """
+    best = math.inf
+    label = -1
+    cx_best = x
+    cy_best = y
+    for j in range(segs.shape[0]):
+        ax, ay = segs[j, 0], segs[j, 1]
+        ex = segs[j, 2] - ax
+        ey = segs[j, 3] - ay
+        ll = ex * ex + ey * ey
+        u = 0.0 if ll == 0.0 else ((x - ax) * ex + (y - ay) * ey) / ll
+        u = min(1.0, max(0.0, u))
+        px = ax + u * ex
+        py = ay + u * ey
+        gap = math.hypot(x - px, y - py) - radius
+        if gap < best:
+            best, label, cx_best, cy_best = gap, int(segs[j, 4]), px, py
+    for j in range(circles.shape[0]):
+        fx = circles[j, 0] - x
+        fy = circles[j, 1] - y
+        dist = math.hypot(fx, fy)
+        gap = dist - radius - circles[j, 2]
+        if gap < best:
+            s = 0.0 if dist == 0.0 else (dist - circles[j, 2]) / dist
+            best, label = gap, int(circles[j, 3])
+            cx_best, cy_best = x + s * fx, y + s * fy
+    return best, label, cx_best, cy_best
+
+
+def disc_clearance_reference(
+    x: float, y: float, radius: float, segs: FloatArray, circles: FloatArray
+) -> tuple[float, int, float, float]:
+    """numpy reference of :func:`disc_clearance`."""
+    gaps: list[FloatArray] = []
+    labels: list[FloatArray] = []
+    points: list[FloatArray] = []
+    c = np.array([x, y])
+    if len(segs):
+        a, e = segs[:, 0:2], segs[:, 2:4] - segs[:, 0:2]
+        ll = (e**2).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(ll > 0, ((c - a) * e).sum(axis=1) / ll, 0.0)
+        p = a + np.clip(u, 0, 1)[:, None] * e
+        gaps.append(np.linalg.norm(c - p, axis=1) - radius)
+        labels.append(segs[:, 4])
+        points.append(p)
+    if len(circles):
+        f = circles[:, 0:2] - c
+        dist = np.linalg.norm(f, axis=1)
+        gaps.append(dist - radius - circles[:, 2])
+        labels.append(circles[:, 3])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(dist > 0, (dist - circles[:, 2]) / dist, 0.0)
+        points.append(c + s[:, None] * f)
+    if not gaps:
+        return math.inf, -1, x, y
+    g = np.concatenate(gaps)
+    k = int(np.argmin(g))
+    p = np.concatenate(points)[k]
+    return float(g[k]), int(np.concatenate(labels)[k]), float(p[0]), float(p[1])

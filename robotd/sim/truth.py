@@ -1,0 +1,149 @@
+"""Ground-truth occupancy raster of a scene and its PNG with the robots' trajectories.
+
+The raster is what a perfect lidar map would hold, in the ROS int8 convention of
+:class:`robotd.messages.OccupancyGrid`: 100 where a visible primitive's outline crosses the
+cell, -1 inside closed shapes (never observable) and outside the scene's bounds, 0 elsewhere.
+Row r, column c covers ``origin + (c, r) · resolution``, rows going up in y.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from robotd.frames import Pose2D
+from robotd.sim.scene import Geometry, Scene, compile_scene
+
+FloatArray = npt.NDArray[np.float64]
+Int8Array = npt.NDArray[np.int8]
+
+OCCUPIED, FREE, UNKNOWN = 100, 0, -1
+ROBOT_COLOURS = ((0, 170, 0), (210, 0, 0), (0, 0, 220))
+"""Green, red, blue: the report's colour per robot (§3.3.3, Fig. 3.16)."""
+
+
+@dataclass(frozen=True, eq=False)
+class TruthGrid:
+    data: Int8Array
+    origin: tuple[float, float]
+    """World coordinates of the lower-left corner of cell (0, 0)."""
+    resolution: float
+
+    def cell(self, xy: FloatArray) -> npt.NDArray[np.int64]:
+        """(col, row) indices of world points (N, 2)."""
+        scaled = (np.asarray(xy, dtype=np.float64) - np.asarray(self.origin)) / self.resolution
+        idx: npt.NDArray[np.int64] = np.floor(scaled).astype(np.int64)
+        return idx
+
+
+def _points_in_polygon(points: FloatArray, poly: FloatArray) -> npt.NDArray[np.bool_]:
+    """Even-odd rule for many points against one polygon."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    x1, y1 = poly[None, :, 0], poly[None, :, 1]
+    x2, y2 = np.roll(poly, -1, axis=0)[None, :, 0], np.roll(poly, -1, axis=0)[None, :, 1]
+    crosses = (y1 > y) != (y2 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xi = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+    inside: npt.NDArray[np.bool_] = (crosses & (x < xi)).sum(axis=1) % 2 == 1
+    return inside
+
+
+def rasterize(
+    scene: Scene | Geometry, resolution: float = 0.05, margin_m: float = 0.25
+) -> TruthGrid:
+    """Ground-truth occupancy grid of a scene (module docstring)."""
+    geo = scene if isinstance(scene, Geometry) else compile_scene(scene)
+    xmin, ymin, xmax, ymax = geo.bounds
+    origin = (xmin - margin_m, ymin - margin_m)
+    width = math.ceil((xmax - xmin + 2 * margin_m) / resolution)
+    height = math.ceil((ymax - ymin + 2 * margin_m) / resolution)
+    grid = TruthGrid(np.full((height, width), UNKNOWN, dtype=np.int8), origin, resolution)
+    cols, rows = np.meshgrid(np.arange(width), np.arange(height))
+    centres = np.stack([cols.ravel(), rows.ravel()], axis=1) * resolution + np.asarray(origin)
+    centres += resolution / 2
+    inside = (
+        (centres[:, 0] >= xmin)
+        & (centres[:, 0] <= xmax)
+        & (centres[:, 1] >= ymin)
+        & (centres[:, 1] <= ymax)
+    )
+    hidden = np.zeros(len(centres), dtype=bool)
+    for poly in geo.polygons:
+        hidden |= _points_in_polygon(centres, poly)
+    for cx, cy, r in geo.discs:
+        hidden |= np.hypot(centres[:, 0] - cx, centres[:, 1] - cy) < r
+    flat = grid.data.reshape(-1)
+    flat[inside & ~hidden] = FREE
+    step = resolution / 4
+    samples: list[FloatArray] = []
+    for x1, y1, x2, y2, _ in geo.visible_segments:
+        n = max(2, math.ceil(math.hypot(x2 - x1, y2 - y1) / step) + 1)
+        u = np.linspace(0.0, 1.0, n)[:, None]
+        samples.append(np.array([x1, y1]) + u * np.array([x2 - x1, y2 - y1]))
+    for cx, cy, r, _ in geo.visible_circles:
+        n = max(16, math.ceil(2 * math.pi * r / step))
+        a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+        samples.append(np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], axis=1))
+    if samples:
+        idx = grid.cell(np.vstack(samples))
+        ok = (idx[:, 0] >= 0) & (idx[:, 0] < width) & (idx[:, 1] >= 0) & (idx[:, 1] < height)
+        grid.data[idx[ok, 1], idx[ok, 0]] = OCCUPIED
+    return grid
+
+
+def render_truth_png(
+    path: Path,
+    grid: TruthGrid,
+    trajectories: Mapping[str, FloatArray] | None = None,
+    *,
+    center: tuple[float, float] | None = None,
+    circle_radius_m: float | None = None,
+    starts: Sequence[Pose2D] = (),
+    scale: int = 4,
+) -> None:
+    """Write the truth map (occupied black, free white, unknown grey) with trajectories.
+
+    ``trajectories`` maps robot names to (T, 2+) world positions, drawn in the report's
+    robot colours; start poses are dots, the centre a cross, the nominal circle thin grey.
+    """
+    from PIL import Image, ImageDraw
+
+    grey = np.full(grid.data.shape, 205, dtype=np.uint8)
+    grey[grid.data == FREE] = 255
+    grey[grid.data == OCCUPIED] = 0
+    rgb = np.repeat(np.flipud(grey)[:, :, None], 3, axis=2)
+    img = Image.fromarray(rgb).resize(
+        (rgb.shape[1] * scale, rgb.shape[0] * scale), Image.Resampling.NEAREST
+    )
+    draw = ImageDraw.Draw(img)
+    height = img.size[1]
+
+    def px(x: float, y: float) -> tuple[float, float]:
+        return (
+            (x - grid.origin[0]) / grid.resolution * scale,
+            height - (y - grid.origin[1]) / grid.resolution * scale,
+        )
+
+    if center is not None and circle_radius_m is not None:
+        (x0, y0), (x1, y1) = (
+            px(center[0] - circle_radius_m, center[1] + circle_radius_m),
+            px(center[0] + circle_radius_m, center[1] - circle_radius_m),
+        )
+        draw.ellipse((x0, y0, x1, y1), outline=(150, 150, 150))
+    for k, (_, xy) in enumerate((trajectories or {}).items()):
+        pts = [px(float(p[0]), float(p[1])) for p in xy]
+        if len(pts) > 1:
+            draw.line(pts, fill=ROBOT_COLOURS[k % len(ROBOT_COLOURS)], width=2)
+    for k, pose in enumerate(starts):
+        x, y = px(pose.x, pose.y)
+        draw.ellipse((x - 5, y - 5, x + 5, y + 5), fill=ROBOT_COLOURS[k % len(ROBOT_COLOURS)])
+    if center is not None:
+        x, y = px(*center)
+        draw.line((x - 6, y, x + 6, y), fill=(255, 140, 0), width=2)
+        draw.line((x, y - 6, x, y + 6), fill=(255, 140, 0), width=2)
+    img.save(path)
