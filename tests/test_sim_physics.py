@@ -1,0 +1,188 @@
+"""Drive physics: ticks and heading, bumpers and stops, ground truth, determinism."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robotd.frames import Pose2D
+from robotd.sim import physics as ph
+from robotd.sim.scene import Segment, load_scene
+from robotd.sim.world import World, WorldParams, read_truth
+from tests.sim_helpers import QUIET, box_room
+
+TICKS_PER_M = 11724.41658
+RADIUS = 0.177
+
+
+def test_straight_drive_counts_the_expected_ticks() -> None:
+    world = World(box_room(), poses=[Pose2D(-2.0, 0.0, 0.0)], params=QUIET)
+    base = world.base(0)
+    base.command(0.0, 200.0, 200.0)
+    base.command(5.0, 0.0, 0.0)
+    fb = base.feedback(6.0)
+    # Symmetric 1 m/s² ramps: 0.2 m/s for 5 s is 1 m.
+    assert world.pose(0).x == pytest.approx(-1.0, abs=0.002)
+    assert world.pose(0).y == pytest.approx(0.0, abs=1e-9)
+    assert fb.left_ticks == fb.right_ticks
+    assert fb.left_ticks == pytest.approx(TICKS_PER_M, abs=25)
+    assert fb.heading_rad == pytest.approx(0.0, abs=1e-9)
+    assert fb.bumper == 0
+
+
+def test_spin_turns_the_heading_and_the_gyro() -> None:
+    world = World(box_room(), poses=[Pose2D(0.0, 0.0, 0.5)], params=QUIET)
+    base = world.base(0)
+    base.command(0.0, -115.0, 115.0)  # ω = 2·0.115/0.23 = 1 rad/s
+    mid = base.feedback(1.0)
+    assert mid.rate_rad_s == pytest.approx(1.0, abs=1e-6)
+    base.command(1.5, 0.0, 0.0)
+    fb = base.feedback(3.0)
+    turned = fb.heading_rad  # the gyro starts at 0 at power-on
+    assert turned == pytest.approx(1.5, abs=0.01)
+    assert world.pose(0).theta == pytest.approx(0.5 + turned, abs=1e-9)
+    assert math.hypot(world.pose(0).x, world.pose(0).y) < 1e-9
+    assert abs(fb.left_ticks + fb.right_ticks) <= 1  # floor quantisation
+    wheel_travel = turned * 0.230 / 2
+    assert fb.right_ticks == pytest.approx(wheel_travel * TICKS_PER_M, abs=2)
+
+
+def test_slip_and_gyro_drift_make_odometry_differ_from_truth() -> None:
+    world = World(box_room(), poses=[Pose2D(-2.0, 0.0, 0.0)], seed=1)
+    base = world.base(0)
+    assert base.feedback(30.0).left_ticks == 0  # standing still counts nothing
+    drift = base.feedback(30.0).heading_rad
+    assert 0.0 < abs(drift) < 0.1
+    base.command(30.0, 200.0, 200.0)
+    base.command(40.0, 0.0, 0.0)
+    fb = base.feedback(41.0)
+    travelled = world.pose(0).x + 2.0
+    encoders = 0.5 * (fb.left_ticks + fb.right_ticks) / TICKS_PER_M
+    assert 0.0005 < abs(travelled - encoders) < 0.1
+
+
+def test_driving_into_a_wall_presses_the_centre_bumper_and_stops() -> None:
+    world = World(box_room(), poses=[Pose2D(2.8, 0.0, 0.0)], params=QUIET)
+    base = world.base(0)
+    base.command(0.0, 200.0, 200.0)
+    fb = base.feedback(5.0)
+    assert fb.bumper == ph.BUMPER_CENTRE
+    gap = 3.5 - RADIUS - world.pose(0).x
+    assert 0.0 <= gap < 0.001
+    assert base.feedback(6.0).left_ticks == fb.left_ticks  # stalled
+    assert [(c.robot, c.hit, c.bumper) for c in world.collisions] == [
+        ("lyon", "wall", ph.BUMPER_CENTRE)
+    ]
+    assert world.collisions[0].t == pytest.approx((3.5 - RADIUS - 2.8 + 0.02) / 0.2, abs=0.05)
+    base.command(6.0, -100.0, -100.0)
+    assert base.feedback(7.0).bumper == 0
+    assert world.pose(0).x < 3.5 - RADIUS - 0.05
+
+
+@pytest.mark.parametrize(
+    ("heading_deg", "expected"),
+    [(30.0, ph.BUMPER_LEFT), (-30.0, ph.BUMPER_RIGHT), (0.0, 0)],
+)
+def test_bumper_sector_follows_the_contact_direction(heading_deg: float, expected: int) -> None:
+    # A wall along y = 0.5 hit with the robot's left, right or (reversing) back.
+    wall = Segment(type="segment", label="rail", a=(-3.0, 0.5), b=(3.0, 0.5))
+    heading = math.radians(heading_deg)
+    if expected == ph.BUMPER_RIGHT:
+        heading += math.pi  # drive towards +y with the wall on the right
+    if expected == 0:
+        heading = -math.pi / 2  # reverse into it
+    world = World(box_room(3.5, 3.0, wall), poses=[Pose2D(0.0, 0.0, heading)], params=QUIET)
+    speed = -150.0 if expected == 0 else 150.0
+    world.command(0, 0.0, speed, speed)
+    fb = world.feedback(0, 6.0)
+    assert fb.bumper == expected
+    assert 0.5 - world.pose(0).y - RADIUS >= 0.0
+    assert world.collisions
+    assert world.collisions[0].hit == "rail"
+
+
+def test_robots_collide_with_each_other_without_overlapping() -> None:
+    poses = [Pose2D(-0.6, 0.0, 0.0), Pose2D(0.6, 0.0, math.pi)]
+    world = World(box_room(), poses=poses, params=QUIET)
+    for i in range(2):
+        world.command(i, 0.0, 150.0, 150.0)
+    for i in range(2):
+        assert world.feedback(i, 6.0).bumper == ph.BUMPER_CENTRE
+    gap = world.pose(1).x - world.pose(0).x - 2 * RADIUS
+    assert 0.0 <= gap < 0.002
+    assert {(c.robot, c.hit) for c in world.collisions} == {
+        ("lyon", "robot:nevers"),
+        ("nevers", "robot:lyon"),
+    }
+
+
+def test_start_inside_an_obstacle_is_refused() -> None:
+    with pytest.raises(ValueError, match="wall"):
+        World(box_room(), poses=[Pose2D(3.4, 0.0, 0.0)])
+    with pytest.raises(ValueError, match="robot:nevers"):
+        World(box_room(), poses=[Pose2D(0.0, 0.0, 0.0), Pose2D(0.2, 0.0, 0.0)])
+
+
+def test_stepping_in_one_go_or_in_small_steps_is_identical() -> None:
+    scene = load_scene("two_chairs")
+    a, b = World(scene, seed=9), World(scene, seed=9)
+    for w in (a, b):
+        for i in range(3):
+            w.command(i, 0.0, 180.0, 210.0)
+        w.command(2, 4.0, 300.0, -300.0)
+    a.step_to(9.0)
+    for k in range(1, 9001):
+        b.step_to(k * 0.001)
+    for i in range(3):
+        assert a.pose(i) == b.pose(i)
+        assert a.feedback(i, 9.0) == b.feedback(i, 9.0)
+    assert np.array_equal(a.trajectory()[1], b.trajectory()[1])
+    c = World(scene, seed=10)
+    for i in range(3):
+        c.command(i, 0.0, 180.0, 210.0)
+    c.step_to(9.0)
+    assert c.feedback(0, 9.0) != a.feedback(0, 9.0)
+
+
+def test_late_commands_and_old_reads() -> None:
+    world = World(box_room(), poses=[Pose2D(0.0, 0.0, 0.0)], params=WorldParams(history_s=1.0))
+    world.step_to(3.0)
+    world.command(0, 2.0, 100.0, 100.0)
+    assert world.late_commands == 1
+    with pytest.raises(ValueError, match="older"):
+        world.feedback(0, 1.0)
+    assert world.feedback(0, 2.5).left_ticks == 0  # history is not rewritten
+
+
+def test_truth_log_records_poses_and_collisions(tmp_path: Path) -> None:
+    path = tmp_path / "truth.jsonl"
+    with World(box_room(), poses=[Pose2D(2.8, 0.0, 0.0)], truth_path=path, seed=2) as world:
+        world.command(0, 0.0, 200.0, 200.0)
+        world.step_to(5.0)
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    assert lines[0]["type"] == "header"
+    assert lines[0]["robots"][0]["name"] == "lyon"
+    truth = read_truth(path)
+    assert truth.poses.shape == (101, 1, 3)  # 20 Hz for 5 s, both ends
+    np.testing.assert_allclose(np.diff(truth.times), 0.05)
+    assert truth.poses[0, 0].tolist() == [2.8, 0.0, 0.0]
+    assert [c["hit"] for c in truth.collisions] == ["wall"]
+    assert truth.collisions[0]["bumper"] == ph.BUMPER_CENTRE
+    _t, poses = world.trajectory()
+    np.testing.assert_allclose(poses, truth.poses)
+
+
+def test_clicked_centre_lands_in_each_robots_map_frame() -> None:
+    scene = load_scene("room")
+    world = World(scene, seed=4)
+    for i, start in enumerate(world.start_poses):
+        cx, cy = world.center_in_map(i)
+        back = start.apply(np.array([cx, cy]))
+        np.testing.assert_allclose(back, world.clicked_centers[i])
+        # The centre is on each robot's left, about one radius away.
+        assert abs(cx) < 0.15
+        assert cy == pytest.approx(1.5, abs=0.15)
