@@ -40,6 +40,14 @@ def test_robot_at_centre_sees_the_walls_at_their_distances() -> None:
     assert rev.distances_mm[nearest[270]] == pytest.approx(3000, abs=1)
 
 
+def test_lidar_mount_offset_moves_the_origin() -> None:
+    params = QUIET.model_copy(update={"lidar": QUIET.lidar.model_copy(update={"mount_x_m": 0.1})})
+    world = World(box_room(), poses=[Pose2D(0.0, 0.0, 0.0)], params=params)
+    rev = world.lidar(0).revolution(0.0)
+    expected = box_distance(-np.radians(rev.angles_deg), 0.1, 0.0, 3.5, 3.0)
+    np.testing.assert_allclose(rev.distances_mm, expected * 1000.0, atol=1e-6)
+
+
 def test_an_object_on_the_left_appears_near_270_degrees() -> None:
     post = Circle(type="circle", label="post", center=(0.0, 1.0), radius=0.05, solid=False)
     world = World(box_room(3.5, 3.0, post), poses=[Pose2D(0.0, 0.0, 0.0)], params=QUIET)

@@ -186,3 +186,28 @@ def test_clicked_centre_lands_in_each_robots_map_frame() -> None:
         # The centre is on each robot's left, about one radius away.
         assert abs(cx) < 0.15
         assert cy == pytest.approx(1.5, abs=0.15)
+
+
+def test_non_finite_commands_are_refused() -> None:
+    world = World(box_room(), poses=[Pose2D(0.0, 0.0, 0.0)])
+    with pytest.raises(ValueError, match="non-finite"):
+        world.command(0, 0.0, float("nan"), 0.0)
+    world.command(0, 0.0, 5000.0, -5000.0)  # clamped to the motors' 0.7 m/s
+    one_second = world.feedback(0, 3.0).left_ticks - world.feedback(0, 2.0).left_ticks
+    assert one_second == pytest.approx(0.7 * TICKS_PER_M, abs=2)
+
+
+def test_truth_in_each_robots_map_frame(tmp_path: Path) -> None:
+    path = tmp_path / "truth.jsonl"
+    with World(load_scene("room"), truth_path=path, params=QUIET) as world:
+        for i in range(3):
+            world.command(i, 0.0, 100.0, 100.0)
+        world.step_to(2.0)
+    truth = read_truth(path)
+    at = truth.pose_at(1, [0.0, 1.025, 2.0])
+    assert at[0].tolist() == pytest.approx([*world.start_poses[1].as_array()[:2], at[0, 2]])
+    in_map = truth.in_map_frame(1, at)
+    # Straight ahead in its own map frame: x grows, y and heading stay 0.
+    assert in_map[0] == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
+    assert in_map[2, 0] == pytest.approx(world.feedback(1, 2.0).left_ticks / TICKS_PER_M, abs=1e-3)
+    assert in_map[1:, 1:] == pytest.approx(np.zeros((2, 2)), abs=1e-9)

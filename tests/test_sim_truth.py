@@ -33,6 +33,9 @@ def test_raster_of_the_room() -> None:
     occupied_near_chair = int((grid.data[r0:r1, c0:c1] == OCCUPIED).sum())
     assert 5 <= occupied_near_chair <= 5 * 4
     assert value_at(grid, 0.75 + 0.1, 0.35 + 0.1) == FREE
+    msg = grid.to_message(stamp=1.0)
+    assert (msg.width, msg.height, msg.resolution) == (150, 130, 0.05)
+    assert (msg.origin.x, msg.origin.y) == grid.origin
 
 
 def test_truth_png_with_trajectories(tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from robotd.frames import Pose2D
+from robotd.messages import OccupancyGrid
 from robotd.sim.scene import Geometry, Scene, compile_scene
 
 FloatArray = npt.NDArray[np.float64]
@@ -39,6 +40,10 @@ class TruthGrid:
         scaled = (np.asarray(xy, dtype=np.float64) - np.asarray(self.origin)) / self.resolution
         idx: npt.NDArray[np.int64] = np.floor(scaled).astype(np.int64)
         return idx
+
+    def to_message(self, stamp: float = 0.0) -> OccupancyGrid:
+        """The raster as an :class:`OccupancyGrid` in world coordinates."""
+        return OccupancyGrid(stamp, self.resolution, Pose2D(*self.origin, 0.0), self.data.copy())
 
 
 def _points_in_polygon(points: FloatArray, poly: FloatArray) -> npt.NDArray[np.bool_]:

@@ -65,6 +65,8 @@ class LidarModel(_Model):
     dropout: float = Field(0.01, ge=0.0, le=1.0)
     """Probability that a sample returns nothing (distance 0)."""
     quality: int = Field(47, ge=1, le=63)
+    mount_x_m: float = 0.0
+    """Lidar position forward of the base's centre (``devices.lidar.mount_x``)."""
 
 
 class BodyModel(_Model):
@@ -261,6 +263,8 @@ class World:
 
     def command(self, i: int, t: float, left_mm_s: float, right_mm_s: float) -> None:
         """Wheel speed targets of robot ``i`` from time ``t`` on (clamped to the motors' limit)."""
+        if not (math.isfinite(t) and math.isfinite(left_mm_s) and math.isfinite(right_mm_s)):
+            raise ValueError(f"non-finite command t={t} left={left_mm_s} right={right_mm_s}")
         vmax = self.params.drive.max_wheel_speed_m_s
         tl = min(vmax, max(-vmax, left_mm_s / 1000.0))
         tr = min(vmax, max(-vmax, right_mm_s / 1000.0))
@@ -328,9 +332,11 @@ class World:
                 mid,
             )[0]
             circles.append(self._body_circles(Pose2D(*pose), self._robot_label0 + other))
+        ox = track[:, 0] + lid.mount_x_m * np.cos(track[:, 2])
+        oy = track[:, 1] + lid.mount_x_m * np.sin(track[:, 2])
         true = cast_rays(
-            np.ascontiguousarray(track[:, 0]),
-            np.ascontiguousarray(track[:, 1]),
+            ox,
+            oy,
             world_angle,
             self.geometry.visible_segments,
             np.vstack(circles),
@@ -435,6 +441,8 @@ class World:
     def _write_pose(self, k: int) -> None:
         poses = self._hist[k % len(self._hist), :, : ph.TH + 1]
         self._write({"type": "poses", "t": self.t0 + k * self.dt, "poses": poses.tolist()})
+        if self._truth_file is not None and k % (self._log_every * 20) == 0:
+            self._truth_file.flush()  # a killed run still leaves its truth behind
 
     def _write(self, record: dict[str, object]) -> None:
         if self._truth_file is not None:
@@ -499,6 +507,34 @@ class Truth:
     times: FloatArray
     poses: FloatArray
     collisions: list[dict[str, object]]
+
+    def pose_at(self, i: int, times: npt.ArrayLike) -> FloatArray:
+        """Robot ``i``'s true world poses (N, 3) at ``times``, interpolated linearly."""
+        t = np.asarray(times, dtype=np.float64)
+        th = np.unwrap(self.poses[:, i, 2])
+        out = np.stack(
+            [
+                np.interp(t, self.times, self.poses[:, i, 0]),
+                np.interp(t, self.times, self.poses[:, i, 1]),
+                np.interp(t, self.times, th),
+            ],
+            axis=-1,
+        )
+        out[..., 2] = (out[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        return out
+
+    def in_map_frame(self, i: int, poses: FloatArray) -> FloatArray:
+        """World poses (N, 3) of robot ``i`` expressed in its SLAM map frame (its start pose).
+
+        SLAM's trajectory error is the difference between its poses and these.
+        """
+        robots = self.header["robots"]
+        assert isinstance(robots, list)
+        start = Pose2D(*robots[i]["start"])
+        inv = start.inverse()
+        xy = inv.apply(poses[:, :2])
+        th = (poses[:, 2] - start.theta + np.pi) % (2 * np.pi) - np.pi
+        return np.column_stack([xy, th])
 
 
 def read_truth(path: Path) -> Truth:
