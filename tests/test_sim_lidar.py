@@ -114,12 +114,12 @@ def test_noise_and_dropouts_have_the_configured_size() -> None:
 def test_scan_follows_the_robot_turning_during_the_revolution() -> None:
     world = World(box_room(), poses=[Pose2D(0.0, 0.0, 0.0)], params=QUIET)
     world.command(0, 0.0, -115.0, 115.0)  # 1 rad/s counter-clockwise
-    t = 2.0
+    t = 2.0023  # between two physics steps
     rev = world.lidar(0).revolution(t)
     # The true heading at each sample's time: the physics stepped through the revolution,
     # interpolated between its 5 ms steps.
     period = 1 / 5.5
-    grid_t = t + np.arange(0, 40) * world.dt
+    grid_t = 2.0 + np.arange(0, 40) * world.dt
     grid_th = []
     for tk in grid_t:
         world.step_to(tk)

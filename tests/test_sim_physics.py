@@ -8,10 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from robotd.frames import Pose2D
 from robotd.sim import physics as ph
-from robotd.sim.scene import Segment, load_scene
+from robotd.sim.raycast import disc_clearance
+from robotd.sim.scene import Circle, Segment, load_scene, start_poses
 from robotd.sim.world import World, WorldParams, read_truth
 from tests.sim_helpers import QUIET, box_room
 
@@ -211,3 +214,34 @@ def test_truth_in_each_robots_map_frame(tmp_path: Path) -> None:
     assert in_map[0] == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
     assert in_map[2, 0] == pytest.approx(world.feedback(1, 2.0).left_ticks / TICKS_PER_M, abs=1e-3)
     assert in_map[1:, 1:] == pytest.approx(np.zeros((2, 2)), abs=1e-9)
+
+
+wheel = st.floats(-500.0, 500.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.floats(0.0, 6.0), st.integers(0, 2), wheel, wheel), min_size=1, max_size=8
+    ),
+    st.integers(0, 3),
+)
+def test_no_command_sequence_makes_robots_overlap_anything(
+    commands: list[tuple[float, int, float, float]], seed: int
+) -> None:
+    # A cramped room, so that most command sequences end against something.
+    post = Circle(type="circle", label="post", center=(0.0, 0.0), radius=0.1)
+    scene = box_room(0.9, 0.9, post)
+    world = World(scene, seed=seed, poses=start_poses((0.0, 0.0), 3, 0.45))
+    geo = world.geometry
+    for t, i, left, right in sorted(commands):
+        world.step_to(t)
+        world.command(i, t, left, right)
+    for k in range(1, 161):
+        world.step_to(k * 0.05)
+        xy = np.array([world.pose(i).as_array()[:2] for i in range(3)])
+        for i in range(3):
+            gap = disc_clearance(*xy[i], RADIUS, geo.solid_segments, geo.solid_circles)[0]
+            assert gap >= 0.0
+            for j in range(i):
+                assert np.linalg.norm(xy[i] - xy[j]) >= 2 * RADIUS

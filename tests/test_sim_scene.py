@@ -31,17 +31,18 @@ EXPECTED = [
     "two_chairs",
     "two_chairs_and_box",
 ]
+EXTRA = ["dense"]
 
 
 def test_the_eight_table_scenes_load_in_table_order() -> None:
-    assert scene_names() == EXPECTED
+    assert scene_names() == EXPECTED + EXTRA
     for number, name in enumerate(EXPECTED, start=1):
         scene = load_scene(name)
         assert scene.table_scene == number
         assert scene.description
 
 
-@pytest.mark.parametrize("name", EXPECTED)
+@pytest.mark.parametrize("name", EXPECTED + EXTRA)
 def test_every_scene_has_the_room_and_its_pillars(name: str) -> None:
     geo = compile_scene(load_scene(name))
     assert geo.bounds == (-3.5, -3.0, 3.5, 3.0)

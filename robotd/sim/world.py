@@ -311,7 +311,9 @@ class World:
         lid = self.params.lidar
         period = 1.0 / lid.scan_rate_hz
         j = np.arange(lid.samples, dtype=np.float64)
-        offsets: FloatArray = j * (period / lid.samples)
+        # Sample times after the recorded step t_k <= t (t need not be on the grid).
+        lag = max(0.0, t - (self.t0 + k * self.dt))
+        offsets: FloatArray = lag + j * (period / lid.samples)
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([self.seed, 3, i, k])))
         step_deg = 360.0 / lid.samples
         angles_deg: FloatArray = (rng.uniform(0.0, step_deg) + j * step_deg) % 360.0
@@ -320,7 +322,7 @@ class World:
         )
         world_angle: FloatArray = track[:, 2] - np.radians(angles_deg)
         circles = [self.geometry.visible_circles]
-        mid = np.array([0.5 * period])
+        mid = np.array([lag + 0.5 * period])
         for other in range(len(self.names)):
             if other == i:
                 continue
