@@ -245,3 +245,23 @@ def test_no_command_sequence_makes_robots_overlap_anything(
             assert gap >= 0.0
             for j in range(i):
                 assert np.linalg.norm(xy[i] - xy[j]) >= 2 * RADIUS
+
+
+def test_true_merge_angle_maps_peer_centre_frame_into_ours(tmp_path: Path) -> None:
+    path = tmp_path / "truth.jsonl"
+    World(load_scene("room"), truth_path=path, seed=1).close()
+    truth = read_truth(path)
+    world_point = np.array([0.7, -0.4])
+    centre = np.zeros(2)
+
+    def in_centre_frame(i: int) -> np.ndarray:
+        # Centre frame: at the centre, rotated like robot i's map, i.e. its start pose.
+        start = truth.start(i)
+        return Pose2D(*centre, start.theta).inverse().apply(world_point)
+
+    for ours in range(3):
+        for peer in range(3):
+            psi = truth.merge_angle(ours, peer)
+            rotated = Pose2D(0.0, 0.0, psi).apply(in_centre_frame(peer))
+            np.testing.assert_allclose(rotated, in_centre_frame(ours), atol=1e-12)
+    assert truth.merge_angle(0, 1) == pytest.approx(2 * math.pi / 3)

@@ -375,6 +375,10 @@ class World:
         x, y = self.start_poses[i].inverse().apply(self.clicked_centers[i])
         return float(x), float(y)
 
+    def merge_angle(self, ours: int, peer: int) -> float:
+        """The true :class:`~robotd.messages.MergeResult` rotation of ``peer`` into ``ours``."""
+        return true_merge_angle(self.start_poses[ours], self.start_poses[peer])
+
     def trajectory(self) -> tuple[FloatArray, FloatArray]:
         """Logged true poses: times (T,) and poses (T, n, 3)."""
         with self._lock:
@@ -501,6 +505,15 @@ class WorldBase:
         return self.world.feedback(self.index, t)
 
 
+def true_merge_angle(ours_start: Pose2D, peer_start: Pose2D) -> float:
+    """The rotation about the centre that maps the peer's centre frame into ours (eq. 3.9).
+
+    Each robot's centre frame has its map's orientation (§3.2), and its map is its start
+    pose, so ``p_ours = R(θ_peer - θ_ours) p_peer`` (the sign of ``MergeResult.rotations``).
+    """
+    return wrap_angle(peer_start.theta - ours_start.theta)
+
+
 @dataclass(frozen=True, eq=False)
 class Truth:
     """A truth log read back: header, pose times (T,), poses (T, n, 3), collisions."""
@@ -525,14 +538,21 @@ class Truth:
         out[..., 2] = (out[..., 2] + np.pi) % (2 * np.pi) - np.pi
         return out
 
+    def start(self, i: int) -> Pose2D:
+        robots = self.header["robots"]
+        assert isinstance(robots, list)
+        return Pose2D(*robots[i]["start"])
+
+    def merge_angle(self, ours: int, peer: int) -> float:
+        """The true merge rotation of ``peer``'s map into ``ours`` (:func:`true_merge_angle`)."""
+        return true_merge_angle(self.start(ours), self.start(peer))
+
     def in_map_frame(self, i: int, poses: FloatArray) -> FloatArray:
         """World poses (N, 3) of robot ``i`` expressed in its SLAM map frame (its start pose).
 
         SLAM's trajectory error is the difference between its poses and these.
         """
-        robots = self.header["robots"]
-        assert isinstance(robots, list)
-        start = Pose2D(*robots[i]["start"])
+        start = self.start(i)
         inv = start.inverse()
         xy = inv.apply(poses[:, :2])
         th = (poses[:, 2] - start.theta + np.pi) % (2 * np.pi) - np.pi
