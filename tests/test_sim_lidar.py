@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -165,3 +166,37 @@ def test_world_is_deterministic_for_a_seed_whoever_asks_first() -> None:
     assert sorted(a, key=key) == sorted(b, key=key)
     c = drive_fleet(World(scene, seed=4), "forward")
     assert sorted(c, key=key) != sorted(a, key=key)
+
+
+def test_reads_from_threads_match_a_sequential_run() -> None:
+    scene = load_scene("chair_and_box")
+
+    def make() -> World:
+        world = World(scene, seed=11)
+        for i in range(3):
+            world.command(i, 0.0, 160.0, 200.0)
+        return world
+
+    def read(world: World, i: int) -> list[object]:
+        out: list[object] = []
+        for step in range(1, 41):
+            t = step * 0.05
+            out.append(world.base(i).feedback(t))
+            if step % 4 == 0:
+                out.append(world.lidar(i).revolution(t).distances_mm.tolist())
+        return out
+
+    sequential = make()
+    expected = [read(sequential, i) for i in range(3)]
+    threaded = make()
+    results: list[list[object]] = [[], [], []]
+
+    def worker(i: int) -> None:
+        results[i] = read(threaded, i)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert results == expected
