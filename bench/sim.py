@@ -2,7 +2,8 @@
 
 Each robot gets what ``robotd sim`` will ask of it: base feedback at 50 Hz, a lidar
 revolution at 5.5 Hz and a wheel command at 10 Hz (a circle-following law on the true pose,
-so that the robots stay on their 1.5 m circle). Simulated time runs as fast as the CPU
+so that the robots stay on their 1.5 m circle); the truth log is written as in a real run.
+Simulated time runs as fast as the CPU
 allows; the figures are CPU milliseconds per simulated second (lower is better, 1000 means
 just real time on one core) and the real-time factor (simulated / wall seconds).
 
@@ -18,6 +19,7 @@ import heapq
 import math
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,7 +34,17 @@ COMMAND_HZ = 10.0
 
 def run(scene_name: str, n: int, seconds: float, seed: int) -> dict[str, float]:
     scene = load_scene(scene_name)
-    world = World(scene, n, seed=seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        world = World(scene, n, seed=seed, truth_path=Path(tmp) / "truth.jsonl")
+        try:
+            return drive(world, seconds)
+        finally:
+            world.close()
+
+
+def drive(world: World, seconds: float) -> dict[str, float]:
+    scene = world.scene
+    n = len(world.names)
     lidars = [world.lidar(i) for i in range(n)]
     bases = [world.base(i) for i in range(n)]
     wheel_base = world.params.drive.wheel_base_m
