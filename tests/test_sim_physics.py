@@ -195,6 +195,10 @@ def test_non_finite_commands_are_refused() -> None:
     world = World(box_room(), poses=[Pose2D(0.0, 0.0, 0.0)])
     with pytest.raises(ValueError, match="non-finite"):
         world.command(0, 0.0, float("nan"), 0.0)
+    with pytest.raises(IndexError):
+        world.command(1, 0.0, 10.0, 10.0)
+    world.command(0, -1.0, 0.0, 0.0)  # before the world's start: not late
+    assert world.late_commands == 0
     world.command(0, 0.0, 5000.0, -5000.0)  # clamped to the motors' 0.7 m/s
     one_second = world.feedback(0, 3.0).left_ticks - world.feedback(0, 2.0).left_ticks
     assert one_second == pytest.approx(0.7 * TICKS_PER_M, abs=2)

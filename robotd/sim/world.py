@@ -265,10 +265,12 @@ class World:
         """Wheel speed targets of robot ``i`` from time ``t`` on (clamped to the motors' limit)."""
         if not (math.isfinite(t) and math.isfinite(left_mm_s) and math.isfinite(right_mm_s)):
             raise ValueError(f"non-finite command t={t} left={left_mm_s} right={right_mm_s}")
+        if not 0 <= i < len(self.names):
+            raise IndexError(f"no robot {i} in a world of {len(self.names)}")
         vmax = self.params.drive.max_wheel_speed_m_s
         tl = min(vmax, max(-vmax, left_mm_s / 1000.0))
         tr = min(vmax, max(-vmax, right_mm_s / 1000.0))
-        k = math.ceil((t - self.t0) / self.dt - 1e-9)
+        k = max(0, math.ceil((t - self.t0) / self.dt - 1e-9))
         with self._lock:
             if k < self._k:
                 self.late_commands += 1
