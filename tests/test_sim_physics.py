@@ -27,9 +27,12 @@ def test_straight_drive_counts_the_expected_ticks() -> None:
     base = world.base(0)
     base.command(0.0, 200.0, 200.0)
     base.command(5.0, 0.0, 0.0)
+    assert world.pose_at(0, 0.0) == world.start_poses[0]
     fb = base.feedback(6.0)
     # Symmetric 1 m/s² ramps: 0.2 m/s for 5 s is 1 m.
     assert world.pose(0).x == pytest.approx(-1.0, abs=0.002)
+    assert world.pose_at(0, 6.0) == world.pose(0)
+    assert -2.0 < world.pose_at(0, 3.0).x < -1.0
     assert world.pose(0).y == pytest.approx(0.0, abs=1e-9)
     assert fb.left_ticks == fb.right_ticks
     assert fb.left_ticks == pytest.approx(TICKS_PER_M, abs=25)

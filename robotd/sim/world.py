@@ -372,6 +372,13 @@ class World:
             x, y, th = self._state[i, [ph.X, ph.Y, ph.TH]]
         return Pose2D(float(x), float(y), wrap_angle(float(th)))
 
+    def pose_at(self, i: int, t: float) -> Pose2D:
+        """Robot ``i``'s true pose at the physics step of time ``t`` (within the history)."""
+        with self._lock:
+            _, rows = self._row(t)
+        x, y, th = rows[i, [ph.X, ph.Y, ph.TH]]
+        return Pose2D(float(x), float(y), wrap_angle(float(th)))
+
     def center_in_map(self, i: int) -> tuple[float, float]:
         """Robot ``i``'s clicked centre in its own map frame (its start pose)."""
         x, y = self.start_poses[i].inverse().apply(self.clicked_centers[i])
