@@ -158,15 +158,43 @@ class PeerAddress(Section):
 
 
 class NetConfig(Section):
+    """Peer exchange (§3.2.3): one authenticated TCP link per ordered pair of robots."""
+
     listen_host: str = "0.0.0.0"
     listen_port: int = Field(47100, gt=0, lt=65536)
     peers: list[PeerAddress] = Field(default_factory=list)
     key_file: Path | None = None
-    """Fleet key for HMAC-SHA256; kept out of the YAML itself."""
+    """Fleet key for HMAC-SHA256 (at least 16 bytes); kept out of the YAML itself.
+    Relative to state_dir unless absolute. Required as soon as ``peers`` is not empty."""
     period_s: float = Field(2.0, gt=0.0)
+    """How often state (and the map, if it changed) goes to each peer."""
     max_frame_bytes: int = Field(4 * 1024 * 1024, gt=1024)
+    """Largest frame accepted or sent; checked on the length prefix, before buffering."""
+    max_map_cells: int = Field(2000 * 2000, gt=0)
+    """Largest grid (width × height) accepted; checked before decompressing."""
+    max_entries: int = Field(64, gt=0)
+    """Largest array or map inside a message (merge rotations, scores...)."""
+    zlib_level: int = Field(6, ge=0, le=9)
     reconnect_min_s: float = Field(0.5, gt=0.0)
     reconnect_max_s: float = Field(10.0, gt=0.0)
+    connect_timeout_s: float = Field(5.0, gt=0.0)
+    handshake_timeout_s: float = Field(5.0, gt=0.0)
+    """Time a new connection has to complete the challenge/hello exchange."""
+    frame_timeout_s: float = Field(10.0, gt=0.0)
+    """Once a frame's first byte arrived, the whole frame must follow within this time
+    (slow-loris guard)."""
+    silence_timeout_s: float = Field(10.0, gt=0.0)
+    """An inbound link with no frame for this long is closed (the peer redials)."""
+    write_timeout_s: float = Field(5.0, gt=0.0)
+    """A peer that does not take our bytes within this time is dropped and redialled."""
+    max_inbound: int = Field(16, gt=0)
+    """Concurrent inbound connections, authenticated or not."""
+
+    @model_validator(mode="after")
+    def _backoff_order(self) -> NetConfig:
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ValueError("reconnect_max_s must be at least reconnect_min_s")
+        return self
 
 
 class MergeConfig(Section):

@@ -145,7 +145,9 @@ class PeerState:
     """What a peer told us last, validated (§3.2.3): its map, centre and poses.
 
     ``center`` is in the peer's map frame; ``pose`` and ``depart`` are in the peer's centre
-    frame. ``received`` is our monotonic clock when it arrived.
+    frame. ``received`` is our monotonic clock when it arrived; so are the ``stamp`` of
+    ``map`` and ``merge`` (the peer's clock is never used). ``merge`` is the peer's latest
+    merge result. ``bytes_in``/``bytes_out`` count the traffic with this peer so far.
     """
 
     name: str
@@ -156,6 +158,9 @@ class PeerState:
     depart: Pose2D | None
     map: OccupancyGrid | None
     connected: bool = True
+    merge: MergeResult | None = None
+    bytes_in: int = 0
+    bytes_out: int = 0
 
     def age(self, now: float) -> float:
         return now - self.received
