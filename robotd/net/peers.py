@@ -1,0 +1,500 @@
+"""The peers plugin: exchange maps, centres and poses with the other robots (§3.2.3, Fig. 3.8).
+
+Topology (the design decision, as in Fig. 3.8): **one TCP connection per ordered pair**.
+Each robot dials every configured peer and sends on that connection only; it receives on
+the connections the peers dialled to it. So a robot's data to a peer and the peer's data to
+it never share a socket, a slow or dead peer costs only its own two links, and "who is
+this?" is answered once per connection by the authenticated hello (:mod:`robotd.net.wire`),
+not by which port it arrived on (the report used one receiving port per peer instead).
+
+* Outbound (one task per peer): connect, read the peer's challenge, answer with our hello,
+  then every ``net.period_s`` send MAP (only when its version changed since it was last
+  sent on this connection; a new connection starts with the map), MERGE (when a new result
+  was published) and STATE (centre in our map frame, pose and depart in our centre frame).
+  Writes have a timeout; at most one cycle is ever pending, so nothing queues up behind a
+  peer that stopped reading. Failures redial with jittered exponential backoff.
+* Inbound (one task per connection): challenge, hello, then frames. Read timeouts guard
+  against silence (``silence_timeout_s``), a slow handshake and a frame that trickles in
+  (``frame_timeout_s``, the slow-loris guard). Any bad frame closes the connection and is
+  counted in :attr:`PeersPlugin.rejected` under its reason; the peer redials.
+* Each STATE from a peer publishes its :class:`~robotd.messages.PeerState` on PEER_STATE
+  (with its latest map and merge result). When its link drops the last state is published
+  again with ``connected=False``; consumers read its age from ``received``. When a peer
+  comes back with a new session id (it restarted, so its map frame is new) its old map and
+  merge result are forgotten.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import dataclasses
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from robotd import frames as fr
+from robotd.config import ConfigError, PeerAddress, RobotConfig
+from robotd.messages import (
+    CENTER,
+    FRAMES,
+    MAP,
+    MERGE,
+    PEER_STATE,
+    Frames,
+    MergeResult,
+    OccupancyGrid,
+    PeerState,
+    SceneCenter,
+)
+from robotd.net.wire import (
+    NONCE_BYTES,
+    SESSION_BYTES,
+    CompressedMap,
+    InboundSession,
+    KeyFileError,
+    Limits,
+    OutboundSession,
+    State,
+    WireError,
+    compress_map,
+    load_key,
+)
+from robotd.plugins import Plugin, PluginContext
+
+READ_CHUNK = 64 * 1024
+OFFLOAD_BYTES = 64 * 1024
+"""Frames larger than this are authenticated and decoded in a worker thread."""
+
+
+def backoff_delay(attempt: int, lo: float, hi: float, u: float) -> float:
+    """Redial delay after ``attempt`` consecutive failures: ``min(hi, lo·2^attempt)`` with
+    its upper half jittered by ``u`` ∈ [0, 1), so robots restarted together do not redial
+    in lockstep."""
+    cap = min(hi, lo * 2.0 ** min(attempt, 32))
+    return cap * (0.5 + 0.5 * u)
+
+
+def _lookup(tree: fr.FrameTree, target: str, source: str) -> fr.Pose2D | None:
+    try:
+        return tree.lookup(target, source)
+    except fr.FrameError:
+        return None
+
+
+def local_state(
+    seq: int, center: SceneCenter | None, frames: Frames | None, map_version: int | None
+) -> State:
+    """What we tell peers each cycle: the centre in our map frame, our pose and depart point
+    in our centre frame (§3.2.3), each None while unknown."""
+    pose = depart = None
+    if frames is not None and fr.CENTER in frames.tree:
+        pose = _lookup(frames.tree, fr.CENTER, fr.BASE_LINK)
+        depart = _lookup(frames.tree, fr.CENTER, fr.DEPART)
+    return State(
+        seq=seq,
+        center=None if center is None else (center.x, center.y),
+        pose=pose,
+        depart=depart,
+        map_version=map_version,
+    )
+
+
+@dataclass
+class LinkStats:
+    """Traffic with one peer, both directions, since the plugin started."""
+
+    bytes_in: int = 0
+    bytes_out: int = 0
+    frames_in: int = 0
+    frames_out: int = 0
+    connects_out: int = 0
+    """Outbound connections that completed the handshake."""
+    accepts_in: int = 0
+    """Inbound connections that authenticated as this peer."""
+    dial_failures: collections.Counter[str] = field(default_factory=collections.Counter)
+    rejected: collections.Counter[str] = field(default_factory=collections.Counter)
+    """Inbound connections from this (authenticated) peer closed for a bad frame."""
+
+
+@dataclass
+class _Remote:
+    """What we hold about one peer between its STATE messages."""
+
+    session: bytes | None = None
+    map: OccupancyGrid | None = None
+    merge: MergeResult | None = None
+    state: PeerState | None = None
+    writer: asyncio.StreamWriter | None = None
+    """The inbound connection currently accepted for this peer."""
+
+
+class PeersPlugin(Plugin):
+    """Peer exchange over TCP with a fleet key (§3.2.3); see the module docstring."""
+
+    name = "peers"
+
+    def __init__(self, robot: RobotConfig) -> None:
+        super().__init__(robot)
+        self.net = robot.net
+        self.limits = Limits.from_config(self.net)
+        self.key: bytes | None = None
+        if self.net.key_file is not None:
+            try:
+                self.key = load_key(robot.resolve(self.net.key_file))
+            except KeyFileError as exc:
+                raise ConfigError([f"net.key_file: {exc}"]) from None
+        elif self.net.peers:
+            raise ConfigError(["net.key_file: required when net.peers is not empty"])
+        self.session = os.urandom(SESSION_BYTES)
+        self.peer_names = frozenset(p.name for p in self.net.peers)
+        self.links: dict[str, LinkStats] = {p.name: LinkStats() for p in self.net.peers}
+        self.rejected: collections.Counter[str] = collections.Counter()
+        """Every inbound connection closed for bad input, by reason (authenticated or not)."""
+        self.unauthenticated_bytes_in = 0
+        self.send_skipped: collections.Counter[str] = collections.Counter()
+        """Own messages not sent because the peer would refuse them (too large, NaN...)."""
+        self.port: int | None = None
+        """The port we listen on, once bound."""
+        self._remotes: dict[str, _Remote] = {p.name: _Remote() for p in self.net.peers}
+        self._inbound: set[asyncio.Task[Any]] = set()
+        self._map_lock = asyncio.Lock()
+        self._map_src: OccupancyGrid | None = None
+        self._map_wire: CompressedMap | None = None
+
+    def snapshot(self) -> dict[str, Any]:
+        """Counters for status reports (plain data)."""
+        return {
+            "links": {name: dataclasses.asdict(s) for name, s in self.links.items()},
+            "rejected": dict(self.rejected),
+            "unauthenticated_bytes_in": self.unauthenticated_bytes_in,
+            "send_skipped": dict(self.send_skipped),
+        }
+
+    async def run(self, ctx: PluginContext) -> None:
+        if self.key is None or not self.net.peers:
+            ctx.log.info("peers.idle", reason="no peers configured")
+            await asyncio.get_running_loop().create_future()
+            return
+        server = await asyncio.start_server(
+            lambda r, w: self._accept(ctx, r, w),
+            self.net.listen_host,
+            self.net.listen_port,
+            limit=READ_CHUNK,
+        )
+        self.port = int(server.sockets[0].getsockname()[1])
+        ctx.log.info("peers.listening", host=self.net.listen_host, port=self.port)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                for peer in self.net.peers:
+                    tg.create_task(self._dial_loop(ctx, peer), name=f"peers.dial.{peer.name}")
+        finally:
+            server.close()
+            for task in self._inbound:
+                task.cancel()
+            if self._inbound:
+                await asyncio.wait(self._inbound)
+            await server.wait_closed()
+
+    # --- receiving ---------------------------------------------------------------------------
+
+    async def _accept(
+        self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        remote = str(writer.get_extra_info("peername"))
+        task = asyncio.current_task()
+        if task is None or len(self._inbound) >= self.net.max_inbound:
+            self._reject(ctx, "too_many_connections", None, remote, "")
+            writer.close()
+            return
+        self._inbound.add(task)
+        try:
+            await self._receive(ctx, reader, writer, remote)
+        finally:
+            self._inbound.discard(task)
+            writer.close()
+
+    async def _receive(
+        self,
+        ctx: PluginContext,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        remote: str,
+    ) -> None:
+        assert self.key is not None
+        net = self.net
+        loop = asyncio.get_running_loop()
+        sess = InboundSession(
+            self.key, self.robot.name, self.peer_names, os.urandom(NONCE_BYTES), self.limits
+        )
+        peer: str | None = None
+        try:
+            writer.write(sess.challenge())
+            async with asyncio.timeout(net.write_timeout_s):
+                await writer.drain()
+            handshake_by = loop.time() + net.handshake_timeout_s
+            frame_started: float | None = None
+            while True:
+                if peer is None:
+                    deadline, why = handshake_by, "handshake_timeout"
+                elif frame_started is not None:
+                    deadline, why = frame_started + net.frame_timeout_s, "slow_frame"
+                else:
+                    deadline, why = loop.time() + net.silence_timeout_s, "silent"
+                try:
+                    async with asyncio.timeout_at(deadline):
+                        data = await reader.read(READ_CHUNK)
+                except TimeoutError:
+                    self._reject(ctx, why, peer, remote, "read timed out")
+                    return
+                if not data:
+                    return
+                was_partial = sess.decoder.partial > 0
+                frames = sess.decoder.feed(data)
+                for frame in frames:
+                    if len(frame) > OFFLOAD_BYTES:
+                        env = await ctx.in_thread(sess.open, frame)
+                    else:
+                        env = sess.open(frame)
+                    if peer is None:
+                        peer = env.sender
+                        self._claim(ctx, peer, writer, sess.session, remote)
+                    else:
+                        self._deliver(ctx, peer, env.body)
+                    self.links[peer].frames_in += 1
+                if peer is None:
+                    self.unauthenticated_bytes_in += len(data)
+                else:
+                    self.links[peer].bytes_in += len(data)
+                if sess.decoder.partial == 0:
+                    frame_started = None
+                elif frames or not was_partial:
+                    frame_started = loop.time()
+        except WireError as exc:
+            self._reject(ctx, exc.reason, peer, remote, str(exc))
+        except OSError as exc:
+            ctx.log.info("peers.inbound_error", peer=peer, remote=remote, error=repr(exc))
+        finally:
+            if peer is not None and self._remotes[peer].writer is writer:
+                self._remotes[peer].writer = None
+                self._disconnected(ctx, peer)
+
+    def _reject(
+        self, ctx: PluginContext, reason: str, peer: str | None, remote: str, detail: str
+    ) -> None:
+        self.rejected[reason] += 1
+        if peer is not None:
+            self.links[peer].rejected[reason] += 1
+        ctx.log.warning("peers.rejected", reason=reason, peer=peer, remote=remote, detail=detail)
+
+    def _claim(
+        self,
+        ctx: PluginContext,
+        peer: str,
+        writer: asyncio.StreamWriter,
+        session: bytes | None,
+        remote: str,
+    ) -> None:
+        """A connection authenticated as ``peer``: it replaces any older one (a restarted
+        peer's old socket may linger half-open)."""
+        rec = self._remotes[peer]
+        old, rec.writer = rec.writer, writer
+        if old is not None:
+            old.close()
+        if rec.session != session:
+            if rec.session is not None:
+                ctx.log.info("peers.restarted", peer=peer)
+            rec.session, rec.map, rec.merge = session, None, None
+        self.links[peer].accepts_in += 1
+        ctx.log.info("peers.inbound", peer=peer, remote=remote)
+
+    def _deliver(self, ctx: PluginContext, peer: str, body: object) -> None:
+        rec = self._remotes[peer]
+        now = time.monotonic()
+        if isinstance(body, OccupancyGrid):
+            rec.map = dataclasses.replace(body, stamp=now)
+        elif isinstance(body, MergeResult):
+            rec.merge = dataclasses.replace(body, stamp=now)
+        elif isinstance(body, State):
+            link = self.links[peer]
+            rec.state = PeerState(
+                name=peer,
+                received=now,
+                seq=body.seq,
+                center=body.center,
+                pose=body.pose,
+                depart=body.depart,
+                map=rec.map,
+                connected=True,
+                merge=rec.merge,
+                bytes_in=link.bytes_in,
+                bytes_out=link.bytes_out,
+            )
+            ctx.bus.publish(PEER_STATE, rec.state)
+
+    def _disconnected(self, ctx: PluginContext, peer: str) -> None:
+        rec = self._remotes[peer]
+        ctx.log.info("peers.inbound_closed", peer=peer, **self._traffic(peer))
+        if rec.state is not None:
+            link = self.links[peer]
+            rec.state = dataclasses.replace(
+                rec.state, connected=False, bytes_in=link.bytes_in, bytes_out=link.bytes_out
+            )
+            ctx.bus.publish(PEER_STATE, rec.state)
+
+    def _traffic(self, peer: str) -> dict[str, int]:
+        link = self.links[peer]
+        return {"bytes_in": link.bytes_in, "bytes_out": link.bytes_out}
+
+    # --- sending ---------------------------------------------------------------------------
+
+    async def _dial_loop(self, ctx: PluginContext, peer: PeerAddress) -> None:
+        link = self.links[peer.name]
+        attempt = 0
+        while True:
+            before = link.connects_out
+            try:
+                await self._dial_once(ctx, peer)
+                reason = "closed"
+            except WireError as exc:
+                reason = exc.reason
+            except TimeoutError:
+                reason = "timeout"
+            except OSError as exc:
+                reason = type(exc).__name__
+            link.dial_failures[reason] += 1
+            attempt = 0 if link.connects_out != before else attempt + 1
+            delay = backoff_delay(
+                attempt, self.net.reconnect_min_s, self.net.reconnect_max_s, random.random()
+            )
+            ctx.log.debug("peers.redial", peer=peer.name, reason=reason, delay_s=round(delay, 3))
+            await asyncio.sleep(delay)
+
+    async def _dial_once(self, ctx: PluginContext, peer: PeerAddress) -> None:
+        assert self.key is not None
+        link = self.links[peer.name]
+        async with asyncio.timeout(self.net.connect_timeout_s):
+            reader, writer = await asyncio.open_connection(peer.host, peer.port, limit=READ_CHUNK)
+        try:
+            sess = OutboundSession(self.key, self.robot.name, peer.name, self.session, self.limits)
+            async with asyncio.timeout(self.net.handshake_timeout_s):
+                hello = None
+                while hello is None:
+                    data = await reader.read(READ_CHUNK)
+                    if not data:
+                        raise ConnectionResetError("closed before its challenge")
+                    link.bytes_in += len(data)
+                    hello = sess.feed(data)
+            await self._write(writer, [hello], link)
+            link.connects_out += 1
+            ctx.log.info("peers.outbound", peer=peer.name, **self._traffic(peer.name))
+            await self._send_until_closed(ctx, peer.name, sess, reader, writer)
+        finally:
+            writer.close()
+            with contextlib.suppress(OSError, TimeoutError):
+                async with asyncio.timeout(1.0):
+                    await writer.wait_closed()
+
+    async def _send_until_closed(
+        self,
+        ctx: PluginContext,
+        peer: str,
+        sess: OutboundSession,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+    ) -> None:
+        """Send cycles until the peer closes (seen at once by a reader) or a write fails."""
+        watcher = asyncio.create_task(self._watch_closed(sess, reader), name=f"peers.eof.{peer}")
+        sender = asyncio.create_task(
+            self._send_cycles(ctx, peer, sess, writer), name=f"peers.send.{peer}"
+        )
+        tasks = {watcher, sender}
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in tasks:
+                task.cancel()
+            await asyncio.wait(tasks)
+        for task in (sender, watcher):
+            error = None if task.cancelled() else task.exception()
+            if error is not None:
+                raise error
+
+    async def _watch_closed(self, sess: OutboundSession, reader: asyncio.StreamReader) -> None:
+        """The listening side sends nothing after its challenge: EOF ends the link, bytes
+        are a protocol error (raised by the session)."""
+        while True:
+            data = await reader.read(READ_CHUNK)
+            if not data:
+                return
+            sess.feed(data)
+
+    async def _send_cycles(
+        self, ctx: PluginContext, peer: str, sess: OutboundSession, writer: asyncio.StreamWriter
+    ) -> None:
+        link = self.links[peer]
+        bus = ctx.bus
+        loop = asyncio.get_running_loop()
+        sent_version: int | None = None
+        sent_merge: MergeResult | None = None
+        next_at = loop.time()
+        seq = 0
+        while True:
+            seq += 1
+            frames: list[bytes] = []
+            grid = bus.latest(MAP)
+            if grid is not None and grid.version != sent_version:
+                wire_map = await self._compressed(ctx, grid)
+                if self._seal(ctx, sess, wire_map, frames):
+                    sent_version = grid.version
+            merge = bus.latest(MERGE)
+            if merge is not None and merge is not sent_merge:
+                self._seal(ctx, sess, merge, frames)
+                sent_merge = merge
+            state = local_state(seq, bus.latest(CENTER), bus.latest(FRAMES), sent_version)
+            self._seal(ctx, sess, state, frames)
+            await self._write(writer, frames, link)
+            next_at += self.net.period_s
+            now = loop.time()
+            next_at = max(next_at, now)
+            await asyncio.sleep(next_at - now)
+
+    def _seal(
+        self,
+        ctx: PluginContext,
+        sess: OutboundSession,
+        body: State | CompressedMap | MergeResult,
+        out: list[bytes],
+    ) -> bool:
+        try:
+            out.append(sess.seal(body))
+        except WireError as exc:
+            self.send_skipped[exc.reason] += 1
+            ctx.log.warning(
+                "peers.not_sent", peer=sess.peer, type=type(body).__name__, error=str(exc)
+            )
+            return False
+        return True
+
+    async def _compressed(self, ctx: PluginContext, grid: OccupancyGrid) -> CompressedMap:
+        """The wire form of ``grid``, compressed once (in a thread) for all peers."""
+        async with self._map_lock:
+            if self._map_wire is None or self._map_src is not grid:
+                self._map_wire = await ctx.in_thread(compress_map, grid, self.net.zlib_level)
+                self._map_src = grid
+            return self._map_wire
+
+    async def _write(
+        self, writer: asyncio.StreamWriter, frames: list[bytes], link: LinkStats
+    ) -> None:
+        if not frames:
+            return
+        payload = b"".join(frames)
+        writer.write(payload)
+        async with asyncio.timeout(self.net.write_timeout_s):
+            await writer.drain()
+        link.bytes_out += len(payload)
+        link.frames_out += len(frames)
