@@ -89,8 +89,12 @@ def test_a_cycle_round_trips_in_any_chunking() -> None:
         + outbound.seal(state)
     )
     envs = [env for i in range(0, len(stream), 5) for env in inbound.feed(stream[i : i + 5])]
-    assert [e.type for e in envs] == [wire.MsgType.HELLO, wire.MsgType.MAP, wire.MsgType.MERGE,
-                                      wire.MsgType.STATE]  # fmt: skip
+    assert [e.type for e in envs] == [
+        wire.MsgType.HELLO,
+        wire.MsgType.MAP,
+        wire.MsgType.MERGE,
+        wire.MsgType.STATE,
+    ]
     assert inbound.peer == "nevers"
     assert inbound.session == SESSION
     got = envs[1].body
@@ -101,9 +105,12 @@ def test_a_cycle_round_trips_in_any_chunking() -> None:
     assert envs[2].body == merge()
     st_ = envs[3].body
     assert isinstance(st_, State)
-    assert st_.seq == 7 and st_.center == (1.5, -2.0) and st_.map_version == 3
+    assert st_.seq == 7
+    assert st_.center == (1.5, -2.0)
+    assert st_.map_version == 3
     assert st_.pose == Pose2D(1.0, 2.0, 0.5)
-    assert st_.depart is not None and st_.depart.is_close(Pose2D(2.0, 0.0, -math.pi))
+    assert st_.depart is not None
+    assert st_.depart.is_close(Pose2D(2.0, 0.0, -math.pi))
 
 
 def test_oversize_length_prefix_is_refused_before_the_body() -> None:
@@ -129,8 +136,9 @@ def test_truncated_frame_is_held_not_decoded() -> None:
 
 def test_wrong_key_is_bad_mac() -> None:
     inbound = InboundSession(KEY, "lyon", frozenset({"nevers"}), NONCE, LIMITS)
-    outbound = OutboundSession(b"another fleet key, 32 bytes long", "nevers", "lyon", SESSION,
-                               LIMITS)  # fmt: skip
+    outbound = OutboundSession(
+        b"another fleet key, 32 bytes long", "nevers", "lyon", SESSION, LIMITS
+    )
     with pytest.raises(BadMac):
         outbound.feed(inbound.challenge())
     forged = signed([1, 1, "nevers", "lyon", 0, [SESSION, NONCE]], key=b"x" * 32)
@@ -185,7 +193,7 @@ def test_unknown_sender_and_missing_hello() -> None:
 
 
 def test_second_hello_is_a_protocol_error() -> None:
-    inbound, outbound, hello = pair()
+    inbound, _, hello = pair()
     inbound.feed(hello)
     again = signed([1, 1, "nevers", "lyon", 5, [SESSION, NONCE]])
     with pytest.raises(ProtocolError):
@@ -374,7 +382,7 @@ msgpack_values = st.recursive(
     | st.binary(max_size=20),
     lambda inner: (
         st.lists(inner, max_size=9) | st.dictionaries(st.text(max_size=4), inner, max_size=9)
-    ),  # fmt: skip
+    ),
     max_leaves=30,
 )
 

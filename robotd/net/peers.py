@@ -158,7 +158,8 @@ class PeersPlugin(Plugin):
         self.send_skipped: collections.Counter[str] = collections.Counter()
         """Own messages not sent because the peer would refuse them (too large, NaN...)."""
         self.port: int | None = None
-        """The port we listen on, once bound."""
+        """The port we listen on, once bound (then ``listening`` is set)."""
+        self.listening = asyncio.Event()
         self._remotes: dict[str, _Remote] = {p.name: _Remote() for p in self.net.peers}
         self._inbound: set[asyncio.Task[Any]] = set()
         self._map_lock = asyncio.Lock()
@@ -180,12 +181,13 @@ class PeersPlugin(Plugin):
             await asyncio.get_running_loop().create_future()
             return
         server = await asyncio.start_server(
-            lambda r, w: self._accept(ctx, r, w),
+            lambda r, w: self._spawn(ctx, r, w),
             self.net.listen_host,
             self.net.listen_port,
             limit=READ_CHUNK,
         )
         self.port = int(server.sockets[0].getsockname()[1])
+        self.listening.set()
         ctx.log.info("peers.listening", host=self.net.listen_host, port=self.port)
         try:
             async with asyncio.TaskGroup() as tg:
@@ -201,21 +203,21 @@ class PeersPlugin(Plugin):
 
     # --- receiving ---------------------------------------------------------------------------
 
-    async def _accept(
+    def _spawn(
         self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
+        """A new inbound connection: its handler is a task of ours (referenced, named and
+        cancelled at shutdown), not one the stream protocol owns."""
         remote = str(writer.get_extra_info("peername"))
-        task = asyncio.current_task()
-        if task is None or len(self._inbound) >= self.net.max_inbound:
+        if len(self._inbound) >= self.net.max_inbound:
             self._reject(ctx, "too_many_connections", None, remote, "")
             writer.close()
             return
+        task = asyncio.get_running_loop().create_task(
+            self._receive(ctx, reader, writer, remote), name=f"peers.inbound.{remote}"
+        )
         self._inbound.add(task)
-        try:
-            await self._receive(ctx, reader, writer, remote)
-        finally:
-            self._inbound.discard(task)
-            writer.close()
+        task.add_done_callback(self._inbound.discard)
 
     async def _receive(
         self,
@@ -251,6 +253,8 @@ class PeersPlugin(Plugin):
                     self._reject(ctx, why, peer, remote, "read timed out")
                     return
                 if not data:
+                    if sess.decoder.partial:
+                        self._reject(ctx, "truncated", peer, remote, "closed inside a frame")
                     return
                 was_partial = sess.decoder.partial > 0
                 frames = sess.decoder.feed(data)
@@ -278,6 +282,7 @@ class PeersPlugin(Plugin):
         except OSError as exc:
             ctx.log.info("peers.inbound_error", peer=peer, remote=remote, error=repr(exc))
         finally:
+            writer.close()
             if peer is not None and self._remotes[peer].writer is writer:
                 self._remotes[peer].writer = None
                 self._disconnected(ctx, peer)

@@ -1,0 +1,486 @@
+"""The peers plugin on loopback: three robots exchange state; restarts; hostile clients."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import socket
+import struct
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from robotd.bus import Bus, Subscription
+from robotd.config import ConfigError, RobotConfig
+from robotd.frames import FrameTree, Pose2D
+from robotd.messages import (
+    CENTER,
+    FRAMES,
+    MAP,
+    MERGE,
+    PEER_STATE,
+    Frames,
+    MergeResult,
+    OccupancyGrid,
+    PeerState,
+    SceneCenter,
+)
+from robotd.net import wire
+from robotd.net.peers import PeersPlugin, backoff_delay, local_state
+from robotd.plugins import PluginContext
+
+KEY = b"fleet key for the loopback tests, 40 bytes"
+NAMES = ("lyon", "nevers", "auckland")
+GHOST = "ghost"
+"""A configured peer that never runs: hostile clients authenticate as it."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def key_file(tmp_path: Path) -> Path:
+    path = tmp_path / "fleet.key"
+    path.write_bytes(KEY + b"\n")
+    return path
+
+
+@pytest.fixture
+def ports() -> dict[str, int]:
+    return {name: free_port() for name in (*NAMES, GHOST)}
+
+
+def world(i: int, version: int = 1) -> tuple[OccupancyGrid, SceneCenter, Frames, MergeResult]:
+    """Robot ``i``'s own map, centre, frames and merge result (distinct per robot)."""
+    rng = np.random.default_rng(i)
+    data = np.full((120, 100), -1, dtype=np.int8)
+    data[20:100, 20:80] = 0
+    data[20, 20:80] = 100
+    speckle = rng.random(data.shape) < 0.05
+    data[speckle] = rng.integers(0, 101, int(speckle.sum()), dtype=np.int8)
+    now = time.monotonic()
+    grid = OccupancyGrid(now, 0.05, Pose2D(-2.5, -3.0, 0.1 * i), data, version)
+    center = SceneCenter(now, 0.5 + i, -0.25 * i)
+    tree = (
+        FrameTree()
+        .with_edge("map", "center", Pose2D(center.x, center.y, 0.0))
+        .with_edge("center", "depart", Pose2D(1.5, 0.0, math.pi))
+        .with_edge("map", "base_link", Pose2D(2.0 + i, 1.0, 0.3 * i))
+    )
+    merge = MergeResult(now, i % 2 == 0, {"x": 0.1 * i}, {"x": 0.5}, "similarity", "a+b", 3.0)
+    return grid, center, Frames(now, tree), merge
+
+
+@dataclass
+class Robot:
+    name: str
+    bus: Bus
+    plugin: PeersPlugin
+    task: asyncio.Task[None]
+    states: Subscription[PeerState]
+
+    def publish(self, i: int, version: int = 1) -> None:
+        grid, center, frames, merge = world(i, version)
+        self.bus.publish(MAP, grid)
+        self.bus.publish(CENTER, center)
+        self.bus.publish(FRAMES, frames)
+        self.bus.publish(MERGE, merge)
+
+    async def state_of(
+        self, peer: str, pred: Callable[[PeerState], bool] = lambda s: True
+    ) -> PeerState:
+        """The next PeerState of ``peer`` that satisfies ``pred``."""
+        async with asyncio.timeout(30):
+            async for state in self.states:
+                if state.name == peer and pred(state):
+                    return state
+        raise AssertionError("subscription closed")
+
+    async def stop(self) -> None:
+        self.task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self.task
+        self.states.close()
+
+
+class Fleet:
+    def __init__(
+        self,
+        robot_config: Callable[..., RobotConfig],
+        make_ctx: Callable[..., PluginContext],
+        ports: dict[str, int],
+        key_file: Path,
+        **net: Any,
+    ) -> None:
+        self.robot_config, self.make_ctx, self.ports, self.key_file = (
+            robot_config,
+            make_ctx,
+            ports,
+            key_file,
+        )
+        self.net = {
+            "period_s": 0.1,
+            "reconnect_min_s": 0.05,
+            "reconnect_max_s": 0.4,
+            "handshake_timeout_s": 0.5,
+            "frame_timeout_s": 0.5,
+            "silence_timeout_s": 1.0,
+            "write_timeout_s": 1.0,
+            "max_frame_bytes": 256 * 1024,
+            **net,
+        }
+        self.robots: dict[str, Robot] = {}
+
+    def config(self, name: str) -> RobotConfig:
+        peers = [
+            {"name": other, "host": "127.0.0.1", "port": port}
+            for other, port in self.ports.items()
+            if other != name
+        ]
+        net = {
+            "listen_host": "127.0.0.1",
+            "listen_port": self.ports[name],
+            "peers": peers,
+            "key_file": str(self.key_file),
+            **self.net,
+        }
+        return self.robot_config(name=name, net=net)
+
+    def start(self, name: str, i: int) -> Robot:
+        bus = Bus()
+        plugin = PeersPlugin(self.config(name))
+        ctx = self.make_ctx(plugin.robot, "peers", shared_bus=bus)
+        states = bus.subscribe(PEER_STATE, "queue", maxsize=256)
+        robot = Robot(name, bus, plugin, asyncio.create_task(plugin.run(ctx), name=name), states)
+        robot.publish(i)
+        self.robots[name] = robot
+        return robot
+
+    async def stop(self) -> None:
+        for robot in self.robots.values():
+            await robot.stop()
+
+
+@pytest.fixture
+async def fleet(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> AsyncIterator[Fleet]:
+    f = Fleet(robot_config, make_ctx, ports, key_file)
+    for i, name in enumerate(NAMES):
+        f.start(name, i)
+    try:
+        yield f
+    finally:
+        await f.stop()
+
+
+def expected(i: int) -> tuple[tuple[float, float], Pose2D, Pose2D]:
+    _, center, frames, _ = world(i)
+    tree = frames.tree
+    return (center.x, center.y), tree.lookup("center", "base_link"), tree.lookup("center", "depart")
+
+
+# --- pure helpers ------------------------------------------------------------------------------
+
+
+def test_backoff_grows_jittered_and_capped() -> None:
+    assert backoff_delay(0, 0.5, 10.0, 0.0) == 0.25
+    assert backoff_delay(0, 0.5, 10.0, 0.999) < 0.5
+    assert backoff_delay(3, 0.5, 10.0, 0.0) == 2.0
+    assert backoff_delay(50, 0.5, 10.0, 0.999) < 10.0
+    assert backoff_delay(10_000, 0.5, 10.0, 0.0) == 5.0
+
+
+def test_local_state_reads_the_frame_tree() -> None:
+    _, center, frames, _ = world(2)
+    state = local_state(4, center, frames, 7)
+    c, pose, depart = expected(2)
+    assert state.center == c
+    assert state.pose is not None
+    assert state.pose.is_close(pose)
+    assert state.depart is not None
+    assert state.depart.is_close(depart)
+    assert state.map_version == 7
+    bare = local_state(1, None, Frames(0.0, FrameTree()), None)
+    assert (bare.center, bare.pose, bare.depart) == (None, None, None)
+    no_depart = Frames(0.0, FrameTree().with_edge("map", "center", Pose2D(1.0, 0.0, 0.0)))
+    assert local_state(1, None, no_depart, None).depart is None
+
+
+def test_peers_without_a_key_is_a_config_error(
+    robot_config: Callable[..., RobotConfig], tmp_path: Path
+) -> None:
+    peers = [{"name": "nevers", "host": "127.0.0.1", "port": 1}]
+    with pytest.raises(ConfigError, match="key_file"):
+        PeersPlugin(robot_config(net={"peers": peers}))
+    short = tmp_path / "short.key"
+    short.write_bytes(b"tiny")
+    with pytest.raises(ConfigError, match="key_file"):
+        PeersPlugin(robot_config(net={"peers": peers, "key_file": str(short)}))
+
+
+# --- three robots on loopback --------------------------------------------------------------------
+
+
+async def test_states_flow_between_three_robots(fleet: Fleet) -> None:
+    for me in NAMES:
+        robot = fleet.robots[me]
+        for i, peer in enumerate(NAMES):
+            if peer == me:
+                continue
+            state = await robot.state_of(peer, lambda s: s.map is not None and s.merge is not None)
+            c, pose, depart = expected(i)
+            grid, _, _, merge = world(i)
+            assert state.connected
+            assert state.center == c
+            assert state.pose is not None
+            assert state.pose.is_close(pose)
+            assert state.depart is not None
+            assert state.depart.is_close(depart)
+            assert state.map is not None
+            np.testing.assert_array_equal(state.map.data, grid.data)
+            assert state.map.origin.is_close(grid.origin)
+            assert state.map.version == 1
+            assert state.merge is not None
+            assert state.merge.rotations == merge.rotations
+            assert state.merge.accepted == merge.accepted
+            assert state.bytes_in > grid.width  # the map came in, compressed
+            assert state.bytes_out > 0
+
+    # The map is sent once per version: later cycles carry only the small state.
+    nevers = fleet.robots["nevers"]
+    first = await nevers.state_of("lyon")
+    later = [await nevers.state_of("lyon") for _ in range(4)]
+    steps = np.diff([first.bytes_in, *(s.bytes_in for s in later)])
+    compressed = len(wire.compress_map(world(0)[0]).zdata)
+    assert steps.max() < compressed, (steps, compressed)
+
+    # A new version goes out at the next cycle.
+    fleet.robots["lyon"].publish(0, version=2)
+    updated = await nevers.state_of("lyon", lambda s: s.map is not None and s.map.version == 2)
+    assert updated.map is not None
+    assert fleet.robots["lyon"].plugin.links["nevers"].connects_out == 1
+
+
+async def test_killed_peer_is_kept_then_reconnected(fleet: Fleet) -> None:
+    lyon = fleet.robots["lyon"]
+    before = await lyon.state_of("nevers", lambda s: s.map is not None)
+    await fleet.robots["nevers"].stop()
+    gone = await lyon.state_of("nevers", lambda s: not s.connected)
+    assert gone.center == before.center  # the last known state stays, with its age
+    assert gone.map is not None
+    assert gone.age(time.monotonic()) >= 0.0
+    # auckland keeps flowing while nevers is down.
+    await lyon.state_of("auckland", lambda s: s.connected)
+
+    # nevers comes back on the same port, with a new session.
+    nevers = fleet.start("nevers", 5)
+    back = await lyon.state_of("nevers", lambda s: s.connected)
+    assert back.center == expected(5)[0]
+    assert nevers.plugin.session != fleet.robots["lyon"].plugin.session
+    # and lyon's outbound link to nevers was redialled:
+    from_lyon = await nevers.state_of("lyon")
+    assert from_lyon.center == expected(0)[0]
+    assert lyon.plugin.links["nevers"].connects_out >= 2
+    assert lyon.plugin.links["nevers"].accepts_in >= 2
+
+
+async def test_restarted_peer_old_map_is_forgotten(fleet: Fleet) -> None:
+    lyon = fleet.robots["lyon"]
+    await lyon.state_of("nevers", lambda s: s.map is not None)
+    await fleet.robots["nevers"].stop()
+    await lyon.state_of("nevers", lambda s: not s.connected)
+    bus = Bus()
+    plugin = PeersPlugin(fleet.config("nevers"))
+    task = asyncio.create_task(plugin.run(fleet.make_ctx(plugin.robot, "peers", shared_bus=bus)))
+    try:
+        bus.publish(CENTER, SceneCenter(0.0, 9.0, 9.0))  # no map yet after the restart
+        back = await lyon.state_of("nevers", lambda s: s.connected)
+        assert back.center == (9.0, 9.0)
+        assert back.map is None
+        assert back.merge is None
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+# --- hostile clients ---------------------------------------------------------------------------
+
+
+class Client:
+    """A raw TCP client of lyon's listening port, for hostile input."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer = reader, writer
+        self.nonce = b""
+
+    @classmethod
+    async def connect(cls, port: int) -> Client:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        client = cls(reader, writer)
+        decoder = wire.FrameDecoder(wire.Limits())
+        frames: list[bytes] = []
+        while not frames:
+            chunk = await reader.read(4096)
+            assert chunk, "closed before the challenge"
+            frames = decoder.feed(chunk)
+        env = wire.open_frame(KEY, frames[0], wire.Limits())
+        assert isinstance(env.body, wire.Challenge)
+        client.nonce = env.body.nonce
+        return client
+
+    def hello(self, key: bytes = KEY, name: str = GHOST) -> bytes:
+        body = wire.Hello(os.urandom(16), self.nonce)
+        return wire.encode_frame(key, name, "lyon", 0, body, wire.Limits())
+
+    def frame(self, counter: int, body: Any, mtype: wire.MsgType = wire.MsgType.STATE) -> bytes:
+        """A frame with a valid tag around any body (what a buggy fleet member could send)."""
+        return self.signed(msgpack.packb([1, int(mtype), GHOST, "lyon", counter, body]))
+
+    @staticmethod
+    def signed(payload: bytes) -> bytes:
+        return struct.pack(">I", len(payload) + 32) + payload + wire._tag(KEY, payload)
+
+    async def send(self, data: bytes) -> None:
+        self.writer.write(data)
+        with contextlib.suppress(ConnectionError):
+            await self.writer.drain()
+
+    async def closed_by_server(self) -> None:
+        """Wait until lyon closes the connection (it reads EOF or a reset)."""
+        async with asyncio.timeout(30):
+            with contextlib.suppress(ConnectionError):
+                while await self.reader.read(4096):
+                    pass
+        self.writer.close()
+        with contextlib.suppress(ConnectionError):
+            await self.writer.wait_closed()
+
+
+def state_frame(client: Client, counter: int) -> bytes:
+    return client.frame(counter, [counter, [0.0, 0.0], None, None, None])
+
+
+async def trickle(client: Client, data: bytes) -> None:
+    """A slow-loris sender: one byte at a time, forever slower than the frame timeout."""
+    with contextlib.suppress(ConnectionError):
+        for byte in data:
+            client.writer.write(bytes([byte]))
+            await client.writer.drain()
+            await asyncio.sleep(0.05)
+            if client.reader.at_eof():
+                return
+
+
+ATTACKS: dict[str, tuple[str, Callable[[Client], bytes]]] = {
+    "random_bytes": ("", lambda c: np.random.default_rng(7).bytes(5000)),
+    "oversize_prefix": ("too_large", lambda c: struct.pack(">I", 2**31) + b"\x00" * 16),
+    "truncated": ("truncated", lambda c: c.hello()[:-5]),
+    "wrong_key": ("bad_mac", lambda c: c.hello(key=b"k" * 32)),
+    "not_msgpack": ("malformed", lambda c: c.hello() + c.signed(b"\xc1\xc1\xc1")),
+    "wrong_shape": ("invalid", lambda c: c.hello() + c.frame(1, {"pose": "here"})),
+    "nan_pose": ("invalid", lambda c: c.hello() + c.frame(1, [1, None, [math.nan, 0, 0], None,
+                                                               None])),
+    "replayed_frame": ("replay", lambda c: c.hello() + state_frame(c, 1) + state_frame(c, 1)),
+    "stranger": ("protocol", lambda c: c.hello(name="mallory")),
+    "no_hello": ("protocol", lambda c: state_frame(c, 1)),
+}  # fmt: skip
+
+
+async def test_hostile_input_is_rejected_counted_and_harmless(fleet: Fleet) -> None:
+    lyon = fleet.robots["lyon"]
+    port = fleet.ports["lyon"]
+    for peer in ("nevers", "auckland"):
+        await lyon.state_of(peer)
+    rejected = lyon.plugin.rejected
+
+    for label, (reason, make) in ATTACKS.items():
+        total, count = sum(rejected.values()), rejected[reason]
+        client = await Client.connect(port)
+        payload = make(client)
+        await client.send(payload)
+        if label == "truncated":  # part of a frame, then hang up (half-close: lyon sees EOF)
+            client.writer.write_eof()
+        await client.closed_by_server()
+        assert sum(rejected.values()) == total + 1, label
+        if reason:
+            assert rejected[reason] == count + 1, (label, dict(rejected))
+
+    # A recorded hello replayed on a new connection does not answer its challenge.
+    old = await Client.connect(port)
+    recorded = old.hello()
+    old.writer.close()
+    replayer = await Client.connect(port)
+    count = rejected["replay"]
+    await replayer.send(recorded)
+    await replayer.closed_by_server()
+    assert rejected["replay"] == count + 1
+
+    # Slow-loris, before and after the hello, and a silent authenticated link: while they
+    # hang on, the real peers' states keep coming, both ways.
+    loris = await Client.connect(port)
+    slow_hello = asyncio.create_task(trickle(loris, loris.hello()))
+    loris2 = await Client.connect(port)
+    await loris2.send(loris2.hello())
+    slow_frame = asyncio.create_task(trickle(loris2, state_frame(loris2, 1)))
+    seqs = [(await lyon.state_of("nevers")).seq for _ in range(3)]
+    assert seqs == sorted(seqs)
+    await lyon.state_of("auckland")
+    await fleet.robots["nevers"].state_of("lyon")
+    for client in (loris, loris2):
+        await client.closed_by_server()
+    await slow_hello
+    await slow_frame
+    quiet = await Client.connect(port)  # after loris2: a new link as ghost replaces the old
+    await quiet.send(quiet.hello())
+    await lyon.state_of("nevers")
+    await quiet.closed_by_server()
+    assert rejected["handshake_timeout"] >= 1
+    assert rejected["slow_frame"] >= 1
+    assert rejected["silent"] >= 1
+    assert lyon.plugin.links[GHOST].rejected["slow_frame"] >= 1
+
+    # Nothing crashed; the fleet still talks.
+    assert not lyon.task.done()
+    after = await lyon.state_of("nevers")
+    assert after.connected
+    assert after.seq > seqs[-1] or after.seq < seqs[0]  # later (or a fresh session)
+    assert lyon.plugin.links["nevers"].rejected.total() == 0
+
+
+async def test_connection_flood_is_capped(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> None:
+    f = Fleet(robot_config, make_ctx, ports, key_file, max_inbound=3, handshake_timeout_s=5.0)
+    lyon = f.start("lyon", 0)
+    try:
+        async with asyncio.timeout(30):
+            await lyon.plugin.listening.wait()
+        clients = [await Client.connect(ports["lyon"]) for _ in range(3)]
+        reader, writer = await asyncio.open_connection("127.0.0.1", ports["lyon"])
+        extra = Client(reader, writer)
+        await extra.closed_by_server()
+        assert lyon.plugin.rejected["too_many_connections"] == 1
+        for client in clients:
+            client.writer.close()
+            await client.closed_by_server()
+    finally:
+        await f.stop()
