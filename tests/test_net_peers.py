@@ -34,7 +34,7 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.net import wire
-from robotd.net.peers import PeersPlugin, backoff_delay, local_state
+from robotd.net.peers import OFFLOAD_BYTES, PeersPlugin, backoff_delay, local_state
 from robotd.plugins import PluginContext
 
 KEY = b"fleet key for the loopback tests, 40 bytes"
@@ -484,3 +484,71 @@ async def test_connection_flood_is_capped(
             await client.closed_by_server()
     finally:
         await f.stop()
+
+
+async def test_big_map_is_decoded_off_the_loop(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> None:
+    """A map whose frame exceeds OFFLOAD_BYTES (noisy, so it compresses badly) is read in
+    many chunks and decoded in a worker thread; it arrives intact."""
+    f = Fleet(robot_config, make_ctx, ports, key_file)
+    lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
+    try:
+        rng = np.random.default_rng(3)
+        data = rng.integers(-1, 101, (300, 300), dtype=np.int8)
+        lyon.bus.publish(MAP, OccupancyGrid(0.0, 0.05, Pose2D(), data, version=9))
+        got = await nevers.state_of("lyon", lambda s: s.map is not None and s.map.version == 9)
+        assert got.map is not None
+        np.testing.assert_array_equal(got.map.data, data)
+        assert lyon.plugin.links["nevers"].bytes_out > OFFLOAD_BYTES
+    finally:
+        await f.stop()
+
+
+async def test_black_hole_peer_does_not_stall_the_others(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> None:
+    """ghost accepts connections and never answers: lyon's link to it times out and redials
+    with backoff while nevers and lyon keep exchanging states."""
+    accepted: asyncio.Queue[asyncio.StreamWriter] = asyncio.Queue()
+
+    def hold(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        accepted.put_nowait(writer)
+
+    hole = await asyncio.start_server(hold, "127.0.0.1", ports[GHOST])
+    f = Fleet(robot_config, make_ctx, ports, key_file)
+    lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
+    writers: list[asyncio.StreamWriter] = []
+    try:
+        async with asyncio.timeout(30):
+            while len(writers) < 4:  # two from each robot: the first ones timed out
+                writers.append(await accepted.get())
+        await nevers.state_of("lyon")
+        await lyon.state_of("nevers")
+        assert lyon.plugin.links[GHOST].dial_failures["timeout"] >= 1
+        assert lyon.plugin.links[GHOST].connects_out == 0
+    finally:
+        await f.stop()
+        for writer in writers:
+            writer.close()
+        hole.close()
+        await hole.wait_closed()
+
+
+async def test_without_peers_the_plugin_idles(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    plugin = PeersPlugin(robot_config())
+    task = asyncio.create_task(plugin.run(make_ctx(plugin.robot, "peers")))
+    await asyncio.sleep(0)
+    assert not task.done()
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert plugin.port is None
