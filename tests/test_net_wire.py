@@ -404,3 +404,23 @@ def test_signed_garbage_only_raises_wire_errors(mtype: int, body: Any, counter: 
         return
     assert len(env) == 1
     assert isinstance(env[0].body, State | OccupancyGrid | MergeResult)
+
+
+def test_before_the_hello_only_small_frames_are_buffered() -> None:
+    inbound = InboundSession(KEY, "lyon", frozenset({"nevers"}), NONCE, LIMITS)
+    with pytest.raises(FrameTooLarge):
+        inbound.feed(struct.pack(">I", wire.HANDSHAKE_FRAME_BYTES + 1))
+    # after it, in the very same chunk, a frame of the full size passes
+    inbound, outbound, hello = pair()
+    rng = np.random.default_rng(0)
+    noisy = OccupancyGrid(0.0, 0.05, Pose2D(), rng.integers(-1, 101, (100, 100), dtype=np.int8))
+    frame = outbound.seal(wire.compress_map(noisy))
+    assert len(frame) > 10 * wire.HANDSHAKE_FRAME_BYTES
+    envs = inbound.feed(hello + frame)
+    assert [e.type for e in envs] == [wire.MsgType.HELLO, wire.MsgType.MAP]
+
+
+def test_a_bare_length_prefix_counts_as_a_partial_frame() -> None:
+    decoder = FrameDecoder(LIMITS)
+    assert decoder.feed(struct.pack(">I", 100)) == []
+    assert decoder.partial == 4

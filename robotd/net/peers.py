@@ -257,8 +257,10 @@ class PeersPlugin(Plugin):
                         self._reject(ctx, "truncated", peer, remote, "closed inside a frame")
                     return
                 was_partial = sess.decoder.partial > 0
-                frames = sess.decoder.feed(data)
-                for frame in frames:
+                sess.decoder.push(data)
+                completed = 0
+                while (frame := sess.decoder.pop()) is not None:
+                    completed += 1
                     if len(frame) > OFFLOAD_BYTES:
                         env = await ctx.in_thread(sess.open, frame)
                     else:
@@ -275,7 +277,7 @@ class PeersPlugin(Plugin):
                     self.links[peer].bytes_in += len(data)
                 if sess.decoder.partial == 0:
                     frame_started = None
-                elif frames or not was_partial:
+                elif completed or not was_partial:
                     frame_started = loop.time()
         except WireError as exc:
             self._reject(ctx, exc.reason, peer, remote, str(exc))

@@ -63,6 +63,9 @@ MAX_COORD = 1.0e5
 """Largest |x|, |y| accepted, metres: far beyond any scene, small enough to stay finite."""
 MAX_RESOLUTION = 10.0
 MAX_TEXT = 256
+HANDSHAKE_FRAME_BYTES = 512
+"""Largest frame before authentication (a hello or challenge takes ~100 bytes): a client
+without the key cannot make us buffer more than this."""
 _DOMAIN = b"robotd-net\x00"
 _LEN = struct.Struct(">I")
 _NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
@@ -310,12 +313,14 @@ def encode_frame(
 class FrameDecoder:
     """Splits a byte stream into frames (payload + tag), whatever the chunking.
 
-    The length prefix is checked as soon as its 4 bytes are in, before the frame is
-    buffered. After an error the stream cannot be trusted: every later call raises too.
+    The length prefix is checked against ``max_frame`` as soon as its 4 bytes are in, before
+    the frame is buffered. ``max_frame`` may change between frames: a connection accepts
+    only a handshake-sized frame until it is authenticated. After an error the stream cannot
+    be trusted: every later call raises too.
     """
 
-    def __init__(self, limits: Limits) -> None:
-        self.limits = limits
+    def __init__(self, limits: Limits, max_frame: int | None = None) -> None:
+        self.max_frame = limits.max_frame_bytes if max_frame is None else max_frame
         self._buf = bytearray()
         self._need = 0  # size of the frame being collected, 0 while reading a prefix
         self._failed: WireError | None = None
@@ -324,38 +329,47 @@ class FrameDecoder:
 
     @property
     def partial(self) -> int:
-        """Bytes of an incomplete frame held (0 between frames)."""
-        return len(self._buf)
+        """Bytes held that do not form a complete frame yet (0 between frames)."""
+        return len(self._buf) + (LEN_BYTES if self._need else 0)
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[bytes]:
+    def push(self, data: bytes | bytearray | memoryview) -> None:
         if self._failed is not None:
             raise ProtocolError(f"stream already rejected ({self._failed.reason})")
         self._buf += data
-        out: list[bytes] = []
+
+    def pop(self) -> bytes | None:
+        """The next complete frame, or None until more bytes are pushed."""
+        if self._failed is not None:
+            raise ProtocolError(f"stream already rejected ({self._failed.reason})")
         try:
-            while True:
-                if self._need == 0:
-                    if len(self._buf) < LEN_BYTES:
-                        break
-                    (size,) = _LEN.unpack_from(self._buf)
-                    if size > self.limits.max_frame_bytes:
-                        raise FrameTooLarge(
-                            f"frame of {size} bytes announced, limit {self.limits.max_frame_bytes}"
-                        )
-                    if size <= TAG_BYTES:
-                        raise MalformedFrame(f"frame of {size} bytes cannot hold a tag")
-                    del self._buf[:LEN_BYTES]
-                    self._need = size
-                if len(self._buf) < self._need:
-                    break
-                out.append(bytes(self._buf[: self._need]))
-                del self._buf[: self._need]
-                self._need = 0
-                self.frames += 1
+            if self._need == 0:
+                if len(self._buf) < LEN_BYTES:
+                    return None
+                (size,) = _LEN.unpack_from(self._buf)
+                if size > self.max_frame:
+                    raise FrameTooLarge(f"frame of {size} bytes announced, limit {self.max_frame}")
+                if size <= TAG_BYTES:
+                    raise MalformedFrame(f"frame of {size} bytes cannot hold a tag")
+                del self._buf[:LEN_BYTES]
+                self._need = size
         except WireError as exc:
             self._failed = exc
             self._buf = bytearray()
             raise
+        if len(self._buf) < self._need:
+            return None
+        frame = bytes(self._buf[: self._need])
+        del self._buf[: self._need]
+        self._need = 0
+        self.frames += 1
+        return frame
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[bytes]:
+        """Push ``data`` and pop every frame it completes."""
+        self.push(data)
+        out = []
+        while (frame := self.pop()) is not None:
+            out.append(frame)
         return out
 
 
@@ -565,7 +579,7 @@ class InboundSession:
         if len(nonce) != NONCE_BYTES:
             raise ValueError(f"nonce must be {NONCE_BYTES} bytes")
         self.key, self.me, self.peers, self.nonce, self.limits = key, me, peers, nonce, limits
-        self.decoder = FrameDecoder(limits)
+        self.decoder = FrameDecoder(limits, HANDSHAKE_FRAME_BYTES)
         self.peer: str | None = None
         self.session: bytes | None = None
         self._counter = -1
@@ -575,7 +589,11 @@ class InboundSession:
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Envelope]:
         """Bytes in, accepted envelopes out (raises WireError on the first bad frame)."""
-        return [self.open(frame) for frame in self.decoder.feed(data)]
+        self.decoder.push(data)
+        out = []
+        while (frame := self.decoder.pop()) is not None:
+            out.append(self.open(frame))  # one at a time: the hello lifts the size limit
+        return out
 
     def open(self, frame: bytes) -> Envelope:
         """Authenticate and check one frame against the session state."""
@@ -592,6 +610,7 @@ class InboundSession:
             if not hmac.compare_digest(env.body.nonce, self.nonce):
                 raise ReplayError("hello does not answer this connection's challenge")
             self.peer, self.session = env.sender, env.body.session
+            self.decoder.max_frame = self.limits.max_frame_bytes
         else:
             if env.sender != self.peer:
                 raise ProtocolError(f"frame from {env.sender!r} on {self.peer!r}'s link")
@@ -612,7 +631,7 @@ class OutboundSession:
         if len(session) != SESSION_BYTES:
             raise ValueError(f"session id must be {SESSION_BYTES} bytes")
         self.key, self.me, self.peer, self.session, self.limits = key, me, peer, session, limits
-        self.decoder = FrameDecoder(limits)
+        self.decoder = FrameDecoder(limits, HANDSHAKE_FRAME_BYTES)  # only a challenge comes
         self.ready = False
         self._counter = 0
 
