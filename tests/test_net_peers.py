@@ -409,15 +409,20 @@ async def test_hostile_input_is_rejected_counted_and_harmless(fleet: Fleet) -> N
         await lyon.state_of(peer)
     rejected = lyon.plugin.rejected
 
+    def hostile() -> int:
+        """Rejections not charged to the real peers."""
+        real = sum(lyon.plugin.links[p].rejected.total() for p in ("nevers", "auckland"))
+        return rejected.total() - real
+
     for label, (reason, make) in ATTACKS.items():
-        total, count = sum(rejected.values()), rejected[reason]
+        total, count = hostile(), rejected[reason]
         client = await Client.connect(port)
         payload = make(client)
         await client.send(payload)
         if label == "truncated":  # part of a frame, then hang up (half-close: lyon sees EOF)
             client.writer.write_eof()
         await client.closed_by_server()
-        assert sum(rejected.values()) == total + 1, label
+        assert hostile() == total + 1, label
         if reason:
             assert rejected[reason] == count + 1, (label, dict(rejected))
 

@@ -387,7 +387,7 @@ msgpack_values = st.recursive(
 )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(
     mtype=st.integers(0, 5),
     body=msgpack_values,

@@ -19,9 +19,12 @@ Why this shape:
   hello also carries the dialler's per-boot session id, so a restart of a peer is seen as
   such (its counters start again under a new nonce; nothing needs to be remembered across
   connections).
-* Grids travel zlib-compressed (the int8 cells of a 400×400 map shrink ~25×) and are
-  decompressed into a buffer of exactly ``width × height`` bytes after the dimensions were
-  checked against :attr:`Limits.max_map_cells`; a compression bomb stops at that size.
+* Grids travel zlib-compressed (a 400×400 map of 160 kB becomes ~8 kB at level 6, see
+  bench/net.py), only when their version changed, and are decompressed into exactly
+  ``width × height`` bytes after the dimensions were checked against
+  :attr:`Limits.max_map_cells`; a compression bomb stops at that size.
+* Before the hello authenticates a connection, frames may not exceed
+  :data:`HANDSHAKE_FRAME_BYTES`: a client without the key makes us buffer 512 bytes.
 * Every field is validated (types, finite floats, ranges, names, dtype and cell values)
   into the robot's own message types; anything else raises a :class:`WireError` subclass,
   whose ``reason`` names the counter the plugin increments.
