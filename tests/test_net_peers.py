@@ -536,7 +536,7 @@ async def test_black_hole_peer_does_not_stall_the_others(
                 writers.append(await accepted.get())
         await nevers.state_of("lyon")
         await lyon.state_of("nevers")
-        assert lyon.plugin.links[GHOST].dial_failures["timeout"] >= 1
+        assert lyon.plugin.links[GHOST].outbound_ends["timeout"] >= 1
         assert lyon.plugin.links[GHOST].connects_out == 0
     finally:
         await f.stop()
@@ -557,3 +557,36 @@ async def test_without_peers_the_plugin_idles(
     with pytest.raises(asyncio.CancelledError):
         await task
     assert plugin.port is None
+
+
+async def test_a_robot_with_another_key_is_refused_both_ways(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+    tmp_path: Path,
+) -> None:
+    """nevers has a different fleet key: each side's challenge fails the other's check
+    (bad_mac on both outbound links), so no hello is ever sent and no state accepted;
+    lyon and auckland go on talking."""
+    other = tmp_path / "other.key"
+    other.write_bytes(b"a different fleet key of enough bytes")
+    f = Fleet(robot_config, make_ctx, ports, key_file)
+    lyon = f.start("lyon", 0)
+    g = Fleet(robot_config, make_ctx, ports, other)
+    nevers = g.start("nevers", 1)
+    auckland = f.start("auckland", 2)
+    try:
+        await lyon.state_of("auckland")
+        async with asyncio.timeout(30):
+            while not (
+                lyon.plugin.links["nevers"].outbound_ends["bad_mac"]
+                and nevers.plugin.links["lyon"].outbound_ends["bad_mac"]
+            ):
+                await lyon.state_of("auckland")  # paced by the real traffic, not a sleep
+        assert lyon.plugin.links["nevers"].connects_out == 0
+        assert lyon.plugin.links["nevers"].accepts_in == 0
+        assert auckland.plugin.links["nevers"].connects_out == 0
+    finally:
+        await g.stop()
+        await f.stop()

@@ -115,7 +115,9 @@ class LinkStats:
     """Outbound connections that completed the handshake."""
     accepts_in: int = 0
     """Inbound connections that authenticated as this peer."""
-    dial_failures: collections.Counter[str] = field(default_factory=collections.Counter)
+    outbound_ends: collections.Counter[str] = field(default_factory=collections.Counter)
+    """Why outbound attempts or links ended: "closed" by the peer, "timeout", a WireError
+    reason (the peer's challenge failed: a wrong fleet key shows as "bad_mac"), an OSError."""
     rejected: collections.Counter[str] = field(default_factory=collections.Counter)
     """Inbound connections from this (authenticated) peer closed for a bad frame."""
 
@@ -368,11 +370,12 @@ class PeersPlugin(Plugin):
                 reason = "closed"
             except WireError as exc:
                 reason = exc.reason
+                ctx.log.warning("peers.outbound_rejected", peer=peer.name, error=str(exc))
             except TimeoutError:
                 reason = "timeout"
             except OSError as exc:
                 reason = type(exc).__name__
-            link.dial_failures[reason] += 1
+            link.outbound_ends[reason] += 1
             attempt = 0 if link.connects_out != before else attempt + 1
             delay = backoff_delay(
                 attempt, self.net.reconnect_min_s, self.net.reconnect_max_s, random.random()
