@@ -590,3 +590,45 @@ async def test_a_robot_with_another_key_is_refused_both_ways(
     finally:
         await g.stop()
         await f.stop()
+
+
+async def test_a_peer_that_stops_reading_is_dropped_on_write_timeout(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> None:
+    """ghost answers the handshake and then never reads: once the socket buffers are full,
+    lyon's write times out, the link is dropped and redialled; nevers is not held up."""
+    writers: list[asyncio.StreamWriter] = []
+
+    def stall(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        session = wire.InboundSession(KEY, GHOST, frozenset({"lyon"}), os.urandom(16),
+                                      wire.Limits())  # fmt: skip
+        writer.write(session.challenge())
+        writer.transport.pause_reading()  # and never read again
+        writers.append(writer)
+
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # small, so it fills fast
+    sock.bind(("127.0.0.1", ports[GHOST]))
+    hole = await asyncio.start_server(stall, sock=sock)
+    f = Fleet(robot_config, make_ctx, ports, key_file, write_timeout_s=0.3, period_s=0.05)
+    lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
+    rng = np.random.default_rng(5)
+    try:
+        for version in range(2, 400):
+            if lyon.plugin.links[GHOST].outbound_ends["timeout"]:
+                break
+            data = rng.integers(-1, 101, (450, 450), dtype=np.int8)  # ~170 kB compressed
+            lyon.bus.publish(MAP, OccupancyGrid(0.0, 0.05, Pose2D(), data, version))
+            await nevers.state_of("lyon", lambda s, v=version: s.map is not None
+                                  and s.map.version == v)  # fmt: skip
+        assert lyon.plugin.links[GHOST].outbound_ends["timeout"] >= 1
+        assert lyon.plugin.links[GHOST].connects_out >= 1
+    finally:
+        await f.stop()
+        for writer in writers:
+            writer.close()
+        hole.close()
+        await hole.wait_closed()
