@@ -142,6 +142,13 @@ def main() -> int:
     enc, dec, merge_size = round_trips(limits, lambda: merge, args.repeats)
     print(f"merge frame: {merge_size} B, encode {enc * 1e3:.0f} µs, decode {dec * 1e3:.0f} µs")
     _, _, map_size = round_trips(limits, lambda: compress_map(grid, 6), 1)
+    side = math.isqrt(limits.max_map_cells)
+    big = OccupancyGrid(0.0, 0.05, Pose2D(), realistic_grid(side, 1), 1)
+    enc, dec, big_size = round_trips(limits, lambda: compress_map(big, 6), 5)
+    print(
+        f"largest map accepted ({side}×{side}): frame {big_size} B, encode {enc:.1f} ms, "
+        f"decode {dec:.1f} ms (why frames over 64 KiB are decoded in a worker thread)"
+    )
 
     still = state_size
     with_merge = still + merge_size
