@@ -186,22 +186,48 @@ class RecordConfig(Section):
     directory: Path = Path("recordings")
     """Relative to state_dir unless absolute."""
     max_file_mb: float = Field(256.0, gt=0.0)
+    """A file is closed and the next one opened before it grows past this size."""
     topics: list[str] = Field(
         default_factory=lambda: [
             "scan",
             "odom",
             "pose",
             "map",
+            "frames",
+            "center",
             "peer_state",
             "merge",
             "nav_status",
+            "safety",
         ]
     )
+    """Bus topics to record (names of robotd.messages' topics); log lines always are."""
+    queue_size: int = Field(4096, ge=16)
+    """Messages waiting for the writer thread; beyond this the oldest are dropped."""
 
 
 class LiveConfig(Section):
+    """The Foxglove WebSocket server (the ``live`` plugin, not in the default pipeline)."""
+
     host: str = "127.0.0.1"
+    """Loopback by default: anyone who reaches the port sees the robot's data."""
     port: int = Field(8765, gt=0, lt=65536)
+    topics: list[str] = Field(
+        default_factory=lambda: [
+            "scan",
+            "odom",
+            "pose",
+            "map",
+            "frames",
+            "center",
+            "peer_state",
+            "merge",
+            "nav_status",
+            "safety",
+        ]
+    )
+    queue_size: int = Field(256, ge=16)
+    """Messages waiting for the server thread; beyond this the oldest are dropped."""
 
 
 class LogConfig(Section):
