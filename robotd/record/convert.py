@@ -206,7 +206,7 @@ def peer_grid(state: PeerState, offset: float) -> Grid | None:
 def peer_summary(state: PeerState) -> dict[str, Any]:
     """What a peer told us, without its map cells (those go to ``/peers/<name>/map``)."""
     m = state.map
-    map_info = None
+    map_info: dict[str, float] | None = None
     if m is not None:
         map_info = {"version": m.version, "width": m.width, "height": m.height}
         map_info["resolution"] = m.resolution

@@ -48,6 +48,22 @@ def read_config(path: Path) -> RobotConfig:
     raise RecordingError(f"{path}: no {CONFIG_ATTACHMENT} attachment (not a robotd recording?)")
 
 
+def count_messages(paths: Sequence[Path], topic: str) -> int:
+    """How many exact messages of ``topic`` the files hold (from their summaries)."""
+    total = 0
+    for path in paths:
+        try:
+            with path.open("rb") as f:
+                summary = make_reader(f).get_summary()
+        except (McapError, OSError, EOFError) as exc:
+            raise RecordingError(f"{path}: cannot read: {exc}") from None
+        if summary is None or summary.statistics is None:
+            continue
+        ids = [c.id for c in summary.channels.values() if c.topic == EXACT_PREFIX + topic]
+        total += sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+    return total
+
+
 def _first_seq(path: Path) -> int:
     for rec in _iter_file(path, None):
         return rec.seq
