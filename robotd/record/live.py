@@ -24,7 +24,7 @@ from robotd.plugins import Plugin, PluginContext
 from robotd.record import logs
 from robotd.record.convert import epoch_offset
 from robotd.record.plugin import check_topics
-from robotd.record.sink import KNOWN_TOPICS, ChannelWriter, LogItem, SinkWorker, forward
+from robotd.record.sink import KNOWN_TOPICS, ChannelWriter, LogItem, SinkWorker, drain, forward
 
 STOP_TIMEOUT_S = 10.0
 
@@ -41,7 +41,7 @@ class LivePlugin(Plugin):
 
     @property
     def port(self) -> int:
-        """The port the server listens on (once ``listening`` is set)."""
+        """The port the server listens on (once ``listening`` is set: serving and subscribed)."""
         if self.server is None:
             raise RuntimeError("the live server is not running")
         return int(self.server.port())
@@ -55,11 +55,11 @@ class LivePlugin(Plugin):
         loop = asyncio.get_running_loop()
         self.server = await loop.run_in_executor(executor, self._start, context)
         ctx.log.info("live view", url=f"ws://{self.settings.host}:{self.port}")
-        self.listening.set()
         subs = [
             ctx.bus.subscribe(KNOWN_TOPICS[n], "queue", maxsize=64, name="live", replay_latest=True)
             for n in self.settings.topics
         ]
+        self.listening.set()
 
         def on_log(event: Any, method: str, epoch: float) -> None:
             worker.submit(LogItem(event, method, epoch))
@@ -73,8 +73,7 @@ class LivePlugin(Plugin):
                 tg.create_task(self._watch(job), name="live:writer")
         finally:
             logs.detach(on_log)
-            for sub in subs:
-                sub.close()
+            drain(subs, worker, seq)
             worker.stop()
             try:
                 async with asyncio.timeout(STOP_TIMEOUT_S):

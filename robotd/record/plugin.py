@@ -28,7 +28,15 @@ from robotd.messages import OccupancyGrid
 from robotd.plugins import Plugin, PluginContext
 from robotd.record import logs
 from robotd.record.convert import epoch_offset
-from robotd.record.sink import KNOWN_TOPICS, ChannelWriter, Item, LogItem, SinkWorker, forward
+from robotd.record.sink import (
+    KNOWN_TOPICS,
+    ChannelWriter,
+    Item,
+    LogItem,
+    SinkWorker,
+    drain,
+    forward,
+)
 
 CONFIG_ATTACHMENT = "robotd.yaml"
 METADATA_NAME = "robotd"
@@ -169,6 +177,8 @@ class RecordPlugin(Plugin):
         check_topics(self.settings.topics)
         self.recorder: Recorder | None = None
         self.worker: SinkWorker | None = None
+        self.subscribed = asyncio.Event()
+        """Set once the plugin listens to its topics (what it records from then on)."""
 
     async def run(self, ctx: PluginContext) -> None:
         started = dt.datetime.now(dt.UTC)
@@ -181,6 +191,7 @@ class RecordPlugin(Plugin):
             )
             for name in self.settings.topics
         ]
+        self.subscribed.set()
 
         def on_log(event: Any, method: str, epoch: float) -> None:
             worker.submit(LogItem(event, method, epoch))
@@ -197,8 +208,7 @@ class RecordPlugin(Plugin):
                 tg.create_task(self._report(ctx, recorder, worker), name="record:report")
         finally:
             logs.detach(on_log)
-            for sub in subs:
-                sub.close()
+            drain(subs, worker, seq)
             worker.stop()
             try:
                 async with asyncio.timeout(STOP_TIMEOUT_S):

@@ -230,3 +230,11 @@ async def forward(sub: Subscription[Any], worker: SinkWorker, seq: itertools.cou
     """Hand every message of ``sub`` to ``worker``, numbered in the order they arrive."""
     async for msg in sub:
         worker.submit(BusItem(next(seq), sub.topic.name, msg, time.monotonic()))
+
+
+def drain(subs: list[Subscription[Any]], worker: SinkWorker, seq: itertools.count[int]) -> None:
+    """On stop: hand over what the subscriptions still hold, then close them."""
+    for sub in subs:
+        while (msg := sub.get_nowait()) is not None:
+            worker.submit(BusItem(next(seq), sub.topic.name, msg, time.monotonic()))
+        sub.close()
