@@ -82,9 +82,7 @@ def make_ctx() -> Iterator[Callable[..., PluginContext]]:
 
     bus = Bus()
 
-    def make(
-        robot: RobotConfig, name: str = "test", shared_bus: Bus | None = None
-    ) -> PluginContext:
+    def make(robot: RobotConfig, name: str = "test", shared_bus: Bus | None = None) -> PluginContext:
         return PluginContext(
             name=name,
             bus=shared_bus or bus,
