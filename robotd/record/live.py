@@ -44,7 +44,7 @@ class LivePlugin(Plugin):
         """The port the server listens on (once ``listening`` is set: serving and subscribed)."""
         if self.server is None:
             raise RuntimeError("the live server is not running")
-        return int(self.server.port())
+        return int(self.server.port)
 
     async def run(self, ctx: PluginContext) -> None:
         context = foxglove.Context()

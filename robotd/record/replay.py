@@ -5,8 +5,11 @@ their own; the recorded messages are published in the order the robot received t
 feed is lock-step, so a replay does not depend on this machine's speed: after each scan it
 waits for the pose SLAM publishes for it (the SLAM plugin's contract: one ``pose`` per
 ``scan`` consumed) before publishing anything else, so no scan is coalesced away and every
-scan sees exactly the odometry recorded before it. With ``--seed`` the SLAM seed is
-replaced; the same seed gives the same trajectory.
+scan sees exactly the odometry recorded before it. With ``--merge``, each recorded peer
+state waits in the same way for the merge plugin's result (one ``merge`` per ``peer_state``;
+a peer state left unanswered within ``--timeout`` is counted and the feed goes on). Without
+``--slam``, merging gets the map recorded live. ``--seed`` replaces the SLAM seed; the same
+seed gives the same trajectory.
 
 Outputs in ``--out``: ``trajectory.txt`` (``stamp x y theta`` per scan), the final map as
 map_server ``map.pgm`` + ``map.yaml``, ``merges.jsonl`` and ``summary.json`` with the
@@ -54,11 +57,15 @@ OCCUPIED_AT = 65
 FREE_AT = 25
 
 
-MERGE_INPUTS: dict[str, Topic[Any]] = {"peer_state": PEER_STATE, "center": CENTER, "frames": FRAMES}
+MERGE_INPUTS: dict[str, Topic[Any]] = {"center": CENTER, "frames": FRAMES}
 
 
 class ReplayError(Exception):
     """The replay cannot go on (a plugin died, or never answered a scan)."""
+
+
+class NoAnswer(ReplayError):
+    """A plugin did not answer within the time allowed."""
 
 
 class ReplayBus(Bus):
@@ -95,6 +102,8 @@ class ReplayResult:
     final_map: OccupancyGrid | None = None
     merges: list[MergeResult] = field(default_factory=list)
     scans: int = 0
+    unanswered: int = 0
+    """Peer states after which the merge plugin published nothing within the time allowed."""
 
 
 @dataclass(frozen=True)
@@ -148,7 +157,7 @@ async def _race(
         if task.done():
             exc = None if task.cancelled() else task.exception()
             raise ReplayError(f"plugin {task.get_name()} ended while {what}: {exc!r}") from exc
-    raise ReplayError(f"nothing after {limit_s:.0f} s while {what}")
+    raise NoAnswer(f"nothing after {limit_s:.0f} s while {what}")
 
 
 async def replay(
@@ -180,7 +189,8 @@ async def replay(
         ctx = PluginContext(cls.name, bus, robot, get_logger(cls.name), threads, processes)
         plugins.append(asyncio.create_task(plugin.run(ctx), name=cls.name))
     try:
-        needed: list[Topic[Any]] = [SCAN, ODOM] if slam else []
+        # SCAN, not ODOM: a SLAM may read odometry with bus.latest instead of subscribing.
+        needed: list[Topic[Any]] = [SCAN] if slam else []
         if merge:
             needed.append(PEER_STATE)
         for topic in needed:
@@ -199,7 +209,14 @@ async def replay(
                 result.scans += 1
                 if progress is not None:
                     progress(result.scans)
-            elif merge is not None and rec.topic in ("peer_state", "center", "frames"):
+            elif merge is not None and rec.topic == "peer_state":
+                bus.publish(PEER_STATE, rec.msg)
+                try:
+                    answer = await _race(merges.get(), plugins, answer_s, f"merging {rec.seq}")
+                    result.merges.append(answer)
+                except NoAnswer:
+                    result.unanswered += 1
+            elif merge is not None and rec.topic in MERGE_INPUTS:
                 bus.publish(MERGE_INPUTS[rec.topic], rec.msg)
             elif merge is not None and slam is None and rec.topic == "map":
                 bus.publish(MAP, rec.msg)
@@ -250,7 +267,7 @@ def write_outputs(result: ReplayResult, out: Path) -> TrajectoryDiff:
     out.mkdir(parents=True, exist_ok=True)
     with (out / "trajectory.txt").open("w", encoding="utf-8") as f:
         for stamp, p in result.trajectory:
-            f.write(f"{stamp!r} {p.x!r} {p.y!r} {p.theta!r}\n")
+            f.write(" ".join(repr(float(v)) for v in (stamp, p.x, p.y, p.theta)) + "\n")
     if result.final_map is not None:
         write_map(result.final_map, out / "map")
     with (out / "merges.jsonl").open("w", encoding="utf-8") as f:
@@ -265,6 +282,7 @@ def write_outputs(result: ReplayResult, out: Path) -> TrajectoryDiff:
         "rms_translation_m": diff.rms_translation,
         "max_rotation_rad": diff.max_rotation,
         "merges": len(result.merges),
+        "unanswered_peer_states": result.unanswered,
         "map": None
         if result.final_map is None
         else {"width": result.final_map.width, "height": result.final_map.height},
