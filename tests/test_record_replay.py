@@ -181,7 +181,8 @@ def test_cli_writes_trajectory_map_and_summary(
     out = tmp_path / "out"
     args = parser.parse_args([*map(str, recording), "--slam", "--merge", "--out", str(out)])
     assert replay_mod.main(args) == 0
-    rows = [tuple(map(float, line.split())) for line in (out / "trajectory.txt").open()]
+    text = (out / "trajectory.txt").read_text()
+    rows = [tuple(map(float, line.split())) for line in text.splitlines()]
     live = [r.msg for r in read_messages(recording, ["pose"])]
     assert rows == [(p.stamp, p.pose.x, p.pose.y, p.pose.theta) for p in live]
     summary = json.loads((out / "summary.json").read_text())
