@@ -145,5 +145,5 @@ async def test_port_in_use_is_reported(
         busy.listen()
         robot = robot_config(live={"port": busy.getsockname()[1]})
         plugin = LivePlugin(robot)
-        with pytest.raises(Exception, match=r"(?i)address|in use|bind"):
+        with pytest.raises(RuntimeError, match="Address already in use"):
             await plugin.run(make_ctx(robot, "live"))
