@@ -3,13 +3,13 @@
 The recording's config builds the same SLAM (and merge) plugins the robot ran, on a bus of
 their own; the recorded messages are published in the order the robot received them. The
 feed is lock-step, so a replay does not depend on this machine's speed: after each scan it
-waits for the pose SLAM publishes for it (the SLAM plugin's contract: one ``pose`` per
-``scan`` consumed) before publishing anything else, so no scan is coalesced away and every
-scan sees exactly the odometry recorded before it. With ``--merge``, each recorded peer
-state waits in the same way for the merge plugin's result (one ``merge`` per ``peer_state``;
-a peer state left unanswered within ``--timeout`` is counted and the feed goes on). Without
-``--slam``, merging gets the map recorded live. ``--seed`` replaces the SLAM seed; the same
-seed gives the same trajectory.
+waits for the pose SLAM publishes for it (the SLAM plugin's contract: a ``pose`` for each
+``scan`` consumed, stamped with the scan's stamp) before publishing anything else, so no
+scan is coalesced away and every scan sees exactly the odometry recorded before it.
+With ``--merge``, each recorded peer state waits in the same way for the merge plugin's
+result (one ``merge`` per ``peer_state``; one left unanswered within ``--timeout`` is
+counted and the feed goes on). Without ``--slam``, merging gets the map recorded live.
+``--seed`` replaces the SLAM seed; the same seed gives the same trajectory.
 
 Outputs in ``--out``: ``trajectory.txt`` (``stamp x y theta`` per scan), the final map as
 map_server ``map.pgm`` + ``map.yaml``, ``merges.jsonl`` and ``summary.json`` with the
@@ -46,6 +46,7 @@ from robotd.messages import (
     SCAN,
     MergeResult,
     OccupancyGrid,
+    PoseStamped,
 )
 from robotd.plugins import Plugin, PluginContext, get_logger, load_plugin
 from robotd.record.codec import to_jsonable
@@ -160,6 +161,15 @@ async def _race(
     raise NoAnswer(f"nothing after {limit_s:.0f} s while {what}")
 
 
+async def _pose_for(poses: Subscription[PoseStamped], stamp: float) -> PoseStamped:
+    """The pose answering the scan stamped ``stamp``: poses stamped earlier answer older
+    inputs (a SLAM that also publishes between scans) and are skipped."""
+    while True:
+        pose = await poses.get()
+        if pose.stamp >= stamp:
+            return pose
+
+
 async def replay(
     recording: Iterable[Any],
     robot: RobotConfig,
@@ -203,7 +213,9 @@ async def replay(
                 bus.publish(ODOM, rec.msg)
             elif slam is not None and rec.topic == "scan":
                 bus.publish(SCAN, rec.msg)
-                pose = await _race(poses.get(), plugins, answer_s, f"awaiting scan {rec.seq}")
+                pose = await _race(
+                    _pose_for(poses, rec.msg.stamp), plugins, answer_s, f"on scan {rec.seq}"
+                )
                 result.trajectory.append((rec.msg.stamp, pose.pose))
                 last_scan = rec.msg.stamp
                 result.scans += 1
