@@ -24,9 +24,11 @@ def scan(i: int, rng: np.random.Generator) -> m.Scan:
     return m.Scan(0.18 * i, angles, ranges, valid, quality, 0.15, 12.0, 0.18)
 
 
-def odom(k: int) -> m.Odometry:
+def odom(k: int, stamp: float | None = None) -> m.Odometry:
     t = 0.045 * k
-    return m.Odometry(t, Pose2D(0.1 * t, 0.02 * t * t, 0.05 * t), 0.1, 0.05)
+    return m.Odometry(
+        t if stamp is None else stamp, Pose2D(0.1 * t, 0.02 * t * t, 0.05 * t), 0.1, 0.05
+    )
 
 
 def grid(stamp: float, version: int, rng: np.random.Generator) -> m.OccupancyGrid:

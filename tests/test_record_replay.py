@@ -52,6 +52,16 @@ class SeededSlam(Plugin):
                 ctx.bus.publish(m.MAP, grid(s.stamp, count, np.random.default_rng(count)))
 
 
+class ChattySlam(SeededSlam):
+    """Also publishes a dead-reckoned pose on every odometry message, as some SLAMs do."""
+
+    async def run(self, ctx: PluginContext) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(super().run(ctx))
+            async for o in ctx.bus.subscribe(m.ODOM, "queue", maxsize=1000):
+                ctx.bus.publish(m.POSE, m.PoseStamped(o.stamp, o.pose))
+
+
 class BrokenSlam(Plugin):
     name = "slam"
 
@@ -98,8 +108,8 @@ async def live_run(robot: RobotConfig, make_ctx: Callable[..., PluginContext]) -
     await recorder.subscribed.wait()
     rng = np.random.default_rng(5)
     for i in range(40):
-        for k in range(9):  # odometry at 50 Hz, scans at 5.5 Hz
-            bus.publish(m.ODOM, odom(9 * i + k))
+        for k in range(9):  # odometry at 50 Hz, scans at 5.5 Hz, on clocks of their own
+            bus.publish(m.ODOM, odom(9 * i + k, 0.18 * i - 0.0013 - 0.02 * (8 - k)))
             await asyncio.sleep(0)
         bus.publish(m.SCAN, scan(i, rng))
         await poses.get()
@@ -138,6 +148,13 @@ async def test_replay_reproduces_the_recorded_trajectory(recording: list[Path]) 
     assert diff.max_rotation == 0.0
     assert result.final_map is not None
     assert result.final_map.version == 40
+
+
+async def test_poses_answering_older_inputs_are_skipped(recording: list[Path]) -> None:
+    robot = read_config(recording[0])
+    plain = await replay(read_messages(recording), robot, SeededSlam, None)
+    chatty = await replay(read_messages(recording), robot, ChattySlam, None)
+    assert chatty.trajectory == plain.trajectory
 
 
 async def test_replay_is_deterministic_for_a_seed(recording: list[Path], tmp_path: Path) -> None:
