@@ -47,8 +47,8 @@ def test_grid_keeps_ros_cells_and_adds_a_shade() -> None:
     data = np.array([[-1, 0, 50], [100, 7, -1]], dtype=np.int8)
     g = m.OccupancyGrid(10.0, 0.05, Pose2D(-1.0, -2.0, 0.0), data, 4)
     cells = np.empty((2, 3, 2), dtype=np.uint8)
-    cells[..., 0] = data.view(np.uint8)
-    cells[..., 1] = convert.shade(data)
+    cells[..., 0] = convert.shade(data)
+    cells[..., 1] = data.view(np.uint8)
     encoded = convert.grid(g, 0.0).encode()
     assert cells.tobytes() in encoded
     assert b"occupancy" in encoded

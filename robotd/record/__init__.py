@@ -10,8 +10,8 @@ topic                  schema                       from
 ``/pose``              foxglove.PoseInFrame         ``pose`` (base_link in map)
 ``/tf``                foxglove.FrameTransforms     ``frames`` edges; ``pose`` until the
                                                     frame tree places base_link itself
-``/map``               foxglove.Grid                ``map``: ``occupancy`` int8 (ROS values)
-                                                    and ``shade`` uint8 (map_server grey)
+``/map``               foxglove.Grid                ``map``: ``shade`` uint8 (map_server
+                                                    grey), ``occupancy`` int8 (ROS values)
 ``/peers/<p>/pose``    foxglove.PoseInFrame         ``peer_state`` (frame ``center/<p>``)
 ``/peers/<p>/map``     foxglove.Grid                ``peer_state`` (frame ``center/<p>``)
 ``/peers``             JSON robotd.PeerSummary      ``peer_state`` without map cells

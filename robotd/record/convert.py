@@ -153,20 +153,21 @@ def shade(data: Int8Array) -> UInt8Array:
     return np.where(occ < 0, np.uint8(SHADE_UNKNOWN), grey).astype(np.uint8)
 
 
+# ``shade`` first: viewers colour a grid by its first field unless told otherwise.
 GRID_FIELDS = [
-    PackedElementField(name="occupancy", offset=0, type=PackedElementFieldNumericType.Int8),
-    PackedElementField(name="shade", offset=1, type=PackedElementFieldNumericType.Uint8),
+    PackedElementField(name="shade", offset=0, type=PackedElementFieldNumericType.Uint8),
+    PackedElementField(name="occupancy", offset=1, type=PackedElementFieldNumericType.Int8),
 ]
 
 
 def grid(g: OccupancyGrid, offset: float, frame: str = MAP, shift: Pose2D | None = None) -> Grid:
-    """The map as a Foxglove Grid with two fields per cell: ``occupancy`` (int8, the ROS
-    values unchanged) and ``shade`` (uint8 map_server grey, colour it with a gradient
-    0 -> 255 black to white). ``shift`` places the grid's frame in ``frame`` (peers' maps)."""
+    """The map as a Foxglove Grid with two fields per cell: ``shade`` (uint8 map_server
+    grey; colour it with a gradient 0 -> 255, black to white) and ``occupancy`` (int8, the
+    ROS values unchanged). ``shift`` places the grid's frame in ``frame`` (peers' maps)."""
     origin = g.origin if shift is None else shift @ g.origin
     cells = np.empty((g.height, g.width, 2), dtype=np.uint8)
-    cells[..., 0] = g.data.view(np.uint8)
-    cells[..., 1] = shade(g.data)
+    cells[..., 0] = shade(g.data)
+    cells[..., 1] = g.data.view(np.uint8)
     return Grid(
         timestamp=timestamp(g.stamp, offset),
         frame_id=frame,
