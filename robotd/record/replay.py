@@ -58,6 +58,8 @@ OCCUPIED_AT = 65
 FREE_AT = 25
 
 
+FIRST_ANSWER_FACTOR = 5
+
 MERGE_INPUTS: dict[str, Topic[Any]] = {"center": CENTER, "frames": FRAMES}
 
 
@@ -213,8 +215,10 @@ async def replay(
                 bus.publish(ODOM, rec.msg)
             elif slam is not None and rec.topic == "scan":
                 bus.publish(SCAN, rec.msg)
+                # the first answer may wait for kernels to compile (numba, cold cache)
+                limit = answer_s * (FIRST_ANSWER_FACTOR if result.scans == 0 else 1)
                 pose = await _race(
-                    _pose_for(poses, rec.msg.stamp), plugins, answer_s, f"on scan {rec.seq}"
+                    _pose_for(poses, rec.msg.stamp), plugins, limit, f"on scan {rec.seq}"
                 )
                 result.trajectory.append((rec.msg.stamp, pose.pose))
                 last_scan = rec.msg.stamp
@@ -228,7 +232,9 @@ async def replay(
                     result.merges.append(answer)
                 except NoAnswer:
                     result.unanswered += 1
-            elif merge is not None and rec.topic in MERGE_INPUTS:
+            elif merge is not None and rec.topic in FIRST_ANSWER_FACTOR = 5
+
+MERGE_INPUTS:
                 bus.publish(MERGE_INPUTS[rec.topic], rec.msg)
             elif merge is not None and slam is None and rec.topic == "map":
                 bus.publish(MAP, rec.msg)
@@ -313,7 +319,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="SLAM seed (default: recorded)")
     parser.add_argument("--config", type=Path, help="a config to use instead of the recorded one")
     parser.add_argument(
-        "--timeout", type=float, default=60.0, help="seconds to wait for a plugin's answer"
+        "--timeout",
+        type=float,
+        default=60.0,
+        help="seconds to wait for a plugin's answer (5 times this for the first scan)",
     )
 
 
