@@ -232,9 +232,7 @@ async def replay(
                     result.merges.append(answer)
                 except NoAnswer:
                     result.unanswered += 1
-            elif merge is not None and rec.topic in FIRST_ANSWER_FACTOR = 5
-
-MERGE_INPUTS:
+            elif merge is not None and rec.topic in MERGE_INPUTS:
                 bus.publish(MERGE_INPUTS[rec.topic], rec.msg)
             elif merge is not None and slam is None and rec.topic == "map":
                 bus.publish(MAP, rec.msg)
