@@ -115,7 +115,8 @@ class Recorder:
     def open(self) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self._next_path()
-        options = MCAPWriteOptions(chunk_size=self.chunk_size, profile="")
+        # compression on this thread only: the netbook has two cores and SLAM needs them
+        options = MCAPWriteOptions(chunk_size=self.chunk_size, profile="", compression_threads=0)
         self._writer = foxglove.open_mcap(path, context=self.context, writer_options=options)
         now_ns = time.time_ns()
         self._writer.attach(
