@@ -57,13 +57,18 @@ def print_config_errors(err: ConfigError, source: str | None = None) -> None:
 def run_daemon(args: argparse.Namespace) -> int:
     from robotd.daemon import Daemon
     from robotd.log import configure_logging
+    from robotd.record.logs import forward_to_recorders
 
     if not args.config:
         print("robotd: --config FILE is required (or set ROBOTD_CONFIG)", file=sys.stderr)
         return EX_CONFIG
     try:
         robot = load_config(args.config)
-        configure_logging(args.log_level or robot.log.level, args.log_format or robot.log.format)
+        configure_logging(
+            args.log_level or robot.log.level,
+            args.log_format or robot.log.format,
+            extra_processors=(forward_to_recorders,),
+        )
         daemon = Daemon.from_config(robot)
     except ConfigError as err:
         print_config_errors(err, args.config)
