@@ -47,6 +47,9 @@ class BaseConfig(Section):
     deadman_s: float = Field(0.6, gt=0.0)
     """Stop the base when no fresh velocity command arrived for this long."""
     link_timeout_s: float = Field(0.1, gt=0.0)
+    """Not alive (send nothing) after this long without a valid packet, as kobuki_core."""
+    reopen_after_s: float = Field(1.0, gt=0.0)
+    """Close and reopen the port after this long without a valid packet."""
     max_v: float = Field(0.7, gt=0.0)
     max_omega: float = Field(math.pi, gt=0.0)
     use_gyro_heading: bool = True

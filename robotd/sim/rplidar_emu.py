@@ -1,0 +1,199 @@
+"""A byte-exact RPLidar on the master side of a pty (docs/protocols.md §1).
+
+A1 by default (GET_INFO as a real A1M8: model 0x18, firmware 1.29, hardware 7; motor on
+DTR, which a pty cannot carry, so the A1 streams regardless); "A2" adds the accessory
+board: GET_ACC_BOARD_FLAG answers bit0, and samples flow only while SET_MOTOR_PWM > 0.
+SCAN samples are paced at the source's scan rate in ~10 ms bursts, as they would trickle
+out of a 115200-baud line. Any request other than SET_MOTOR_PWM ends the scan (§1.4).
+RESET stops everything and prints the text banner a real A1 prints (§1.10).
+Not emulated: EXPRESS_SCAN and GET_LIDAR_CONF (ignored, as an older firmware would).
+
+    emu = RplidarEmulator(source, model="A1")
+    await emu.serve(port)        # until cancelled
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from robotd.drivers.rplidar import (
+    ACC_BOARD_DESCRIPTOR,
+    HEALTH_DESCRIPTOR,
+    INFO_DESCRIPTOR,
+    SAMPLERATE_DESCRIPTOR,
+    SCAN_DESCRIPTOR,
+    Cmd,
+    DeviceInfo,
+    Health,
+    HealthStatus,
+    Request,
+    RequestParser,
+    SampleRate,
+    encode_acc_board_flag,
+    encode_samples,
+)
+from robotd.sim.pty import PtyPort
+from robotd.sim.sources import LidarSource
+
+DEFAULT_SERIAL = bytes(range(0x10, 0x20))
+
+
+@dataclass(frozen=True)
+class LidarModel:
+    info: DeviceInfo
+    accessory_board: bool
+    sample_rate: SampleRate
+
+
+MODELS = {
+    "A1": LidarModel(DeviceInfo(0x18, (1, 29), 7, DEFAULT_SERIAL), False, SampleRate(500, 250)),
+    "A2": LidarModel(DeviceInfo(0x28, (1, 27), 5, DEFAULT_SERIAL), True, SampleRate(500, 250)),
+}
+
+BURST_S = 0.01
+RESET_DELAY_S = 0.01
+
+
+class RplidarEmulator:
+    def __init__(
+        self,
+        source: LidarSource,
+        model: str = "A1",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if model not in MODELS:
+            raise ValueError(f"unknown lidar model {model!r} (known: {', '.join(MODELS)})")
+        self.source = source
+        self.model = MODELS[model]
+        self.clock = clock
+        self.health = Health(HealthStatus.GOOD)
+        self.stuck_error = False
+        """If set, a protection stop survives RESET (a hardware failure)."""
+        self.pwm = 0
+        self.commands: list[Request] = []
+        self.parser = RequestParser()
+        self.samples_sent = 0
+        self.revolutions_sent = 0
+        self._frozen = asyncio.Event()
+        self._frozen.set()
+        self._motor = asyncio.Event()
+        self._stream: asyncio.Task[None] | None = None
+        self._pending: set[asyncio.Task[None]] = set()
+
+    @property
+    def banner(self) -> bytes:
+        info = self.model.info
+        major, minor = info.firmware
+        return (
+            f"RP LIDAR System.\r\nFirmware Ver {major}.{minor:02d} - rc0, "
+            f"HW Ver {info.hardware}\r\nModel: {info.model:02X}\r\n"
+        ).encode()
+
+    def freeze(self) -> None:
+        """Go silent (a stalled device): no answers, no samples, until :meth:`thaw`."""
+        self._frozen.clear()
+
+    def thaw(self) -> None:
+        self._frozen.set()
+
+    def power_up(self) -> None:
+        """The state after power-on (and after the port re-appears)."""
+        self._stop_stream()
+        self.pwm = 0
+        self._motor.clear()
+        self.parser = RequestParser()
+
+    async def serve(self, port: PtyPort) -> None:
+        generation = port.generation
+        try:
+            while True:
+                data = await port.read()
+                await self._frozen.wait()
+                if port.generation != generation:
+                    generation = port.generation
+                    self.power_up()
+                for req in self.parser.feed(data):
+                    self.commands.append(req)
+                    self._handle(req, port)
+        finally:
+            self._stop_stream()
+            for task in list(self._pending):
+                task.cancel()
+
+    def _reply(self, port: PtyPort, descriptor: bytes, payload: bytes) -> None:
+        port.write(descriptor + payload)
+
+    def _handle(self, req: Request, port: PtyPort) -> None:
+        cmd = req.cmd
+        if cmd == Cmd.SET_MOTOR_PWM:
+            if self.model.accessory_board and len(req.payload) == 2:
+                self.pwm = min(int.from_bytes(req.payload, "little"), 1023)
+                if self.pwm:
+                    self._motor.set()
+                else:
+                    self._motor.clear()
+            return
+        self._stop_stream()
+        if cmd == Cmd.GET_INFO:
+            self._reply(port, INFO_DESCRIPTOR.encode(), self.model.info.encode())
+        elif cmd == Cmd.GET_HEALTH:
+            self._reply(port, HEALTH_DESCRIPTOR.encode(), self.health.encode())
+        elif cmd == Cmd.GET_SAMPLERATE:
+            self._reply(port, SAMPLERATE_DESCRIPTOR.encode(), self.model.sample_rate.encode())
+        elif cmd == Cmd.GET_ACC_BOARD_FLAG and self.model.accessory_board:
+            self._reply(port, ACC_BOARD_DESCRIPTOR.encode(), encode_acc_board_flag(1))
+        elif cmd in (Cmd.SCAN, Cmd.FORCE_SCAN):
+            port.write(SCAN_DESCRIPTOR.encode())
+            self._stream = asyncio.create_task(self._stream_samples(port), name="rplidar-emu-scan")
+        elif cmd == Cmd.RESET:
+            task = asyncio.create_task(self._reset(port), name="rplidar-emu-reset")
+            self._pending.add(task)
+            task.add_done_callback(self._pending.discard)
+
+    def _stop_stream(self) -> None:
+        if self._stream is not None:
+            self._stream.cancel()
+            self._stream = None
+
+    async def _reset(self, port: PtyPort) -> None:
+        self.power_up()
+        if not self.stuck_error:
+            self.health = Health(HealthStatus.GOOD)
+        await asyncio.sleep(RESET_DELAY_S)  # the reboot takes a moment
+        port.write(self.banner)
+
+    async def _stream_samples(self, port: PtyPort) -> None:
+        """Revolutions from the source, each spread over 1/scan_rate seconds."""
+        first = True
+        deadline = self.clock()
+        while True:
+            if self.model.accessory_board:
+                await self._motor.wait()  # SCAN waits for a spinning motor (§1.10)
+            rev = self.source.revolution(self.clock())
+            n = int(rev.angles_deg.shape[0])
+            if n == 0:
+                await asyncio.sleep(1.0 / self.source.scan_rate_hz)
+                continue
+            start = np.zeros(n, dtype=np.bool_)
+            start[0] = True
+            data = encode_samples(start, rev.quality, rev.angles_deg, rev.distances_mm)
+            period = 1.0 / self.source.scan_rate_hz
+            burst = max(1, round(n * BURST_S / period))
+            if first:
+                deadline = self.clock()
+                first = False
+            for i in range(0, n, burst):
+                j = min(n, i + burst)
+                deadline += period * (j - i) / n
+                delay = deadline - self.clock()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                await self._frozen.wait()
+                port.write(data[5 * i : 5 * j])
+                self.samples_sent += j - i
+            self.revolutions_sent += 1
