@@ -38,6 +38,9 @@ class LidarConfig(Section):
     range_max: float = Field(12.0, gt=0.0)
     motor_pwm: int = Field(660, ge=0, le=1023)
     sample_timeout_s: float = Field(1.0, gt=0.0)
+    """No sample for this long: re-check health, restart the scan (§1.10 step 4)."""
+    request_timeout_s: float = Field(1.0, gt=0.0)
+    """No answer to a request for this long: the link is stalled, reopen the port."""
     reconnect_max_s: float = Field(5.0, gt=0.0)
 
 

@@ -104,9 +104,16 @@ def sub_payload(ident: int, data: bytes) -> bytes:
 @dataclass
 class PacketFinder:
     """kobuki_core's packet finder (§2.2): hunt AA 55, take LEN and LEN+1 more bytes, check
-    the XOR. A failed candidate is dropped whole and the hunt restarts after it, without
-    rescanning inside it (so a truncated packet can take the next one with it)."""
+    the XOR.
 
+    kobuki_core drops a failed candidate whole and hunts on after it, so a packet whose LEN
+    was damaged (or that was truncated) takes the packets its LEN covers along with it, up
+    to 256 bytes. With ``rescan`` (the default) the hunt resumes just after the failed
+    candidate's AA instead, which finds those packets again: only damaged packets are lost.
+    ``rescan=False`` is kobuki_core's behaviour exactly.
+    """
+
+    rescan: bool = True
     packets: int = 0
     bad_checksum: int = 0
     bad_length: int = 0
@@ -121,7 +128,7 @@ class PacketFinder:
         while True:
             i = buf.find(STX, pos)
             if i < 0:
-                keep = len(buf) - 1 if buf.endswith(STX[:1]) else len(buf)
+                keep = len(buf) - 1 if len(buf) > pos and buf[-1] == STX[0] else len(buf)
                 self.bytes_skipped += keep - pos
                 pos = keep
                 break
@@ -140,8 +147,9 @@ class PacketFinder:
                 break
             if xor(buf[pos + 2 : end]):
                 self.bad_checksum += 1
-                self.bytes_skipped += end - pos
-                pos = end
+                skip = 1 if self.rescan else end - pos
+                self.bytes_skipped += skip
+                pos += skip
                 continue
             out.append(bytes(buf[pos + 3 : end - 1]))
             self.packets += 1

@@ -150,6 +150,13 @@ class RequestParser:
         del buf[:pos]
         return out
 
+    def discard_partial(self) -> int:
+        """Drop an unfinished request (its bytes stopped coming: an inter-byte timeout)."""
+        n = len(self._buf)
+        self.bytes_skipped += n
+        self._buf.clear()
+        return n
+
 
 # --------------------------------------------------------------------------- responses
 
@@ -334,27 +341,36 @@ def frame_offsets(buf: U8Array) -> tuple[IntArray, int, int]:
     Returns (offsets of accepted samples, bytes consumed, bytes skipped). Byte 0 must have
     S != !S and byte 1 the check bit; a byte failing at position 0 is dropped, and a failure
     at position 1 drops both bytes. Bytes 2-4 are unchecked. Runs of aligned samples are
-    tested 256 at a time with numpy; the byte-wise rule only runs at a failure. A tail
-    shorter than a sample is left for the next call. :func:`frame_offsets_reference` is the
-    byte-at-a-time original.
+    tested 256 at a time with numpy; the byte-wise rule only runs at a failure or in the
+    tail. An incomplete sample that passed its checks so far is left for the next call.
+    :func:`frame_offsets_reference` is the byte-at-a-time original.
     """
     n = int(buf.shape[0])
     pos = 0
     skipped = 0
     runs: list[IntArray] = []
-    while n - pos >= SAMPLE_LEN:
+    while pos < n:
         k = min((n - pos) // SAMPLE_LEN, 256)
-        b0 = buf[pos : pos + SAMPLE_LEN * k : SAMPLE_LEN]
-        b1 = buf[pos + 1 : pos + SAMPLE_LEN * k : SAMPLE_LEN]
-        ok = (((b0 ^ (b0 >> 1)) & b1) & 1).astype(np.bool_)
-        m = k if bool(ok.all()) else int(np.argmin(ok))
-        if m:
-            runs.append(pos + SAMPLE_LEN * np.arange(m, dtype=np.intp))
-            pos += SAMPLE_LEN * m
-        if m == k:
-            continue
+        m = 0
+        if k:
+            b0 = buf[pos : pos + SAMPLE_LEN * k : SAMPLE_LEN]
+            b1 = buf[pos + 1 : pos + SAMPLE_LEN * k : SAMPLE_LEN]
+            ok = (((b0 ^ (b0 >> 1)) & b1) & 1).astype(np.bool_)
+            m = k if bool(ok.all()) else int(np.argmin(ok))
+            if m:
+                runs.append(pos + SAMPLE_LEN * np.arange(m, dtype=np.intp))
+                pos += SAMPLE_LEN * m
+            if m == k and n - pos >= SAMPLE_LEN:
+                continue
+        if pos >= n:
+            break
         c0 = int(buf[pos])
-        step = 1 if not ((c0 ^ (c0 >> 1)) & 1) else 2
+        if not (c0 ^ (c0 >> 1)) & 1:
+            step = 1
+        elif pos + 1 < n and not buf[pos + 1] & 1:
+            step = 2
+        else:
+            break  # a sample that starts well but is not complete yet
         pos += step
         skipped += step
     offsets = np.concatenate(runs) if runs else np.zeros(0, dtype=np.intp)
@@ -732,7 +748,7 @@ class RplidarPlugin(Plugin):
 
     async def _session(self, ctx: PluginContext, port: SerialPort) -> None:
         """Start the lidar and publish its revolutions until the link fails."""
-        client = RplidarClient(port, self.stats)
+        client = RplidarClient(port, self.stats, self.cfg.request_timeout_s)
         decoder = SampleDecoder()
         assembler = RevolutionAssembler()
         motor: Motor | None = None

@@ -31,6 +31,7 @@ from robotd.drivers.kobuki import (
     decode_commands,
     encode_packet,
 )
+from robotd.sim.notify import Changes
 from robotd.sim.pty import PtyPort
 from robotd.sim.sources import BaseSource
 
@@ -73,6 +74,8 @@ class KobukiEmulator:
         self._extra = 0
         self._wheels = (0.0, 0.0)
         self._t0 = clock()
+        self.changes = Changes()
+        """Notified after every command packet received and every feedback packet sent."""
         self._silent = asyncio.Event()
         self._silent.set()
 
@@ -90,6 +93,7 @@ class KobukiEmulator:
                 data = await port.read()
                 for payload in self.finder.feed(data):
                     self._handle(payload)
+                self.changes.notify()
         finally:
             feedback.cancel()
 
@@ -152,3 +156,4 @@ class KobukiEmulator:
                 continue
             if port.write(self.packet(self.clock())):
                 self.packets_sent += 1
+                self.changes.notify()

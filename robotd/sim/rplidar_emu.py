@@ -37,6 +37,7 @@ from robotd.drivers.rplidar import (
     encode_acc_board_flag,
     encode_samples,
 )
+from robotd.sim.notify import Changes
 from robotd.sim.pty import PtyPort
 from robotd.sim.sources import LidarSource
 
@@ -56,6 +57,9 @@ MODELS = {
 }
 
 BURST_S = 0.01
+INTER_BYTE_TIMEOUT_S = 0.05
+"""A request whose bytes stop coming for this long is dropped, so a garbage A5 with a
+large SIZE cannot swallow the requests after it."""
 RESET_DELAY_S = 0.01
 
 
@@ -79,6 +83,8 @@ class RplidarEmulator:
         self.parser = RequestParser()
         self.samples_sent = 0
         self.revolutions_sent = 0
+        self.changes = Changes()
+        """Notified after every request handled and every revolution sent."""
         self._frozen = asyncio.Event()
         self._frozen.set()
         self._motor = asyncio.Event()
@@ -101,6 +107,10 @@ class RplidarEmulator:
     def thaw(self) -> None:
         self._frozen.set()
 
+    def interrupt_scan(self) -> None:
+        """The scan dies without a request (the host then sees samples time out)."""
+        self._stop_stream()
+
     def power_up(self) -> None:
         """The state after power-on (and after the port re-appears)."""
         self._stop_stream()
@@ -110,16 +120,22 @@ class RplidarEmulator:
 
     async def serve(self, port: PtyPort) -> None:
         generation = port.generation
+        last = self.clock()
         try:
             while True:
                 data = await port.read()
                 await self._frozen.wait()
+                now = self.clock()
+                if now - last > INTER_BYTE_TIMEOUT_S:
+                    self.parser.discard_partial()
+                last = now
                 if port.generation != generation:
                     generation = port.generation
                     self.power_up()
                 for req in self.parser.feed(data):
                     self.commands.append(req)
                     self._handle(req, port)
+                    self.changes.notify()
         finally:
             self._stop_stream()
             for task in list(self._pending):
@@ -197,3 +213,4 @@ class RplidarEmulator:
                 port.write(data[5 * i : 5 * j])
                 self.samples_sent += j - i
             self.revolutions_sent += 1
+            self.changes.notify()

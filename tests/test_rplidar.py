@@ -1,0 +1,533 @@
+"""RPLidar codec (protocols.md §1 vectors, property tests) and the driver against the emulator
+over real ptys: geometry, startup flow, motor control, timeouts, reconnection, corruption."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import random
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from robotd.config import RobotConfig
+from robotd.drivers.rplidar import (
+    HEALTH_DESCRIPTOR,
+    INFO_DESCRIPTOR,
+    SAMPLERATE_DESCRIPTOR,
+    SCAN_DESCRIPTOR,
+    Cmd,
+    Descriptor,
+    DeviceInfo,
+    Health,
+    Request,
+    RequestParser,
+    Revolution,
+    RevolutionAssembler,
+    RplidarPlugin,
+    SampleDecoder,
+    SampleRate,
+    Samples,
+    encode_motor_pwm,
+    encode_request,
+    encode_samples,
+    find_descriptor,
+    frame_offsets,
+    frame_offsets_reference,
+    revolution_to_scan,
+)
+from robotd.messages import DEVICE, SCAN, Scan
+from robotd.plugins import PluginContext
+from robotd.sim.pty import PtyPort
+from robotd.sim.rplidar_emu import RplidarEmulator
+from robotd.sim.scripted import RoomLidar
+from tests.drivers_support import WAIT_S, LineNoise, device_event, running
+
+# ------------------------------------------------------------------ vectors (§1.2-1.8)
+
+
+@pytest.mark.parametrize(
+    ("cmd", "payload", "wire"),
+    [
+        (0xF0, bytes.fromhex("9402"), "A5 F0 02 94 02 C1"),
+        (0xF0, bytes(2), "A5 F0 02 00 00 57"),
+        (0x82, bytes(5), "A5 82 05 00 00 00 00 00 22"),
+        (0xFF, bytes(4), "A5 FF 04 00 00 00 00 5E"),
+        (0x84, bytes.fromhex("7C000000"), "A5 84 04 7C 00 00 00 59"),
+        (0x52, b"", "A5 52"),
+    ],
+)
+def test_request_vectors(cmd: int, payload: bytes, wire: str) -> None:
+    assert encode_request(cmd, payload) == bytes.fromhex(wire)
+    assert RequestParser().feed(bytes.fromhex(wire)) == [Request(cmd, payload)]
+
+
+def test_motor_pwm_vector() -> None:
+    assert encode_motor_pwm(660) == bytes.fromhex("A5 F0 02 94 02 C1")
+    with pytest.raises(ValueError, match="PWM"):
+        encode_motor_pwm(1024)
+
+
+@pytest.mark.parametrize(
+    ("descriptor", "wire"),
+    [
+        (INFO_DESCRIPTOR, "A5 5A 14 00 00 00 04"),
+        (HEALTH_DESCRIPTOR, "A5 5A 03 00 00 00 06"),
+        (SAMPLERATE_DESCRIPTOR, "A5 5A 04 00 00 00 15"),
+        (SCAN_DESCRIPTOR, "A5 5A 05 00 00 40 81"),
+        (Descriptor(84, 1, 0x82), "A5 5A 54 00 00 40 82"),
+    ],
+)
+def test_descriptor_vectors(descriptor: Descriptor, wire: str) -> None:
+    assert descriptor.encode() == bytes.fromhex(wire)
+    assert Descriptor.decode(bytes.fromhex(wire)) == descriptor
+
+
+def test_find_descriptor_skips_lookalikes() -> None:
+    # A sample that happens to read A5 5A, then the real descriptor.
+    buf = bytes.fromhex("00 A5 5A 01 02") + HEALTH_DESCRIPTOR.encode() + b"\x00\x00\x00"
+    at, drop = find_descriptor(buf, HEALTH_DESCRIPTOR)
+    assert at == 5
+    assert drop == 5
+    assert find_descriptor(b"\x01\x02\xa5\x5a", HEALTH_DESCRIPTOR) == (-1, 2)
+
+
+def test_payloads_round_trip() -> None:
+    info = DeviceInfo(0x18, (1, 29), 7, bytes(range(16, 32)))
+    raw = info.encode()
+    assert raw[:4] == bytes((0x18, 29, 1, 7))
+    assert DeviceInfo.decode(raw) == info
+    assert info.model_name == "A1M8"
+    assert info.serial_hex == "101112131415161718191A1B1C1D1E1F"
+    # error_code is little-endian: 02 01 -> 0x0102 (the PyPI clients read 513).
+    assert Health.decode(bytes((1, 0x02, 0x01))) == Health(1, 0x0102)
+    assert Health(2, 0x0102).encode() == bytes((2, 0x02, 0x01))
+    assert SampleRate.decode(SampleRate(476, 238).encode()) == SampleRate(476, 238)
+
+
+def test_sample_vectors() -> None:
+    wire = bytes.fromhex("3D 01 2D 71 17 BE FF B3 00 00")
+    s = SampleDecoder().feed(wire)
+    assert s.start.tolist() == [True, False]
+    assert s.quality.tolist() == [15, 47]
+    assert s.angle_deg.tolist() == [90.0, 359.984375]
+    assert s.distance_mm.tolist() == [1500.25, 0.0]
+    assert encode_samples([1, 0], [15, 47], [90.0, 359.984375], [1500.25, 0.0]) == wire
+
+
+# ------------------------------------------------------------------ property tests
+
+sample_lists = st.lists(
+    st.tuples(
+        st.booleans(),
+        st.integers(0, 63),
+        st.integers(0, 360 * 64 - 1),
+        st.integers(0, 0xFFFF),
+    ),
+    min_size=1,
+    max_size=200,
+)
+
+
+def _encode(samples: list[tuple[bool, int, int, int]]) -> bytes:
+    s, q, a, d = zip(*samples, strict=True)
+    return encode_samples(s, q, np.array(a) / 64.0, np.array(d) / 4.0)
+
+
+@given(sample_lists)
+def test_samples_round_trip_exactly_in_q6_q2(samples: list[tuple[bool, int, int, int]]) -> None:
+    out = SampleDecoder().feed(_encode(samples))
+    assert out.start.tolist() == [x[0] for x in samples]
+    assert out.quality.tolist() == [x[1] for x in samples]
+    assert (out.angle_deg * 64).astype(int).tolist() == [x[2] for x in samples]
+    assert (out.distance_mm * 4).astype(int).tolist() == [x[3] for x in samples]
+
+
+@given(st.binary(max_size=600))
+def test_vectorised_resync_matches_the_byte_wise_rule(data: bytes) -> None:
+    offsets, consumed, skipped = frame_offsets(np.frombuffer(data, dtype=np.uint8))
+    ref_offsets, ref_consumed, ref_skipped = frame_offsets_reference(data)
+    assert offsets.tolist() == ref_offsets
+    assert skipped == ref_skipped
+    assert consumed == ref_consumed
+
+
+@given(sample_lists, st.binary(min_size=1, max_size=64), st.data())
+def test_resync_after_garbage_costs_a_few_samples(
+    samples: list[tuple[bool, int, int, int]], garbage: bytes, data: st.DataObject
+) -> None:
+    good = _encode(samples)
+    stream = garbage + good
+    decoder = SampleDecoder()
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=6)))
+    parts, prev = [], 0
+    for cut in [*cuts, len(stream)]:
+        parts.append(decoder.feed(stream[prev:cut]))
+        prev = cut
+    got = [
+        (bool(s), int(q), round(a * 64), round(d * 4))
+        for p in parts
+        for s, q, a, d in zip(p.start, p.quality, p.angle_deg, p.distance_mm, strict=True)
+    ]
+    want = [(bool(s), q, a, d) for s, q, a, d in samples]
+    # Once realigned, every remaining sample comes out exactly: the decoded stream ends
+    # with the original's tail, and at most 4 good samples were swallowed by the resync.
+    lost = next(k for k in range(len(want) + 1) if got[len(got) - (len(want) - k) :] == want[k:])
+    assert lost <= 4
+
+
+@given(
+    st.lists(
+        st.tuples(st.sampled_from([0x25, 0x40, 0x20, 0x50, 0x52, 0x59]), st.just(b""))
+        | st.tuples(st.sampled_from([0xF0, 0xFF, 0x84]), st.binary(max_size=8)),
+        max_size=10,
+    ),
+    st.binary(max_size=20).filter(lambda b: 0xA5 not in b),
+)
+def test_request_parser_round_trip_and_garbage(
+    requests: list[tuple[int, bytes]], garbage: bytes
+) -> None:
+    wire = garbage + b"".join(encode_request(c, p) for c, p in requests)
+    parser = RequestParser()
+    got = [r for b in wire for r in parser.feed(bytes((b,)))]
+    assert got == [Request(c, p) for c, p in requests]
+    assert parser.bytes_skipped == len(garbage)
+
+
+def test_request_parser_drops_bad_checksum() -> None:
+    bad = bytearray(encode_motor_pwm(660))
+    bad[-1] ^= 0x01
+    parser = RequestParser()
+    assert parser.feed(bytes(bad) + encode_request(Cmd.GET_HEALTH)) == [Request(Cmd.GET_HEALTH)]
+    assert parser.bad_checksum == 1
+
+
+def _samples(n: int, start_at: tuple[int, ...]) -> Samples:
+    start = np.zeros(n, dtype=np.bool_)
+    start[list(start_at)] = True
+    return Samples(
+        start,
+        np.full(n, 10, np.uint8),
+        np.linspace(0, 360, n, endpoint=False),
+        np.full(n, 1000.0),
+    )
+
+
+def test_assembler_cuts_at_start_flags_and_drops_partials() -> None:
+    asm = RevolutionAssembler(min_samples=16)
+    # 30 samples before the first S flag (dropped), then revolutions of 100 and 50.
+    batch = _samples(200, (30, 130, 180))
+    revs = asm.feed(batch[:100], 1.0) + asm.feed(batch[100:], 2.0)
+    assert [len(r.samples) for r in revs] == [100, 50]
+    assert revs[0].stamp == 1.0
+    assert revs[0].scan_time == 1.0
+    assert asm.dropped == 0
+    # A revolution without a start flag for too long (a lost S bit) is dropped.
+    asm2 = RevolutionAssembler(max_samples=150)
+    assert asm2.feed(_samples(400, (0, 390)), 0.0) == []
+    assert asm2.dropped == 1
+
+
+def test_scan_is_counter_clockwise_in_base_link_with_mount_yaw() -> None:
+    angle_cw = np.array([0.0, 90.0, 180.0, 270.0])
+    samples = Samples(
+        np.array([True, False, False, False]),
+        np.full(4, 20, np.uint8),
+        angle_cw,
+        np.array([1000.0, 0.0, 50.0, 20000.0]),
+    )
+    scan = revolution_to_scan(Revolution(5.0, 0.2, samples), 90.0, 0.15, 12.0)
+    # cw 0 -> +90° ccw (the yaw); cw 90 -> 0; cw 180 -> -90; cw 270 -> -180.
+    assert np.allclose(scan.angles, np.deg2rad([-180.0, -90.0, 0.0, 90.0]))
+    assert np.all(np.diff(scan.angles) > 0)
+    assert scan.ranges.tolist() == [20.0, 0.05, 0.0, 1.0]
+    assert scan.valid.tolist() == [False, False, False, True]  # too far, too near, no return
+    assert scan.stamp == 5.0
+    assert scan.scan_time == 0.2
+
+
+# ------------------------------------------------------------------ driver vs emulator
+
+
+def _config(robot_config: Callable[..., RobotConfig], port: PtyPort, **lidar: Any) -> RobotConfig:
+    section = {"port": port.path, "sample_timeout_s": 0.5, "request_timeout_s": 0.3}
+    section.update(lidar)
+    section.setdefault("reconnect_max_s", 0.2)
+    return robot_config(devices={"lidar": section})
+
+
+def _check_geometry(scan: Scan, room: RoomLidar, mount_yaw_deg: float) -> None:
+    phi = scan.angles - math.radians(mount_yaw_deg) + room.yaw
+    truth = room.ray_distance(phi)
+    assert scan.valid.sum() >= 0.9 * len(scan)
+    assert np.all(np.abs(scan.ranges[scan.valid] - truth[scan.valid]) < 0.0002)
+
+
+async def _scans(sub: Any, n: int) -> list[Scan]:
+    async with asyncio.timeout(WAIT_S):
+        return [await sub.get() for _ in range(n)]
+
+
+async def test_driver_publishes_scans_in_base_link(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    room = RoomLidar(x=1.0, y=1.2, yaw=0.4, scan_rate_hz=10.0)
+    emu = RplidarEmulator(room)
+    robot = _config(robot_config, port, mount_yaw_deg=30.0)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN)
+    devices = ctx.bus.subscribe(DEVICE)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        await device_event(devices, "lidar", True)
+        scans = await _scans(sub, 3)
+    for scan in scans:
+        assert len(scan) == 360
+        assert (~scan.valid).sum() == 9  # every 40th sample has no return
+        _check_geometry(scan, room, 30.0)
+    assert scans[1].stamp > scans[0].stamp
+    assert scans[0].scan_time == pytest.approx(0.1, abs=0.05)
+    assert plugin.info is not None
+    assert plugin.info.model_name == "A1M8"
+    assert plugin.stats.bytes_skipped == 0
+    cmds = [r.cmd for r in emu.commands]
+    assert cmds[:2] == [Cmd.GET_HEALTH, Cmd.GET_INFO]
+    assert Cmd.GET_ACC_BOARD_FLAG not in cmds  # an A1 is not asked (§1.5)
+    assert Cmd.SCAN in cmds
+    port.close()
+
+
+async def test_a2_motor_through_pwm_and_stop_on_shutdown(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0), model="A2")
+    robot = _config(robot_config, port, model="A2", motor_pwm=700)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN)
+    plugin = RplidarPlugin(robot)
+    serve = asyncio.create_task(emu.serve(port), name="emu")
+    async with running(plugin.run(ctx)):
+        await _scans(sub, 1)
+        assert emu.pwm == 700
+    async with asyncio.timeout(WAIT_S):
+        await emu.changes.wait_until(lambda: emu.pwm == 0)
+    cmds = [r.cmd for r in emu.commands]
+    assert Cmd.GET_ACC_BOARD_FLAG in cmds
+    assert cmds[-2:] == [Cmd.STOP, Cmd.SET_MOTOR_PWM]
+    serve.cancel()
+    await asyncio.gather(serve, return_exceptions=True)
+    port.close()
+
+
+async def test_protection_stop_is_reset_and_the_banner_flushed(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0))
+    emu.health = Health(2, 0x0102)
+    robot = _config(robot_config, port)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        scans = await _scans(sub, 2)
+    cmds = [r.cmd for r in emu.commands]
+    assert cmds[:3] == [Cmd.GET_HEALTH, Cmd.RESET, Cmd.GET_HEALTH]
+    assert plugin.stats.resets == 1
+    assert plugin.health == Health(0, 0)
+    assert plugin.stats.connects == 1
+    assert all(len(s) == 360 for s in scans)
+    port.close()
+
+
+async def test_persistent_protection_stop_reports_the_device_down(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar())
+    emu.health = Health(2, 7)
+    emu.stuck_error = True
+    robot = _config(robot_config, port)
+    ctx = make_ctx(robot)
+    devices = ctx.bus.subscribe(DEVICE)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        ev = await device_event(devices, "lidar", False)
+        assert "protection stop" in ev.detail
+        # ... and keeps retrying; once the fault clears it streams.
+        emu.stuck_error = False
+        await device_event(devices, "lidar", True)
+    assert plugin.stats.connects >= 2
+    port.close()
+
+
+async def test_sample_timeout_rechecks_health_and_restarts_the_scan(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0))
+    robot = _config(robot_config, port, sample_timeout_s=0.2)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        await _scans(sub, 1)
+        emu.interrupt_scan()
+        health_before = plugin.stats.health_checks
+        await _scans(sub, 2)
+        # The scans after the interruption came from a restarted SCAN on the same port.
+        assert plugin.stats.sample_timeouts >= 1
+        assert plugin.stats.health_checks > health_before
+    assert plugin.stats.connects == 1
+    assert [r.cmd for r in emu.commands].count(Cmd.SCAN) >= 2
+    port.close()
+
+
+async def test_stalled_lidar_is_reopened(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0))
+    robot = _config(robot_config, port, sample_timeout_s=0.2)
+    ctx = make_ctx(robot)
+    devices = ctx.bus.subscribe(DEVICE)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        await device_event(devices, "lidar", True)
+        emu.freeze()
+        ev = await device_event(devices, "lidar", False)
+        assert "no answer" in ev.detail
+        emu.thaw()
+        await device_event(devices, "lidar", True)
+    assert plugin.stats.connects >= 2
+    port.close()
+
+
+async def test_vanished_port_is_reopened(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0))
+    robot = _config(robot_config, port)
+    ctx = make_ctx(robot)
+    devices = ctx.bus.subscribe(DEVICE)
+    sub = ctx.bus.subscribe(SCAN)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        await device_event(devices, "lidar", True)
+        port.vanish()
+        await device_event(devices, "lidar", False)
+        assert not port.present
+        port.reappear()
+        await device_event(devices, "lidar", True)
+        while sub.get_nowait() is not None:
+            pass
+        scan = (await _scans(sub, 1))[0]
+    assert len(scan) == 360
+    assert plugin.stats.connects >= 2
+    port.close()
+
+
+async def test_line_noise_to_the_driver_costs_only_damaged_revolutions(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    room = RoomLidar(scan_rate_hz=20.0, invalid_every=0)
+    emu = RplidarEmulator(room)
+    noise = LineNoise(seed=3, rate=0.05)
+    robot = _config(robot_config, port)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN, maxsize=256)
+    devices = ctx.bus.subscribe(DEVICE)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)) as tasks:
+        await device_event(devices, "lidar", True)
+        port.corrupt_out = noise
+        sent_before = emu.revolutions_sent
+        async with asyncio.timeout(WAIT_S):
+            await emu.changes.wait_until(lambda: emu.revolutions_sent >= sent_before + 40)
+        port.corrupt_out = None
+        sent = emu.revolutions_sent - sent_before
+        assert not any(t.done() for t in tasks)  # nothing crashed
+    scans = []
+    while (s := sub.get_nowait()) is not None:
+        scans.append(s)
+    intact = 0
+    for scan in scans:
+        phi = scan.angles - 0.0 + room.yaw
+        if len(scan) == 360 and np.all(np.abs(scan.ranges - room.ray_distance(phi)) < 0.0002):
+            intact += 1
+    assert noise.faults >= 10
+    assert plugin.stats.bytes_skipped > 0
+    # Each fault hits one burst of one revolution; a resync across a revolution boundary
+    # can cost its neighbour too. Every other revolution arrives intact.
+    assert intact >= sent - 2 * noise.faults - 2
+    assert plugin.stats.connects == 1
+    port.close()
+
+
+async def test_line_noise_to_the_lidar_is_survived(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0))
+    # Damage the first few requests the lidar receives, every way LineNoise knows.
+    damaged = 0
+    rng = random.Random(5)
+
+    def corrupt_requests(data: bytes) -> bytes:
+        nonlocal damaged
+        if damaged >= 4:
+            return data
+        damaged += 1
+        buf = bytearray(data)
+        buf[rng.randrange(len(buf))] ^= 0x10  # flips A5 or the command byte
+        return bytes(rng.randbytes(3)) + bytes(buf)
+
+    port.corrupt_in = corrupt_requests
+    robot = _config(robot_config, port)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        scans = await _scans(sub, 2)
+    assert damaged == 4
+    assert plugin.stats.link_errors >= 1  # unanswered requests: reopened and retried
+    assert all(len(s) == 360 for s in scans)
+    port.close()
+
+
+@settings(deadline=None, max_examples=30)
+@given(st.integers(0, 2**32 - 1))
+def test_decoder_never_raises_on_random_bytes(seed: int) -> None:
+    rng = random.Random(seed)
+    decoder = SampleDecoder()
+    asm = RevolutionAssembler()
+    for i in range(20):
+        asm.feed(decoder.feed(rng.randbytes(rng.randint(0, 300))), float(i))
+    assert decoder.samples >= 0
