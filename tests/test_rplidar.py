@@ -157,28 +157,53 @@ def test_vectorised_resync_matches_the_byte_wise_rule(data: bytes) -> None:
     assert consumed == ref_consumed
 
 
-@given(sample_lists, st.binary(min_size=1, max_size=64), st.data())
-def test_resync_after_garbage_costs_a_few_samples(
-    samples: list[tuple[bool, int, int, int]], garbage: bytes, data: st.DataObject
-) -> None:
-    good = _encode(samples)
+def _lost_to_garbage(good: bytes, garbage: bytes, cuts: list[int]) -> int:
+    """How many leading samples of ``good`` do not come out after ``garbage`` + ``good``."""
     stream = garbage + good
     decoder = SampleDecoder()
-    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=6)))
     parts, prev = [], 0
     for cut in [*cuts, len(stream)]:
         parts.append(decoder.feed(stream[prev:cut]))
         prev = cut
-    got = [
-        (bool(s), int(q), round(a * 64), round(d * 4))
-        for p in parts
-        for s, q, a, d in zip(p.start, p.quality, p.angle_deg, p.distance_mm, strict=True)
-    ]
-    want = [(bool(s), q, a, d) for s, q, a, d in samples]
-    # Once realigned, every remaining sample comes out exactly: the decoded stream ends
-    # with the original's tail, and at most 4 good samples were swallowed by the resync.
-    lost = next(k for k in range(len(want) + 1) if got[len(got) - (len(want) - k) :] == want[k:])
-    assert lost <= 4
+    got = [(a, d) for p in parts for a, d in zip(p.angle_deg, p.distance_mm, strict=True)]
+    ref = SampleDecoder().feed(good)
+    want = list(zip(ref.angle_deg, ref.distance_mm, strict=True))
+    # Once realigned, every remaining sample comes out exactly.
+    return next(k for k in range(len(want) + 1) if got[len(got) - (len(want) - k) :] == want[k:])
+
+
+def test_resync_after_garbage_costs_a_few_samples() -> None:
+    """On realistic streams (a room seen from random places), garbage costs a few samples.
+
+    The SDK rule checks only 3 bits per sample, so a misaligned reading can go on while the
+    shifted bytes happen to pass; sample values can make that last (hypothesis found a room
+    costing 29). Fixed seed: this measures the distribution, it is not a random test.
+    """
+    rng = random.Random(1234)
+    lost = []
+    for _ in range(300):
+        room = RoomLidar(x=rng.uniform(0.3, 4.7), y=rng.uniform(0.3, 3.7), yaw=rng.uniform(-3, 3))
+        rev = room.revolution(0.0)
+        order = np.roll(np.arange(360), -rng.randrange(360))
+        good = encode_samples(
+            order == 0, rev.quality[order], rev.angles_deg[order], rev.distances_mm[order]
+        )
+        garbage = rng.randbytes(rng.randint(1, 64))
+        cuts = sorted(rng.randrange(len(garbage) + len(good)) for _ in range(3))
+        lost.append(_lost_to_garbage(good, garbage, cuts))
+    assert np.median(lost) <= 2
+    assert np.percentile(lost, 95) <= 10
+    assert max(lost) <= 40
+
+
+@given(sample_lists, st.binary(min_size=1, max_size=64), st.data())
+def test_garbage_then_any_samples_never_breaks_the_decoder(
+    samples: list[tuple[bool, int, int, int]], garbage: bytes, data: st.DataObject
+) -> None:
+    good = _encode(samples)
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(garbage) + len(good)), max_size=6)))
+    lost = _lost_to_garbage(good, garbage, cuts)
+    assert 0 <= lost <= len(samples)
 
 
 @given(
