@@ -365,6 +365,13 @@ async def test_shutdown_and_emergency_stop_leave_the_base_stopped(
         await device_event(rig.devices, "base", True)
         rig.command(0.2, 0.0)
         await rig.until(lambda: rig.emu.base_control == BaseControl(200, 0))
+        # Emergency stop while running: written straight to the open port.
+        seen = len(rig.base.commands)
+        rig.plugin.emergency_stop()
+        await rig.until(lambda: (0.0, 0.0) in [c[1:] for c in rig.base.commands[seen:]])
+        rig.command(0.2, 0.0)
+        await rig.until(lambda: rig.emu.base_control == BaseControl(200, 0))
+    # Shutdown: the plugin's last word is a stop.
     await rig.until(lambda: rig.emu.base_control == BaseControl(0, 0))
     # Emergency stop with the plugin gone: it opens the port itself.
     rig.emu.base_control = BaseControl(123, 0)

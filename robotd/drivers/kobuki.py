@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import enum
 import math
+import os
 import struct
 import time
 from dataclasses import dataclass, field
@@ -567,7 +568,7 @@ class KobukiPlugin(Plugin):
         port = self._port
         if port is not None and not port.stream.closed:
             with contextlib.suppress(OSError):
-                port.write(STOP_FRAME)
+                os.write(port.fd, STOP_FRAME)  # a bare syscall: safe from any thread
                 return
         with contextlib.suppress(OSError, ValueError):
             ser = serial.Serial(self.cfg.port, self.cfg.baud, timeout=0, write_timeout=0)

@@ -754,12 +754,19 @@ class RplidarPlugin(Plugin):
         motor: Motor | None = None
         try:
             motor = await self._start(client, None)
+            info = self.info
+            assert info is not None
             ctx.log.info(
                 "lidar scanning",
-                model=self.info.model_name if self.info else "?",
-                firmware=self.info.firmware if self.info else None,
+                model=info.model_name,
+                firmware=info.firmware,
                 pwm=motor.pwm_capable,
+                health=self.health,
             )
+            if info.major != int(self.cfg.model[1]):
+                ctx.log.warning("lidar model differs from config", found=info.model_name)
+            if self.health is not None and self.health.status == HealthStatus.WARNING:
+                ctx.log.warning("lidar health warning", code=self.health.error_code)
             while True:
                 try:
                     async with asyncio.timeout(self.cfg.sample_timeout_s):

@@ -1,0 +1,267 @@
+"""Driver benchmarks: decode throughput against the wire rates, and CPU share at wire rate.
+
+    /work/venv/bin/python bench/drivers.py [--seconds 4] [--repeats 3]
+
+Prints figures, asserts nothing. The machine is shared (2 cores, several engineers):
+throughput is the median of repeats, and each CPU share is measured side by side in one
+run (emulator alone, then emulator + driver, same process, same duration), so load from
+others shifts both similarly; still, read the figures as rough.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import multiprocessing
+import random
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robotd.bus import Bus
+from robotd.config import parse_config
+from robotd.drivers.kobuki import (
+    CoreSensors,
+    DiffDriveOdometry,
+    FeedbackPacket,
+    Inertia,
+    KobukiPlugin,
+    PacketFinder,
+    decode_feedback,
+    encode_packet,
+)
+from robotd.drivers.rplidar import (
+    RevolutionAssembler,
+    RplidarPlugin,
+    SampleDecoder,
+    encode_samples,
+    frame_offsets_reference,
+    revolution_to_scan,
+)
+from robotd.messages import BUMPER, ODOM, SCAN
+from robotd.plugins import PluginContext, get_logger
+from robotd.sim.kobuki_emu import KobukiEmulator
+from robotd.sim.pty import PtyPort
+from robotd.sim.rplidar_emu import RplidarEmulator
+from robotd.sim.scripted import RoomLidar, UnicycleBase
+
+LIDAR_WIRE_SAMPLES_S = 360 * 5.5  # A1 standard SCAN, protocols.md §1.8
+KOBUKI_WIRE_PACKETS_S = 50.0
+
+
+def _median_rate(fn: Callable[[], int], repeats: int) -> float:
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        n = fn()
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def lidar_stream(revolutions: int) -> bytes:
+    room = RoomLidar()
+    rev = room.revolution(0.0)
+    start = np.zeros(rev.angles_deg.shape[0], dtype=np.bool_)
+    start[0] = True
+    one = encode_samples(start, rev.quality, rev.angles_deg, rev.distances_mm)
+    return one * revolutions
+
+
+def bench_lidar_decode(repeats: int) -> None:
+    data = lidar_stream(100)
+    n_samples = len(data) // 5
+
+    def decode(chunk: int) -> Callable[[], int]:
+        def run() -> int:
+            dec = SampleDecoder()
+            for i in range(0, len(data), chunk):
+                dec.feed(data[i : i + chunk])
+            return dec.samples
+
+        return run
+
+    def pipeline() -> int:
+        dec, asm = SampleDecoder(), RevolutionAssembler()
+        for i in range(0, len(data), 100):
+            for rev in asm.feed(dec.feed(data[i : i + 100]), float(i)):
+                revolution_to_scan(rev, 0.0, 0.15, 12.0)
+        return dec.samples
+
+    def reference() -> int:
+        return len(frame_offsets_reference(data[: len(data) // 10])[0])
+
+    print(
+        f"RPLidar SCAN decode (samples/s; wire rate of an A1: {LIDAR_WIRE_SAMPLES_S:.0f} samples/s)"
+    )
+    for label, fn in (
+        ("numpy decoder, 100-byte reads (~10 ms of wire)", decode(100)),
+        ("numpy decoder, 4096-byte reads", decode(4096)),
+        ("decode + revolutions + Scan, 100-byte reads", pipeline),
+        ("byte-wise reference rule (pure Python)", reference),
+    ):
+        rate = _median_rate(fn, repeats)
+        print(f"  {label:50s} {rate:12,.0f}  ({rate / LIDAR_WIRE_SAMPLES_S:8,.0f}x wire)")
+    print(f"  ({n_samples} samples per run, median of {repeats})")
+
+
+def kobuki_stream(packets: int) -> bytes:
+    out = []
+    for i in range(packets):
+        core = CoreSensors(20 * i, 0, 0, 0, 7 * i, 9 * i, battery_dv=162)
+        out.append(encode_packet(FeedbackPacket(core, Inertia(i % 18000, 5)).encode()))
+    return b"".join(out)
+
+
+def bench_kobuki_decode(repeats: int) -> None:
+    n = 5000
+    data = kobuki_stream(n)
+
+    def run() -> int:
+        finder, odo = PacketFinder(), DiffDriveOdometry()
+        for i in range(0, len(data), 30):
+            for payload in finder.feed(data[i : i + 30]):
+                fb = decode_feedback(payload)
+                if fb.core is not None:
+                    odo.update(fb.core, fb.inertia)
+        return finder.packets
+
+    rate = _median_rate(run, repeats)
+    print(f"Kobuki feedback (packets/s; wire rate {KOBUKI_WIRE_PACKETS_S:.0f} packets/s)")
+    print(
+        f"  {'frame + sub-payloads + odometry, 30-byte reads':50s} {rate:12,.0f}  "
+        f"({rate / KOBUKI_WIRE_PACKETS_S:8,.0f}x wire)"
+    )
+    print(f"  ({n} packets per run, median of {repeats})")
+
+
+def bench_resync_cost() -> None:
+    """Samples lost to one garbage burst under the SDK rule, on realistic streams."""
+    rng = random.Random(7)
+    lost = []
+    for _ in range(500):
+        room = RoomLidar(x=rng.uniform(0.3, 4.7), y=rng.uniform(0.3, 3.7), yaw=rng.uniform(-3, 3))
+        rev = room.revolution(0.0)
+        order = np.roll(np.arange(360), -rng.randrange(360))
+        good = encode_samples(
+            order == 0, rev.quality[order], rev.angles_deg[order], rev.distances_mm[order]
+        )
+        ref = SampleDecoder().feed(good)
+        want = list(zip(ref.angle_deg, ref.distance_mm, strict=True))
+        out = SampleDecoder().feed(rng.randbytes(rng.randint(1, 64)) + good)
+        got = list(zip(out.angle_deg, out.distance_mm, strict=True))
+        lost.append(next(k for k in range(361) if got[len(got) - (360 - k) :] == want[k:]))
+    arr = np.array(lost)
+    print(
+        "RPLidar resync cost of one garbage burst (samples, 500 random rooms): "
+        f"median {np.median(arr):.0f}, p95 {np.percentile(arr, 95):.0f}, max {arr.max()}"
+    )
+
+
+# --------------------------------------------------------------------------- CPU share
+
+
+def _emulator_process(device: str, link: str, ready: Any, stop: Any, result: Any) -> None:
+    """Child process: one emulator on a pty at ``link`` until ``stop``; reports its CPU."""
+
+    async def serve() -> None:
+        port = PtyPort(link)
+        emu: RplidarEmulator | KobukiEmulator
+        emu = RplidarEmulator(RoomLidar()) if device == "lidar" else KobukiEmulator(UnicycleBase())
+        task = asyncio.create_task(emu.serve(port), name="bench-emulator")
+        ready.set()
+        c0, t0 = time.process_time(), time.perf_counter()
+        await asyncio.to_thread(stop.wait)
+        result.put((time.process_time() - c0) / (time.perf_counter() - t0))
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        port.close()
+
+    asyncio.run(serve())
+
+
+async def _driver_share(device: str, tmp: str, seconds: float) -> tuple[float, float, float]:
+    """(driver CPU share, emulator CPU share, rate) with the emulator in another process."""
+    ctx_mp = multiprocessing.get_context("spawn")
+    ready, stop, result = ctx_mp.Event(), ctx_mp.Event(), ctx_mp.Queue()
+    link = str(Path(tmp) / device)
+    child = ctx_mp.Process(target=_emulator_process, args=(device, link, ready, stop, result))
+    child.start()
+    await asyncio.to_thread(ready.wait, 30.0)
+    robot = parse_config(
+        {"name": "bench", "state_dir": tmp, "devices": {device: {"port": link}}}, environ={}
+    )
+    bus = Bus()
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    plugin: RplidarPlugin | KobukiPlugin
+    if device == "lidar":
+        plugin = RplidarPlugin(robot)
+        sub: Any = bus.subscribe(SCAN, mode="latest")
+    else:
+        plugin = KobukiPlugin(robot)
+        sub = bus.subscribe(ODOM, mode="latest")
+        bus.subscribe(BUMPER, mode="latest")
+    ctx = PluginContext("bench", bus, robot, get_logger("bench"), pool, lambda: pool)
+    task = asyncio.create_task(plugin.run(ctx), name="bench-driver")
+    await asyncio.sleep(1.0)  # connect and settle before measuring
+    n0 = plugin.stats.samples if isinstance(plugin, RplidarPlugin) else sub.received
+    c0, t0 = time.process_time(), time.perf_counter()
+    await asyncio.sleep(seconds)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    n1 = plugin.stats.samples if isinstance(plugin, RplidarPlugin) else sub.received
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    stop.set()
+    emu_share = await asyncio.to_thread(result.get, True, 30.0)
+    await asyncio.to_thread(child.join, 30.0)
+    pool.shutdown()
+    return cpu / wall, float(emu_share), (n1 - n0) / wall
+
+
+async def _idle_share(seconds: float) -> float:
+    c0, t0 = time.process_time(), time.perf_counter()
+    await asyncio.sleep(seconds)
+    return (time.process_time() - c0) / (time.perf_counter() - t0)
+
+
+async def bench_cpu(seconds: float, repeats: int) -> None:
+    print(
+        f"CPU share at wire rate (% of one core, median of {repeats} × {seconds:.0f} s; "
+        "driver and emulator in separate processes)"
+    )
+    idle = statistics.median([await _idle_share(min(seconds, 1.0)) for _ in range(repeats)])
+    print(f"  {'idle event loop (baseline)':30s} {100 * idle:6.2f} %")
+    with tempfile.TemporaryDirectory() as tmp:
+        for device, name, unit in (
+            ("lidar", "RPLidar driver (A1, 5.5 Hz)", "samples/s"),
+            ("base", "Kobuki driver (50 Hz)", "Odometry/s"),
+        ):
+            runs = [await _driver_share(device, tmp, seconds) for _ in range(repeats)]
+            drv = statistics.median(r[0] for r in runs)
+            emu = statistics.median(r[1] for r in runs)
+            rate = statistics.median(r[2] for r in runs)
+            print(
+                f"  {name:30s} {100 * drv:6.2f} %   (its emulator: {100 * emu:5.2f} %; "
+                f"{rate:,.0f} {unit})"
+            )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=4.0)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    print("(shared 2-core machine: figures are indicative, not a controlled measurement)")
+    bench_lidar_decode(args.repeats)
+    bench_kobuki_decode(args.repeats)
+    bench_resync_cost()
+    asyncio.run(bench_cpu(args.seconds, args.repeats))
+
+
+if __name__ == "__main__":
+    main()
