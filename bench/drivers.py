@@ -37,6 +37,8 @@ from robotd.drivers.kobuki import (
     encode_packet,
 )
 from robotd.drivers.rplidar import (
+    Capsule,
+    CapsuleDecoder,
     RevolutionAssembler,
     RplidarPlugin,
     SampleDecoder,
@@ -93,6 +95,19 @@ def bench_lidar_decode(repeats: int) -> None:
                 revolution_to_scan(rev, 0.0, 0.15, 12.0)
         return dec.samples
 
+    capsules = b"".join(
+        Capsule(
+            round(a * 64) % 23040, False, np.full(32, 1500, np.int64), np.zeros(32, np.int64)
+        ).encode()
+        for a in np.arange(0, 360 * 100, 32) % 360
+    )
+
+    def express() -> int:
+        dec = CapsuleDecoder()
+        for i in range(0, len(capsules), 168):
+            dec.feed(capsules[i : i + 168])
+        return dec.samples
+
     def reference() -> int:
         return len(frame_offsets_reference(data[: len(data) // 10])[0])
 
@@ -103,6 +118,7 @@ def bench_lidar_decode(repeats: int) -> None:
         ("numpy decoder, 100-byte reads (~10 ms of wire)", decode(100)),
         ("numpy decoder, 4096-byte reads", decode(4096)),
         ("decode + revolutions + Scan, 100-byte reads", pipeline),
+        ("EXPRESS_SCAN capsules, 2-capsule reads", express),
         ("byte-wise reference rule (pure Python)", reference),
     ):
         rate = _median_rate(fn, repeats)

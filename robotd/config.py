@@ -37,6 +37,8 @@ class LidarConfig(Section):
     range_min: float = Field(0.15, ge=0.0)
     range_max: float = Field(12.0, gt=0.0)
     motor_pwm: int = Field(660, ge=0, le=1023)
+    scan_mode: Literal["standard", "express"] = "standard"
+    """SCAN (5-byte samples) or legacy EXPRESS_SCAN (84-byte capsules, fw ≥ 1.17)."""
     sample_timeout_s: float = Field(1.0, gt=0.0)
     """No sample for this long: re-check health, restart the scan (§1.10 step 4)."""
     request_timeout_s: float = Field(1.0, gt=0.0)

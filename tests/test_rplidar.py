@@ -17,10 +17,14 @@ from hypothesis import strategies as st
 
 from robotd.config import RobotConfig
 from robotd.drivers.rplidar import (
+    EXPRESS_DESCRIPTOR,
     HEALTH_DESCRIPTOR,
     INFO_DESCRIPTOR,
+    MAX_EXPRESS_MM,
     SAMPLERATE_DESCRIPTOR,
     SCAN_DESCRIPTOR,
+    Capsule,
+    CapsuleDecoder,
     Cmd,
     Descriptor,
     DeviceInfo,
@@ -33,6 +37,7 @@ from robotd.drivers.rplidar import (
     SampleDecoder,
     SampleRate,
     Samples,
+    capsule_samples,
     encode_motor_pwm,
     encode_request,
     encode_samples,
@@ -556,3 +561,109 @@ def test_decoder_never_raises_on_random_bytes(seed: int) -> None:
     for i in range(20):
         asm.feed(decoder.feed(rng.randbytes(rng.randint(0, 300))), float(i))
     assert decoder.samples >= 0
+
+
+# ------------------------------------------------------------------ EXPRESS_SCAN (§1.9)
+
+capsule_fields = st.tuples(
+    st.integers(0, 360 * 64 - 1),
+    st.booleans(),
+    st.lists(st.integers(0, MAX_EXPRESS_MM), min_size=32, max_size=32),
+    st.lists(st.integers(0, 63), min_size=32, max_size=32),
+)
+
+
+@given(capsule_fields)
+def test_capsule_round_trip(fields: tuple[int, bool, list[int], list[int]]) -> None:
+    start, new_scan, dist, dth = fields
+    cap = Capsule(start, new_scan, np.array(dist), np.array(dth))
+    raw = cap.encode()
+    assert len(raw) == 84
+    assert raw[0] >> 4 == 0xA
+    assert raw[1] >> 4 == 0x5
+    back = Capsule.decode(raw)
+    assert back is not None
+    assert (back.start_q6, back.new_scan) == (start, new_scan)
+    assert back.distance_mm.tolist() == dist
+    assert back.dtheta_q3.tolist() == dth
+    damaged = bytearray(raw)
+    damaged[40] ^= 0x04
+    assert Capsule.decode(damaged) is None
+
+
+def test_express_request_vector() -> None:
+    assert encode_request(Cmd.EXPRESS_SCAN, bytes(5)) == bytes.fromhex("A5 82 05 00 00 00 00 00 22")
+    assert EXPRESS_DESCRIPTOR.encode() == bytes.fromhex("A5 5A 54 00 00 40 82")
+
+
+def test_capsule_angles_interpolate_to_the_next_start_minus_dtheta() -> None:
+    dth = np.zeros(32, dtype=np.int64)
+    dth[3] = 12  # 1.5°
+    cap = Capsule(350 * 64, False, np.arange(32), dth)
+    angle, raw, dist = capsule_samples(cap, 6 * 64)  # Δ = 16° across the wrap
+    assert raw[:4].tolist() == [350.0, 350.5, 351.0, 351.5]
+    assert angle[3] == pytest.approx(350.0)
+    assert raw[20] == pytest.approx(0.0)
+    assert dist.tolist() == list(range(32))
+
+
+def _express_stream(revolutions: int) -> tuple[bytes, RoomLidar]:
+    room = RoomLidar(invalid_every=0)
+    caps = []
+    n = 360 * revolutions
+    angles = np.tile(room.revolution(0.0).angles_deg, revolutions)
+    dists = np.tile(room.revolution(0.0).distances_mm, revolutions)
+    for i in range(0, n - 31, 32):
+        caps.append(
+            Capsule(
+                round(angles[i] * 64) % 23040,
+                i == 0,
+                np.round(dists[i : i + 32]).astype(np.int64),
+                np.zeros(32, np.int64),
+            )
+        )
+    return b"".join(c.encode() for c in caps), room
+
+
+def test_capsule_decoder_yields_revolutions_and_resyncs() -> None:
+    wire, room = _express_stream(5)
+    damaged = bytearray(wire)
+    damaged[5 * 84 + 30 : 5 * 84 + 30] = b"\xa5\x5a\x00"  # garbage inside capsule 5 (rev 0)
+    damaged[27 * 84 + 3 + 40] ^= 0x04  # a flipped bit in capsule 27 (revolution 2)
+    dec = CapsuleDecoder()
+    asm = RevolutionAssembler()
+    revs = []
+    for i in range(0, len(damaged), 97):
+        revs += asm.feed(dec.feed(bytes(damaged[i : i + 97])), float(i))
+    assert dec.bad_checksum >= 1
+    assert dec.bytes_skipped > 0
+    assert dec.dropped == 2  # the capsule before each damaged one: its Δ is unknown
+    # Revolutions 1 and 3 are whole; revolution 2 lost two capsules (64 samples).
+    assert [len(r.samples) for r in revs] == [360, 360 - 64, 360]
+    for rev in revs:
+        assert rev.samples.start[0]
+        truth = room.ray_distance(room.yaw - np.deg2rad(rev.samples.angle_deg)) * 1000.0
+        assert np.all(np.abs(rev.samples.distance_mm - truth) <= 0.5)
+
+
+async def test_driver_in_express_mode(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    room = RoomLidar(x=3.0, y=1.0, yaw=-1.0, scan_rate_hz=10.0)
+    emu = RplidarEmulator(room, model="A2")
+    robot = _config(robot_config, port, scan_mode="express", model="A2", mount_yaw_deg=-45.0)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        scans = await _scans(sub, 2)
+    assert Cmd.EXPRESS_SCAN in [r.cmd for r in emu.commands]
+    for scan in scans:
+        assert len(scan) == 360
+        phi = scan.angles - math.radians(-45.0) + room.yaw
+        truth = room.ray_distance(phi)
+        assert np.all(np.abs(scan.ranges[scan.valid] - truth[scan.valid]) <= 0.0005)
+    port.close()

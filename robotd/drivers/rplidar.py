@@ -184,6 +184,7 @@ INFO_DESCRIPTOR = Descriptor(20, 0, DataType.DEVINFO)
 HEALTH_DESCRIPTOR = Descriptor(3, 0, DataType.DEVHEALTH)
 SAMPLERATE_DESCRIPTOR = Descriptor(4, 0, DataType.SAMPLE_RATE)
 SCAN_DESCRIPTOR = Descriptor(5, 1, DataType.MEASUREMENT)
+EXPRESS_DESCRIPTOR = Descriptor(84, 1, DataType.CAPSULED)
 ACC_BOARD_DESCRIPTOR = Descriptor(4, 0, DataType.ACC_BOARD_FLAG)
 
 
@@ -439,6 +440,163 @@ class SampleDecoder:
         self._buf.clear()
 
 
+# --------------------------------------------------------------------------- EXPRESS_SCAN
+
+CAPSULE_LEN = 84
+CABINS = 16
+CAPSULE_SAMPLES = 2 * CABINS
+MAX_EXPRESS_MM = (1 << 14) - 1
+EXPRESS_QUALITY = 47
+"""Capsules carry no quality; like the SDK, report a fixed one for every return."""
+
+
+@dataclass(frozen=True, eq=False)
+class Capsule:
+    """One legacy express-scan capsule (§1.9): a start angle and 32 (distance, dθ) pairs.
+
+    ``dtheta_q3`` is the 6-bit angle compensation in 1/8 degree, taken unsigned and
+    subtracted as the SDK does (the manual calls the top bit a sign; check on hardware).
+    """
+
+    start_q6: int
+    new_scan: bool
+    distance_mm: npt.NDArray[np.int64]
+    dtheta_q3: npt.NDArray[np.int64]
+
+    def encode(self) -> bytes:
+        if self.distance_mm.shape != (CAPSULE_SAMPLES,) or self.dtheta_q3.shape != (32,):
+            raise ValueError(f"a capsule carries {CAPSULE_SAMPLES} samples")
+        d = np.clip(self.distance_mm, 0, MAX_EXPRESS_MM).astype(np.int64)
+        o = np.clip(self.dtheta_q3, 0, 63).astype(np.int64)
+        cabins = np.empty((CABINS, 5), dtype=np.uint8)
+        w1 = (d[0::2] << 2) | ((o[0::2] >> 4) & 0x3)
+        w2 = (d[1::2] << 2) | ((o[1::2] >> 4) & 0x3)
+        cabins[:, 0], cabins[:, 1] = w1 & 0xFF, w1 >> 8
+        cabins[:, 2], cabins[:, 3] = w2 & 0xFF, w2 >> 8
+        cabins[:, 4] = (o[0::2] & 0xF) | ((o[1::2] & 0xF) << 4)
+        body = struct.pack("<H", (self.start_q6 & 0x7FFF) | (0x8000 if self.new_scan else 0))
+        body += cabins.tobytes()
+        checksum = 0
+        for b in body:
+            checksum ^= b
+        return bytes((0xA0 | (checksum & 0xF), 0x50 | (checksum >> 4))) + body
+
+    @classmethod
+    def decode(cls, raw: bytes | bytearray) -> Capsule | None:
+        """None unless the sync nibbles and the checksum (XOR of bytes 2..83) hold."""
+        if len(raw) != CAPSULE_LEN or raw[0] >> 4 != 0xA or raw[1] >> 4 != 0x5:
+            return None
+        checksum = 0
+        for b in raw[2:]:
+            checksum ^= b
+        if checksum != (raw[0] & 0xF) | ((raw[1] & 0xF) << 4):
+            return None
+        word = raw[2] | (raw[3] << 8)
+        cab = np.frombuffer(bytes(raw[4:]), dtype=np.uint8).reshape(CABINS, 5).astype(np.int64)
+        w1 = cab[:, 0] | (cab[:, 1] << 8)
+        w2 = cab[:, 2] | (cab[:, 3] << 8)
+        dist = np.empty(CAPSULE_SAMPLES, dtype=np.int64)
+        dth = np.empty(CAPSULE_SAMPLES, dtype=np.int64)
+        dist[0::2], dist[1::2] = w1 >> 2, w2 >> 2
+        dth[0::2] = (cab[:, 4] & 0xF) | ((w1 & 0x3) << 4)
+        dth[1::2] = (cab[:, 4] >> 4) | ((w2 & 0x3) << 4)
+        return cls(word & 0x7FFF, bool(word & 0x8000), dist, dth)
+
+
+def capsule_samples(capsule: Capsule, next_start_q6: int) -> tuple[F64Array, F64Array, F64Array]:
+    """(angle_deg, raw_angle_deg, distance_mm) of a capsule's 32 samples.
+
+    raw = start + k·Δ/32 and angle = raw − dθ_k, where Δ is the angle to the next capsule's
+    start, so a capsule decodes only once the next one came (§1.9).
+    """
+    start = capsule.start_q6 / 64.0
+    delta = ((next_start_q6 - capsule.start_q6) % (360 * 64)) / 64.0
+    k = np.arange(CAPSULE_SAMPLES, dtype=np.float64)
+    raw = start + k * delta / CAPSULE_SAMPLES
+    angle = (raw - capsule.dtheta_q3 / 8.0) % 360.0
+    return angle, raw % 360.0, capsule.distance_mm.astype(np.float64)
+
+
+@dataclass
+class CapsuleDecoder:
+    """Streaming EXPRESS_SCAN decoder: bytes in, :class:`Samples` out.
+
+    Hunts for the A/5 sync nibbles and checks the XOR; a failed candidate drops one byte.
+    A capsule is decoded when the next one follows it directly; one followed by a gap
+    (damaged bytes in between) is dropped, since its Δ is unknown. A new revolution starts
+    where the raw (uncompensated) angle decreases (§1.9): ``start`` is set there.
+    """
+
+    capsules: int = 0
+    bad_checksum: int = 0
+    bytes_skipped: int = 0
+    dropped: int = 0
+    samples: int = 0
+    _buf: bytearray = field(default_factory=bytearray)
+    _prev: Capsule | None = None
+    _last_raw: float = -1.0
+
+    def feed(self, data: bytes) -> Samples:
+        self._buf += data
+        buf = self._buf
+        angles: list[F64Array] = []
+        raws: list[F64Array] = []
+        dists: list[F64Array] = []
+        pos = 0
+        while len(buf) - pos >= CAPSULE_LEN:
+            if buf[pos] >> 4 != 0xA or buf[pos + 1] >> 4 != 0x5:
+                pos += 1
+                self.bytes_skipped += 1
+                self._gap()
+                continue
+            cap = Capsule.decode(buf[pos : pos + CAPSULE_LEN])
+            if cap is None:
+                self.bad_checksum += 1
+                pos += 1
+                self.bytes_skipped += 1
+                self._gap()
+                continue
+            pos += CAPSULE_LEN
+            self.capsules += 1
+            if cap.new_scan:
+                self._gap()
+            if self._prev is not None:
+                a, r, d = capsule_samples(self._prev, cap.start_q6)
+                angles.append(a)
+                raws.append(r)
+                dists.append(d)
+            self._prev = cap
+        del buf[:pos]
+        if not angles:
+            return Samples.empty()
+        angle = np.concatenate(angles)
+        raw = np.concatenate(raws)
+        dist = np.concatenate(dists)
+        previous = np.concatenate(([self._last_raw], raw[:-1]))
+        self._last_raw = float(raw[-1])
+        out = Samples(
+            raw < previous,
+            np.where(dist > 0, EXPRESS_QUALITY, 0).astype(np.uint8),
+            angle,
+            dist,
+        )
+        self.samples += len(out)
+        return out
+
+    def _gap(self) -> None:
+        if self._prev is not None:
+            self.dropped += 1
+            self._prev = None
+
+    def reset(self) -> None:
+        self._buf.clear()
+        self._prev = None
+        self._last_raw = -1.0
+
+
+# --------------------------------------------------------------------------- revolutions
+
+
 @dataclass(frozen=True, eq=False)
 class Revolution:
     """Samples from one S=1 sample up to (not including) the next; ``stamp`` is when the
@@ -635,8 +793,11 @@ class RplidarClient:
         self.rx.clear()
         return dropped
 
-    async def start_scan(self) -> None:
-        await self.request(Cmd.SCAN, b"", SCAN_DESCRIPTOR)
+    async def start_scan(self, express: bool = False) -> None:
+        if express:
+            await self.request(Cmd.EXPRESS_SCAN, bytes(5), EXPRESS_DESCRIPTOR)
+        else:
+            await self.request(Cmd.SCAN, b"", SCAN_DESCRIPTOR)
 
     async def read_stream(self) -> bytes:
         """Sample bytes: first what followed the descriptor, then whatever arrives."""
@@ -743,13 +904,15 @@ class RplidarPlugin(Plugin):
                 self.sample_rate = await client.get_samplerate()
             motor = Motor(client.port, pwm_capable, self.cfg.motor_pwm)
         motor.start()
-        await client.start_scan()
+        await client.start_scan(express=self.cfg.scan_mode == "express")
         return motor
 
     async def _session(self, ctx: PluginContext, port: SerialPort) -> None:
         """Start the lidar and publish its revolutions until the link fails."""
         client = RplidarClient(port, self.stats, self.cfg.request_timeout_s)
-        decoder = SampleDecoder()
+        decoder: SampleDecoder | CapsuleDecoder = (
+            CapsuleDecoder() if self.cfg.scan_mode == "express" else SampleDecoder()
+        )
         assembler = RevolutionAssembler()
         motor: Motor | None = None
         try:

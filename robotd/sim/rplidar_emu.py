@@ -6,7 +6,8 @@ board: GET_ACC_BOARD_FLAG answers bit0, and samples flow only while SET_MOTOR_PW
 SCAN samples are paced at the source's scan rate in ~10 ms bursts, as they would trickle
 out of a 115200-baud line. Any request other than SET_MOTOR_PWM ends the scan (§1.4).
 RESET stops everything and prints the text banner a real A1 prints (§1.10).
-Not emulated: EXPRESS_SCAN and GET_LIDAR_CONF (ignored, as an older firmware would).
+EXPRESS_SCAN sends the source's samples in legacy 84-byte capsules. GET_LIDAR_CONF is
+not emulated (ignored, as an older firmware would).
 
     emu = RplidarEmulator(source, model="A1")
     await emu.serve(port)        # until cancelled
@@ -23,10 +24,13 @@ import numpy as np
 
 from robotd.drivers.rplidar import (
     ACC_BOARD_DESCRIPTOR,
+    CAPSULE_SAMPLES,
+    EXPRESS_DESCRIPTOR,
     HEALTH_DESCRIPTOR,
     INFO_DESCRIPTOR,
     SAMPLERATE_DESCRIPTOR,
     SCAN_DESCRIPTOR,
+    Capsule,
     Cmd,
     DeviceInfo,
     Health,
@@ -166,6 +170,11 @@ class RplidarEmulator:
         elif cmd in (Cmd.SCAN, Cmd.FORCE_SCAN):
             port.write(SCAN_DESCRIPTOR.encode())
             self._stream = asyncio.create_task(self._stream_samples(port), name="rplidar-emu-scan")
+        elif cmd == Cmd.EXPRESS_SCAN and len(req.payload) == 5:
+            port.write(EXPRESS_DESCRIPTOR.encode())
+            self._stream = asyncio.create_task(
+                self._stream_capsules(port), name="rplidar-emu-express"
+            )
         elif cmd == Cmd.RESET:
             task = asyncio.create_task(self._reset(port), name="rplidar-emu-reset")
             self._pending.add(task)
@@ -212,5 +221,45 @@ class RplidarEmulator:
                 await self._frozen.wait()
                 port.write(data[5 * i : 5 * j])
                 self.samples_sent += j - i
+            self.revolutions_sent += 1
+            self.changes.notify()
+
+    async def _stream_capsules(self, port: PtyPort) -> None:
+        """The same samples in legacy express capsules of 32 (§1.9): the capsule's start
+        angle, and per sample dθ = start + k·Δ/32 − angle (q3, clipped to 0..63)."""
+        angles = np.zeros(0)
+        dists = np.zeros(0)
+        first = True
+        deadline = self.clock()
+        k = np.arange(CAPSULE_SAMPLES, dtype=np.float64)
+        while True:
+            if self.model.accessory_board:
+                await self._motor.wait()
+            rev = self.source.revolution(self.clock())
+            n = int(rev.angles_deg.shape[0])
+            per_sample = 1.0 / (self.source.scan_rate_hz * max(n, 1))
+            angles = np.concatenate((angles, rev.angles_deg))
+            dists = np.concatenate((dists, rev.distances_mm))
+            while angles.shape[0] > CAPSULE_SAMPLES:
+                start_q6 = round(angles[0] * 64.0) % (360 * 64)
+                next_q6 = round(angles[CAPSULE_SAMPLES] * 64.0) % (360 * 64)
+                delta = ((next_q6 - start_q6) % (360 * 64)) / 64.0
+                raw = start_q6 / 64.0 + k * delta / CAPSULE_SAMPLES
+                lag = (raw - angles[:CAPSULE_SAMPLES] + 180.0) % 360.0 - 180.0
+                capsule = Capsule(
+                    start_q6,
+                    first,
+                    np.round(dists[:CAPSULE_SAMPLES]).astype(np.int64),
+                    np.clip(np.round(lag * 8.0), 0, 63).astype(np.int64),
+                )
+                angles, dists = angles[CAPSULE_SAMPLES:], dists[CAPSULE_SAMPLES:]
+                deadline += CAPSULE_SAMPLES * per_sample
+                delay = deadline - self.clock()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                await self._frozen.wait()
+                port.write(capsule.encode())
+                first = False
+                self.samples_sent += CAPSULE_SAMPLES
             self.revolutions_sent += 1
             self.changes.notify()
