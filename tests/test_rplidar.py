@@ -281,6 +281,21 @@ def test_scan_is_counter_clockwise_in_base_link_with_mount_yaw() -> None:
     assert scan.scan_time == 0.2
 
 
+def test_scan_from_an_off_centre_lidar_gives_exact_points() -> None:
+    rng = np.random.default_rng(2)
+    angle_cw = np.sort(rng.uniform(0, 360, 50))
+    dist = rng.uniform(200, 5000, 50)
+    samples = Samples(np.arange(50) == 0, np.full(50, 9, np.uint8), angle_cw, dist)
+    scan = revolution_to_scan(Revolution(0.0, 0.1, samples), 20.0, 0.15, 12.0, -0.1, 0.05)
+    a = np.deg2rad(20.0 - angle_cw)
+    want = np.column_stack((-0.1 + dist / 1000 * np.cos(a), 0.05 + dist / 1000 * np.sin(a)))
+    got = scan.points()
+    assert got.shape == want.shape
+    order = np.lexsort((want[:, 1], want[:, 0]))
+    order_got = np.lexsort((got[:, 1], got[:, 0]))
+    assert np.allclose(got[order_got], want[order])
+
+
 # ------------------------------------------------------------------ driver vs emulator
 
 
@@ -666,4 +681,26 @@ async def test_driver_in_express_mode(
         phi = scan.angles - math.radians(-45.0) + room.yaw
         truth = room.ray_distance(phi)
         assert np.all(np.abs(scan.ranges[scan.valid] - truth[scan.valid]) <= 0.0005)
+    port.close()
+
+
+async def test_noise_that_decodes_to_no_revolution_counts_as_a_stall(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0))
+    robot = _config(robot_config, port, sample_timeout_s=0.2)
+    ctx = make_ctx(robot)
+    devices = ctx.bus.subscribe(DEVICE)
+    rng = random.Random(9)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        await device_event(devices, "lidar", True)
+        port.corrupt_out = lambda data: rng.randbytes(len(data))  # bytes flow, all garbage
+        await device_event(devices, "lidar", False)
+        assert plugin.stats.sample_timeouts >= 1
+        port.corrupt_out = None
+        await device_event(devices, "lidar", True)
     port.close()

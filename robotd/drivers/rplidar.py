@@ -666,21 +666,39 @@ class RevolutionAssembler:
 
 
 def revolution_to_scan(
-    rev: Revolution, mount_yaw_deg: float, range_min: float, range_max: float
+    rev: Revolution,
+    mount_yaw_deg: float,
+    range_min: float,
+    range_max: float,
+    mount_x: float = 0.0,
+    mount_y: float = 0.0,
 ) -> Scan:
     """A revolution as a ``Scan`` in base_link: counter-clockwise radians sorted in
-    [-π, π), metres, ``valid`` False for distance 0 or outside [range_min, range_max]."""
+    [-π, π), metres, ``valid`` False for distance 0 or outside [range_min, range_max].
+
+    The lidar measures clockwise from its 0° mark; base_link angles are counter-clockwise,
+    so the angle is negated and the mounting yaw added. A lidar mounted off the base's
+    centre (``mount_x``, ``mount_y``) has its returns re-expressed as range and bearing
+    from the base_link origin, so ``Scan.points()`` are exact; the validity test applies to
+    the range the lidar measured.
+    """
     s = rev.samples
-    angles = np.deg2rad(mount_yaw_deg - s.angle_deg)
+    lidar_angles = np.deg2rad(mount_yaw_deg - s.angle_deg)
+    lidar_ranges = s.distance_mm / 1000.0
+    valid = (s.distance_mm > 0.0) & (lidar_ranges >= range_min) & (lidar_ranges <= range_max)
+    if mount_x or mount_y:
+        px = mount_x + lidar_ranges * np.cos(lidar_angles)
+        py = mount_y + lidar_ranges * np.sin(lidar_angles)
+        angles, ranges = np.arctan2(py, px), np.hypot(px, py)
+    else:
+        angles, ranges = lidar_angles, lidar_ranges
     angles = (angles + math.pi) % (2.0 * math.pi) - math.pi
     order = np.argsort(angles, kind="stable")
-    ranges = s.distance_mm[order] / 1000.0
-    valid = (s.distance_mm[order] > 0.0) & (ranges >= range_min) & (ranges <= range_max)
     return Scan(
         stamp=rev.stamp,
         angles=angles[order],
-        ranges=ranges,
-        valid=valid,
+        ranges=ranges[order],
+        valid=valid[order],
         quality=s.quality[order],
         range_min=range_min,
         range_max=range_max,
@@ -930,9 +948,20 @@ class RplidarPlugin(Plugin):
                 ctx.log.warning("lidar model differs from config", found=info.model_name)
             if self.health is not None and self.health.status == HealthStatus.WARNING:
                 ctx.log.warning("lidar health warning", code=self.health.error_code)
+            base = (self.stats.samples, self.stats.bytes_skipped)
+            base_revs = (self.stats.revolutions, self.stats.revolutions_dropped)
+            progress = time.monotonic()
             while True:
+                # Samples must keep coming, and must keep making revolutions: line noise
+                # that only decodes to bogus samples is a stall too.
+                now = time.monotonic()
+                wait = min(
+                    self.cfg.sample_timeout_s, progress + 2 * self.cfg.sample_timeout_s - now
+                )
                 try:
-                    async with asyncio.timeout(self.cfg.sample_timeout_s):
+                    if wait <= 0:
+                        raise TimeoutError
+                    async with asyncio.timeout(wait):
                         data = await client.read_stream()
                 except TimeoutError:
                     # §1.10 step 4: samples stopped; ask for health (it ends the scan),
@@ -942,22 +971,29 @@ class RplidarPlugin(Plugin):
                     decoder.reset()
                     assembler.reset()
                     motor = await self._start(client, motor)
+                    progress = time.monotonic()
                     continue
                 now = time.monotonic()
                 samples = decoder.feed(data)
-                self.stats.samples = decoder.samples
-                self.stats.bytes_skipped = decoder.bytes_skipped
                 revs = assembler.feed(samples, now)
-                self.stats.revolutions = assembler.revolutions
-                self.stats.revolutions_dropped = assembler.dropped
+                self.stats.samples = base[0] + decoder.samples
+                self.stats.bytes_skipped = base[1] + decoder.bytes_skipped
+                self.stats.revolutions = base_revs[0] + assembler.revolutions
+                self.stats.revolutions_dropped = base_revs[1] + assembler.dropped
                 for rev in revs:
+                    progress = now
                     scan = revolution_to_scan(
-                        rev, self.cfg.mount_yaw_deg, self.cfg.range_min, self.cfg.range_max
+                        rev,
+                        self.cfg.mount_yaw_deg,
+                        self.cfg.range_min,
+                        self.cfg.range_max,
+                        self.cfg.mount_x,
+                        self.cfg.mount_y,
                     )
                     ctx.bus.publish(SCAN, scan)
                     if not self._streaming:
                         self._streaming = True
-                        ctx.device("lidar", True, self.info.model_name if self.info else "")
+                        ctx.device("lidar", True, info.model_name)
         finally:
             if not port.stream.closed:
                 # §1.10 step 5: STOP, wait ≥1 ms, motor off. Best effort: the port may

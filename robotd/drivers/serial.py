@@ -167,6 +167,7 @@ class SerialPort:
         ser.baudrate = baud
         ser.timeout = 0
         ser.write_timeout = 0
+        ser.exclusive = True  # flock: a second daemon on the same device fails to open
         ser.open()
         try:
             ser.reset_input_buffer()
