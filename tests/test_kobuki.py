@@ -27,6 +27,7 @@ from robotd.drivers.kobuki import (
     OtherCommand,
     PacketFinder,
     RequestExtra,
+    Sound,
     SoundSequence,
     Version,
     base_control_to_wheels,
@@ -63,7 +64,7 @@ FEEDBACK = bytes.fromhex(
 @pytest.mark.parametrize(
     ("frame", "wire"),
     [
-        (encode_sound_sequence(0), "AA 55 03 04 01 00 06"),
+        (encode_sound_sequence(Sound.ON), "AA 55 03 04 01 00 06"),
         (encode_base_control(100, 0), "AA 55 06 01 04 64 00 00 00 67"),
         (encode_base_control(115, 1), "AA 55 06 01 04 73 00 01 00 71"),
         (encode_base_control(-50, -300), "AA 55 06 01 04 CE FF D4 FE 18"),

@@ -999,8 +999,7 @@ class RplidarPlugin(Plugin):
                 # §1.10 step 5: STOP, wait ≥1 ms, motor off. Best effort: the port may
                 # be half gone, and a cancelled task gets no second chance.
                 try:
-                    port.write(encode_request(Cmd.STOP))
-                    await asyncio.sleep(0.002)
+                    await client.stop()
                     if motor is not None:
                         motor.stop()
                 except (PortClosed, OSError) as exc:
