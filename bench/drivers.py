@@ -14,6 +14,7 @@ import argparse
 import asyncio
 import concurrent.futures
 import multiprocessing
+import os
 import random
 import statistics
 import tempfile
@@ -119,7 +120,7 @@ def bench_lidar_decode(repeats: int) -> None:
         ("numpy decoder, 4096-byte reads", decode(4096)),
         ("decode + revolutions + Scan, 100-byte reads", pipeline),
         ("EXPRESS_SCAN capsules, 2-capsule reads", express),
-        ("byte-wise reference rule (pure Python)", reference),
+        ("byte-wise reference rule, offsets only (pure Python)", reference),
     ):
         rate = _median_rate(fn, repeats)
         print(f"  {label:50s} {rate:12,.0f}  ({rate / LIDAR_WIRE_SAMPLES_S:8,.0f}x wire)")
@@ -201,8 +202,9 @@ def _emulator_process(device: str, link: str, ready: Any, stop: Any, result: Any
     asyncio.run(serve())
 
 
-async def _driver_share(device: str, tmp: str, seconds: float) -> tuple[float, float, float]:
-    """(driver CPU share, emulator CPU share, rate) with the emulator in another process."""
+async def _driver_share(device: str, tmp: str, seconds: float) -> tuple[float, float, float, float]:
+    """(driver user and system CPU shares, emulator CPU share, rate), the emulator running
+    in another process."""
     ctx_mp = multiprocessing.get_context("spawn")
     ready, stop, result = ctx_mp.Event(), ctx_mp.Event(), ctx_mp.Queue()
     link = str(Path(tmp) / device)
@@ -226,9 +228,10 @@ async def _driver_share(device: str, tmp: str, seconds: float) -> tuple[float, f
     task = asyncio.create_task(plugin.run(ctx), name="bench-driver")
     await asyncio.sleep(1.0)  # connect and settle before measuring
     n0 = plugin.stats.samples if isinstance(plugin, RplidarPlugin) else sub.received
-    c0, t0 = time.process_time(), time.perf_counter()
+    c0, t0 = os.times(), time.perf_counter()
     await asyncio.sleep(seconds)
-    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    c1, wall = os.times(), time.perf_counter() - t0
+    user, system = c1.user - c0.user, c1.system - c0.system
     n1 = plugin.stats.samples if isinstance(plugin, RplidarPlugin) else sub.received
     task.cancel()
     await asyncio.gather(task, return_exceptions=True)
@@ -236,13 +239,47 @@ async def _driver_share(device: str, tmp: str, seconds: float) -> tuple[float, f
     emu_share = await asyncio.to_thread(result.get, True, 30.0)
     await asyncio.to_thread(child.join, 30.0)
     pool.shutdown()
-    return cpu / wall, float(emu_share), (n1 - n0) / wall
+    return user / wall, system / wall, float(emu_share), (n1 - n0) / wall
 
 
 async def _idle_share(seconds: float) -> float:
     c0, t0 = time.process_time(), time.perf_counter()
     await asyncio.sleep(seconds)
     return (time.process_time() - c0) / (time.perf_counter() - t0)
+
+
+async def _wakeup_floor(rate_hz: float, seconds: float) -> float:
+    """CPU share of an event loop that only wakes up ``rate_hz`` times a second on a pipe
+    (the writer thread included): what any driver pays before decoding a byte."""
+    r, w = os.pipe()
+    os.set_blocking(r, False)
+    loop = asyncio.get_running_loop()
+    ready = asyncio.Event()
+
+    def on_readable() -> None:
+        os.read(r, 4096)
+        ready.set()
+
+    def writer(count: int) -> None:
+        t = time.perf_counter()
+        for _ in range(count):
+            t += 1.0 / rate_hz
+            time.sleep(max(0.0, t - time.perf_counter()))
+            os.write(w, bytes(100))
+
+    loop.add_reader(r, on_readable)
+    count = int(rate_hz * seconds)
+    thread = asyncio.create_task(asyncio.to_thread(writer, count), name="bench-writer")
+    c0, t0 = time.process_time(), time.perf_counter()
+    for _ in range(count - 1):
+        await ready.wait()
+        ready.clear()
+    share = (time.process_time() - c0) / (time.perf_counter() - t0)
+    await thread
+    loop.remove_reader(r)
+    os.close(r)
+    os.close(w)
+    return share
 
 
 async def bench_cpu(seconds: float, repeats: int) -> None:
@@ -252,18 +289,22 @@ async def bench_cpu(seconds: float, repeats: int) -> None:
     )
     idle = statistics.median([await _idle_share(min(seconds, 1.0)) for _ in range(repeats)])
     print(f"  {'idle event loop (baseline)':30s} {100 * idle:6.2f} %")
+    for hz in (100.0, 50.0):
+        floor = statistics.median([await _wakeup_floor(hz, 2.0) for _ in range(repeats)])
+        print(f"  {f'bare loop woken {hz:.0f}×/s by a pipe':30s} {100 * floor:6.2f} %")
     with tempfile.TemporaryDirectory() as tmp:
         for device, name, unit in (
             ("lidar", "RPLidar driver (A1, 5.5 Hz)", "samples/s"),
             ("base", "Kobuki driver (50 Hz)", "Odometry/s"),
         ):
             runs = [await _driver_share(device, tmp, seconds) for _ in range(repeats)]
-            drv = statistics.median(r[0] for r in runs)
-            emu = statistics.median(r[1] for r in runs)
-            rate = statistics.median(r[2] for r in runs)
+            user = statistics.median(r[0] for r in runs)
+            system = statistics.median(r[1] for r in runs)
+            emu = statistics.median(r[2] for r in runs)
+            rate = statistics.median(r[3] for r in runs)
             print(
-                f"  {name:30s} {100 * drv:6.2f} %   (its emulator: {100 * emu:5.2f} %; "
-                f"{rate:,.0f} {unit})"
+                f"  {name:30s} {100 * (user + system):6.2f} %  (user {100 * user:.2f} %, "
+                f"system {100 * system:.2f} %; its emulator {100 * emu:.2f} %; {rate:,.0f} {unit})"
             )
 
 
