@@ -19,7 +19,6 @@ import rplidar  # rplidar-roboticia
 
 from robotd.drivers.kobuki import (
     BaseControl,
-    Extra,
     FeedbackPacket,
     PacketFinder,
     Version,
@@ -239,7 +238,6 @@ async def test_kobuki_emulator_obeys_base_control_and_answers_request_extra(
     assert sum(p.firmware is not None for p in packets) == 1  # once per request
     stamps = [p.core.timestamp_ms for p in packets if p.core is not None]
     assert all(0 < (b - a) & 0xFFFF < 100 for a, b in itertools.pairwise(stamps))
-    assert Extra.UDID in Extra(0x0B)
     port.close()
 
 

@@ -149,6 +149,15 @@ def test_packet_finder_round_trip_resync_and_chunking(
         assert finder.bytes_skipped == len(garbage)
 
 
+@given(st.lists(st.binary(max_size=120), max_size=20), st.booleans())
+def test_packet_finder_accounts_for_every_random_byte(chunks: list[bytes], rescan: bool) -> None:
+    finder = PacketFinder(rescan=rescan)
+    got = [p for c in chunks for p in finder.feed(c)]
+    delivered = sum(len(p) + 4 for p in got)
+    assert sum(map(len, chunks)) == delivered + finder.bytes_skipped + len(finder._buf)
+    assert finder.packets == len(got)
+
+
 clean_payloads = st.lists(
     st.lists(st.integers(0, 0xA9), min_size=3, max_size=255).map(bytes), min_size=1, max_size=12
 )

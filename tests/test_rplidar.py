@@ -569,13 +569,19 @@ async def test_line_noise_to_the_lidar_is_survived(
 
 @settings(deadline=None, max_examples=30)
 @given(st.integers(0, 2**32 - 1))
-def test_decoder_never_raises_on_random_bytes(seed: int) -> None:
+def test_decoders_account_for_every_random_byte(seed: int) -> None:
+    """Random bytes never raise, and every byte is a sample, skipped, or still buffered."""
     rng = random.Random(seed)
-    decoder = SampleDecoder()
+    decoder, capsules = SampleDecoder(), CapsuleDecoder()
     asm = RevolutionAssembler()
+    fed = 0
     for i in range(20):
-        asm.feed(decoder.feed(rng.randbytes(rng.randint(0, 300))), float(i))
-    assert decoder.samples >= 0
+        chunk = rng.randbytes(rng.randint(0, 300))
+        fed += len(chunk)
+        asm.feed(decoder.feed(chunk), float(i))
+        asm.feed(capsules.feed(chunk), float(i))
+    assert fed == 5 * decoder.samples + decoder.bytes_skipped + len(decoder._buf)
+    assert fed == 84 * capsules.capsules + capsules.bytes_skipped + len(capsules._buf)
 
 
 # ------------------------------------------------------------------ EXPRESS_SCAN (§1.9)
