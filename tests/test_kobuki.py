@@ -459,7 +459,7 @@ async def test_line_noise_both_ways_costs_only_damaged_packets(
     assert to_driver.faults >= 5
     assert to_base.faults >= 5
     assert stats.bad_checksum + stats.bad_length + stats.bytes_skipped > 0
-    assert 0 <= lost <= 2 * to_driver.faults + 2
+    assert 0 <= lost <= to_driver.faults + 2  # the damaged packets, and one in flight
     finder = rig.emu.finder
     assert finder.bad_checksum + finder.bad_length + finder.bytes_skipped > 0
     assert stats.connects == 1

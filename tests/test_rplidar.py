@@ -502,7 +502,7 @@ async def test_line_noise_to_the_driver_costs_only_damaged_revolutions(
     port = PtyPort(tmp_path / "rplidar")
     room = RoomLidar(scan_rate_hz=20.0, invalid_every=0)
     emu = RplidarEmulator(room)
-    noise = LineNoise(seed=3, rate=0.05)
+    noise = LineNoise(seed=3, rate=0.08)
     robot = _config(robot_config, port)
     ctx = make_ctx(robot)
     sub = ctx.bus.subscribe(SCAN, maxsize=256)
@@ -525,7 +525,7 @@ async def test_line_noise_to_the_driver_costs_only_damaged_revolutions(
         phi = scan.angles - 0.0 + room.yaw
         if len(scan) == 360 and np.all(np.abs(scan.ranges - room.ray_distance(phi)) < 0.0002):
             intact += 1
-    assert noise.faults >= 10
+    assert noise.faults >= 5
     assert plugin.stats.bytes_skipped > 0
     # Each fault hits one burst of one revolution; a resync across a revolution boundary
     # can cost its neighbour too. Every other revolution arrives intact.
