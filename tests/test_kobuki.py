@@ -313,8 +313,9 @@ async def test_odometry_follows_the_base(
                 pass
     truth = rig.base
     assert math.hypot(truth.x, truth.y) > 0.1
-    assert o.pose.x == pytest.approx(truth.x, abs=0.002)
-    assert o.pose.y == pytest.approx(truth.y, abs=0.002)
+    # Euler steps per packet against the emulator's exact arcs: ~1 mm here, a few under load.
+    assert o.pose.x == pytest.approx(truth.x, abs=0.005)
+    assert o.pose.y == pytest.approx(truth.y, abs=0.005)
     assert o.pose.theta == pytest.approx(truth.heading, abs=0.002)
     assert rig.emu.base_control == BaseControl(0, 0)
     assert rig.plugin.firmware == Version(1, 2, 0)

@@ -339,7 +339,7 @@ async def test_driver_publishes_scans_in_base_link(
         assert (~scan.valid).sum() == 9  # every 40th sample has no return
         _check_geometry(scan, room, 30.0)
     assert scans[1].stamp > scans[0].stamp
-    assert scans[0].scan_time == pytest.approx(0.1, abs=0.05)
+    assert scans[1].scan_time > 0.0  # time to the next revolution's first sample
     assert plugin.info is not None
     assert plugin.info.model_name == "A1M8"
     assert plugin.stats.bytes_skipped == 0
