@@ -335,6 +335,8 @@ async def test_bumper_on_every_packet_and_limits(
         rig.command(5.0, 0.0)  # far beyond max_v
         await rig.until(lambda: rig.emu.base_control.speed_mm_s != 0)
         assert rig.emu.base_control == BaseControl(300, 0)
+        rig.command(math.nan, 0.0)  # a hostile command stops the base
+        await rig.until(lambda: rig.emu.base_control == BaseControl(0, 0))
         rig.base.bumper = BumperBits.LEFT
         rig.base.cliff = CliffBits.RIGHT
         async with asyncio.timeout(WAIT_S):
@@ -400,17 +402,20 @@ async def test_silent_base_is_not_alive_then_reopened(
     rig = Rig(tmp_path, robot_config, make_ctx)
     async with running(rig.emu.serve(rig.port), rig.plugin.run(rig.ctx)):
         await device_event(rig.devices, "base", True)
+        rig.command(0.1, 0.0)
+        await rig.until(lambda: rig.emu.base_control == BaseControl(100, 0))
         rig.emu.freeze()
         ev = await device_event(rig.devices, "base", False)
         assert ev.detail == "no feedback"
-        sent = rig.emu.base_controls
-        # While not alive nothing is sent, not even for a new command.
+        await rig.until(lambda: rig.emu.base_control == BaseControl(0, 0))  # one stop
+        seen = len(rig.base.commands)
+        # While not alive nothing else is sent, not even for a new command...
         rig.command(0.1, 0.0)
         connects = rig.plugin.stats.connects
-        await rig.until(lambda: rig.plugin.stats.connects > connects)  # reopened
+        await rig.until(lambda: rig.plugin.stats.connects > connects)  # ... until reopened
+        assert (100.0, 100.0) not in [c[1:] for c in rig.base.commands[seen:]]
         rig.emu.thaw()
         await device_event(rig.devices, "base", True)
-    assert rig.emu.base_controls >= sent
     assert rig.plugin.stats.link_timeouts >= 1
     rig.port.close()
 

@@ -541,6 +541,8 @@ class KobukiPlugin(Plugin):
                 self.stats.deadman_stops += 1
             return BaseControl(0, 0)
         cmd = self._command
+        if not (math.isfinite(cmd.v) and math.isfinite(cmd.omega)):
+            return BaseControl(0, 0)  # min/max would pass a NaN through as full speed
         v = max(-self.cfg.max_v, min(self.cfg.max_v, cmd.v))
         omega = max(-self.cfg.max_omega, min(self.cfg.max_omega, cmd.omega))
         return velocity_to_base_control(v, omega)
@@ -554,6 +556,8 @@ class KobukiPlugin(Plugin):
     async def _follow_commands(self, ctx: PluginContext) -> None:
         with ctx.bus.subscribe(BASE_CMD, mode="latest", name="kobuki") as sub:
             async for cmd in sub:
+                if not (math.isfinite(cmd.v) and math.isfinite(cmd.omega)):
+                    ctx.log.error("non-finite velocity command; stopping", v=cmd.v, omega=cmd.omega)
                 self._command = cmd
                 self._command_at = time.monotonic()
                 self._deadman_tripped = False
@@ -637,10 +641,12 @@ class KobukiPlugin(Plugin):
                 if not self.alive:
                     raise LinkStalled(f"no valid packet for {self.cfg.reopen_after_s} s")
                 # kobuki_core: not alive after link_timeout without a valid packet, and
-                # then nothing is sent until the base talks again.
+                # then nothing is sent until the base talks again. One stop first: the
+                # firmware holds the last command, and the other direction may still work.
                 self.alive = False
                 self.stats.link_timeouts += 1
                 ctx.device("base", False, "no feedback")
+                port.write(STOP_FRAME)
                 continue
             try:
                 async with asyncio.timeout(wait):
