@@ -76,18 +76,24 @@ def _roboticia_session(path: str, n_scans: int) -> dict[str, Any]:
     return {"info": info, "health": health, "scans": scans}
 
 
-async def test_independent_client_reads_info_health_and_scans(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("model", "model_byte", "firmware", "hardware"),
+    [("A1", 24, (1, 29), 7), ("A2", 0x28, (1, 27), 5)],
+)
+async def test_independent_client_reads_info_health_and_scans(
+    tmp_path: Path, model: str, model_byte: int, firmware: tuple[int, int], hardware: int
+) -> None:
     port = PtyPort(tmp_path / "rplidar")
     room = RoomLidar(x=1.7, y=2.2, yaw=-0.3, scan_rate_hz=10.0)
-    emu = RplidarEmulator(room)
+    emu = RplidarEmulator(room, model=model)  # the A2 streams once the client's PWM arrives
     async with running(emu.serve(port)):
         async with asyncio.timeout(WAIT_S):
             got = await asyncio.to_thread(_roboticia_session, port.path, 3)
         await emu.changes.wait_until(lambda: len(emu.commands) >= 7)
     assert got["info"] == {
-        "model": 24,
-        "firmware": (1, 29),
-        "hardware": 7,
+        "model": model_byte,
+        "firmware": firmware,
+        "hardware": hardware,
         "serialnumber": "101112131415161718191A1B1C1D1E1F",
     }
     assert got["health"] == ("Good", 0)

@@ -160,11 +160,11 @@ class PacketFinder:
 
 
 def split_sub_payloads(payload: bytes) -> tuple[list[tuple[int, bytes]], int]:
-    """(ID, DATA) pairs in order, and how many bytes at the end could not be parsed
-    (a SUBLEN running past the payload ends the walk, as in kobuki_core)."""
+    """(ID, DATA) pairs in order, and how many bytes at the end could not be parsed: as in
+    kobuki_core, a tail under 3 bytes or a SUBLEN running past the payload ends the walk."""
     out: list[tuple[int, bytes]] = []
     pos = 0
-    while len(payload) - pos >= 2:
+    while len(payload) - pos >= 3:
         ident, n = payload[pos], payload[pos + 1]
         if pos + 2 + n > len(payload):
             break
