@@ -257,6 +257,11 @@ def test_assembler_cuts_at_start_flags_and_drops_partials() -> None:
     assert revs[0].stamp == 1.0
     assert revs[0].scan_time == 1.0
     assert asm.dropped == 0
+    # Two revolutions merged by a lost S flag are dropped; a split one is kept.
+    asm3 = RevolutionAssembler()
+    got = asm3.feed(_samples(360 * 6, (0, 360, 720, 1440, 1800, 1980)), 0.0)
+    assert [len(r.samples) for r in got] == [360, 360, 360, 180]
+    assert asm3.dropped == 1
     # A revolution without a start flag for too long (a lost S bit) is dropped.
     asm2 = RevolutionAssembler(max_samples=150)
     assert asm2.feed(_samples(400, (0, 390)), 0.0) == []

@@ -11,8 +11,10 @@ counter-clockwise, so angles are negated and the mounting yaw added.
 from __future__ import annotations
 
 import asyncio
+import collections
 import enum
 import math
+import statistics
 import struct
 import time
 from dataclasses import dataclass, field
@@ -611,15 +613,19 @@ class Revolution:
 class RevolutionAssembler:
     """Cuts the sample stream into revolutions at S=1 (§1.8), as the SDK's grab does.
 
-    Samples before the first S=1 are dropped (a partial revolution). A revolution with
-    fewer than ``min_samples`` or more than ``max_samples`` (an S flag lost to corruption
-    merges two) is dropped and counted.
+    Samples before the first S=1 are dropped (a partial revolution). Dropped and counted:
+    a revolution with fewer than ``min_samples`` or more than ``max_samples``, and one more
+    than ``MERGED`` times as long as the median of the last few (an S flag lost to
+    corruption merges two revolutions; publishing 720° as one scan would smear it).
+    A spurious S flag splits a revolution into two shorter ones, which are still true data.
     """
 
+    MERGED = 1.5
     min_samples: int = 16
     max_samples: int = 4096
     revolutions: int = 0
     dropped: int = 0
+    _recent: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=5))
     _parts: list[Samples] = field(default_factory=list)
     _count: int = 0
     _stamp: float | None = None
@@ -648,9 +654,12 @@ class RevolutionAssembler:
 
     def _finish(self, t: float) -> Revolution | None:
         assert self._stamp is not None
-        if not self.min_samples <= self._count <= self.max_samples:
+        n = self._count
+        merged_revolution = bool(self._recent) and n > self.MERGED * statistics.median(self._recent)
+        if not self.min_samples <= n <= self.max_samples or merged_revolution:
             self.dropped += 1
             return None
+        self._recent.append(n)
         parts = self._parts
         merged = Samples(
             np.concatenate([p.start for p in parts]),
