@@ -44,6 +44,7 @@ from robotd.drivers.rplidar import (
     find_descriptor,
     frame_offsets,
     frame_offsets_reference,
+    in_sequence,
     revolution_to_scan,
 )
 from robotd.messages import DEVICE, SCAN, Scan
@@ -286,6 +287,17 @@ def test_scan_is_counter_clockwise_in_base_link_with_mount_yaw() -> None:
     assert scan.scan_time == 0.2
 
 
+def test_out_of_sequence_samples_are_flagged() -> None:
+    angles = np.arange(0.0, 360.0, 1.0)
+    angles[100] = 250.0  # a bogus sample in the middle
+    angles[200:202] = [17.0, 301.0]  # two in a row
+    ok = in_sequence(angles)
+    assert np.flatnonzero(~ok).tolist() == [100, 200, 201]
+    assert in_sequence(np.array([359.5, 0.5, 1.5])).all()  # across the wrap
+    assert in_sequence(np.array([10.0, 4.0, 11.0])).all()  # express compensation steps back
+    assert not in_sequence(np.array([10.0])).any()
+
+
 def test_scan_from_an_off_centre_lidar_gives_exact_points() -> None:
     rng = np.random.default_rng(2)
     angle_cw = np.sort(rng.uniform(0, 360, 50))
@@ -526,10 +538,18 @@ async def test_line_noise_to_the_driver_costs_only_damaged_revolutions(
     while (s := sub.get_nowait()) is not None:
         scans.append(s)
     intact = 0
+    wrong_valid = valid_points = 0
     for scan in scans:
-        phi = scan.angles - 0.0 + room.yaw
-        if len(scan) == 360 and np.all(np.abs(scan.ranges - room.ray_distance(phi)) < 0.0002):
+        phi = scan.angles + room.yaw
+        error = np.abs(scan.ranges - room.ray_distance(phi))
+        if len(scan) == 360 and np.all(error < 0.0002):
             intact += 1
+        valid_points += int(scan.valid.sum())
+        wrong_valid += int((scan.valid & (error > 0.01)).sum())
+    # Bogus samples decoded during a resync are mostly marked invalid; what remains is a
+    # flipped distance bit (SCAN samples have no checksum).
+    assert plugin.stats.samples_out_of_sequence > 0
+    assert wrong_valid <= 0.002 * valid_points
     assert noise.faults >= 5
     assert plugin.stats.bytes_skipped > 0
     # Each fault hits one burst of one revolution; a resync across a revolution boundary

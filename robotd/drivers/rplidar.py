@@ -674,6 +674,21 @@ class RevolutionAssembler:
         self._stamp, self._parts, self._count = None, [], 0
 
 
+def in_sequence(angle_deg: F64Array, max_step_deg: float = 10.0) -> BoolArray:
+    """True for samples whose angle follows on from a neighbour's in measurement order.
+
+    The SDK's resync rule checks only 3 bits per sample, so a misaligned read after line
+    noise yields a few bogus samples with random angles; real samples sit within a few
+    degrees of both neighbours (express-scan compensation can step back up to 8°).
+    """
+    ok = np.zeros(angle_deg.shape[0], dtype=np.bool_)
+    if angle_deg.shape[0] >= 2:
+        step = np.abs((np.diff(angle_deg) + 180.0) % 360.0 - 180.0) < max_step_deg
+        ok[1:] |= step
+        ok[:-1] |= step
+    return ok
+
+
 def revolution_to_scan(
     rev: Revolution,
     mount_yaw_deg: float,
@@ -681,6 +696,7 @@ def revolution_to_scan(
     range_max: float,
     mount_x: float = 0.0,
     mount_y: float = 0.0,
+    plausible: BoolArray | None = None,
 ) -> Scan:
     """A revolution as a ``Scan`` in base_link: counter-clockwise radians sorted in
     [-π, π), metres, ``valid`` False for distance 0 or outside [range_min, range_max].
@@ -689,12 +705,15 @@ def revolution_to_scan(
     so the angle is negated and the mounting yaw added. A lidar mounted off the base's
     centre (``mount_x``, ``mount_y``) has its returns re-expressed as range and bearing
     from the base_link origin, so ``Scan.points()`` are exact; the validity test applies to
-    the range the lidar measured.
+    the range the lidar measured. ``plausible`` (e.g. :func:`in_sequence`) marks further
+    samples invalid.
     """
     s = rev.samples
     lidar_angles = np.deg2rad(mount_yaw_deg - s.angle_deg)
     lidar_ranges = s.distance_mm / 1000.0
     valid = (s.distance_mm > 0.0) & (lidar_ranges >= range_min) & (lidar_ranges <= range_max)
+    if plausible is not None:
+        valid &= plausible
     if mount_x or mount_y:
         px = mount_x + lidar_ranges * np.cos(lidar_angles)
         py = mount_y + lidar_ranges * np.sin(lidar_angles)
@@ -736,6 +755,8 @@ class RplidarStats:
     descriptor_bytes_skipped: int = 0
     revolutions: int = 0
     revolutions_dropped: int = 0
+    samples_out_of_sequence: int = 0
+    """Marked invalid: angle far from both neighbours (bogus samples after a resync)."""
     sample_timeouts: int = 0
     health_checks: int = 0
     resets: int = 0
@@ -991,6 +1012,8 @@ class RplidarPlugin(Plugin):
                 self.stats.revolutions_dropped = base_revs[1] + assembler.dropped
                 for rev in revs:
                     progress = now
+                    plausible = in_sequence(rev.samples.angle_deg)
+                    self.stats.samples_out_of_sequence += int((~plausible).sum())
                     scan = revolution_to_scan(
                         rev,
                         self.cfg.mount_yaw_deg,
@@ -998,6 +1021,7 @@ class RplidarPlugin(Plugin):
                         self.cfg.range_max,
                         self.cfg.mount_x,
                         self.cfg.mount_y,
+                        plausible,
                     )
                     ctx.bus.publish(SCAN, scan)
                     if not self._streaming:
