@@ -25,6 +25,7 @@ from robotd.drivers.kobuki import (
     decode_feedback,
     encode_base_control,
     encode_request_extra,
+    encode_sound_sequence,
 )
 from robotd.drivers.rplidar import (
     ACC_BOARD_DESCRIPTOR,
@@ -222,7 +223,9 @@ async def test_kobuki_emulator_obeys_base_control_and_answers_request_extra(
     emu = KobukiEmulator(base)
     async with running(emu.serve(port)):
         host = Host(port.path)
-        host.port.write(encode_base_control(115, 1) + encode_request_extra(0x0B))
+        host.port.write(
+            encode_base_control(115, 1) + encode_request_extra(0x0B) + encode_sound_sequence(0)
+        )
         await emu.changes.wait_until(lambda: emu.base_controls == 1)
         finder = PacketFinder()
         packets: list[FeedbackPacket] = []
@@ -236,6 +239,8 @@ async def test_kobuki_emulator_obeys_base_control_and_answers_request_extra(
         host.port.close()
     assert base.commands[0][1:] == (-115.0, 115.0)  # spin: ω = 2·115/230 = 1 rad/s
     assert emu.base_control == BaseControl(115, 1)
+    assert emu.sounds == [0]
+    assert emu.extra_requests == 1
     assert all(p.core is not None and p.inertia is not None for p in packets)
     extra = next(p for p in packets if p.firmware is not None)
     assert extra.hardware == Version(1, 0, 4)

@@ -524,7 +524,6 @@ class KobukiPlugin(Plugin):
         self.firmware: Version | None = None
         self.udid: tuple[int, int, int] | None = None
         self.alive = False
-        self.last_sent: BaseControl | None = None
         self._command = VelocityCommand.stop(0.0)
         self._command_at = -math.inf
         self._port: SerialPort | None = None
@@ -551,7 +550,6 @@ class KobukiPlugin(Plugin):
         target = self.target(time.monotonic())
         port.write(encode_base_control(target.speed_mm_s, target.radius_mm))
         self.stats.commands_sent += 1
-        self.last_sent = target
 
     async def _follow_commands(self, ctx: PluginContext) -> None:
         with ctx.bus.subscribe(BASE_CMD, mode="latest", name="kobuki") as sub:

@@ -972,6 +972,7 @@ class RplidarPlugin(Plugin):
                 model=info.model_name,
                 firmware=info.firmware,
                 pwm=motor.pwm_capable,
+                dtr=motor.dtr_supported,  # False on a pty: no modem lines
                 health=self.health,
             )
             if info.major != int(self.cfg.model[1]):
