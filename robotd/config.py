@@ -37,7 +37,12 @@ class LidarConfig(Section):
     range_min: float = Field(0.15, ge=0.0)
     range_max: float = Field(12.0, gt=0.0)
     motor_pwm: int = Field(660, ge=0, le=1023)
+    scan_mode: Literal["standard", "express"] = "standard"
+    """SCAN (5-byte samples) or legacy EXPRESS_SCAN (84-byte capsules, fw ≥ 1.17)."""
     sample_timeout_s: float = Field(1.0, gt=0.0)
+    """No sample for this long: re-check health, restart the scan (§1.10 step 4)."""
+    request_timeout_s: float = Field(1.0, gt=0.0)
+    """No answer to a request for this long: the link is stalled, reopen the port."""
     reconnect_max_s: float = Field(5.0, gt=0.0)
 
 
@@ -47,6 +52,9 @@ class BaseConfig(Section):
     deadman_s: float = Field(0.6, gt=0.0)
     """Stop the base when no fresh velocity command arrived for this long."""
     link_timeout_s: float = Field(0.1, gt=0.0)
+    """Not alive (send nothing) after this long without a valid packet, as kobuki_core."""
+    reopen_after_s: float = Field(1.0, gt=0.0)
+    """Close and reopen the port after this long without a valid packet."""
     max_v: float = Field(0.7, gt=0.0)
     max_omega: float = Field(math.pi, gt=0.0)
     use_gyro_heading: bool = True
