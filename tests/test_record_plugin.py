@@ -159,6 +159,13 @@ async def test_rotation_by_size_and_config_in_every_file(
     plugin, sent = await record(robot, make_ctx)
     assert plugin.recorder is not None
     files = plugin.recorder.files
+    # Reading the files back is test-side I/O: off the loop, like the recorder's own.
+    await asyncio.to_thread(check_rotated_files, files, tmp_path, robot, sent)
+
+
+def check_rotated_files(
+    files: list[Path], tmp_path: Path, robot: RobotConfig, sent: dict[str, int]
+) -> None:
     assert len(files) >= 3
     assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == [p.name for p in files]
     limit = 0.1 * 1024 * 1024
