@@ -172,14 +172,27 @@ class NetConfig(Section):
 class MergeConfig(Section):
     method: Literal["similarity", "hough"] = "similarity"
     roi_size: float = Field(5.7, gt=0.0)
-    nu_min: float = Field(0.45, ge=0.0, le=1.0)
+    """Side of the square region of interest about the centre, metres (§3.3)."""
+    nu_min: float = Field(0.30, ge=0.0, le=1.0)
+    """Whole-map ω̃ every pair must reach (eq. 3.12)."""
     n_min: int = Field(150, ge=0)
+    """Whole-map agr + dis cells every pair must have."""
+    flip_min: int = Field(8, ge=0)
+    """Symmetry-breaking votes (cells) by which a hypothesis must beat each 180° flip."""
+    sum_margin: float = Field(0.05, ge=0.0)
+    """Σν by which the best hypothesis must beat a distinct accepted rival."""
+    vote_cells: int = Field(2, ge=0)
+    """Tolerance of a symmetry-breaking vote, cells."""
+    mirror_cells: int = Field(3, ge=0)
+    """Tolerance of the mirror test that finds symmetry-breaking cells, cells."""
     coarse_step_deg: float = Field(1.0, gt=0.0)
     fine_step_deg: float = Field(0.1, gt=0.0)
     fine_span_deg: float = Field(1.0, gt=0.0)
-    translation_search: float = Field(0.10, ge=0.0)
+    translation_search: float = Field(0.0, ge=0.0)
+    """Half-width of the translation search about the centre, metres (0 = off)."""
     translation_step: float = Field(0.05, gt=0.0)
     contradict_confirmations: int = Field(2, ge=1)
+    """Accepts in a row a hypothesis contradicting the current merge needs to replace it."""
 
 
 class RecordConfig(Section):

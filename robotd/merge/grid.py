@@ -1,0 +1,89 @@
+"""The merge's view of a map: three cell states, a resolution and the scene centre.
+
+Merging (§3.3) only needs to know whether a cell is unknown, free or occupied; the ROS
+occupancy values are reduced to those three codes once, here. Row 0 is the bottom row
+(cells along +y), as in ``OccupancyGrid``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from robotd.messages import OccupancyGrid
+
+UNKNOWN, FREE, OCC = 0, 1, 2
+"""Cell codes of :attr:`GridMap.codes`."""
+
+UInt8Array = npt.NDArray[np.uint8]
+FloatArray = npt.NDArray[np.float64]
+
+OCCUPIED_MIN = 65
+"""ROS occupancy (0..100) above which a cell counts as occupied (map_server's 0.65)."""
+FREE_MAX = 19
+"""ROS occupancy at or below which a cell counts as free (map_server's 0.196)."""
+
+
+@dataclass(frozen=True, eq=False)
+class GridMap:
+    """A three-state grid with the scene centre.
+
+    ``origin`` is the map-frame position of cell (0, 0)'s lower-left corner and ``yaw`` the
+    rotation of the grid's axes in the map frame (0 for every map_server or gmapping map);
+    ``center`` is the scene centre in the map frame (metres).
+    """
+
+    codes: UInt8Array
+    resolution: float
+    origin: tuple[float, float]
+    center: tuple[float, float]
+    yaw: float = 0.0
+    name: str = ""
+
+    @property
+    def height(self) -> int:
+        return int(self.codes.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.codes.shape[1])
+
+    def center_cells(self) -> tuple[float, float]:
+        """The centre in continuous grid coordinates (x = column, y = row; cell i spans [i, i+1))."""
+        dx, dy = self.center[0] - self.origin[0], self.center[1] - self.origin[1]
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return ((c * dx + s * dy) / self.resolution, (-s * dx + c * dy) / self.resolution)
+
+    def occupied_offsets(self) -> FloatArray:
+        """Occupied cell centres relative to the centre, metres, grid axes: (N, 2)."""
+        rows, cols = np.nonzero(self.codes == OCC)
+        cx, cy = self.center_cells()
+        return np.column_stack(((cols + 0.5 - cx), (rows + 0.5 - cy))) * self.resolution
+
+    def extent(self) -> float:
+        """Distance from the centre to the farthest grid corner (metres)."""
+        cx, cy = self.center_cells()
+        xs = np.array([0.0, self.width, 0.0, self.width]) - cx
+        ys = np.array([0.0, 0.0, self.height, self.height]) - cy
+        return float(np.max(np.hypot(xs, ys))) * self.resolution
+
+    @classmethod
+    def from_occupancy(
+        cls, grid: OccupancyGrid, center: tuple[float, float], name: str = ""
+    ) -> GridMap:
+        """Reduce a ROS-convention grid (-1 unknown, 0..100) to the three codes."""
+        data = grid.data
+        codes = np.full(data.shape, UNKNOWN, np.uint8)
+        codes[(data >= 0) & (data <= FREE_MAX)] = FREE
+        codes[data >= OCCUPIED_MIN] = OCC
+        return cls(
+            codes,
+            float(grid.resolution),
+            (float(grid.origin.x), float(grid.origin.y)),
+            (float(center[0]), float(center[1])),
+            float(grid.origin.theta),
+            name,
+        )

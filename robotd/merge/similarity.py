@@ -1,0 +1,305 @@
+"""The modified similarity index ω̃ (eq. 3.11) and the brute-force rotation search (§3.3.1).
+
+ω̃ = agr / (agr + dis): agr counts cells occupied in both maps, dis cells occupied in one
+and free in the other; free-free and unknown cells are ignored. Only occupied cells can
+change either count, so instead of rotating a whole image per angle we rotate the
+occupied-cell coordinates of each map about the centre and look them up in the other
+(A's occupied cells decide agr and A-occupied/B-free, B's occupied cells B-occupied/A-free).
+That makes one evaluation O(occupied cells) rather than O(ROI cells).
+
+Angles are radians inside; ``theta`` is the rotation that brings map B into map A's frame
+about the centres, p_A = c_A + R(θ)(p_B - c_B) + t, counter-clockwise positive (eq. 3.9).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+F32Array = npt.NDArray[np.float32]
+UInt8Array = npt.NDArray[np.uint8]
+
+
+@njit(cache=True, nogil=True)
+def scan_agreement(
+    pa: F32Array,
+    flat_b: UInt8Array,
+    width_b: int,
+    ob_x: float,
+    ob_y: float,
+    inv_res_b: float,
+    pb: F32Array,
+    flat_a: UInt8Array,
+    width_a: int,
+    oa_x: float,
+    oa_y: float,
+    inv_res_a: float,
+    half: float,
+    angles: FloatArray,
+    tx: float,
+    ty: float,
+) -> tuple[IntArray, IntArray]:
+    """(agr, dis) of eq. 3.11 for B rotated by each angle (and shifted by t) into A.
+
+    ``pa``/``pb`` are occupied cells relative to each centre (metres); ``flat_*`` are padded
+    code rasters (:class:`Lookup`) wide enough that no lookup leaves them, which keeps the
+    inner loops free of bounds checks and branches. The codes are chosen so that
+    ``code >> 1`` is "occupied" and ``code & 1`` "free". Counting is limited to A's square
+    of half side ``half`` about the centre (``pa`` must already lie in it).
+    """
+    n = angles.shape[0]
+    agr = np.zeros(n, np.int64)
+    dis = np.zeros(n, np.int64)
+    ax = ((pa[:, 0] - np.float32(tx)) * np.float32(inv_res_b)).astype(np.float32)
+    ay = ((pa[:, 1] - np.float32(ty)) * np.float32(inv_res_b)).astype(np.float32)
+    bx = (pb[:, 0] * np.float32(inv_res_a)).astype(np.float32)
+    by = (pb[:, 1] * np.float32(inv_res_a)).astype(np.float32)
+    h = np.float32(half * inv_res_a)
+    sx = np.float32(tx * inv_res_a)
+    sy = np.float32(ty * inv_res_a)
+    obx, oby = np.float32(ob_x), np.float32(ob_y)
+    oax, oay = np.float32(oa_x), np.float32(oa_y)
+    for i in range(n):
+        c = np.float32(math.cos(angles[i]))
+        s = np.float32(math.sin(angles[i]))
+        g = 0
+        d = 0
+        for k in range(ax.shape[0]):
+            col = int(obx + c * ax[k] + s * ay[k])
+            row = int(oby - s * ax[k] + c * ay[k])
+            v = flat_b[row * width_b + col]
+            g += v >> 1
+            d += v & 1
+        for k in range(bx.shape[0]):
+            x = c * bx[k] - s * by[k] + sx
+            y = s * bx[k] + c * by[k] + sy
+            inside = (abs(x) <= h) & (abs(y) <= h)
+            v = flat_a[int(oay + y) * width_a + int(oax + x)]
+            d += (v & 1) * inside
+        agr[i] = g
+        dis[i] = d
+    return agr, dis
+
+
+def agreement_counts_py(
+    a: GridMap, b: GridMap, theta: float, half: float, t: tuple[float, float] = (0.0, 0.0)
+) -> tuple[int, int]:
+    """Plain-Python reference of :func:`scan_agreement` at one angle (tests check the kernel with it)."""
+    c, s = math.cos(theta), math.sin(theta)
+    acx, acy = a.center_cells()
+    bcx, bcy = b.center_cells()
+
+    def code(m: GridMap, cx: float, cy: float, x: float, y: float) -> int:
+        col = math.floor(cx + x / m.resolution)
+        row = math.floor(cy + y / m.resolution)
+        if 0 <= row < m.height and 0 <= col < m.width:
+            return int(m.codes[row, col])
+        return UNKNOWN
+
+    agr = dis = 0
+    for x0, y0 in a.occupied_offsets().tolist():
+        if half > 0.0 and (abs(x0) > half or abs(y0) > half):
+            continue
+        x, y = x0 - t[0], y0 - t[1]
+        v = code(b, bcx, bcy, c * x + s * y, -s * x + c * y)
+        agr += v == OCC
+        dis += v == FREE
+    for x0, y0 in b.occupied_offsets().tolist():
+        x, y = c * x0 - s * y0 + t[0], s * x0 + c * y0 + t[1]
+        if half > 0.0 and (abs(x) > half or abs(y) > half):
+            continue
+        dis += code(a, acx, acy, x, y) == FREE
+    return agr, dis
+
+
+def omega(agr: int | IntArray, dis: int | IntArray) -> FloatArray:
+    """ω̃ (eq. 3.11), 0 where nothing was counted."""
+    agr_f = np.asarray(agr, np.float64)
+    n = agr_f + np.asarray(dis, np.float64)
+    return np.divide(agr_f, n, out=np.zeros_like(n), where=n > 0)
+
+
+def padded_raster(m: GridMap, radius: float) -> tuple[UInt8Array, float, float]:
+    """m's codes on a square of half side ``radius`` about the centre (unknown outside the
+    map), flattened, and the centre's position on it in cells."""
+    cx, cy = m.center_cells()
+    r = math.ceil(radius / m.resolution) + 2
+    n = 2 * r
+    out = np.zeros((n, n), np.uint8)
+    x0, y0 = math.floor(cx) - r, math.floor(cy) - r
+    ys, ye = max(y0, 0), min(y0 + n, m.height)
+    xs, xe = max(x0, 0), min(x0 + n, m.width)
+    if ys < ye and xs < xe:
+        out[ys - y0 : ye - y0, xs - x0 : xe - x0] = m.codes[ys:ye, xs:xe]
+    return out, cx - x0, cy - y0
+
+
+def _norm_max(pts: F32Array) -> float:
+    return float(np.max(np.hypot(pts[:, 0], pts[:, 1]))) if len(pts) else 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A map ready for the kernels: a padded code raster and its occupied offsets.
+
+    ``roi`` holds the occupied cells inside the square ROI (the A side of a search),
+    ``reach`` those within the ROI's circumcircle (the B side: what can rotate into it),
+    ``occ`` all of them (whole-map verification); float32 metres about the centre.
+    The raster covers ``radius`` about the centre, so lookups of points up to that far
+    need no bounds checks (:func:`scan` refuses points that could reach farther).
+    """
+
+    map: GridMap
+    flat: UInt8Array
+    width: int
+    ox: float
+    oy: float
+    inv_res: float
+    radius: float
+    occ: F32Array
+    roi: F32Array
+    reach: F32Array
+    half: float
+
+    @classmethod
+    def of(cls, m: GridMap, roi_size: float, radius: float | None = None) -> Prepared:
+        """``radius`` defaults to the map's own extent; a merge passes the largest of all."""
+        half = 0.5 * roi_size
+        occ = m.occupied_offsets().astype(np.float32)
+        inside = np.all(np.abs(occ) <= half, axis=1)
+        near = np.hypot(occ[:, 0], occ[:, 1]) <= half * math.sqrt(2.0) + m.resolution
+        radius = max(radius if radius is not None else m.extent(), half * math.sqrt(2.0))
+        raster, ox, oy = padded_raster(m, radius)
+        return cls(
+            m, raster.ravel(), raster.shape[1], ox, oy, 1.0 / m.resolution, radius,
+            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]),
+            np.ascontiguousarray(occ[near]), half,
+        )  # fmt: skip
+
+
+def scan_pts(
+    a: Prepared,
+    pa: F32Array,
+    b: Prepared,
+    pb: F32Array,
+    half: float,
+    angles: FloatArray,
+    t: tuple[float, float] = (0.0, 0.0),
+) -> tuple[IntArray, IntArray]:
+    """(agr, dis) of B's ``pb`` and A's ``pa`` for each angle, after the bounds check."""
+    shift = math.hypot(*t)
+    if _norm_max(pa) + shift > b.radius or _norm_max(pb) + shift > a.radius:
+        raise ValueError("points reach beyond the prepared raster; prepare with a larger radius")
+    return scan_agreement(
+        pa, b.flat, b.width, b.ox, b.oy, b.inv_res, pb, a.flat, a.width, a.ox, a.oy, a.inv_res,
+        half, np.ascontiguousarray(angles, np.float64), t[0], t[1],
+    )  # fmt: skip
+
+
+def counts(
+    a: Prepared, b: Prepared, theta: float, *, roi: bool, t: tuple[float, float] = (0.0, 0.0)
+) -> tuple[int, int]:
+    """(agr, dis) of B rotated by theta into A, on the ROI or on the whole maps."""
+    pa, pb, half = (a.roi, b.reach, a.half) if roi else (a.occ, b.occ, 1e9)
+    agr, dis = scan_pts(a, pa, b, pb, half, np.array([theta]), t)
+    return int(agr[0]), int(dis[0])
+
+
+def scan(
+    a: Prepared, b: Prepared, angles: FloatArray, t: tuple[float, float] = (0.0, 0.0)
+) -> tuple[IntArray, IntArray]:
+    """(agr, dis) on A's ROI for each angle (the brute-force search)."""
+    return scan_pts(a, a.roi, b, b.reach, a.half, angles, t)
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """A rotation hypothesis for one pair, with its ROI score and translation offset."""
+
+    theta: float
+    roi_score: float
+    t: tuple[float, float] = (0.0, 0.0)
+
+
+def circular_peaks(values: FloatArray, count: int) -> list[int]:
+    """Indices of the ``count`` highest local maxima of a circular array (plateaus once)."""
+    left = np.roll(values, 1)
+    right = np.roll(values, -1)
+    idx = np.nonzero((values > left) & (values >= right))[0]
+    if idx.size == 0:
+        idx = np.array([int(np.argmax(values))])
+    order = idx[np.argsort(-values[idx], kind="stable")]
+    return [int(i) for i in order[:count]]
+
+
+def shift_grid(half_width: float, step: float) -> list[tuple[float, float]]:
+    """Translations (metres) of the square grid |tx|, |ty| <= half_width; (0, 0) if off."""
+    if half_width <= 0.0:
+        return [(0.0, 0.0)]
+    k = int(math.floor(half_width / step + 1e-9))
+    g = step * np.arange(-k, k + 1)
+    return [(float(x), float(y)) for x in g for y in g]
+
+
+def refine(
+    a: Prepared,
+    b: Prepared,
+    theta0: float,
+    span: float,
+    step: float,
+    translation: float = 0.0,
+    t_step: float = 0.05,
+) -> Candidate:
+    """Fine search ±span about theta0 (0.1° steps, §3.3.1), optionally over small shifts.
+
+    The shift search (|t| ≤ ``translation`` per axis) absorbs an imprecise centre, the
+    report's future work (§3.3.1, "imprecisions in the center coordinate").
+    """
+    n = round(span / step)
+    angles = theta0 + step * np.arange(-n, n + 1)
+    shifts = shift_grid(translation, t_step)
+    best = Candidate(theta0, -1.0)
+    for t in shifts:
+        agr, dis = scan(a, b, angles, t)
+        sc = omega(agr, dis)
+        i = int(np.argmax(sc))
+        if sc[i] > best.roi_score:
+            best = Candidate(float(angles[i]), float(sc[i]), t)
+    return best
+
+
+def coarse_angles(step: float) -> FloatArray:
+    return np.arange(0.0, 2.0 * math.pi - 1e-9, step)
+
+
+def align_similarity(
+    a: Prepared,
+    b: Prepared,
+    *,
+    coarse_step: float,
+    fine_step: float,
+    fine_span: float,
+    peaks: int,
+    translation: float = 0.0,
+    t_step: float = 0.05,
+) -> list[Candidate]:
+    """Brute force over 360° in ``coarse_step``, then refine the best ``peaks`` maxima.
+
+    The report keeps only the best angle; the runners-up are kept as well so that the
+    verification (verify.py) can compare the best against its rivals (the 180° flips).
+    """
+    angles = coarse_angles(coarse_step)
+    agr, dis = scan(a, b, angles)
+    sc = omega(agr, dis)
+    return [
+        refine(a, b, float(angles[i]), fine_span, fine_step, translation, t_step)
+        for i in circular_peaks(sc, peaks)
+    ]

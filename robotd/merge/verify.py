@@ -1,0 +1,446 @@
+"""Hypotheses for a set of maps and their verification on the whole maps (§3.3.1, eqs 3.10, 3.12).
+
+For three maps the three merge orders of eq. 3.10 each give a hypothesis (the third map is
+aligned to the superposition of the first two, occupied winning); every pairwise alignment
+also gives tree-shaped hypotheses (θ_k = θ_0k, or θ_0j + θ_jk), which is how N > 3 maps are
+merged. A hypothesis is a rotation per map into map 0's frame, so it is consistent around
+every cycle by construction; its checks are:
+
+* whole-map ω̃ ν_ij ≥ ν_min and agr + dis ≥ n_min for every pair (eq. 3.12);
+* no flip of any subset of the maps by 180° is as well supported by the symmetry-breaking
+  evidence (evidence.py): the flip of one map changes all pairs it belongs to, so a weak
+  pair is outvoted by the others — the cycle argument against a 180° error on one pair;
+* the best hypothesis must beat every distinct accepted rival by a margin in Σν.
+
+Angles are radians in the grids' axes here; :func:`merge` reports map-frame angles.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+from robotd.config import MergeConfig
+from robotd.merge import hough
+from robotd.merge.evidence import Evidence, flip_margin
+from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
+from robotd.merge.similarity import (
+    Candidate,
+    Prepared,
+    align_similarity,
+    counts,
+    omega,
+    refine,
+    scan_pts,
+    shift_grid,
+)
+
+UInt8Array = npt.NDArray[np.uint8]
+
+TWO_PI = 2.0 * math.pi
+
+
+def wrap(angle: float) -> float:
+    """Wrap to [-π, π)."""
+    return (angle + math.pi) % TWO_PI - math.pi
+
+
+@dataclass(frozen=True, slots=True)
+class MergeParams:
+    """The knobs of a merge, SI units (built from ``MergeConfig`` by :func:`params_from`)."""
+
+    method: str = "similarity"
+    roi_size: float = 5.7
+    nu_min: float = 0.30
+    n_min: int = 150
+    flip_min: int = 8
+    sum_margin: float = 0.05
+    coarse_step: float = math.radians(1.0)
+    fine_step: float = math.radians(0.1)
+    fine_span: float = math.radians(1.0)
+    translation: float = 0.0
+    translation_step: float = 0.05
+    vote_cells: int = 2
+    mirror_cells: int = 3
+    peaks: int = 1
+    same_tol: float = math.radians(2.0)
+    polish: bool = True
+
+
+@njit(cache=True, nogil=True)
+def resample_codes(
+    codes: UInt8Array,
+    cx: float,
+    cy: float,
+    inv_res: float,
+    out_h: int,
+    out_w: int,
+    ocx: float,
+    ocy: float,
+    out_res: float,
+    c: float,
+    s: float,
+    tx: float,
+    ty: float,
+) -> UInt8Array:
+    """A map's codes on another raster, rotated by (c, s) and shifted by t about the centres
+    (nearest cell): out cell p samples the source at R(-θ)(p - t)."""
+    out = np.zeros((out_h, out_w), np.uint8)
+    for i in range(out_h):
+        py = (i + 0.5 - ocy) * out_res - ty
+        for j in range(out_w):
+            px = (j + 0.5 - ocx) * out_res - tx
+            x = c * px + s * py
+            y = -s * px + c * py
+            col = int(math.floor(cx + x * inv_res))
+            row = int(math.floor(cy + y * inv_res))
+            if 0 <= row < codes.shape[0] and 0 <= col < codes.shape[1]:
+                out[i, j] = codes[row, col]
+    return out
+
+
+def superpose_codes(a: UInt8Array, b: UInt8Array) -> UInt8Array:
+    """Occupied if either is, free only if both are, unknown otherwise (§3.3.1)."""
+    out = np.full(a.shape, UNKNOWN, np.uint8)
+    out[(a == FREE) & (b == FREE)] = FREE
+    out[(a == OCC) | (b == OCC)] = OCC
+    return out
+
+
+def on_canvas(m: GridMap, half_cells: int, res: float, theta: float, t: tuple[float, float]) -> UInt8Array:
+    """``m`` rotated by theta (and shifted) onto a square canvas centred on the centre."""
+    cx, cy = m.center_cells()
+    n = 2 * half_cells
+    return resample_codes(
+        m.codes, cx, cy, 1.0 / m.resolution, n, n, float(half_cells), float(half_cells), res,
+        math.cos(theta), math.sin(theta), t[0], t[1],
+    )  # fmt: skip
+
+
+def superpose(
+    a: GridMap, b: GridMap, theta: float, t: tuple[float, float], half_side: float
+) -> GridMap:
+    """B rotated into A and superposed with A on a square of half side ``half_side``."""
+    res = a.resolution
+    half_cells = math.ceil(half_side / res)
+    codes = superpose_codes(
+        on_canvas(a, half_cells, res, 0.0, (0.0, 0.0)), on_canvas(b, half_cells, res, theta, t)
+    )
+    o = -half_cells * res
+    return GridMap(codes, res, (o, o), (0.0, 0.0), 0.0, f"{a.name}+{b.name}")
+
+
+@dataclass
+class Pair:
+    """Whole-map verification of one pair at one relative angle (eq. 3.12)."""
+
+    nu: float
+    n: int
+    flip: int
+    votes: int
+    t: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass
+class Hypothesis:
+    """A rotation for every map into map 0's grid frame, and how it was found."""
+
+    thetas: tuple[float, ...]
+    order: str
+    shifts: tuple[tuple[float, float], ...] = ()
+    pairs: dict[tuple[int, int], Pair] = field(default_factory=dict)
+    flip_margin: int = 0
+    accepted: bool = False
+    reason: str = ""
+
+    @property
+    def nu_sum(self) -> float:
+        return sum(p.nu for p in self.pairs.values())
+
+
+class Merger:
+    """Prepared maps plus the memoised pairwise work of one merge cycle."""
+
+    def __init__(self, maps: list[GridMap], params: MergeParams) -> None:
+        if len(maps) < 2:
+            raise ValueError("merging needs at least two maps")
+        self.maps = maps
+        self.p = params
+        self.radius = (
+            max(m.extent() for m in maps)
+            + math.sqrt(2.0) * params.translation
+            + 2.0 * max(m.resolution for m in maps)
+        )
+        self.prep = [Prepared.of(m, params.roi_size, self.radius) for m in maps]
+        self.evidence = [
+            Evidence.of(m, pr.occ, params.vote_cells, params.mirror_cells)
+            for m, pr in zip(maps, self.prep, strict=True)
+        ]
+        self._pairs: dict[tuple[int, int, int], Pair] = {}
+        self.shifts = shift_grid(params.translation, params.translation_step)
+
+    # -- alignment ------------------------------------------------------------------------
+    def align(self, a: Prepared, b: Prepared) -> Candidate:
+        """Best rotation of B into A on A's ROI, by the configured method."""
+        p = self.p
+        if p.method == "hough":
+            cands = hough.align_hough(
+                a, b, fine_step=p.fine_step, fine_span=p.fine_span,
+                verify=lambda th: counts(a, b, th, roi=False),
+            )  # fmt: skip
+        else:
+            cands = align_similarity(
+                a, b, coarse_step=p.coarse_step, fine_step=p.fine_step, fine_span=p.fine_span,
+                peaks=p.peaks,
+            )  # fmt: skip
+        return cands[0]
+
+    def superposed(self, i: int, j: int, c: Candidate) -> Prepared:
+        """Map j rotated into map i and superposed with it, over i's ROI disc."""
+        half = 0.5 * self.p.roi_size * math.sqrt(2.0) + 2.0 * self.maps[i].resolution
+        s = superpose(self.maps[i], self.maps[j], c.theta, c.t, half)
+        return Prepared.of(s, self.p.roi_size, self.radius)
+
+    def hypotheses(self) -> list[Hypothesis]:
+        """The three orders of eq. 3.10 for three maps; trees of pairwise alignments for any N."""
+        n = len(self.maps)
+        pair = {(0, k): self.align(self.prep[0], self.prep[k]) for k in range(1, n)}
+        out: list[Hypothesis] = []
+        if n == 2:
+            c = pair[(0, 1)]
+            return [Hypothesis((0.0, c.theta), "0<-1", ((0.0, 0.0), c.t))]
+        if n == 3:
+            for j, k in ((1, 2), (2, 1)):  # (0 <- j) <- k
+                s = self.superposed(0, j, pair[(0, j)])
+                ck = self.align(s, self.prep[k])
+                th = [0.0, 0.0, 0.0]
+                th[j], th[k] = pair[(0, j)].theta, ck.theta
+                out.append(Hypothesis(tuple(th), f"(0<-{j})<-{k}"))
+            c12 = self.align(self.prep[1], self.prep[2])
+            s12 = self.superposed(1, 2, c12)
+            c0 = self.align(self.prep[0], s12)
+            out.append(Hypothesis((0.0, c0.theta, c0.theta + c12.theta), "0<-(1<-2)"))
+            rel = {(1, 2): c12}
+        else:
+            rel = {
+                (j, k): self.align(self.prep[j], self.prep[k])
+                for j in range(1, n)
+                for k in range(j + 1, n)
+            }
+        out.append(Hypothesis((0.0, *(pair[(0, k)].theta for k in range(1, n))), "star"))
+        for j in range(1, n):
+            th = [0.0] * n
+            th[j] = pair[(0, j)].theta
+            for k in range(1, n):
+                if k != j:
+                    c = rel[(j, k)] if j < k else rel[(k, j)]
+                    d = c.theta if j < k else -c.theta
+                    th[k] = th[j] + d
+            out.append(Hypothesis(tuple(th), f"via{j}"))
+        return out
+
+    # -- verification ---------------------------------------------------------------------
+    def pair(self, i: int, j: int, delta: float) -> Pair:
+        """ν_ij, agr+dis and the flip margin of map j rotated by delta into map i."""
+        key = (i, j, round(math.degrees(wrap(delta)) * 10.0))
+        hit = self._pairs.get(key)
+        if hit is None:
+            best = (-1.0, 0, (0.0, 0.0))
+            for t in self.shifts:
+                agr, dis = counts(self.prep[i], self.prep[j], delta, roi=False, t=t)
+                nu = float(omega(agr, dis))
+                if nu > best[0]:
+                    best = (nu, agr + dis, t)
+            fm, votes = flip_margin(self.evidence[i], self.evidence[j], delta, best[2])
+            hit = Pair(best[0], best[1], fm, votes, best[2])
+            self._pairs[key] = hit
+        return hit
+
+    def score(self, h: Hypothesis) -> None:
+        n = len(h.thetas)
+        h.pairs = {
+            (i, j): self.pair(i, j, h.thetas[j] - h.thetas[i])
+            for i in range(n)
+            for j in range(i + 1, n)
+        }
+
+    def resolve_flips(self, h: Hypothesis) -> Hypothesis:
+        """Replace h by its best-supported 180° variant; record the margin over the others.
+
+        The margin of a variant over another is the sum of the pairwise flip margins of the
+        pairs whose relative angle differs by 180°, i.e. those with exactly one map flipped.
+        """
+        n = len(h.thetas)
+        self.score(h)
+        base = {k: v.flip for k, v in h.pairs.items()}
+        best: tuple[int, ...] = ()
+        best_support = -math.inf
+        subsets = [
+            tuple(s) for r in range(n) for s in itertools.combinations(range(1, n), r)
+        ]
+        support = {}
+        for s in subsets:
+            # evidence of "h with the maps in s flipped" relative to h
+            sup = 0
+            for (i, j), m in base.items():
+                if (i in s) != (j in s):
+                    sup -= m
+            support[s] = sup
+            if sup > best_support:
+                best_support, best = sup, s
+        margin = min((best_support - v for s, v in support.items() if s != best), default=0)
+        if best:
+            thetas = tuple(
+                th + math.pi if k in best else th for k, th in enumerate(h.thetas)
+            )
+            h = Hypothesis(self.refine_all(thetas), h.order + "+flip", h.shifts)
+            self.score(h)
+        h.flip_margin = int(margin)
+        return h
+
+    def refine_all(self, thetas: tuple[float, ...]) -> tuple[float, ...]:
+        """Fine search of each map's angle against map 0 after a flip (the flip of a refined
+        angle is only as good as the scene's symmetry)."""
+        p = self.p
+        out = [0.0]
+        for k in range(1, len(thetas)):
+            c = refine(self.prep[0], self.prep[k], thetas[k], p.fine_span, p.fine_step)
+            out.append(c.theta)
+        return tuple(out)
+
+    def polish(self, h: Hypothesis) -> Hypothesis:
+        """Fine search of each map's angle (±fine_span) on the whole maps against all the
+        others, pooled agr / (agr + dis), each pair at its best shift: far walls give the
+        angle a longer lever arm than the ROI, the shift absorbs the centre error. Run twice:
+        the second pass uses the shifts re-estimated at the polished angles."""
+        p = self.p
+        n = len(h.thetas)
+        thetas = list(h.thetas)
+        steps = round(p.fine_span / p.fine_step)
+        offsets = p.fine_step * np.arange(-steps, steps + 1)
+        for k in range(1, n):
+            agr_sum = np.zeros(len(offsets))
+            n_sum = np.zeros(len(offsets))
+            for j in range(n):
+                if j == k:
+                    continue
+                a, b = min(j, k), max(j, k)
+                delta = thetas[b] - thetas[a]
+                t = self.pair(a, b, delta).t
+                sign = 1.0 if k == b else -1.0
+                agr, dis = scan_pts(
+                    self.prep[a], self.prep[a].occ, self.prep[b], self.prep[b].occ, 1e9,
+                    delta + sign * offsets, t,
+                )  # fmt: skip
+                agr_sum += agr
+                n_sum += agr + dis
+            thetas[k] += float(offsets[int(np.argmax(omega(agr_sum, n_sum - agr_sum)))])
+        out = Hypothesis(tuple(thetas), h.order, h.shifts)
+        self.score(out)
+        out.flip_margin = h.flip_margin
+        return out
+
+    def distinct(self, hyps: list[Hypothesis]) -> list[Hypothesis]:
+        """Hypotheses that differ from every earlier one by more than a fine step."""
+        out: list[Hypothesis] = []
+        for h in hyps:
+            if not any(
+                all(abs(wrap(x - y)) <= 2.0 * self.p.fine_step for x, y in zip(h.thetas, o.thetas))
+                for o in out
+            ):
+                out.append(h)
+        return out
+
+    def check(self, h: Hypothesis) -> None:
+        p = self.p
+        bad = [
+            f"nu{i}{j}={v.nu:.2f}" if v.nu < p.nu_min else f"n{i}{j}={v.n}"
+            for (i, j), v in h.pairs.items()
+            if v.nu < p.nu_min or v.n < p.n_min
+        ]
+        if bad:
+            h.accepted, h.reason = False, "below threshold: " + ", ".join(bad)
+        elif h.flip_margin < p.flip_min:
+            h.accepted, h.reason = False, f"180° ambiguity: flip margin {h.flip_margin}"
+        else:
+            h.accepted, h.reason = True, "ok"
+
+    def same(self, a: Hypothesis, b: Hypothesis) -> bool:
+        return all(
+            abs(wrap(x - y)) <= self.p.same_tol for x, y in zip(a.thetas, b.thetas, strict=True)
+        )
+
+    def run(self) -> tuple[Hypothesis, list[Hypothesis]]:
+        """The chosen hypothesis (accepted or the best rejected) and all scored ones."""
+        hyps = [self.resolve_flips(h) for h in self.hypotheses()]
+        if self.p.polish:
+            hyps = [self.polish(self.polish(h)) for h in self.distinct(hyps)]
+        for h in hyps:
+            self.check(h)
+        ranked = sorted(hyps, key=lambda h: (h.accepted, h.nu_sum), reverse=True)
+        best = ranked[0]
+        if best.accepted:
+            rival = next((h for h in ranked[1:] if h.accepted and not self.same(h, best)), None)
+            if rival is not None and best.nu_sum - rival.nu_sum < self.p.sum_margin:
+                best.accepted = False
+                best.reason = (
+                    f"ambiguous: {rival.order} differs and scores within "
+                    f"{best.nu_sum - rival.nu_sum:.3f}"
+                )
+        return best, hyps
+
+
+@dataclass(frozen=True, slots=True)
+class MergeOutcome:
+    """The result of :func:`merge`: map-frame rotations of every map into map 0's frame."""
+
+    accepted: bool
+    rotations: dict[str, float]
+    scores: dict[str, float]
+    order: str
+    reason: str
+    compute_ms: float
+
+
+def merge(maps: list[GridMap], params: MergeParams) -> MergeOutcome:
+    """Merge maps about their centres; rotations keyed by map name (map 0 excluded)."""
+    t0 = time.perf_counter()
+    best, _ = Merger(maps, params).run()
+    yaw0 = maps[0].yaw
+    rotations = {
+        m.name: wrap(th + yaw0 - m.yaw) for m, th in zip(maps[1:], best.thetas[1:], strict=True)
+    }
+    scores: dict[str, float] = {f"nu{i}{j}": round(v.nu, 4) for (i, j), v in best.pairs.items()}
+    scores.update({f"n{i}{j}": float(v.n) for (i, j), v in best.pairs.items()})
+    scores["flip_margin"] = float(best.flip_margin)
+    return MergeOutcome(
+        best.accepted, rotations, scores, best.order, best.reason,
+        (time.perf_counter() - t0) * 1000.0,
+    )  # fmt: skip
+
+
+def params_from(
+    cfg: MergeConfig, *, method: str | None = None, translation: float | None = None
+) -> MergeParams:
+    """MergeParams from the config section (degrees there, radians here)."""
+    return MergeParams(
+        method=method or cfg.method,
+        roi_size=cfg.roi_size,
+        nu_min=cfg.nu_min,
+        n_min=cfg.n_min,
+        flip_min=cfg.flip_min,
+        sum_margin=cfg.sum_margin,
+        coarse_step=math.radians(cfg.coarse_step_deg),
+        fine_step=math.radians(cfg.fine_step_deg),
+        fine_span=math.radians(cfg.fine_span_deg),
+        translation=cfg.translation_search if translation is None else translation,
+        translation_step=cfg.translation_step,
+        vote_cells=cfg.vote_cells,
+        mirror_cells=cfg.mirror_cells,
+    )
