@@ -173,9 +173,9 @@ class MergeConfig(Section):
     method: Literal["similarity", "hough"] = "similarity"
     roi_size: float = Field(5.7, gt=0.0)
     """Side of the square region of interest about the centre, metres (§3.3)."""
-    nu_min: float = Field(0.30, ge=0.0, le=1.0)
+    nu_min: float = Field(0.40, ge=0.0, le=1.0)
     """Whole-map ω̃ every pair must reach (eq. 3.12)."""
-    n_min: int = Field(150, ge=0)
+    n_min: int = Field(100, ge=0)
     """Whole-map agr + dis cells every pair must have."""
     flip_min: int = Field(8, ge=0)
     """Symmetry-breaking votes (cells) by which a hypothesis must beat each 180° flip."""
@@ -188,7 +188,7 @@ class MergeConfig(Section):
     coarse_step_deg: float = Field(1.0, gt=0.0)
     fine_step_deg: float = Field(0.1, gt=0.0)
     fine_span_deg: float = Field(1.0, gt=0.0)
-    translation_search: float = Field(0.0, ge=0.0)
+    translation_search: float = Field(0.10, ge=0.0)
     """Half-width of the translation search about the centre, metres (0 = off)."""
     translation_step: float = Field(0.05, gt=0.0)
     contradict_confirmations: int = Field(2, ge=1)

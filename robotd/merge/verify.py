@@ -57,14 +57,14 @@ class MergeParams:
 
     method: str = "similarity"
     roi_size: float = 5.7
-    nu_min: float = 0.30
-    n_min: int = 150
+    nu_min: float = 0.40
+    n_min: int = 100
     flip_min: int = 8
     sum_margin: float = 0.05
     coarse_step: float = math.radians(1.0)
     fine_step: float = math.radians(0.1)
     fine_span: float = math.radians(1.0)
-    translation: float = 0.0
+    translation: float = 0.10
     translation_step: float = 0.05
     vote_cells: int = 2
     mirror_cells: int = 3

@@ -1,0 +1,161 @@
+"""The merge plugin: merges our map with the peers' maps whenever one changes (§3.3, §3.2.4).
+
+The work runs in the daemon's process pool, one cycle at a time; inputs arriving during a
+cycle only replace each other, so the next cycle starts from the newest maps. A rejected
+hypothesis never unsets the merge in use, and an accepted one that contradicts it must win
+``contradict_confirmations`` times in a row before it replaces it (the report: "several
+rejections between two correctly validated alignments have no consequences").
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass
+
+from robotd.config import MergeConfig, RobotConfig
+from robotd.frames import wrap_angle
+from robotd.merge.grid import GridMap
+from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from
+from robotd.messages import CENTER, MAP, MERGE, PEER_STATE, MergeResult, OccupancyGrid, PeerState
+from robotd.plugins import Plugin, PluginContext
+
+AGREE_TOL = math.radians(2.0)
+"""Two merges agree when every common peer's rotation differs by at most this."""
+
+
+def compute_merge(own: GridMap, peers: list[GridMap], params: MergeParams) -> MergeOutcome:
+    """One merge cycle (runs in the process pool): our map first, so rotations bring each
+    peer into our frame."""
+    return merge([own, *peers], params)
+
+
+def agree(a: dict[str, float], b: dict[str, float], tol: float = AGREE_TOL) -> bool:
+    return all(abs(wrap_angle(a[k] - b[k])) <= tol for k in a.keys() & b.keys())
+
+
+@dataclass
+class MergeTracker:
+    """Keeps the merge in use (``current``) across accepted and rejected hypotheses."""
+
+    confirmations: int = 2
+    current: dict[str, float] | None = None
+    pending: dict[str, float] | None = None
+    pending_wins: int = 0
+
+    def update(self, accepted: bool, rotations: dict[str, float]) -> dict[str, float] | None:
+        if not accepted:
+            self.pending, self.pending_wins = None, 0
+            return self.current
+        if self.current is None or agree(self.current, rotations):
+            # first merge, or a refinement (possibly with more peers) of the one in use
+            self.current = dict(rotations) if self.current is None else {**self.current, **rotations}
+            self.pending, self.pending_wins = None, 0
+            return self.current
+        if self.pending is not None and agree(self.pending, rotations):
+            self.pending_wins += 1
+        else:
+            self.pending, self.pending_wins = dict(rotations), 1
+        if self.pending_wins >= self.confirmations:
+            self.current = dict(rotations)
+            self.pending, self.pending_wins = None, 0
+        return self.current
+
+
+class MergePlugin(Plugin):
+    name = "merge"
+
+    def __init__(self, robot: RobotConfig) -> None:
+        super().__init__(robot)
+        self.cfg: MergeConfig = robot.merge
+        self.params = params_from(self.cfg)
+        self.tracker = MergeTracker(self.cfg.contradict_confirmations)
+        self._own: OccupancyGrid | None = None
+        self._center: tuple[float, float] | None = None
+        self._peers: dict[str, PeerState] = {}
+        self._dirty = asyncio.Event()
+        self._revision = 0
+        self.cycles: list[int] = []
+        """Input revision each cycle started from (for tests and the log)."""
+
+    def _changed(self) -> None:
+        self._revision += 1
+        self._dirty.set()
+
+    async def _watch_map(self, ctx: PluginContext) -> None:
+        with ctx.bus.subscribe(MAP, mode="latest", replay_latest=True) as sub:
+            async for grid in sub:
+                if grid is not self._own:
+                    self._own = grid
+                    self._changed()
+
+    async def _watch_center(self, ctx: PluginContext) -> None:
+        with ctx.bus.subscribe(CENTER, mode="latest", replay_latest=True) as sub:
+            async for c in sub:
+                if (c.x, c.y) != self._center:
+                    self._center = (c.x, c.y)
+                    self._changed()
+
+    async def _watch_peers(self, ctx: PluginContext) -> None:
+        with ctx.bus.subscribe(PEER_STATE, mode="queue", maxsize=256) as sub:
+            async for st in sub:
+                old = self._peers.get(st.name)
+                if st.map is None or st.center is None:
+                    continue
+                if old is None or old.map is not st.map or old.center != st.center:
+                    self._peers[st.name] = st
+                    self._changed()
+
+    def inputs(self) -> tuple[GridMap, list[GridMap]] | None:
+        """Our map and the peers' maps, or None while something is missing."""
+        if self._own is None or self._center is None or not self._peers:
+            return None
+        own = GridMap.from_occupancy(self._own, self._center, self.robot.name)
+        peers = [
+            GridMap.from_occupancy(st.map, st.center, name)
+            for name, st in sorted(self._peers.items())
+            if st.map is not None and st.center is not None
+        ]
+        return own, peers
+
+    def result(self, out: MergeOutcome) -> MergeResult:
+        """The message for one cycle; the lead of the common depart point is the first
+        robot by name among those merged (§3.2.4)."""
+        current = self.tracker.update(out.accepted, out.rotations)
+        owner = min([self.robot.name, *current]) if current is not None else None
+        return MergeResult(
+            stamp=time.monotonic(),
+            accepted=out.accepted,
+            rotations=dict(out.rotations),
+            scores=dict(out.scores),
+            method=self.params.method,
+            order=out.order,
+            compute_ms=out.compute_ms,
+            current=None if current is None else dict(current),
+            depart_owner=owner,
+        )
+
+    async def _compute(self, ctx: PluginContext) -> None:
+        while True:
+            await self._dirty.wait()
+            self._dirty.clear()
+            got = self.inputs()
+            if got is None:
+                continue
+            own, peers = got
+            self.cycles.append(self._revision)
+            out = await ctx.in_process(compute_merge, own, peers, self.params)
+            res = self.result(out)
+            ctx.log.info(
+                "merge", accepted=out.accepted, order=out.order, reason=out.reason,
+                ms=round(out.compute_ms, 1), current=res.current is not None,
+            )  # fmt: skip
+            ctx.bus.publish(MERGE, res)
+
+    async def run(self, ctx: PluginContext) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._watch_map(ctx), name="merge-map")
+            tg.create_task(self._watch_center(ctx), name="merge-center")
+            tg.create_task(self._watch_peers(ctx), name="merge-peers")
+            tg.create_task(self._compute(ctx), name="merge-compute")

@@ -1,0 +1,159 @@
+"""Merge core: kernels against their references, synthetic rooms with known rotations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from merge_scenes import room, robot_map
+
+from robotd.merge import hough
+from robotd.merge.evidence import Evidence, flip_margin, tolerance_marks, tolerance_marks_py
+from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
+from robotd.merge.similarity import Prepared, agreement_counts_py, counts, scan
+from robotd.merge.verify import MergeParams, merge, superpose_codes
+
+
+def random_map(seed: int, shape: tuple[int, int] = (60, 70)) -> GridMap:
+    rng = np.random.default_rng(seed)
+    codes = rng.choice([UNKNOWN, FREE, OCC], size=shape, p=[0.3, 0.55, 0.15]).astype(np.uint8)
+    return GridMap(codes, 0.05, (-1.2, -1.6), (0.3, 0.1), 0.0, f"m{seed}")
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    theta=st.floats(-math.pi, math.pi),
+    tx=st.floats(-0.1, 0.1),
+    ty=st.floats(-0.1, 0.1),
+    roi=st.booleans(),
+)
+def test_agreement_kernel_matches_reference(
+    seed: int, theta: float, tx: float, ty: float, roi: bool
+) -> None:
+    a, b = random_map(seed), random_map(seed + 1, (50, 80))
+    pa, pb = Prepared.of(a, 2.0, 4.0), Prepared.of(b, 2.0, 4.0)
+    agr, dis = counts(pa, pb, theta, roi=roi, t=(tx, ty))
+    ref_agr, ref_dis = agreement_counts_py(a, b, theta, 1.0 if roi else 0.0, (tx, ty))
+    # the kernel computes in float32: a lookup exactly on a cell border may fall either way
+    assert abs(agr - ref_agr) <= 2 + 0.01 * ref_agr
+    assert abs(dis - ref_dis) <= 2 + 0.01 * ref_dis
+
+
+def test_scan_is_counts_at_each_angle() -> None:
+    a, b = random_map(1), random_map(2)
+    pa, pb = Prepared.of(a, 2.0, 4.0), Prepared.of(b, 2.0, 4.0)
+    angles = np.radians([0.0, 33.0, 181.0])
+    agr, dis = scan(pa, pb, angles)
+    for k, th in enumerate(angles):
+        assert (int(agr[k]), int(dis[k])) == counts(pa, pb, float(th), roi=True)
+
+
+def test_scan_refuses_points_beyond_the_raster() -> None:
+    a, b = random_map(1), random_map(2)
+    with pytest.raises(ValueError, match="beyond"):
+        counts(Prepared.of(a, 2.0, 4.0), Prepared.of(b, 2.0, 0.5), 0.3, roi=False)
+
+
+@pytest.mark.parametrize("r", [1, 2, 3])
+def test_tolerance_marks_match_reference(r: int) -> None:
+    codes = random_map(r).codes
+    assert np.array_equal(tolerance_marks(codes, r), tolerance_marks_py(codes, r))
+
+
+def test_hough_spectrum_matches_reference() -> None:
+    pts = np.random.default_rng(3).uniform(-2.5, 2.5, (300, 2))
+    got = hough.hough_spectrum(pts, 180, 0.05, 4.1)
+    assert np.allclose(got, hough.hough_spectrum_py(pts, 180, 0.05, 4.1))
+
+
+def test_hough_correlation_peaks_at_the_rotation() -> None:
+    rng = np.random.default_rng(4)
+    # a few line segments: the spectrum has distinct peaks
+    segs = [np.column_stack((np.linspace(-2, 2, 80), np.full(80, y))) for y in (-1.0, 0.4)]
+    segs.append(np.column_stack((np.full(60, 0.7), np.linspace(-1.5, 1.5, 60))))
+    segs.append(np.column_stack((np.linspace(-1, 1, 40), np.linspace(-1, 1, 40) * 0.4 + 1.2)))
+    b = np.vstack(segs) + rng.normal(0, 0.01, (260, 2))
+    th = math.radians(37.0)
+    a = b @ np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]).T
+    cc = hough.spectrum_correlation(
+        hough.hough_spectrum(a, 180, 0.05, 4.1), hough.hough_spectrum(b, 180, 0.05, 4.1)
+    )
+    assert int(np.argmax(cc)) in (36, 37, 38)
+
+
+def test_superposition_occupied_wins() -> None:
+    a = np.array([[UNKNOWN, FREE, OCC, FREE]], np.uint8)
+    b = np.array([[FREE, FREE, FREE, OCC]], np.uint8)
+    assert superpose_codes(a, b).tolist() == [[UNKNOWN, FREE, OCC, OCC]]
+
+
+FRAMES = [(0.0, 10.0), (120.0, -75.0), (240.0, 160.0)]
+"""(start angle on the circle, frame rotation) of three robots, degrees."""
+
+
+def truth(k: int) -> float:
+    return FRAMES[k][1] - FRAMES[0][1]
+
+
+def maps(objects: bool, n: int = 3, arc: float = 30.0) -> list[GridMap]:
+    w = room(objects)
+    return [robot_map(w, s, arc, 2.0, f, f"r{k}") for k, (s, f) in enumerate(FRAMES[:n])]
+
+
+def err_deg(rot: float, k: int) -> float:
+    return abs((math.degrees(rot) - truth(k) + 180.0) % 360.0 - 180.0)
+
+
+@pytest.mark.parametrize("method", ["similarity", "hough"])
+@pytest.mark.parametrize("n", [2, 3])
+def test_two_pillar_room_with_objects_merges_within_0_2_deg(method: str, n: int) -> None:
+    out = merge(maps(True, n), MergeParams(method=method))
+    assert out.accepted, out.reason
+    for k in range(1, n):
+        assert err_deg(out.rotations[f"r{k}"], k) <= 0.2
+
+
+def test_merge_without_translation_search_or_polish() -> None:
+    out = merge(maps(True), MergeParams(translation=0.0, polish=False))
+    assert out.accepted, out.reason
+    assert max(err_deg(out.rotations[f"r{k}"], k) for k in (1, 2)) <= 0.2
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_symmetric_room_without_objects_is_rejected(n: int) -> None:
+    out = merge(maps(False, n), MergeParams())
+    assert not out.accepted
+    assert "180" in out.reason
+
+
+def test_flip_evidence_favours_truth_only_with_objects() -> None:
+    for objects, expect_positive in ((True, True), (False, False)):
+        ms = maps(objects, 2)
+        ev = [Evidence.of(m, Prepared.of(m, 5.7).occ, 2, 3) for m in ms]
+        margin, _ = flip_margin(ev[0], ev[1], math.radians(truth(1)))
+        assert (margin >= 8) == expect_positive, margin
+
+
+def test_map_yaw_is_folded_into_the_rotation() -> None:
+    m0, m1 = maps(True, 2)
+    # the same grid, declared rotated by 20° in its map frame, needs 20° less
+    # the grid rotated by 20° in its map frame: the centre moves with it
+    yaw = math.radians(20.0)
+    cx, cy = m1.center_cells()
+    px, py = cx * m1.resolution, cy * m1.resolution
+    c, s = math.cos(yaw), math.sin(yaw)
+    center = (m1.origin[0] + c * px - s * py, m1.origin[1] + s * px + c * py)
+    m1_rot = GridMap(m1.codes, m1.resolution, m1.origin, center, yaw, "r1")
+    out = merge([m0, m1_rot], MergeParams())
+    assert out.accepted, out.reason
+    want = truth(1) - 20.0
+    assert abs((math.degrees(out.rotations["r1"]) - want + 180.0) % 360.0 - 180.0) <= 0.2
+
+
+def test_too_few_maps_is_an_error() -> None:
+    with pytest.raises(ValueError, match="two maps"):
+        merge(maps(True, 1), MergeParams())
