@@ -10,6 +10,7 @@ rejections between two correctly validated alignments have no consequences").
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 import time
 from dataclasses import dataclass
@@ -78,6 +79,8 @@ class MergePlugin(Plugin):
         self._revision = 0
         self.cycles: list[int] = []
         """Input revision each cycle started from (for tests and the log)."""
+        self.history: collections.deque[tuple[int, MergeResult]] = collections.deque(maxlen=16)
+        """The last results published, with the input revision each was computed from."""
 
     def _changed(self) -> None:
         self._revision += 1
@@ -151,6 +154,7 @@ class MergePlugin(Plugin):
                 "merge", accepted=out.accepted, order=out.order, reason=out.reason,
                 ms=round(out.compute_ms, 1), current=res.current is not None,
             )  # fmt: skip
+            self.history.append((self.cycles[-1], res))
             ctx.bus.publish(MERGE, res)
 
     async def run(self, ctx: PluginContext) -> None:

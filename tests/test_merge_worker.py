@@ -1,0 +1,96 @@
+"""The merge plugin on a real bus and process pool: coalescing and keeping the last good merge."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+
+import numpy as np
+from merge_scenes import room, robot_map
+
+from robotd.config import RobotConfig
+from robotd.frames import Pose2D
+from robotd.merge.grid import FREE, OCC, GridMap
+from robotd.merge.worker import MergePlugin, MergeTracker
+from robotd.messages import (
+    CENTER,
+    MAP,
+    MERGE,
+    PEER_STATE,
+    MergeResult,
+    OccupancyGrid,
+    PeerState,
+    SceneCenter,
+)
+from robotd.plugins import PluginContext
+
+
+def grid_of(m: GridMap, version: int) -> OccupancyGrid:
+    data = np.full(m.codes.shape, -1, np.int8)
+    data[m.codes == FREE] = 0
+    data[m.codes == OCC] = 100
+    return OccupancyGrid(0.0, m.resolution, Pose2D(m.origin[0], m.origin[1], 0.0), data, version)
+
+
+def peer(name: str, m: GridMap, seq: int) -> PeerState:
+    return PeerState(name, 0.0, seq, m.center, None, None, grid_of(m, seq))
+
+
+def test_tracker_keeps_good_merge_and_needs_two_contradicting_wins() -> None:
+    t = MergeTracker(confirmations=2)
+    assert t.update(False, {"b": 1.0}) is None
+    assert t.update(True, {"b": 1.0}) == {"b": 1.0}
+    assert t.update(False, {"b": 2.0}) == {"b": 1.0}  # a rejection never unsets
+    assert t.update(True, {"b": 1.01, "c": 0.5}) == {"b": 1.01, "c": 0.5}  # refinement
+    assert t.update(True, {"b": 1.01 + math.pi}) == {"b": 1.01, "c": 0.5}  # first win
+    assert t.update(False, {}) == {"b": 1.01, "c": 0.5}  # the row is broken
+    assert t.update(True, {"b": 1.01 + math.pi}) == {"b": 1.01, "c": 0.5}
+    assert t.update(True, {"b": 1.02 + math.pi}) == {"b": 1.02 + math.pi}  # second in a row
+
+
+async def next_merge(sub: object, plugin: MergePlugin, revision: int) -> MergeResult:
+    """Results until one computed from input revision >= revision."""
+    async with asyncio.timeout(60):
+        while True:
+            res: MergeResult = await sub.get()  # type: ignore[attr-defined]
+            if any(r is res and rev >= revision for rev, r in plugin.history):
+                return res
+
+
+async def test_worker_coalesces_and_keeps_last_good_merge(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    robot = robot_config()
+    ctx = make_ctx(robot, "merge")
+    plugin = MergePlugin(robot)
+    frames = [(0.0, 10.0), (120.0, -75.0)]
+    good = [robot_map(room(True), s, 30.0, 2.0, f, n) for (s, f), n in zip(frames, ("lyon", "nevers"))]
+    sym = robot_map(room(False), 120.0, 30.0, 2.0, -75.0, "nevers")
+    results = ctx.bus.subscribe(MERGE, mode="queue")
+    task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
+    try:
+        ctx.bus.publish(CENTER, SceneCenter(0.0, *good[0].center))
+        ctx.bus.publish(MAP, grid_of(good[0], 1))
+        for seq in range(1, 6):  # a burst: only the newest may be computed after the first
+            ctx.bus.publish(PEER_STATE, peer("nevers", good[1], seq))
+            await asyncio.sleep(0)
+        res = await next_merge(results, plugin, plugin._revision)
+        assert len(plugin.cycles) < 5
+        assert res.accepted, res.scores
+        assert res.current is not None and res.depart_owner == "lyon"
+        first = res.current["nevers"]
+        assert abs(math.degrees(first) - (-85.0)) <= 0.2
+        # a symmetric peer map is rejected; the good merge stays in use
+        ctx.bus.publish(PEER_STATE, peer("nevers", sym, 10))
+        res = await next_merge(results, plugin, plugin._revision)
+        assert not res.accepted
+        assert res.current == {"nevers": first}
+        assert res.depart_owner == "lyon"
+    finally:
+        task.cancel()
+        try:
+            await task
+        except asyncio.CancelledError:
+            pass
+        results.close()
