@@ -69,25 +69,25 @@ class SlamConfig(Section):
     ymin: float = -10.0
     xmax: float = 10.0
     ymax: float = 10.0
-    maxUrange: float = Field(8.0, gt=0.0)  # noqa: N815 - slam_gmapping's name
-    maxRange: float = Field(12.0, gt=0.0)  # noqa: N815
+    maxUrange: float = Field(8.0, gt=0.0)
+    maxRange: float = Field(12.0, gt=0.0)
     sigma: float = 0.05
-    kernelSize: int = Field(1, ge=0)  # noqa: N815
+    kernelSize: int = Field(1, ge=0)
     lstep: float = 0.05
     astep: float = 0.05
     iterations: int = Field(5, ge=0)
     lsigma: float = 0.075
     ogain: float = 3.0
     lskip: int = Field(0, ge=0)
-    minimumScore: float = 0.0  # noqa: N815
+    minimumScore: float = 0.0
     srr: float = 0.1
     srt: float = 0.2
     str: float = 0.1
     stt: float = 0.2
-    linearUpdate: float = 1.0  # noqa: N815
-    angularUpdate: float = 0.5  # noqa: N815
-    temporalUpdate: float = -1.0  # noqa: N815
-    resampleThreshold: float = 0.5  # noqa: N815
+    linearUpdate: float = 1.0
+    angularUpdate: float = 0.5
+    temporalUpdate: float = -1.0
+    resampleThreshold: float = 0.5
     llsamplerange: float = 0.01
     llsamplestep: float = 0.01
     lasamplerange: float = 0.005

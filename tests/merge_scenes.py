@@ -57,8 +57,9 @@ def observe(
     return codes
 
 
-def robot_map(world: np.ndarray, start_deg: float, arc_deg: float, radius: float,
-              frame_deg: float, name: str) -> GridMap:
+def robot_map(
+    world: np.ndarray, start_deg: float, arc_deg: float, radius: float, frame_deg: float, name: str
+) -> GridMap:
     """What a robot circling the centre sees over ±arc_deg about start_deg, expressed in a
     frame rotated by frame_deg about the centre (so frame_deg brings it into the world)."""
     angles = np.radians(start_deg + np.linspace(-arc_deg, arc_deg, 7))

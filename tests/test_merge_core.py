@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from merge_scenes import room, robot_map
+from merge_scenes import robot_map, room
 
 from robotd.merge import hough
 from robotd.merge.evidence import Evidence, flip_margin, tolerance_marks, tolerance_marks_py

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from merge_scenes import room, robot_map
+from merge_scenes import robot_map, room
 from PIL import Image
 
 from robotd.merge import offline
@@ -39,7 +39,9 @@ def test_map_roundtrip(tmp_path: Path, negate: bool) -> None:
     m = GridMap(codes, 0.05, (-1.0, 2.0), (0.5, 0.25), 0.0, "a")
     got = read_map(write_map(m, tmp_path, negate))
     assert np.array_equal(got.codes, codes)
-    assert got.origin == (-1.0, 2.0) and got.center == (0.5, 0.25) and got.name == "a"
+    assert got.origin == (-1.0, 2.0)
+    assert got.center == (0.5, 0.25)
+    assert got.name == "a"
 
 
 def test_map_file_errors_are_clean(tmp_path: Path) -> None:
@@ -72,14 +74,17 @@ def test_offline_json_and_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     png = tmp_path / "merged.png"
     assert run_cli([*paths, "--json", "--png", str(png)]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["accepted"] is True and out["method"] == "similarity"
+    assert out["accepted"] is True
+    assert out["method"] == "similarity"
     for k in (1, 2):
         want = frames[k][1] - frames[0][1]
         got = out["rotations_deg"][f"r{k}"]
         assert abs((got - want + 180.0) % 360.0 - 180.0) <= 0.2
-    assert isinstance(out["ms"], float) and "nu01" in out["scores"]
+    assert isinstance(out["ms"], float)
+    assert "nu01" in out["scores"]
     rgb = np.asarray(Image.open(png))
-    assert rgb.ndim == 3 and (rgb == 255).all(axis=2).any()  # free for all three: white
+    assert rgb.ndim == 3
+    assert (rgb == 255).all(axis=2).any()
 
 
 def test_offline_rejects_one_map(tmp_path: Path) -> None:
@@ -99,5 +104,6 @@ def test_offline_text_output(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     ]
     assert run_cli([*paths, "--method", "hough"]) == 0
     text = capsys.readouterr().out
-    assert text.startswith("rejected") and "r1:" in text
+    assert text.startswith("rejected")
+    assert "r1:" in text
     assert math.isfinite(float(text.split("r1:")[1].split("°")[0]))

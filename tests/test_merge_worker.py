@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 from collections.abc import Callable
 
 import numpy as np
-from merge_scenes import room, robot_map
+from merge_scenes import robot_map, room
 
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
@@ -65,7 +66,10 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
     ctx = make_ctx(robot, "merge")
     plugin = MergePlugin(robot)
     frames = [(0.0, 10.0), (120.0, -75.0)]
-    good = [robot_map(room(True), s, 30.0, 2.0, f, n) for (s, f), n in zip(frames, ("lyon", "nevers"))]
+    good = [
+        robot_map(room(True), s, 30.0, 2.0, f, n)
+        for (s, f), n in zip(frames, ("lyon", "nevers"), strict=False)
+    ]
     sym = robot_map(room(False), 120.0, 30.0, 2.0, -75.0, "nevers")
     results = ctx.bus.subscribe(MERGE, mode="queue")
     task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
@@ -78,7 +82,8 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
         res = await next_merge(results, plugin, plugin._revision)
         assert len(plugin.cycles) < 5
         assert res.accepted, res.scores
-        assert res.current is not None and res.depart_owner == "lyon"
+        assert res.current is not None
+        assert res.depart_owner == "lyon"
         first = res.current["nevers"]
         assert abs(math.degrees(first) - (-85.0)) <= 0.2
         # a symmetric peer map is rejected; the good merge stays in use
@@ -89,8 +94,6 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
         assert res.depart_owner == "lyon"
     finally:
         task.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError):
             await task
-        except asyncio.CancelledError:
-            pass
         results.close()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +24,8 @@ from numba import njit
 from robotd.merge.grid import FREE, OCC, GridMap
 
 FloatArray = npt.NDArray[np.float64]
+Points = npt.NDArray[np.floating[Any]]
+"""Centre-relative points, metres (float32 or float64)."""
 BoolArray = npt.NDArray[np.bool_]
 UInt8Array = npt.NDArray[np.uint8]
 
@@ -37,7 +40,8 @@ def window_count(mask: BoolArray, r: int) -> npt.NDArray[np.int64]:
     s = padded.cumsum(0).cumsum(1)
     k = 2 * r + 1
     h, w = mask.shape
-    return s[k : k + h, k : k + w] - s[0:h, k : k + w] - s[k : k + h, 0:w] + s[0:h, 0:w]
+    out = s[k : k + h, k : k + w] - s[0:h, k : k + w] - s[k : k + h, 0:w] + s[0:h, 0:w]
+    return np.asarray(out, np.int64)
 
 
 def tolerance_marks_py(codes: UInt8Array, r: int) -> UInt8Array:
@@ -45,7 +49,7 @@ def tolerance_marks_py(codes: UInt8Array, r: int) -> UInt8Array:
     k = (2 * r + 1) ** 2
     near = window_count(codes == OCC, r) > 0
     clear = window_count(codes == FREE, r) == k
-    return (near * NEAR + clear * CLEAR).astype(np.uint8)
+    return np.asarray(near * NEAR + clear * CLEAR, np.uint8)
 
 
 @njit(cache=True, nogil=True)
@@ -80,8 +84,8 @@ def tolerance_marks(codes: UInt8Array, r: int) -> UInt8Array:
 
 @njit(cache=True, nogil=True)
 def _mark_at(marks: UInt8Array, cx: float, cy: float, inv_res: float, x: float, y: float) -> int:
-    col = int(math.floor(cx + x * inv_res))
-    row = int(math.floor(cy + y * inv_res))
+    col = math.floor(cx + x * inv_res)
+    row = math.floor(cy + y * inv_res)
     if row < 0 or col < 0 or row >= marks.shape[0] or col >= marks.shape[1]:
         return 0
     return int(marks[row, col])
@@ -89,7 +93,7 @@ def _mark_at(marks: UInt8Array, cx: float, cy: float, inv_res: float, x: float, 
 
 @njit(cache=True, nogil=True)
 def breaking_mask(
-    pts: FloatArray, marks: UInt8Array, cx: float, cy: float, inv_res: float
+    pts: Points, marks: UInt8Array, cx: float, cy: float, inv_res: float
 ) -> BoolArray:
     """Occupied cells (centre-relative ``pts``) whose mirror about the centre is CLEAR."""
     out = np.zeros(pts.shape[0], np.bool_)
@@ -169,7 +173,7 @@ class Evidence:
     inv_res: float
 
     @classmethod
-    def of(cls, m: GridMap, occ: FloatArray, r_vote: int, r_mirror: int) -> Evidence:
+    def of(cls, m: GridMap, occ: Points, r_vote: int, r_mirror: int) -> Evidence:
         marks = tolerance_marks(m.codes, r_vote)
         cx, cy = m.center_cells()
         inv = 1.0 / m.resolution
@@ -178,7 +182,9 @@ class Evidence:
         return cls(marks, np.ascontiguousarray(occ[mask]), cx, cy, inv)
 
 
-def flip_margin(a: Evidence, b: Evidence, theta: float, t: tuple[float, float] = (0.0, 0.0)) -> tuple[int, int]:
+def flip_margin(
+    a: Evidence, b: Evidence, theta: float, t: tuple[float, float] = (0.0, 0.0)
+) -> tuple[int, int]:
     """(margin, votes) of θ over θ + 180° for B rotated into A."""
     return flip_margin_kernel(
         a.breaking, a.marks, a.cx, a.cy, a.inv_res, b.breaking, b.marks, b.cx, b.cy, b.inv_res,

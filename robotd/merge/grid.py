@@ -52,7 +52,7 @@ class GridMap:
         return int(self.codes.shape[1])
 
     def center_cells(self) -> tuple[float, float]:
-        """The centre in continuous grid coordinates (x = column, y = row; cell i spans [i, i+1))."""
+        """The centre in continuous grid coordinates (x column, y row; cell i spans [i, i+1))."""
         dx, dy = self.center[0] - self.origin[0], self.center[1] - self.origin[1]
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         return ((c * dx + s * dy) / self.resolution, (-s * dx + c * dy) / self.resolution)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -20,15 +21,17 @@ from numba import njit
 from robotd.merge.similarity import Candidate, Prepared, circular_peaks, omega, refine
 
 FloatArray = npt.NDArray[np.float64]
+Points = npt.NDArray[np.floating[Any]]
+"""Centre-relative points, metres (float32 or float64)."""
 
 N_THETA = 180
 """Spectrum bins over [0°, 180°): 1° each, as in the report."""
 
 
 @njit(cache=True, nogil=True)
-def hough_spectrum(pts: FloatArray, n_theta: int, rho_res: float, rho_max: float) -> FloatArray:
+def hough_spectrum(pts: Points, n_theta: int, rho_res: float, rho_max: float) -> FloatArray:
     """HS(k) = Σ_i H(i, k)² of the points (eq. 2.24), θ_k = k·180°/n_theta."""
-    n_rho = int(math.ceil(2.0 * rho_max / rho_res)) + 1
+    n_rho = math.ceil(2.0 * rho_max / rho_res) + 1
     acc = np.zeros(n_rho, np.float64)
     hs = np.zeros(n_theta, np.float64)
     for k in range(n_theta):
@@ -36,14 +39,14 @@ def hough_spectrum(pts: FloatArray, n_theta: int, rho_res: float, rho_max: float
         c, s = math.cos(th), math.sin(th)
         acc[:] = 0.0
         for p in range(pts.shape[0]):
-            i = int(math.floor((pts[p, 0] * c + pts[p, 1] * s + rho_max) / rho_res))
+            i = math.floor((pts[p, 0] * c + pts[p, 1] * s + rho_max) / rho_res)
             if 0 <= i < n_rho:
                 acc[i] += 1.0
         hs[k] = np.sum(acc * acc)
     return hs
 
 
-def hough_spectrum_py(pts: FloatArray, n_theta: int, rho_res: float, rho_max: float) -> FloatArray:
+def hough_spectrum_py(pts: Points, n_theta: int, rho_res: float, rho_max: float) -> FloatArray:
     """Plain-numpy reference of :func:`hough_spectrum` (tests compare the two)."""
     n_rho = math.ceil(2.0 * rho_max / rho_res) + 1
     th = np.pi * np.arange(n_theta) / n_theta
@@ -63,10 +66,10 @@ def spectrum_correlation(hs_a: FloatArray, hs_b: FloatArray) -> FloatArray:
     def norm(h: FloatArray) -> FloatArray:
         z = h - h.mean()
         n = float(np.linalg.norm(z))
-        return z / n if n > 0 else z
+        return np.asarray(z / n if n > 0 else z, np.float64)
 
     a, b = norm(hs_a), norm(hs_b)
-    return np.real(np.fft.ifft(np.fft.fft(a) * np.conj(np.fft.fft(b))))
+    return np.asarray(np.real(np.fft.ifft(np.fft.fft(a) * np.conj(np.fft.fft(b)))), np.float64)
 
 
 def align_hough(

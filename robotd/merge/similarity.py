@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +24,8 @@ from numba import njit
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 
 FloatArray = npt.NDArray[np.float64]
+Points = npt.NDArray[np.floating[Any]]
+"""Centre-relative points, metres (float32 or float64)."""
 IntArray = npt.NDArray[np.int64]
 F32Array = npt.NDArray[np.float32]
 UInt8Array = npt.NDArray[np.uint8]
@@ -92,7 +95,7 @@ def scan_agreement(
 def agreement_counts_py(
     a: GridMap, b: GridMap, theta: float, half: float, t: tuple[float, float] = (0.0, 0.0)
 ) -> tuple[int, int]:
-    """Plain-Python reference of :func:`scan_agreement` at one angle (tests check the kernel with it)."""
+    """Plain-Python reference of :func:`scan_agreement` at one angle, for the tests."""
     c, s = math.cos(theta), math.sin(theta)
     acx, acy = a.center_cells()
     bcx, bcy = b.center_cells()
@@ -120,7 +123,7 @@ def agreement_counts_py(
     return agr, dis
 
 
-def omega(agr: int | IntArray, dis: int | IntArray) -> FloatArray:
+def omega(agr: int | npt.NDArray[Any], dis: int | npt.NDArray[Any]) -> FloatArray:
     """ω̃ (eq. 3.11), 0 where nothing was counted."""
     agr_f = np.asarray(agr, np.float64)
     n = agr_f + np.asarray(dis, np.float64)
@@ -244,7 +247,7 @@ def shift_grid(half_width: float, step: float) -> list[tuple[float, float]]:
     """Translations (metres) of the square grid |tx|, |ty| <= half_width; (0, 0) if off."""
     if half_width <= 0.0:
         return [(0.0, 0.0)]
-    k = int(math.floor(half_width / step + 1e-9))
+    k = math.floor(half_width / step + 1e-9)
     g = step * np.arange(-k, k + 1)
     return [(float(x), float(y)) for x in g for y in g]
 
@@ -264,7 +267,7 @@ def refine(
     report's future work (§3.3.1, "imprecisions in the center coordinate").
     """
     n = round(span / step)
-    angles = theta0 + step * np.arange(-n, n + 1)
+    angles = np.asarray(theta0 + step * np.arange(-n, n + 1), np.float64)
     shifts = shift_grid(translation, t_step)
     best = Candidate(theta0, -1.0)
     for t in shifts:

@@ -98,8 +98,8 @@ def resample_codes(
             px = (j + 0.5 - ocx) * out_res - tx
             x = c * px + s * py
             y = -s * px + c * py
-            col = int(math.floor(cx + x * inv_res))
-            row = int(math.floor(cy + y * inv_res))
+            col = math.floor(cx + x * inv_res)
+            row = math.floor(cy + y * inv_res)
             if 0 <= row < codes.shape[0] and 0 <= col < codes.shape[1]:
                 out[i, j] = codes[row, col]
     return out
@@ -113,7 +113,9 @@ def superpose_codes(a: UInt8Array, b: UInt8Array) -> UInt8Array:
     return out
 
 
-def on_canvas(m: GridMap, half_cells: int, res: float, theta: float, t: tuple[float, float]) -> UInt8Array:
+def on_canvas(
+    m: GridMap, half_cells: int, res: float, theta: float, t: tuple[float, float]
+) -> UInt8Array:
     """``m`` rotated by theta (and shifted) onto a square canvas centred on the centre."""
     cx, cy = m.center_cells()
     n = 2 * half_cells
@@ -281,9 +283,7 @@ class Merger:
         base = {k: v.flip for k, v in h.pairs.items()}
         best: tuple[int, ...] = ()
         best_support = -math.inf
-        subsets = [
-            tuple(s) for r in range(n) for s in itertools.combinations(range(1, n), r)
-        ]
+        subsets = [tuple(s) for r in range(n) for s in itertools.combinations(range(1, n), r)]
         support = {}
         for s in subsets:
             # evidence of "h with the maps in s flipped" relative to h
@@ -296,9 +296,7 @@ class Merger:
                 best_support, best = sup, s
         margin = min((best_support - v for s, v in support.items() if s != best), default=0)
         if best:
-            thetas = tuple(
-                th + math.pi if k in best else th for k, th in enumerate(h.thetas)
-            )
+            thetas = tuple(th + math.pi if k in best else th for k, th in enumerate(h.thetas))
             h = Hypothesis(self.refine_all(thetas), h.order + "+flip", h.shifts)
             self.score(h)
         h.flip_margin = int(margin)
@@ -336,7 +334,7 @@ class Merger:
                 sign = 1.0 if k == b else -1.0
                 agr, dis = scan_pts(
                     self.prep[a], self.prep[a].occ, self.prep[b], self.prep[b].occ, 1e9,
-                    delta + sign * offsets, t,
+                    np.asarray(delta + sign * offsets, np.float64), t,
                 )  # fmt: skip
                 agr_sum += agr
                 n_sum += agr + dis
@@ -351,7 +349,10 @@ class Merger:
         out: list[Hypothesis] = []
         for h in hyps:
             if not any(
-                all(abs(wrap(x - y)) <= 2.0 * self.p.fine_step for x, y in zip(h.thetas, o.thetas))
+                all(
+                    abs(wrap(x - y)) <= 2.0 * self.p.fine_step
+                    for x, y in zip(h.thetas, o.thetas, strict=False)
+                )
                 for o in out
             ):
                 out.append(h)

@@ -51,7 +51,9 @@ class MergeTracker:
             return self.current
         if self.current is None or agree(self.current, rotations):
             # first merge, or a refinement (possibly with more peers) of the one in use
-            self.current = dict(rotations) if self.current is None else {**self.current, **rotations}
+            self.current = (
+                dict(rotations) if self.current is None else {**self.current, **rotations}
+            )
             self.pending, self.pending_wins = None, 0
             return self.current
         if self.pending is not None and agree(self.pending, rotations):
