@@ -55,29 +55,43 @@ def tolerance_marks_py(codes: UInt8Array, r: int) -> UInt8Array:
 @njit(cache=True, nogil=True)
 def tolerance_marks(codes: UInt8Array, r: int) -> UInt8Array:
     """NEAR where an occupied cell lies within r cells (Chebyshev), CLEAR where all the
-    (2r+1)² cells about it are free (outside the map counts as not free)."""
+    (2r+1)² cells about it are free (outside the map counts as not free).
+
+    Box counts by running sums along rows, then along columns: O(cells) for any r.
+    """
     h, w = codes.shape
     occ_rows = np.zeros((h, w), np.int32)
     free_rows = np.zeros((h, w), np.int32)
     for i in range(h):
+        no = 0
+        nf = 0
+        for j in range(min(r, w)):
+            no += codes[i, j] == OCC
+            nf += codes[i, j] == FREE
         for j in range(w):
-            no = 0
-            nf = 0
-            for jj in range(max(j - r, 0), min(j + r + 1, w)):
-                v = codes[i, jj]
-                no += v == OCC
-                nf += v == FREE
+            if j + r < w:
+                no += codes[i, j + r] == OCC
+                nf += codes[i, j + r] == FREE
+            if j - r - 1 >= 0:
+                no -= codes[i, j - r - 1] == OCC
+                nf -= codes[i, j - r - 1] == FREE
             occ_rows[i, j] = no
             free_rows[i, j] = nf
     full = (2 * r + 1) ** 2
     out = np.zeros((h, w), np.uint8)
-    for i in range(h):
-        for j in range(w):
-            no = 0
-            nf = 0
-            for ii in range(max(i - r, 0), min(i + r + 1, h)):
-                no += occ_rows[ii, j]
-                nf += free_rows[ii, j]
+    for j in range(w):
+        no = 0
+        nf = 0
+        for i in range(min(r, h)):
+            no += occ_rows[i, j]
+            nf += free_rows[i, j]
+        for i in range(h):
+            if i + r < h:
+                no += occ_rows[i + r, j]
+                nf += free_rows[i + r, j]
+            if i - r - 1 >= 0:
+                no -= occ_rows[i - r - 1, j]
+                nf -= free_rows[i - r - 1, j]
             out[i, j] = (NEAR if no > 0 else 0) | (CLEAR if nf == full else 0)
     return out
 

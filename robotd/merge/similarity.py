@@ -46,33 +46,38 @@ def scan_agreement(
     oa_y: float,
     inv_res_a: float,
     half: float,
-    angles: FloatArray,
-    tx: float,
-    ty: float,
+    poses: FloatArray,
 ) -> tuple[IntArray, IntArray]:
-    """(agr, dis) of eq. 3.11 for B rotated by each angle (and shifted by t) into A.
+    """(agr, dis) of eq. 3.11 for B brought into A by each pose (θ, tx, ty) of ``poses``.
 
     ``pa``/``pb`` are occupied cells relative to each centre (metres); ``flat_*`` are padded
-    code rasters (:class:`Lookup`) wide enough that no lookup leaves them, which keeps the
-    inner loops free of bounds checks and branches. The codes are chosen so that
+    code rasters (:class:`Prepared`) wide enough that no lookup leaves them, which keeps
+    the inner loops free of bounds checks and branches. The codes are chosen so that
     ``code >> 1`` is "occupied" and ``code & 1`` "free". Counting is limited to A's square
-    of half side ``half`` about the centre (``pa`` must already lie in it).
+    of half side ``half`` about the centre (``pa`` must already lie in it). A's cells go
+    into B by q = R(-θ)(p - t), B's into A by p = R(θ) q + t.
     """
-    n = angles.shape[0]
+    n = poses.shape[0]
     agr = np.zeros(n, np.int64)
     dis = np.zeros(n, np.int64)
-    ax = ((pa[:, 0] - np.float32(tx)) * np.float32(inv_res_b)).astype(np.float32)
-    ay = ((pa[:, 1] - np.float32(ty)) * np.float32(inv_res_b)).astype(np.float32)
+    ax = (pa[:, 0] * np.float32(inv_res_b)).astype(np.float32)
+    ay = (pa[:, 1] * np.float32(inv_res_b)).astype(np.float32)
     bx = (pb[:, 0] * np.float32(inv_res_a)).astype(np.float32)
     by = (pb[:, 1] * np.float32(inv_res_a)).astype(np.float32)
     h = np.float32(half * inv_res_a)
-    sx = np.float32(tx * inv_res_a)
-    sy = np.float32(ty * inv_res_a)
-    obx, oby = np.float32(ob_x), np.float32(ob_y)
-    oax, oay = np.float32(oa_x), np.float32(oa_y)
     for i in range(n):
-        c = np.float32(math.cos(angles[i]))
-        s = np.float32(math.sin(angles[i]))
+        cf = math.cos(poses[i, 0])
+        sf = math.sin(poses[i, 0])
+        c = np.float32(cf)
+        s = np.float32(sf)
+        # the shift folded into the raster offsets (cells of the raster looked up)
+        txb, tyb = poses[i, 1] * inv_res_b, poses[i, 2] * inv_res_b
+        obx = np.float32(ob_x - (cf * txb + sf * tyb))
+        oby = np.float32(ob_y - (-sf * txb + cf * tyb))
+        sx = np.float32(poses[i, 1] * inv_res_a)
+        sy = np.float32(poses[i, 2] * inv_res_a)
+        oax = np.float32(oa_x) + sx
+        oay = np.float32(oa_y) + sy
         g = 0
         d = 0
         for k in range(ax.shape[0]):
@@ -82,9 +87,9 @@ def scan_agreement(
             g += v >> 1
             d += v & 1
         for k in range(bx.shape[0]):
-            x = c * bx[k] - s * by[k] + sx
-            y = s * bx[k] + c * by[k] + sy
-            inside = (abs(x) <= h) & (abs(y) <= h)
+            x = c * bx[k] - s * by[k]
+            y = s * bx[k] + c * by[k]
+            inside = (abs(x + sx) <= h) & (abs(y + sy) <= h)
             v = flat_a[int(oay + y) * width_a + int(oax + x)]
             d += (v & 1) * inside
         agr[i] = g
@@ -157,7 +162,7 @@ class Prepared:
     ``reach`` those within the ROI's circumcircle (the B side: what can rotate into it),
     ``occ`` all of them (whole-map verification); float32 metres about the centre.
     The raster covers ``radius`` about the centre, so lookups of points up to that far
-    need no bounds checks (:func:`scan` refuses points that could reach farther).
+    need no bounds checks (:func:`scan_poses` refuses points that could reach farther).
     """
 
     map: GridMap
@@ -171,6 +176,8 @@ class Prepared:
     roi: F32Array
     reach: F32Array
     half: float
+    occ_r: float
+    reach_r: float
 
     @classmethod
     def of(cls, m: GridMap, roi_size: float, radius: float | None = None) -> Prepared:
@@ -181,38 +188,46 @@ class Prepared:
         near = np.hypot(occ[:, 0], occ[:, 1]) <= half * math.sqrt(2.0) + m.resolution
         radius = max(radius if radius is not None else m.extent(), half * math.sqrt(2.0))
         raster, ox, oy = padded_raster(m, radius)
+        reach = np.ascontiguousarray(occ[near])
         return cls(
             m, raster.ravel(), raster.shape[1], ox, oy, 1.0 / m.resolution, radius,
-            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]),
-            np.ascontiguousarray(occ[near]), half,
+            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach, half,
+            _norm_max(occ), _norm_max(reach),
         )  # fmt: skip
 
 
-def scan_pts(
-    a: Prepared,
-    pa: F32Array,
-    b: Prepared,
-    pb: F32Array,
-    half: float,
-    angles: FloatArray,
-    t: tuple[float, float] = (0.0, 0.0),
+def scan_poses(
+    a: Prepared, b: Prepared, poses: FloatArray, *, roi: bool
 ) -> tuple[IntArray, IntArray]:
-    """(agr, dis) of B's ``pb`` and A's ``pa`` for each angle, after the bounds check."""
-    shift = math.hypot(*t)
-    if _norm_max(pa) + shift > b.radius or _norm_max(pb) + shift > a.radius:
+    """(agr, dis) of B brought into A by each (θ, tx, ty), on A's ROI or the whole maps."""
+    poses = np.ascontiguousarray(poses, np.float64).reshape(-1, 3)
+    shift = float(np.max(np.hypot(poses[:, 1], poses[:, 2]))) if len(poses) else 0.0
+    pa, pa_r, pb, pb_r, half = (
+        (a.roi, a.half * math.sqrt(2.0), b.reach, b.reach_r, a.half)
+        if roi
+        else (a.occ, a.occ_r, b.occ, b.occ_r, 1e9)
+    )
+    if pa_r + shift > b.radius or pb_r + shift > a.radius:
         raise ValueError("points reach beyond the prepared raster; prepare with a larger radius")
     return scan_agreement(
         pa, b.flat, b.width, b.ox, b.oy, b.inv_res, pb, a.flat, a.width, a.ox, a.oy, a.inv_res,
-        half, np.ascontiguousarray(angles, np.float64), t[0], t[1],
+        half, poses,
     )  # fmt: skip
+
+
+def poses_of(angles: FloatArray, t: tuple[float, float] = (0.0, 0.0)) -> FloatArray:
+    """(θ, tx, ty) rows for angles at one shift."""
+    out = np.empty((len(angles), 3))
+    out[:, 0] = angles
+    out[:, 1], out[:, 2] = t
+    return out
 
 
 def counts(
     a: Prepared, b: Prepared, theta: float, *, roi: bool, t: tuple[float, float] = (0.0, 0.0)
 ) -> tuple[int, int]:
-    """(agr, dis) of B rotated by theta into A, on the ROI or on the whole maps."""
-    pa, pb, half = (a.roi, b.reach, a.half) if roi else (a.occ, b.occ, 1e9)
-    agr, dis = scan_pts(a, pa, b, pb, half, np.array([theta]), t)
+    """(agr, dis) of B rotated by theta (and shifted by t) into A."""
+    agr, dis = scan_poses(a, b, np.array([[theta, t[0], t[1]]]), roi=roi)
     return int(agr[0]), int(dis[0])
 
 
@@ -220,7 +235,7 @@ def scan(
     a: Prepared, b: Prepared, angles: FloatArray, t: tuple[float, float] = (0.0, 0.0)
 ) -> tuple[IntArray, IntArray]:
     """(agr, dis) on A's ROI for each angle (the brute-force search)."""
-    return scan_pts(a, a.roi, b, b.reach, a.half, angles, t)
+    return scan_poses(a, b, poses_of(angles, t), roi=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,14 +284,10 @@ def refine(
     n = round(span / step)
     angles = np.asarray(theta0 + step * np.arange(-n, n + 1), np.float64)
     shifts = shift_grid(translation, t_step)
-    best = Candidate(theta0, -1.0)
-    for t in shifts:
-        agr, dis = scan(a, b, angles, t)
-        sc = omega(agr, dis)
-        i = int(np.argmax(sc))
-        if sc[i] > best.roi_score:
-            best = Candidate(float(angles[i]), float(sc[i]), t)
-    return best
+    poses = np.vstack([poses_of(angles, t) for t in shifts])
+    agr, dis = scan_poses(a, b, poses, roi=True)
+    i = int(np.argmax(omega(agr, dis)))
+    return Candidate(float(poses[i, 0]), float(omega(agr[i], dis[i])), (poses[i, 1], poses[i, 2]))
 
 
 def coarse_angles(step: float) -> FloatArray:

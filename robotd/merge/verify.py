@@ -36,8 +36,9 @@ from robotd.merge.similarity import (
     align_similarity,
     counts,
     omega,
+    poses_of,
     refine,
-    scan_pts,
+    scan_poses,
     shift_grid,
 )
 
@@ -253,12 +254,11 @@ class Merger:
         key = (i, j, round(math.degrees(wrap(delta)) * 10.0))
         hit = self._pairs.get(key)
         if hit is None:
-            best = (-1.0, 0, (0.0, 0.0))
-            for t in self.shifts:
-                agr, dis = counts(self.prep[i], self.prep[j], delta, roi=False, t=t)
-                nu = float(omega(agr, dis))
-                if nu > best[0]:
-                    best = (nu, agr + dis, t)
+            poses = np.array([[delta, tx, ty] for tx, ty in self.shifts])
+            agr, dis = scan_poses(self.prep[i], self.prep[j], poses, roi=False)
+            nu = omega(agr, dis)
+            k = int(np.argmax(nu))
+            best = (float(nu[k]), int(agr[k] + dis[k]), (float(poses[k, 1]), float(poses[k, 2])))
             fm, votes = flip_margin(self.evidence[i], self.evidence[j], delta, best[2])
             hit = Pair(best[0], best[1], fm, votes, best[2])
             self._pairs[key] = hit
@@ -332,10 +332,8 @@ class Merger:
                 delta = thetas[b] - thetas[a]
                 t = self.pair(a, b, delta).t
                 sign = 1.0 if k == b else -1.0
-                agr, dis = scan_pts(
-                    self.prep[a], self.prep[a].occ, self.prep[b], self.prep[b].occ, 1e9,
-                    np.asarray(delta + sign * offsets, np.float64), t,
-                )  # fmt: skip
+                angles = np.asarray(delta + sign * offsets, np.float64)
+                agr, dis = scan_poses(self.prep[a], self.prep[b], poses_of(angles, t), roi=False)
                 agr_sum += agr
                 n_sum += agr + dis
             thetas[k] += float(offsets[int(np.argmax(omega(agr_sum, n_sum - agr_sum)))])
