@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from merge_scenes import robot_map, room
 
 from robotd.merge import hough
 from robotd.merge.evidence import Evidence, flip_margin, tolerance_marks, tolerance_marks_py
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.similarity import Prepared, agreement_counts_py, counts, scan
+from robotd.merge.synthetic import robot_map, room
 from robotd.merge.verify import MergeParams, merge, superpose_codes
 
 

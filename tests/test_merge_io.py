@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from merge_scenes import robot_map, room
 from PIL import Image
 
 from robotd.merge import offline
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.mapfile import MapFileError, read_map
+from robotd.merge.synthetic import robot_map, room
 
 
 def write_map(m: GridMap, folder: Path, negate: bool = False) -> Path:

@@ -8,11 +8,11 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from merge_scenes import robot_map, room
 
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.merge.grid import FREE, OCC, GridMap
+from robotd.merge.synthetic import robot_map, room
 from robotd.merge.worker import MergePlugin, MergeTracker
 from robotd.messages import (
     CENTER,
