@@ -64,7 +64,13 @@ def scan_agreement(
     ay = (pa[:, 1] * np.float32(inv_res_b)).astype(np.float32)
     bx = (pb[:, 0] * np.float32(inv_res_a)).astype(np.float32)
     by = (pb[:, 1] * np.float32(inv_res_a)).astype(np.float32)
+    # per pose: first the raster indices (a loop the compiler vectorises), then the lookups
+    ia = np.empty(ax.shape[0], np.int32)
+    ib = np.empty(bx.shape[0], np.int32)
+    mb = np.empty(bx.shape[0], np.uint8)
     h = np.float32(half * inv_res_a)
+    wb = np.int32(width_b)
+    wa = np.int32(width_a)
     for i in range(n):
         cf = math.cos(poses[i, 0])
         sf = math.sin(poses[i, 0])
@@ -78,20 +84,22 @@ def scan_agreement(
         sy = np.float32(poses[i, 2] * inv_res_a)
         oax = np.float32(oa_x) + sx
         oay = np.float32(oa_y) + sy
-        g = 0
-        d = 0
         for k in range(ax.shape[0]):
-            col = int(obx + c * ax[k] + s * ay[k])
-            row = int(oby - s * ax[k] + c * ay[k])
-            v = flat_b[row * width_b + col]
-            g += v >> 1
-            d += v & 1
+            row = np.int32(oby - s * ax[k] + c * ay[k])
+            ia[k] = row * wb + np.int32(obx + c * ax[k] + s * ay[k])
         for k in range(bx.shape[0]):
             x = c * bx[k] - s * by[k]
             y = s * bx[k] + c * by[k]
-            inside = (abs(x + sx) <= h) & (abs(y + sy) <= h)
-            v = flat_a[int(oay + y) * width_a + int(oax + x)]
-            d += (v & 1) * inside
+            mb[k] = (abs(x + sx) <= h) & (abs(y + sy) <= h)
+            ib[k] = np.int32(oay + y) * wa + np.int32(oax + x)
+        g = 0
+        d = 0
+        for k in range(ia.shape[0]):
+            v = flat_b[ia[k]]
+            g += v >> 1
+            d += v & 1
+        for k in range(ib.shape[0]):
+            d += flat_a[ib[k]] & mb[k]
         agr[i] = g
         dis[i] = d
     return agr, dis

@@ -45,6 +45,8 @@ from robotd.merge.similarity import (
 UInt8Array = npt.NDArray[np.uint8]
 
 TWO_PI = 2.0 * math.pi
+POLISH_SLACK_NU = 0.15
+POLISH_SLACK_N = 0.7
 
 
 def wrap(angle: float) -> float:
@@ -193,9 +195,11 @@ class Merger:
         """Best rotation of B into A on A's ROI, by the configured method."""
         p = self.p
         if p.method == "hough":
+            # candidates are ranked on the whole maps; a superposition only exists on its ROI
+            whole = a in self.prep and b in self.prep
             cands = hough.align_hough(
                 a, b, fine_step=p.fine_step, fine_span=p.fine_span,
-                verify=lambda th: counts(a, b, th, roi=False),
+                verify=lambda th: counts(a, b, th, roi=not whole),
             )  # fmt: skip
         else:
             cands = align_similarity(
@@ -208,7 +212,8 @@ class Merger:
         """Map j rotated into map i and superposed with it, over i's ROI disc."""
         half = 0.5 * self.p.roi_size * math.sqrt(2.0) + 2.0 * self.maps[i].resolution
         s = superpose(self.maps[i], self.maps[j], c.theta, c.t, half)
-        return Prepared.of(s, self.p.roi_size, self.radius)
+        # only its ROI is ever looked up, so its raster need not reach farther
+        return Prepared.of(s, self.p.roi_size, half)
 
     def hypotheses(self) -> list[Hypothesis]:
         """The three orders of eq. 3.10 for three maps; trees of pairwise alignments for any N."""
@@ -356,6 +361,15 @@ class Merger:
                 out.append(h)
         return out
 
+    def promising(self, h: Hypothesis) -> bool:
+        """Worth polishing: a ±1° polish can lift ν a little, never a flip or a wrong angle,
+        so hypotheses far below the thresholds or losing to a flip are left as they are."""
+        p = self.p
+        return h.flip_margin >= p.flip_min and all(
+            v.nu >= p.nu_min - POLISH_SLACK_NU and v.n >= p.n_min * POLISH_SLACK_N
+            for v in h.pairs.values()
+        )
+
     def check(self, h: Hypothesis) -> None:
         p = self.p
         bad = [
@@ -377,9 +391,9 @@ class Merger:
 
     def run(self) -> tuple[Hypothesis, list[Hypothesis]]:
         """The chosen hypothesis (accepted or the best rejected) and all scored ones."""
-        hyps = [self.resolve_flips(h) for h in self.hypotheses()]
+        hyps = self.distinct([self.resolve_flips(h) for h in self.distinct(self.hypotheses())])
         if self.p.polish:
-            hyps = [self.polish(self.polish(h)) for h in self.distinct(hyps)]
+            hyps = [self.polish(self.polish(h)) if self.promising(h) else h for h in hyps]
         for h in hyps:
             self.check(h)
         ranked = sorted(hyps, key=lambda h: (h.accepted, h.nu_sum), reverse=True)

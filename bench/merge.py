@@ -1,0 +1,256 @@
+"""Map-merge benchmark (§3.3): cycle time against a dense implementation, and accuracy.
+
+    /work/venv/bin/python bench/merge.py [--cases DIR] [--repeats 5] [--dense-cases 12]
+
+* time: the full three-robot cycle (three orders of eq. 3.10, two alignments each, coarse
+  1° + fine 0.1°, flip evidence, whole-map verification and polish) on the dev cases with
+  three robots, median per case; in the same run the same cycle with a straightforward
+  dense alignment (the whole ROI image rotated with numpy for every angle) on a subset,
+  and the ratio of the two medians. The machine is shared: figures are noisy.
+* accuracy: false accepts, true-accept rate and rotation error on the dev cases (unpacked
+  into a cache dir when absent), split into a tuning half (arc levels 5/20/45°) and a
+  held-out half (10/30/60°), with and without the translation search; and on synthetic
+  rooms generated here with known rotations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import tarfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from robotd.config import MergeConfig
+from robotd.merge.grid import FREE, OCC, GridMap
+from robotd.merge.mapfile import read_map
+from robotd.merge.similarity import Candidate, Prepared
+from robotd.merge.synthetic import robot_map, room
+from robotd.merge.verify import MergeParams, Merger, merge, on_canvas, params_from, wrap
+
+TARBALL = Path("/work/shared/merge-cases/dev-cases.tar.gz")
+TOL_DEG = 2.0
+TUNE_ARCS = {5, 20, 45}
+
+
+def ensure_cases(folder: Path, tarball: Path) -> Path:
+    """The dev cases, unpacked from the tarball into ``folder`` on first use."""
+    if not any(folder.glob("*/truth.json")):
+        folder.mkdir(parents=True, exist_ok=True)
+        print(f"unpacking {tarball} into {folder}", file=sys.stderr)
+        with tarfile.open(tarball) as tar:
+            tar.extractall(folder, filter="data")
+    return folder
+
+
+def load_cases(folder: Path) -> list[tuple[str, list[GridMap], dict[str, object]]]:
+    out = []
+    for t in sorted(folder.glob("*/truth.json")):
+        truth = json.loads(t.read_text())
+        maps = [read_map(t.parent / f"{r}.yaml") for r in truth["robots"]]
+        out.append((t.parent.name, maps, truth))
+    return out
+
+
+def synthetic_cases(n: int, seed: int) -> list[tuple[str, list[GridMap], dict[str, object]]]:
+    """Rooms with and without asymmetric objects, 2 or 3 robots, random frames and arcs,
+    centre error 0/3/8 cm; label positive with objects, negative without."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        objects = k % 4 != 3
+        robots = 3 if k % 2 == 0 else 2
+        arc = float(rng.choice([10.0, 20.0, 30.0, 45.0, 60.0]))
+        err = float(rng.choice([0.0, 0.03, 0.08]))
+        world = room(objects)
+        start0 = float(rng.uniform(0, 360))
+        frames = rng.uniform(-180, 180, robots)
+        maps = []
+        for r in range(robots):
+            a = rng.uniform(0, 2 * math.pi)
+            maps.append(
+                robot_map(
+                    world,
+                    start0 + 120.0 * r,
+                    arc,
+                    float(rng.uniform(1.4, 2.3)),
+                    float(frames[r]),
+                    f"r{r}",
+                    (err * math.cos(a), err * math.sin(a)),
+                )
+            )
+        rot = {f"r{r}": float(frames[r] - frames[0]) for r in range(1, robots)}
+        label = "positive" if objects else "negative"
+        out.append((f"syn{k:03d}", maps, {"rotations_deg": rot, "label": label, "arc": arc}))
+    return out
+
+
+def judge(
+    truth: dict[str, object], accepted: bool, rotations: dict[str, float]
+) -> tuple[str, float]:
+    rot = truth["rotations_deg"]
+    assert isinstance(rot, dict)
+    err = max(abs(math.degrees(wrap(math.radians(rotations[k] - v)))) for k, v in rot.items())
+    label = truth["label"]
+    if not accepted:
+        return {"positive": "MISS", "negative": "CR"}.get(str(label), "REJ"), err
+    if err > TOL_DEG:
+        return "FA", err
+    return ("TA" if label == "positive" else "OK"), err
+
+
+def evaluate(
+    cases: list[tuple[str, list[GridMap], dict[str, object]]], params: MergeParams
+) -> dict[str, float]:
+    outcomes, errs, ms = [], [], []
+    for _name, maps, truth in cases:
+        out = merge(maps, params)
+        oc, err = judge(truth, out.accepted, {k: math.degrees(v) for k, v in out.rotations.items()})
+        outcomes.append(oc)
+        ms.append(out.compute_ms)
+        if oc == "TA":
+            errs.append(err)
+    pos = sum(1 for _, _, t in cases if t["label"] == "positive")
+    return {
+        "cases": len(cases),
+        "positives": pos,
+        "FA": outcomes.count("FA"),
+        "TA": outcomes.count("TA"),
+        "ta_rate": outcomes.count("TA") / max(pos, 1),
+        "err_med_deg": statistics.median(errs) if errs else math.nan,
+        "err_max_deg": max(errs) if errs else math.nan,
+        "ms_med": statistics.median(ms),
+    }
+
+
+class DenseMerger(Merger):
+    """The same cycle with the straightforward alignment: B's whole ROI image rotated for
+    every angle (numpy, nearest cell), ω̃ counted over all ROI cells."""
+
+    def align(self, a: Prepared, b: Prepared) -> Candidate:
+        p = self.p
+        res = a.map.resolution
+        half_cells = math.ceil(p.roi_size / 2 / res)
+        roi_a = on_canvas(a.map, half_cells, res, 0.0, (0.0, 0.0))
+        ao, af = roi_a == OCC, roi_a == FREE
+        n = 2 * half_cells
+        x = (np.arange(n) + 0.5 - half_cells) * res
+        px, py = np.meshgrid(x, x)
+        cx, cy = b.map.center_cells()
+        codes = b.map.codes
+
+        def score(theta: float) -> float:
+            c, s = math.cos(theta), math.sin(theta)
+            col = np.floor(cx + (c * px + s * py) / b.map.resolution).astype(np.int64)
+            row = np.floor(cy + (-s * px + c * py) / b.map.resolution).astype(np.int64)
+            ok = (row >= 0) & (row < codes.shape[0]) & (col >= 0) & (col < codes.shape[1])
+            img = np.zeros(px.shape, np.uint8)
+            img[ok] = codes[row[ok], col[ok]]
+            bo = img == OCC
+            agr = np.count_nonzero(ao & bo)
+            dis = np.count_nonzero(ao & (img == FREE)) + np.count_nonzero(af & bo)
+            return agr / (agr + dis) if agr + dis else 0.0
+
+        coarse = np.arange(0.0, 2 * math.pi - 1e-9, p.coarse_step)
+        best = float(coarse[int(np.argmax([score(t) for t in coarse]))])
+        k = round(p.fine_span / p.fine_step)
+        fine = best + p.fine_step * np.arange(-k, k + 1)
+        sc = [score(float(t)) for t in fine]
+        i = int(np.argmax(sc))
+        return Candidate(float(fine[i]), sc[i])
+
+
+def time_cycles(
+    cases: list[tuple[str, list[GridMap], dict[str, object]]],
+    params: MergeParams,
+    repeats: int,
+    cls: type[Merger] = Merger,
+) -> tuple[list[float], list[float]]:
+    """Median per case of (whole cycle incl. map preparation, cycle with maps prepared)."""
+    full, prepared = [], []
+    for _name, maps, _t in cases:
+        f, p = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            m = cls(maps, params)
+            t1 = time.perf_counter()
+            m.run()
+            t2 = time.perf_counter()
+            f.append((t2 - t0) * 1e3)
+            p.append((t2 - t1) * 1e3)
+        full.append(statistics.median(f))
+        prepared.append(statistics.median(p))
+    return full, prepared
+
+
+def line(name: str, r: dict[str, float]) -> str:
+    return (
+        f"{name:34s} cases={r['cases']:3.0f} pos={r['positives']:3.0f} FA={r['FA']:2.0f} "
+        f"TA={r['TA']:3.0f} TA-rate={r['ta_rate']:.3f} err_med={r['err_med_deg']:.2f}° "
+        f"err_max={r['err_max_deg']:.2f}° ms_med={r['ms_med']:.1f}"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cases", type=Path, default=Path.home() / ".cache/robotd/merge-cases")
+    ap.add_argument("--tarball", type=Path, default=TARBALL)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--dense-cases", type=int, default=12)
+    ap.add_argument("--synthetic", type=int, default=40)
+    args = ap.parse_args()
+
+    params = params_from(MergeConfig())
+    cases = load_cases(ensure_cases(args.cases, args.tarball))
+    warm = [m for _, m, _ in cases[:1]]
+    merge(warm[0], params)  # numba: load the compiled kernels before timing
+    merge(warm[0], replace(params, method="hough"))
+
+    print("== cycle time (three robots; machine shared by other jobs: noisy)")
+    three = [c for c in cases if len(c[1]) == 3]
+    full, prep = time_cycles(three, params, args.repeats)
+    print(f"ours  : {len(three)} cases x {args.repeats}: median cycle {statistics.median(prep):.2f} ms "
+          f"with maps prepared, {statistics.median(full):.2f} ms including map preparation "
+          f"(p90 {np.percentile(prep, 90):.2f} / {np.percentile(full, 90):.2f} ms)")  # fmt: skip
+    hough_full, hough_prep = time_cycles(three, replace(params, method="hough"), args.repeats)
+    print(f"hough : median cycle {statistics.median(hough_prep):.2f} ms prepared, "
+          f"{statistics.median(hough_full):.2f} ms incl. preparation")  # fmt: skip
+    step = max(len(three) // args.dense_cases, 1)
+    subset = three[::step][: args.dense_cases]
+    _d_full, d_prep = time_cycles(subset, params, 1, DenseMerger)
+    _o_full, o_prep = time_cycles(subset, params, args.repeats)
+    print(f"dense : {len(subset)} cases: median cycle {statistics.median(d_prep):.1f} ms "
+          f"(ours on the same cases {statistics.median(o_prep):.2f} ms): "
+          f"ratio {statistics.median(d_prep) / statistics.median(o_prep):.0f}x")  # fmt: skip
+
+    print("== accuracy on the dev cases (2° tolerance)")
+    tune = [c for c in cases if int(str(c[0]).rsplit("_a", 1)[1]) in TUNE_ARCS]
+    held = [c for c in cases if int(str(c[0]).rsplit("_a", 1)[1]) not in TUNE_ARCS]
+    for name, p in (
+        ("similarity", params),
+        ("similarity, no translation", replace(params, translation=0.0)),
+        ("similarity, no polish", replace(params, polish=False)),
+        ("hough", replace(params, method="hough")),
+    ):
+        print(line(f"{name} [all]", evaluate(cases, p)))
+        if name == "similarity":
+            print(line(f"{name} [tuning half]", evaluate(tune, p)))
+            print(line(f"{name} [held-out half]", evaluate(held, p)))
+
+    print("== accuracy on synthetic rooms generated here")
+    syn = synthetic_cases(args.synthetic, seed=11)
+    print(line("similarity [synthetic]", evaluate(syn, params)))
+    print(line("hough [synthetic]", evaluate(syn, replace(params, method="hough"))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
