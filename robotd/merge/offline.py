@@ -3,7 +3,8 @@
 Each YAML carries the extra key ``center: [x, y]`` (metres, that map's frame). ``--json``
 prints one object: ``accepted``, ``rotations_deg`` (the angle bringing each map into the
 first map's frame about the centres, counter-clockwise positive, keyed by file stem),
-``scores``, ``method``, ``ms`` (merge compute time, loading excluded). ``--png`` writes the
+``scores``, ``method``, ``ms`` (merge compute time; file reading and the one-off loading
+of the compiled kernels, ``load_ms``, excluded). ``--png`` writes the
 merged map in the colours of Fig. 3.15.
 """
 
@@ -53,7 +54,7 @@ def merged_png(maps: list[GridMap], rotations: list[float], path: Path) -> None:
 def main(args: argparse.Namespace) -> int:
     from robotd.config import MergeConfig
     from robotd.merge.mapfile import MapFileError, read_map
-    from robotd.merge.verify import merge, params_from
+    from robotd.merge.verify import merge, params_from, warm_up
 
     if len(args.maps) < 2:
         print("robotd merge: need at least two maps", file=sys.stderr)
@@ -69,6 +70,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     cfg = MergeConfig()
     params = params_from(cfg, method=args.method, translation=args.translation)
+    load_ms = warm_up(params)
     out = merge(maps, params)
     if args.png is not None:
         merged_png(maps, [0.0, *(out.rotations[m.name] for m in maps[1:])], args.png)
@@ -81,6 +83,7 @@ def main(args: argparse.Namespace) -> int:
             "order": out.order,
             "reason": out.reason,
             "ms": round(out.compute_ms, 3),
+            "load_ms": round(load_ms, 1),
         }))  # fmt: skip
     else:
         verdict = "accepted" if out.accepted else f"rejected ({out.reason})"

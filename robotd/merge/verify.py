@@ -457,3 +457,16 @@ def params_from(
         vote_cells=cfg.vote_cells,
         mirror_cells=cfg.mirror_cells,
     )
+
+
+def warm_up(params: MergeParams) -> float:
+    """Merge three tiny maps once so that numba has loaded every kernel (ms spent); a cold
+    process otherwise pays that inside its first real merge."""
+    t0 = time.perf_counter()
+    codes = np.full((24, 24), FREE, np.uint8)
+    codes[[0, -1], :] = OCC
+    codes[:, [0, -1]] = OCC
+    codes[5:8, 14:17] = OCC
+    tiny = [GridMap(codes, 0.05, (0.0, 0.0), (0.6, 0.6), 0.0, f"w{k}") for k in range(3)]
+    merge(tiny, params)
+    return (time.perf_counter() - t0) * 1000.0
