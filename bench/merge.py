@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import sys
 import tarfile
@@ -34,7 +35,15 @@ from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.mapfile import read_map
 from robotd.merge.similarity import Candidate, Prepared
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.verify import MergeParams, Merger, merge, on_canvas, params_from, wrap
+from robotd.merge.verify import (
+    MergeParams,
+    Merger,
+    merge,
+    on_canvas,
+    params_from,
+    warm_up,
+    wrap,
+)
 
 TARBALL = Path("/work/shared/merge-cases/dev-cases.tar.gz")
 TOL_DEG = 2.0
@@ -168,6 +177,26 @@ class DenseMerger(Merger):
         return Candidate(float(fine[i]), sc[i])
 
 
+def tune_thresholds(
+    train: list[tuple[str, list[GridMap], dict[str, object]]],
+    test: list[tuple[str, list[GridMap], dict[str, object]]],
+    base: MergeParams,
+) -> tuple[MergeParams, dict[str, float], dict[str, float]]:
+    """Grid-search ν_min, n_min, flip_min on ``train`` (no false accept, then most true
+    accepts, then the strictest), and score the choice on ``test``."""
+    best: tuple[tuple[bool, int, float, int, int], MergeParams, dict[str, float]] | None = None
+    for nu in (0.30, 0.35, 0.40, 0.45, 0.50):
+        for n in (50, 100, 150):
+            for f in (4, 8, 12):
+                p = replace(base, nu_min=nu, n_min=n, flip_min=f)
+                r = evaluate(train, p)
+                key = (r["FA"] == 0, int(r["TA"]), nu, n, f)
+                if best is None or key > best[0]:
+                    best = (key, p, r)
+    assert best is not None
+    return best[1], best[2], evaluate(test, best[1])
+
+
 def time_cycles(
     cases: list[tuple[str, list[GridMap], dict[str, object]]],
     params: MergeParams,
@@ -206,19 +235,21 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--dense-cases", type=int, default=12)
     ap.add_argument("--synthetic", type=int, default=40)
+    ap.add_argument("--tune", action="store_true", help="2-fold threshold tuning (slow)")
     args = ap.parse_args()
 
     params = params_from(MergeConfig())
     cases = load_cases(ensure_cases(args.cases, args.tarball))
-    warm = [m for _, m, _ in cases[:1]]
-    merge(warm[0], params)  # numba: load the compiled kernels before timing
-    merge(warm[0], replace(params, method="hough"))
+    warm_up(params)  # numba: load the compiled kernels before timing
+    warm_up(replace(params, method="hough"))
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores at start")
 
     print("== cycle time (three robots; machine shared by other jobs: noisy)")
     three = [c for c in cases if len(c[1]) == 3]
     full, prep = time_cycles(three, params, args.repeats)
-    print(f"ours  : {len(three)} cases x {args.repeats}: median cycle {statistics.median(prep):.2f} ms "
-          f"with maps prepared, {statistics.median(full):.2f} ms including map preparation "
+    print(f"ours  : {len(three)} cases x {args.repeats}: median cycle "
+          f"{statistics.median(prep):.2f} ms with maps prepared, "
+          f"{statistics.median(full):.2f} ms including map preparation "
           f"(p90 {np.percentile(prep, 90):.2f} / {np.percentile(full, 90):.2f} ms)")  # fmt: skip
     hough_full, hough_prep = time_cycles(three, replace(params, method="hough"), args.repeats)
     print(f"hough : median cycle {statistics.median(hough_prep):.2f} ms prepared, "
@@ -244,6 +275,15 @@ def main() -> int:
         if name == "similarity":
             print(line(f"{name} [tuning half]", evaluate(tune, p)))
             print(line(f"{name} [held-out half]", evaluate(held, p)))
+
+    if args.tune:
+        print("== 2-fold tuning of nu_min, n_min, flip_min (train on one half, test on the other)")
+        for train_name, train, test in (("tuning", tune, held), ("held-out", held, tune)):
+            p, r_train, r_test = tune_thresholds(train, test, params)
+            print(f"trained on the {train_name} half: nu_min={p.nu_min} n_min={p.n_min} "
+                  f"flip_min={p.flip_min}")  # fmt: skip
+            print(line("  train", r_train))
+            print(line("  test", r_test))
 
     print("== accuracy on synthetic rooms generated here")
     syn = synthetic_cases(args.synthetic, seed=11)
