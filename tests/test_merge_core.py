@@ -157,3 +157,27 @@ def test_map_yaw_is_folded_into_the_rotation() -> None:
 def test_too_few_maps_is_an_error() -> None:
     with pytest.raises(ValueError, match="two maps"):
         merge(maps(True, 1), MergeParams())
+
+
+def test_four_robots_merge_through_pairwise_trees() -> None:
+    w = room(True)
+    frames = [(0.0, 10.0), (90.0, -75.0), (180.0, 160.0), (270.0, 47.0)]
+    ms = [robot_map(w, s, 30.0, 2.0, f, f"r{k}") for k, (s, f) in enumerate(frames)]
+    out = merge(ms, MergeParams())
+    assert out.accepted, out.reason
+    for k in range(1, 4):
+        want = frames[k][1] - frames[0][1]
+        got = math.degrees(out.rotations[f"r{k}"])
+        assert abs((got - want + 180.0) % 360.0 - 180.0) <= 0.2
+
+
+def test_cropping_keeps_geometry() -> None:
+    m = maps(True, 1)[0]
+    padded = np.zeros((m.height + 40, m.width + 30), np.uint8)
+    padded[10 : 10 + m.height, 20 : 20 + m.width] = m.codes
+    big = GridMap(padded, m.resolution, (m.origin[0] - 1.0, m.origin[1] - 0.5), m.center)
+    small = big.cropped()
+    assert small.height < big.height
+    assert small.width < big.width
+    ref = Prepared.of(m, 5.7).occ
+    assert np.allclose(np.sort(Prepared.of(small, 5.7).occ, axis=0), np.sort(ref, axis=0))

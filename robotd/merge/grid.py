@@ -70,6 +70,24 @@ class GridMap:
         ys = np.array([0.0, 0.0, self.height, self.height]) - cy
         return float(np.max(np.hypot(xs, ys))) * self.resolution
 
+    def cropped(self, margin: int = 1) -> GridMap:
+        """The same map trimmed to the bounding box of its known cells (plus ``margin``):
+        SLAM grids are mostly unknown, and the merge's rasters scale with the extent."""
+        known = self.codes != UNKNOWN
+        rows = np.nonzero(known.any(axis=1))[0]
+        cols = np.nonzero(known.any(axis=0))[0]
+        if rows.size == 0:
+            return self
+        r0, r1 = max(int(rows[0]) - margin, 0), min(int(rows[-1]) + margin + 1, self.height)
+        c0, c1 = max(int(cols[0]) - margin, 0), min(int(cols[-1]) + margin + 1, self.width)
+        if (r0, r1, c0, c1) == (0, self.height, 0, self.width):
+            return self
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        dx, dy = c0 * self.resolution, r0 * self.resolution
+        origin = (self.origin[0] + c * dx - s * dy, self.origin[1] + s * dx + c * dy)
+        codes = np.ascontiguousarray(self.codes[r0:r1, c0:c1])
+        return GridMap(codes, self.resolution, origin, self.center, self.yaw, self.name)
+
     @classmethod
     def from_occupancy(
         cls, grid: OccupancyGrid, center: tuple[float, float], name: str = ""

@@ -175,6 +175,7 @@ class Merger:
     def __init__(self, maps: list[GridMap], params: MergeParams) -> None:
         if len(maps) < 2:
             raise ValueError("merging needs at least two maps")
+        maps = [m.cropped() for m in maps]
         self.maps = maps
         self.p = params
         self.radius = (

@@ -26,10 +26,15 @@ AGREE_TOL = math.radians(2.0)
 """Two merges agree when every common peer's rotation differs by at most this."""
 
 
-def compute_merge(own: GridMap, peers: list[GridMap], params: MergeParams) -> MergeOutcome:
+MapInput = tuple[str, OccupancyGrid, tuple[float, float]]
+"""A robot's name, map and centre (map frame)."""
+
+
+def compute_merge(own: MapInput, peers: list[MapInput], params: MergeParams) -> MergeOutcome:
     """One merge cycle (runs in the process pool): our map first, so rotations bring each
     peer into our frame."""
-    return merge([own, *peers], params)
+    maps = [GridMap.from_occupancy(grid, center, name) for name, grid, center in [own, *peers]]
+    return merge(maps, params)
 
 
 def agree(a: dict[str, float], b: dict[str, float], tol: float = AGREE_TOL) -> bool:
@@ -112,17 +117,16 @@ class MergePlugin(Plugin):
                     self._peers[st.name] = st
                     self._changed()
 
-    def inputs(self) -> tuple[GridMap, list[GridMap]] | None:
+    def inputs(self) -> tuple[MapInput, list[MapInput]] | None:
         """Our map and the peers' maps, or None while something is missing."""
         if self._own is None or self._center is None or not self._peers:
             return None
-        own = GridMap.from_occupancy(self._own, self._center, self.robot.name)
         peers = [
-            GridMap.from_occupancy(st.map, st.center, name)
+            (name, st.map, st.center)
             for name, st in sorted(self._peers.items())
             if st.map is not None and st.center is not None
         ]
-        return own, peers
+        return (self.robot.name, self._own, self._center), peers
 
     def result(self, out: MergeOutcome) -> MergeResult:
         """The message for one cycle; the lead of the common depart point is the first
