@@ -97,3 +97,34 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
         with contextlib.suppress(asyncio.CancelledError):
             await task
         results.close()
+
+
+async def test_worker_skips_an_unusable_peer_map(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    robot = robot_config()
+    ctx = make_ctx(robot, "merge")
+    plugin = MergePlugin(robot)
+    good = robot_map(room(True), 0.0, 30.0, 2.0, 10.0, "lyon")
+    bad = OccupancyGrid(0.0, 0.0, Pose2D(), np.zeros((5, 5), np.int8), 1)
+    results = ctx.bus.subscribe(MERGE, mode="queue")
+    task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
+    await asyncio.sleep(0)  # let the plugin subscribe: the bad map must reach it
+    try:
+        ctx.bus.publish(CENTER, SceneCenter(0.0, *good.center))
+        ctx.bus.publish(MAP, grid_of(good, 1))
+        ctx.bus.publish(PEER_STATE, PeerState("nevers", 0.0, 1, (0.0, 0.0), None, None, bad))
+        res = await next_merge(results, plugin, plugin._revision)
+        assert not res.accepted
+        assert res.order == "unusable map"
+        assert res.current is None
+        peer_ok = robot_map(room(True), 120.0, 30.0, 2.0, -75.0, "nevers")
+        ctx.bus.publish(PEER_STATE, peer("nevers", peer_ok, 2))
+        res = await next_merge(results, plugin, plugin._revision)
+        assert res.accepted
+        assert not task.done()
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        results.close()

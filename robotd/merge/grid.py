@@ -92,8 +92,15 @@ class GridMap:
     def from_occupancy(
         cls, grid: OccupancyGrid, center: tuple[float, float], name: str = ""
     ) -> GridMap:
-        """Reduce a ROS-convention grid (-1 unknown, 0..100) to the three codes."""
-        data = grid.data
+        """Reduce a ROS-convention grid (-1 unknown, 0..100) to the three codes.
+
+        Raises ValueError for a grid no merge can use (a peer's map may be anything)."""
+        data = np.asarray(grid.data)
+        values = (grid.resolution, grid.origin.x, grid.origin.y, grid.origin.theta, *center)
+        if not all(math.isfinite(v) for v in values) or grid.resolution <= 0.0:
+            raise ValueError(f"map {name!r}: resolution, origin and centre must be finite")
+        if data.ndim != 2 or data.size == 0:
+            raise ValueError(f"map {name!r}: data must be a non-empty 2-D grid")
         codes = np.full(data.shape, UNKNOWN, np.uint8)
         codes[(data >= 0) & (data <= FREE_MAX)] = FREE
         codes[data >= OCCUPIED_MIN] = OCC

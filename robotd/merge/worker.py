@@ -84,7 +84,7 @@ class MergePlugin(Plugin):
         self._peers: dict[str, PeerState] = {}
         self._dirty = asyncio.Event()
         self._revision = 0
-        self.cycles: list[int] = []
+        self.cycles: collections.deque[int] = collections.deque(maxlen=64)
         """Input revision each cycle started from (for tests and the log)."""
         self.history: collections.deque[tuple[int, MergeResult]] = collections.deque(maxlen=16)
         """The last results published, with the input revision each was computed from."""
@@ -108,7 +108,8 @@ class MergePlugin(Plugin):
                     self._changed()
 
     async def _watch_peers(self, ctx: PluginContext) -> None:
-        with ctx.bus.subscribe(PEER_STATE, mode="queue", maxsize=256) as sub:
+        # replay: a peer heard before this plugin subscribed is not lost
+        with ctx.bus.subscribe(PEER_STATE, mode="queue", maxsize=256, replay_latest=True) as sub:
             async for st in sub:
                 old = self._peers.get(st.name)
                 if st.map is None or st.center is None:
@@ -154,7 +155,11 @@ class MergePlugin(Plugin):
                 continue
             own, peers = got
             self.cycles.append(self._revision)
-            out = await ctx.in_process(compute_merge, own, peers, self.params)
+            try:
+                out = await ctx.in_process(compute_merge, own, peers, self.params)
+            except ValueError as exc:  # an unusable map: a rejection, the merge in use stays
+                ctx.log.warning("merge impossible", error=str(exc))
+                out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
             res = self.result(out)
             ctx.log.info(
                 "merge", accepted=out.accepted, order=out.order, reason=out.reason,
