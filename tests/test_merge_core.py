@@ -14,7 +14,7 @@ from robotd.merge.evidence import Evidence, flip_margin, tolerance_marks, tolera
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.similarity import Prepared, agreement_counts_py, counts, scan
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.verify import MergeParams, merge, superpose_codes
+from robotd.merge.verify import MergeParams, merge, on_canvas, superpose, superpose_codes
 
 
 def random_map(seed: int, shape: tuple[int, int] = (60, 70)) -> GridMap:
@@ -181,3 +181,14 @@ def test_cropping_keeps_geometry() -> None:
     assert small.width < big.width
     ref = Prepared.of(m, 5.7).occ
     assert np.allclose(np.sort(Prepared.of(small, 5.7).occ, axis=0), np.sort(ref, axis=0))
+
+
+def test_superposition_kernel_matches_canvas_reference() -> None:
+    a, b = maps(True, 2)
+    half_cells = 40
+    got = superpose(a, b, 0.7, (0.05, -0.05), half_cells * a.resolution).codes
+    ref = superpose_codes(
+        on_canvas(a, half_cells, a.resolution, 0.0, (0.0, 0.0)),
+        on_canvas(b, half_cells, a.resolution, 0.7, (0.05, -0.05)),
+    )
+    assert np.array_equal(got, ref)

@@ -203,6 +203,24 @@ class Prepared:
             _norm_max(occ), _norm_max(reach),
         )  # fmt: skip
 
+    @classmethod
+    def of_canvas(cls, m: GridMap, roi_size: float) -> Prepared:
+        """A square canvas centred on its centre (a superposition) used as its own raster:
+        only its ROI is ever looked up, so it needs no padded copy."""
+        half = 0.5 * roi_size
+        n = m.width
+        if m.height != n or n % 2 or m.center_cells() != (n / 2, n / 2):
+            raise ValueError("a canvas must be square and centred on its centre")
+        occ = m.occupied_offsets().astype(np.float32)
+        inside = np.all(np.abs(occ) <= half, axis=1)
+        near = np.hypot(occ[:, 0], occ[:, 1]) <= half * math.sqrt(2.0) + m.resolution
+        reach = np.ascontiguousarray(occ[near])
+        return cls(
+            m, m.codes.ravel(), n, n / 2, n / 2, 1.0 / m.resolution, (n / 2 - 1) * m.resolution,
+            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach, half,
+            _norm_max(occ), _norm_max(reach),
+        )  # fmt: skip
+
 
 def scan_poses(
     a: Prepared, b: Prepared, poses: FloatArray, *, roi: bool

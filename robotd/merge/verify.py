@@ -128,15 +128,62 @@ def on_canvas(
     )  # fmt: skip
 
 
+@njit(cache=True, nogil=True)
+def superpose_kernel(
+    codes_a: UInt8Array,
+    acx: float,
+    acy: float,
+    inv_res_a: float,
+    codes_b: UInt8Array,
+    bcx: float,
+    bcy: float,
+    inv_res_b: float,
+    n: int,
+    res: float,
+    c: float,
+    s: float,
+    tx: float,
+    ty: float,
+) -> UInt8Array:
+    """A and B (rotated by (c, s), shifted by t) superposed on an n x n canvas centred on
+    the centre, in one pass: the rule of :func:`superpose_codes`."""
+    out = np.zeros((n, n), np.uint8)
+    half = n / 2.0
+    for i in range(n):
+        py = (i + 0.5 - half) * res
+        for j in range(n):
+            px = (j + 0.5 - half) * res
+            va = UNKNOWN
+            col = math.floor(acx + px * inv_res_a)
+            row = math.floor(acy + py * inv_res_a)
+            if 0 <= row < codes_a.shape[0] and 0 <= col < codes_a.shape[1]:
+                va = codes_a[row, col]
+            x, y = px - tx, py - ty
+            vb = UNKNOWN
+            col = math.floor(bcx + (c * x + s * y) * inv_res_b)
+            row = math.floor(bcy + (-s * x + c * y) * inv_res_b)
+            if 0 <= row < codes_b.shape[0] and 0 <= col < codes_b.shape[1]:
+                vb = codes_b[row, col]
+            if va == OCC or vb == OCC:
+                out[i, j] = OCC
+            elif va == FREE and vb == FREE:
+                out[i, j] = FREE
+    return out
+
+
 def superpose(
     a: GridMap, b: GridMap, theta: float, t: tuple[float, float], half_side: float
 ) -> GridMap:
-    """B rotated into A and superposed with A on a square of half side ``half_side``."""
+    """B rotated into A and superposed with A on a square of half side ``half_side``
+    centred on the centre (whose cell coordinates are then exactly the canvas middle)."""
     res = a.resolution
     half_cells = math.ceil(half_side / res)
-    codes = superpose_codes(
-        on_canvas(a, half_cells, res, 0.0, (0.0, 0.0)), on_canvas(b, half_cells, res, theta, t)
-    )
+    acx, acy = a.center_cells()
+    bcx, bcy = b.center_cells()
+    codes = superpose_kernel(
+        a.codes, acx, acy, 1.0 / res, b.codes, bcx, bcy, 1.0 / b.resolution, 2 * half_cells,
+        res, math.cos(theta), math.sin(theta), t[0], t[1],
+    )  # fmt: skip
     o = -half_cells * res
     return GridMap(codes, res, (o, o), (0.0, 0.0), 0.0, f"{a.name}+{b.name}")
 
@@ -212,9 +259,8 @@ class Merger:
     def superposed(self, i: int, j: int, c: Candidate) -> Prepared:
         """Map j rotated into map i and superposed with it, over i's ROI disc."""
         half = 0.5 * self.p.roi_size * math.sqrt(2.0) + 2.0 * self.maps[i].resolution
-        s = superpose(self.maps[i], self.maps[j], c.theta, c.t, half)
-        # only its ROI is ever looked up, so its raster need not reach farther
-        return Prepared.of(s, self.p.roi_size, half)
+        return Prepared.of_canvas(superpose(self.maps[i], self.maps[j], c.theta, c.t, half),
+                                  self.p.roi_size)  # fmt: skip
 
     def hypotheses(self) -> list[Hypothesis]:
         """The three orders of eq. 3.10 for three maps; trees of pairwise alignments for any N."""
