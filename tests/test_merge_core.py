@@ -10,7 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robotd.merge import hough
-from robotd.merge.evidence import Evidence, flip_margin, tolerance_marks, tolerance_marks_py
+from robotd.merge.evidence import (
+    Evidence,
+    flip_margin,
+    flip_margin_py,
+    tolerance_marks,
+    tolerance_marks_py,
+)
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.similarity import Prepared, agreement_counts_py, counts, scan
 from robotd.merge.synthetic import robot_map, room
@@ -192,3 +198,19 @@ def test_superposition_kernel_matches_canvas_reference() -> None:
         on_canvas(b, half_cells, a.resolution, 0.7, (0.05, -0.05)),
     )
     assert np.array_equal(got, ref)
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    theta=st.floats(-math.pi, math.pi),
+    tx=st.floats(-0.1, 0.1),
+    ty=st.floats(-0.1, 0.1),
+)
+def test_flip_margin_kernel_matches_reference(theta: float, tx: float, ty: float) -> None:
+    a, b = maps(True, 2)
+    ev = [Evidence.of(m, Prepared.of(m, 5.7).occ, 2, 3) for m in (a, b)]
+    got = flip_margin(ev[0], ev[1], theta, (tx, ty))
+    ref = flip_margin_py(a, b, theta, (tx, ty), 2, 3)
+    # float32 cell offsets in the kernel: a point on a cell border may fall either way
+    assert abs(got[0] - ref[0]) <= 3
+    assert abs(got[1] - ref[1]) <= 3

@@ -127,15 +127,20 @@ def _votes(
     s: float,
     tx: float,
     ty: float,
+    mx: float,
+    my: float,
 ) -> tuple[int, int]:
-    """Σ vote(θ) - vote(θ+π) over ``pts`` rotated by (c, s), shifted by t; and the votes cast."""
+    """Σ vote(θ) - vote(θ+π) over ``pts`` rotated by (c, s), shifted by t; and the votes cast.
+
+    The point under the flipped hypothesis is the mirror -p of the point p plus (mx, my).
+    """
     margin = 0
     cast = 0
     for k in range(pts.shape[0]):
         x = c * pts[k, 0] - s * pts[k, 1] + tx
         y = s * pts[k, 0] + c * pts[k, 1] + ty
         m0 = _mark_at(marks, cx, cy, inv_res, x, y)
-        m1 = _mark_at(marks, cx, cy, inv_res, -x, -y)
+        m1 = _mark_at(marks, cx, cy, inv_res, mx - x, my - y)
         v0 = (1 if m0 & NEAR else 0) - (1 if m0 & CLEAR else 0)
         v1 = (1 if m1 & NEAR else 0) - (1 if m1 & CLEAR else 0)
         margin += v0 - v1
@@ -164,11 +169,12 @@ def flip_margin_kernel(
     """Margin of θ over θ + π from both maps' symmetry-breaking cells, and votes cast.
 
     B's cells go into A by p = R(θ) q + t, A's into B by the inverse q = R(-θ) p - R(-θ) t.
+    Under θ + π the first become -p + 2t, the second exactly -q.
     """
     itx = -(c * tx + s * ty)
     ity = -(-s * tx + c * ty)
-    ma, na = _votes(pa, marks_b, cb_x, cb_y, inv_res_b, c, -s, itx, ity)
-    mb, nb = _votes(pb, marks_a, ca_x, ca_y, inv_res_a, c, s, tx, ty)
+    ma, na = _votes(pa, marks_b, cb_x, cb_y, inv_res_b, c, -s, itx, ity, 0.0, 0.0)
+    mb, nb = _votes(pb, marks_a, ca_x, ca_y, inv_res_a, c, s, tx, ty, 2.0 * tx, 2.0 * ty)
     return ma + mb, na + nb
 
 
@@ -204,3 +210,45 @@ def flip_margin(
         a.breaking, a.marks, a.cx, a.cy, a.inv_res, b.breaking, b.marks, b.cx, b.cy, b.inv_res,
         math.cos(theta), math.sin(theta), t[0], t[1],
     )  # fmt: skip
+
+
+def flip_margin_py(
+    a: GridMap,
+    b: GridMap,
+    theta: float,
+    t: tuple[float, float],
+    r_vote: int,
+    r_mirror: int,
+) -> tuple[int, int]:
+    """Plain-Python reference of :func:`flip_margin`, written from the definitions: both
+    hypotheses θ and θ + π applied explicitly to every symmetry-breaking cell."""
+
+    def mark(m: GridMap, marks: UInt8Array, x: float, y: float) -> int:
+        cx, cy = m.center_cells()
+        col, row = math.floor(cx + x / m.resolution), math.floor(cy + y / m.resolution)
+        if 0 <= row < m.height and 0 <= col < m.width:
+            return int(marks[row, col])
+        return 0
+
+    def vote(v: int) -> int:
+        return (1 if v & NEAR else 0) - (1 if v & CLEAR else 0)
+
+    margin = cast = 0
+    for src, dst, inverse in ((a, b, True), (b, a, False)):
+        own_mirror = tolerance_marks_py(src.codes, r_mirror)
+        other = tolerance_marks_py(dst.codes, r_vote)
+        for x0, y0 in src.occupied_offsets().tolist():
+            if not mark(src, own_mirror, -x0, -y0) & CLEAR:
+                continue
+            votes = []
+            for th in (theta, theta + math.pi):
+                c, s = math.cos(th), math.sin(th)
+                if inverse:  # A's cell into B: q = R(-θ)(p - t)
+                    x, y = x0 - t[0], y0 - t[1]
+                    q = (c * x + s * y, -s * x + c * y)
+                else:  # B's cell into A: p = R(θ) q + t
+                    q = (c * x0 - s * y0 + t[0], s * x0 + c * y0 + t[1])
+                votes.append(vote(mark(dst, other, *q)))
+            margin += votes[0] - votes[1]
+            cast += votes[0] != 0 or votes[1] != 0
+    return margin, cast
