@@ -202,22 +202,27 @@ def time_cycles(
     params: MergeParams,
     repeats: int,
     cls: type[Merger] = Merger,
-) -> tuple[list[float], list[float]]:
-    """Median per case of (whole cycle incl. map preparation, cycle with maps prepared)."""
-    full, prepared = [], []
+) -> tuple[list[float], list[float], list[float]]:
+    """Median per case of: the whole cycle incl. map preparation, the cycle with the maps
+    prepared (wall clock), and the latter in process CPU time (less hurt by other jobs)."""
+    full, prepared, cpu = [], [], []
     for _name, maps, _t in cases:
-        f, p = [], []
+        f, p, c = [], [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
             m = cls(maps, params)
             t1 = time.perf_counter()
+            c0 = time.process_time()
             m.run()
+            c1 = time.process_time()
             t2 = time.perf_counter()
             f.append((t2 - t0) * 1e3)
             p.append((t2 - t1) * 1e3)
+            c.append((c1 - c0) * 1e3)
         full.append(statistics.median(f))
         prepared.append(statistics.median(p))
-    return full, prepared
+        cpu.append(statistics.median(c))
+    return full, prepared, cpu
 
 
 def line(name: str, r: dict[str, float]) -> str:
@@ -236,6 +241,7 @@ def main() -> int:
     ap.add_argument("--dense-cases", type=int, default=12)
     ap.add_argument("--synthetic", type=int, default=40)
     ap.add_argument("--tune", action="store_true", help="2-fold threshold tuning (slow)")
+    ap.add_argument("--timing-only", action="store_true", help="skip the accuracy runs")
     args = ap.parse_args()
 
     params = params_from(MergeConfig())
@@ -246,22 +252,27 @@ def main() -> int:
 
     print("== cycle time (three robots; machine shared by other jobs: noisy)")
     three = [c for c in cases if len(c[1]) == 3]
-    full, prep = time_cycles(three, params, args.repeats)
+    full, prep, cpu = time_cycles(three, params, args.repeats)
     print(f"ours  : {len(three)} cases x {args.repeats}: median cycle "
-          f"{statistics.median(prep):.2f} ms with maps prepared, "
-          f"{statistics.median(full):.2f} ms including map preparation "
+          f"{statistics.median(prep):.2f} ms with maps prepared ({statistics.median(cpu):.2f} ms "
+          f"CPU), {statistics.median(full):.2f} ms including map preparation "
           f"(p90 {np.percentile(prep, 90):.2f} / {np.percentile(full, 90):.2f} ms)")  # fmt: skip
-    hough_full, hough_prep = time_cycles(three, replace(params, method="hough"), args.repeats)
-    print(f"hough : median cycle {statistics.median(hough_prep):.2f} ms prepared, "
-          f"{statistics.median(hough_full):.2f} ms incl. preparation")  # fmt: skip
+    _, h_prep, h_cpu = time_cycles(three, replace(params, method="hough"), args.repeats)
+    print(f"hough : median cycle {statistics.median(h_prep):.2f} ms prepared "
+          f"({statistics.median(h_cpu):.2f} ms CPU)")  # fmt: skip
     step = max(len(three) // args.dense_cases, 1)
     subset = three[::step][: args.dense_cases]
-    _d_full, d_prep = time_cycles(subset, params, 1, DenseMerger)
-    _o_full, o_prep = time_cycles(subset, params, args.repeats)
+    _, d_prep, d_cpu = time_cycles(subset, params, 1, DenseMerger)
+    _, o_prep, o_cpu = time_cycles(subset, params, args.repeats)
     print(f"dense : {len(subset)} cases: median cycle {statistics.median(d_prep):.1f} ms "
-          f"(ours on the same cases {statistics.median(o_prep):.2f} ms): "
-          f"ratio {statistics.median(d_prep) / statistics.median(o_prep):.0f}x")  # fmt: skip
+          f"({statistics.median(d_cpu):.1f} ms CPU); ours on the same cases "
+          f"{statistics.median(o_prep):.2f} ms ({statistics.median(o_cpu):.2f} ms CPU): ratio "
+          f"{statistics.median(d_prep) / statistics.median(o_prep):.0f}x wall, "
+          f"{statistics.median(d_cpu) / statistics.median(o_cpu):.0f}x CPU")  # fmt: skip
+    print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
+    if args.timing_only:
+        return 0
     print("== accuracy on the dev cases (2° tolerance)")
     tune = [c for c in cases if int(str(c[0]).rsplit("_a", 1)[1]) in TUNE_ARCS]
     held = [c for c in cases if int(str(c[0]).rsplit("_a", 1)[1]) not in TUNE_ARCS]
