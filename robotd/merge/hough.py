@@ -80,18 +80,22 @@ def align_hough(
     fine_span: float,
     verify: Callable[[float], tuple[int, int]],
     max_peaks: int = 8,
+    refine_top: int = 3,
 ) -> list[Candidate]:
-    """Candidates from the correlation peaks (both τ and τ + 180°), best whole-map ω̃ first."""
+    """Candidates from the correlation peaks (both τ and τ + 180°), best whole-map ω̃ first;
+    only the ``refine_top`` best of them get the 0.1° refinement."""
     rho_max = a.half * math.sqrt(2.0) + a.map.resolution
     hs_a = hough_spectrum(a.roi, N_THETA, a.map.resolution, rho_max)
     b_in = b.reach[np.all(np.abs(b.reach) <= b.half, axis=1)]
     hs_b = hough_spectrum(np.ascontiguousarray(b_in), N_THETA, a.map.resolution, rho_max)
     cc = spectrum_correlation(hs_a, hs_b)
     step = math.pi / N_THETA
-    scored: list[tuple[float, Candidate]] = []
-    for k in circular_peaks(cc, max_peaks):
-        for base in (k * step, k * step + math.pi):
-            c = refine(a, b, base, max(fine_span, step), fine_step)
-            scored.append((float(omega(*verify(c.theta))), c))
+    raw = [base for k in circular_peaks(cc, max_peaks) for base in (k * step, k * step + math.pi)]
+    # rank the 1° candidates on the whole maps, refine the best few, rank those again
+    ranked = sorted(raw, key=lambda th: -float(omega(*verify(th))))[:refine_top]
+    scored = []
+    for base in ranked:
+        c = refine(a, b, base, max(fine_span, step), fine_step)
+        scored.append((float(omega(*verify(c.theta))), c))
     scored.sort(key=lambda sc: -sc[0])
     return [c for _, c in scored]
