@@ -205,7 +205,6 @@ class Hypothesis:
 
     thetas: tuple[float, ...]
     order: str
-    shifts: tuple[tuple[float, float], ...] = ()
     pairs: dict[tuple[int, int], Pair] = field(default_factory=dict)
     flip_margin: int = 0
     accepted: bool = False
@@ -269,7 +268,7 @@ class Merger:
         out: list[Hypothesis] = []
         if n == 2:
             c = pair[(0, 1)]
-            return [Hypothesis((0.0, c.theta), "0<-1", ((0.0, 0.0), c.t))]
+            return [Hypothesis((0.0, c.theta), "0<-1")]
         if n == 3:
             for j, k in ((1, 2), (2, 1)):  # (0 <- j) <- k
                 s = self.superposed(0, j, pair[(0, j)])
@@ -349,7 +348,7 @@ class Merger:
         margin = min((best_support - v for s, v in support.items() if s != best), default=0)
         if best:
             thetas = tuple(th + math.pi if k in best else th for k, th in enumerate(h.thetas))
-            h = Hypothesis(self.refine_all(thetas), h.order + "+flip", h.shifts)
+            h = Hypothesis(self.refine_all(thetas), h.order + "+flip")
             self.score(h)
         h.flip_margin = int(margin)
         return h
@@ -389,7 +388,7 @@ class Merger:
                 agr_sum += agr
                 n_sum += agr + dis
             thetas[k] += float(offsets[int(np.argmax(omega(agr_sum, n_sum - agr_sum)))])
-        out = Hypothesis(tuple(thetas), h.order, h.shifts)
+        out = Hypothesis(tuple(thetas), h.order)
         self.score(out)
         out.flip_margin = h.flip_margin
         return out
@@ -479,6 +478,7 @@ def merge(maps: list[GridMap], params: MergeParams) -> MergeOutcome:
     scores: dict[str, float] = {f"nu{i}{j}": round(v.nu, 4) for (i, j), v in best.pairs.items()}
     scores.update({f"n{i}{j}": float(v.n) for (i, j), v in best.pairs.items()})
     scores["flip_margin"] = float(best.flip_margin)
+    scores["flip_votes"] = float(sum(v.votes for v in best.pairs.values()))
     return MergeOutcome(
         best.accepted, rotations, scores, best.order, best.reason,
         (time.perf_counter() - t0) * 1000.0,
