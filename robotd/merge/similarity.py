@@ -1,0 +1,345 @@
+"""The modified similarity index ω̃ (eq. 3.11) and the brute-force rotation search (§3.3.1).
+
+ω̃ = agr / (agr + dis): agr counts cells occupied in both maps, dis cells occupied in one
+and free in the other; free-free and unknown cells are ignored. Only occupied cells can
+change either count, so instead of rotating a whole image per angle we rotate the
+occupied-cell coordinates of each map about the centre and look them up in the other
+(A's occupied cells decide agr and A-occupied/B-free, B's occupied cells B-occupied/A-free).
+That makes one evaluation O(occupied cells) rather than O(ROI cells).
+
+Angles are radians inside; ``theta`` is the rotation that brings map B into map A's frame
+about the centres, p_A = c_A + R(θ)(p_B - c_B) + t, counter-clockwise positive (eq. 3.9).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
+
+FloatArray = npt.NDArray[np.float64]
+Points = npt.NDArray[np.floating[Any]]
+"""Centre-relative points, metres (float32 or float64)."""
+IntArray = npt.NDArray[np.int64]
+F32Array = npt.NDArray[np.float32]
+UInt8Array = npt.NDArray[np.uint8]
+
+
+@njit(cache=True, nogil=True)
+def scan_agreement(
+    pa: F32Array,
+    flat_b: UInt8Array,
+    width_b: int,
+    ob_x: float,
+    ob_y: float,
+    inv_res_b: float,
+    pb: F32Array,
+    flat_a: UInt8Array,
+    width_a: int,
+    oa_x: float,
+    oa_y: float,
+    inv_res_a: float,
+    half: float,
+    poses: FloatArray,
+) -> tuple[IntArray, IntArray]:
+    """(agr, dis) of eq. 3.11 for B brought into A by each pose (θ, tx, ty) of ``poses``.
+
+    ``pa``/``pb`` are occupied cells relative to each centre (metres); ``flat_*`` are padded
+    code rasters (:class:`Prepared`) wide enough that no lookup leaves them, which keeps
+    the inner loops free of bounds checks and branches. The codes are chosen so that
+    ``code >> 1`` is "occupied" and ``code & 1`` "free". Counting is limited to A's square
+    of half side ``half`` about the centre (``pa`` must already lie in it). A's cells go
+    into B by q = R(-θ)(p - t), B's into A by p = R(θ) q + t.
+    """
+    n = poses.shape[0]
+    agr = np.zeros(n, np.int64)
+    dis = np.zeros(n, np.int64)
+    ax = (pa[:, 0] * np.float32(inv_res_b)).astype(np.float32)
+    ay = (pa[:, 1] * np.float32(inv_res_b)).astype(np.float32)
+    bx = (pb[:, 0] * np.float32(inv_res_a)).astype(np.float32)
+    by = (pb[:, 1] * np.float32(inv_res_a)).astype(np.float32)
+    # per pose: first the raster indices (a loop the compiler vectorises), then the lookups
+    ia = np.empty(ax.shape[0], np.int32)
+    ib = np.empty(bx.shape[0], np.int32)
+    mb = np.empty(bx.shape[0], np.uint8)
+    h = np.float32(half * inv_res_a)
+    wb = np.int32(width_b)
+    wa = np.int32(width_a)
+    for i in range(n):
+        cf = math.cos(poses[i, 0])
+        sf = math.sin(poses[i, 0])
+        c = np.float32(cf)
+        s = np.float32(sf)
+        # the shift folded into the raster offsets (cells of the raster looked up)
+        txb, tyb = poses[i, 1] * inv_res_b, poses[i, 2] * inv_res_b
+        obx = np.float32(ob_x - (cf * txb + sf * tyb))
+        oby = np.float32(ob_y - (-sf * txb + cf * tyb))
+        sx = np.float32(poses[i, 1] * inv_res_a)
+        sy = np.float32(poses[i, 2] * inv_res_a)
+        oax = np.float32(oa_x) + sx
+        oay = np.float32(oa_y) + sy
+        for k in range(ax.shape[0]):
+            row = np.int32(oby - s * ax[k] + c * ay[k])
+            ia[k] = row * wb + np.int32(obx + c * ax[k] + s * ay[k])
+        for k in range(bx.shape[0]):
+            x = c * bx[k] - s * by[k]
+            y = s * bx[k] + c * by[k]
+            mb[k] = (abs(x + sx) <= h) & (abs(y + sy) <= h)
+            ib[k] = np.int32(oay + y) * wa + np.int32(oax + x)
+        g = 0
+        d = 0
+        for k in range(ia.shape[0]):
+            v = flat_b[ia[k]]
+            g += v >> 1
+            d += v & 1
+        for k in range(ib.shape[0]):
+            d += flat_a[ib[k]] & mb[k]
+        agr[i] = g
+        dis[i] = d
+    return agr, dis
+
+
+def agreement_counts_py(
+    a: GridMap, b: GridMap, theta: float, half: float, t: tuple[float, float] = (0.0, 0.0)
+) -> tuple[int, int]:
+    """Plain-Python reference of :func:`scan_agreement` at one angle, for the tests."""
+    c, s = math.cos(theta), math.sin(theta)
+    acx, acy = a.center_cells()
+    bcx, bcy = b.center_cells()
+
+    def code(m: GridMap, cx: float, cy: float, x: float, y: float) -> int:
+        col = math.floor(cx + x / m.resolution)
+        row = math.floor(cy + y / m.resolution)
+        if 0 <= row < m.height and 0 <= col < m.width:
+            return int(m.codes[row, col])
+        return UNKNOWN
+
+    agr = dis = 0
+    for x0, y0 in a.occupied_offsets().tolist():
+        if half > 0.0 and (abs(x0) > half or abs(y0) > half):
+            continue
+        x, y = x0 - t[0], y0 - t[1]
+        v = code(b, bcx, bcy, c * x + s * y, -s * x + c * y)
+        agr += v == OCC
+        dis += v == FREE
+    for x0, y0 in b.occupied_offsets().tolist():
+        x, y = c * x0 - s * y0 + t[0], s * x0 + c * y0 + t[1]
+        if half > 0.0 and (abs(x) > half or abs(y) > half):
+            continue
+        dis += code(a, acx, acy, x, y) == FREE
+    return agr, dis
+
+
+def omega(agr: int | npt.NDArray[Any], dis: int | npt.NDArray[Any]) -> FloatArray:
+    """ω̃ (eq. 3.11), 0 where nothing was counted."""
+    agr_f = np.asarray(agr, np.float64)
+    n = agr_f + np.asarray(dis, np.float64)
+    return np.divide(agr_f, n, out=np.zeros_like(n), where=n > 0)
+
+
+def padded_raster(m: GridMap, radius: float) -> tuple[UInt8Array, float, float]:
+    """m's codes on a square of half side ``radius`` about the centre (unknown outside the
+    map), flattened, and the centre's position on it in cells."""
+    cx, cy = m.center_cells()
+    r = math.ceil(radius / m.resolution) + 2
+    n = 2 * r
+    out = np.zeros((n, n), np.uint8)
+    x0, y0 = math.floor(cx) - r, math.floor(cy) - r
+    ys, ye = max(y0, 0), min(y0 + n, m.height)
+    xs, xe = max(x0, 0), min(x0 + n, m.width)
+    if ys < ye and xs < xe:
+        out[ys - y0 : ye - y0, xs - x0 : xe - x0] = m.codes[ys:ye, xs:xe]
+    return out, cx - x0, cy - y0
+
+
+def _norm_max(pts: F32Array) -> float:
+    return float(np.max(np.hypot(pts[:, 0], pts[:, 1]))) if len(pts) else 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A map ready for the kernels: a padded code raster and its occupied offsets.
+
+    ``roi`` holds the occupied cells inside the square ROI (the A side of a search),
+    ``reach`` those within the ROI's circumcircle (the B side: what can rotate into it),
+    ``occ`` all of them (whole-map verification); float32 metres about the centre.
+    The raster covers ``radius`` about the centre, so lookups of points up to that far
+    need no bounds checks (:func:`scan_poses` refuses points that could reach farther).
+    """
+
+    map: GridMap
+    flat: UInt8Array
+    width: int
+    ox: float
+    oy: float
+    inv_res: float
+    radius: float
+    occ: F32Array
+    roi: F32Array
+    reach: F32Array
+    half: float
+    occ_r: float
+    reach_r: float
+
+    @classmethod
+    def of(cls, m: GridMap, roi_size: float, radius: float | None = None) -> Prepared:
+        """``radius`` defaults to the map's own extent; a merge passes the largest of all."""
+        half = 0.5 * roi_size
+        occ = m.occupied_offsets().astype(np.float32)
+        inside = np.all(np.abs(occ) <= half, axis=1)
+        near = np.hypot(occ[:, 0], occ[:, 1]) <= half * math.sqrt(2.0) + m.resolution
+        radius = max(radius if radius is not None else m.extent(), half * math.sqrt(2.0))
+        raster, ox, oy = padded_raster(m, radius)
+        reach = np.ascontiguousarray(occ[near])
+        return cls(
+            m, raster.ravel(), raster.shape[1], ox, oy, 1.0 / m.resolution, radius,
+            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach, half,
+            _norm_max(occ), _norm_max(reach),
+        )  # fmt: skip
+
+    @classmethod
+    def of_canvas(cls, m: GridMap, roi_size: float) -> Prepared:
+        """A square canvas centred on its centre (a superposition) used as its own raster:
+        only its ROI is ever looked up, so it needs no padded copy."""
+        half = 0.5 * roi_size
+        n = m.width
+        if m.height != n or n % 2 or m.center_cells() != (n / 2, n / 2):
+            raise ValueError("a canvas must be square and centred on its centre")
+        occ = m.occupied_offsets().astype(np.float32)
+        inside = np.all(np.abs(occ) <= half, axis=1)
+        near = np.hypot(occ[:, 0], occ[:, 1]) <= half * math.sqrt(2.0) + m.resolution
+        reach = np.ascontiguousarray(occ[near])
+        return cls(
+            m, m.codes.ravel(), n, n / 2, n / 2, 1.0 / m.resolution, (n / 2 - 1) * m.resolution,
+            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach, half,
+            _norm_max(occ), _norm_max(reach),
+        )  # fmt: skip
+
+
+def scan_poses(
+    a: Prepared, b: Prepared, poses: FloatArray, *, roi: bool
+) -> tuple[IntArray, IntArray]:
+    """(agr, dis) of B brought into A by each (θ, tx, ty), on A's ROI or the whole maps."""
+    poses = np.ascontiguousarray(poses, np.float64).reshape(-1, 3)
+    shift = float(np.max(np.hypot(poses[:, 1], poses[:, 2]))) if len(poses) else 0.0
+    pa, pa_r, pb, pb_r, half = (
+        (a.roi, a.half * math.sqrt(2.0), b.reach, b.reach_r, a.half)
+        if roi
+        else (a.occ, a.occ_r, b.occ, b.occ_r, 1e9)
+    )
+    if pa_r + shift > b.radius or pb_r + shift > a.radius:
+        raise ValueError("points reach beyond the prepared raster; prepare with a larger radius")
+    return scan_agreement(
+        pa, b.flat, b.width, b.ox, b.oy, b.inv_res, pb, a.flat, a.width, a.ox, a.oy, a.inv_res,
+        half, poses,
+    )  # fmt: skip
+
+
+def poses_of(angles: FloatArray, t: tuple[float, float] = (0.0, 0.0)) -> FloatArray:
+    """(θ, tx, ty) rows for angles at one shift."""
+    out = np.empty((len(angles), 3))
+    out[:, 0] = angles
+    out[:, 1], out[:, 2] = t
+    return out
+
+
+def counts(
+    a: Prepared, b: Prepared, theta: float, *, roi: bool, t: tuple[float, float] = (0.0, 0.0)
+) -> tuple[int, int]:
+    """(agr, dis) of B rotated by theta (and shifted by t) into A."""
+    agr, dis = scan_poses(a, b, np.array([[theta, t[0], t[1]]]), roi=roi)
+    return int(agr[0]), int(dis[0])
+
+
+def scan(
+    a: Prepared, b: Prepared, angles: FloatArray, t: tuple[float, float] = (0.0, 0.0)
+) -> tuple[IntArray, IntArray]:
+    """(agr, dis) on A's ROI for each angle (the brute-force search)."""
+    return scan_poses(a, b, poses_of(angles, t), roi=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """A rotation hypothesis for one pair, with its ROI score and translation offset."""
+
+    theta: float
+    roi_score: float
+    t: tuple[float, float] = (0.0, 0.0)
+
+
+def circular_peaks(values: FloatArray, count: int) -> list[int]:
+    """Indices of the ``count`` highest local maxima of a circular array (plateaus once)."""
+    left = np.roll(values, 1)
+    right = np.roll(values, -1)
+    idx = np.nonzero((values > left) & (values >= right))[0]
+    if idx.size == 0:
+        idx = np.array([int(np.argmax(values))])
+    order = idx[np.argsort(-values[idx], kind="stable")]
+    return [int(i) for i in order[:count]]
+
+
+def shift_grid(half_width: float, step: float) -> list[tuple[float, float]]:
+    """Translations (metres) of the square grid |tx|, |ty| <= half_width; (0, 0) if off."""
+    if half_width <= 0.0:
+        return [(0.0, 0.0)]
+    k = math.floor(half_width / step + 1e-9)
+    g = step * np.arange(-k, k + 1)
+    return [(float(x), float(y)) for x in g for y in g]
+
+
+def refine(
+    a: Prepared,
+    b: Prepared,
+    theta0: float,
+    span: float,
+    step: float,
+    translation: float = 0.0,
+    t_step: float = 0.05,
+) -> Candidate:
+    """Fine search ±span about theta0 (0.1° steps, §3.3.1), optionally over small shifts.
+
+    The shift search (|t| ≤ ``translation`` per axis) absorbs an imprecise centre, the
+    report's future work (§3.3.1, "imprecisions in the center coordinate").
+    """
+    n = round(span / step)
+    angles = np.asarray(theta0 + step * np.arange(-n, n + 1), np.float64)
+    shifts = shift_grid(translation, t_step)
+    poses = np.vstack([poses_of(angles, t) for t in shifts])
+    agr, dis = scan_poses(a, b, poses, roi=True)
+    i = int(np.argmax(omega(agr, dis)))
+    return Candidate(float(poses[i, 0]), float(omega(agr[i], dis[i])), (poses[i, 1], poses[i, 2]))
+
+
+def coarse_angles(step: float) -> FloatArray:
+    return np.arange(0.0, 2.0 * math.pi - 1e-9, step)
+
+
+def align_similarity(
+    a: Prepared,
+    b: Prepared,
+    *,
+    coarse_step: float,
+    fine_step: float,
+    fine_span: float,
+    peaks: int,
+    translation: float = 0.0,
+    t_step: float = 0.05,
+) -> list[Candidate]:
+    """Brute force over 360° in ``coarse_step``, then refine the best ``peaks`` maxima.
+
+    The report keeps only the best angle; the runners-up are kept as well so that the
+    verification (verify.py) can compare the best against its rivals (the 180° flips).
+    """
+    angles = coarse_angles(coarse_step)
+    agr, dis = scan(a, b, angles)
+    sc = omega(agr, dis)
+    return [
+        refine(a, b, float(angles[i]), fine_span, fine_step, translation, t_step)
+        for i in circular_peaks(sc, peaks)
+    ]

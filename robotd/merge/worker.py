@@ -1,0 +1,176 @@
+"""The merge plugin: merges our map with the peers' maps whenever one changes (§3.3, §3.2.4).
+
+The work runs in the daemon's process pool, one cycle at a time; inputs arriving during a
+cycle only replace each other, so the next cycle starts from the newest maps. A rejected
+hypothesis never unsets the merge in use, and an accepted one that contradicts it must win
+``contradict_confirmations`` times in a row before it replaces it (the report: "several
+rejections between two correctly validated alignments have no consequences").
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import time
+from dataclasses import dataclass
+
+from robotd.config import MergeConfig, RobotConfig
+from robotd.frames import wrap_angle
+from robotd.merge.grid import GridMap
+from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from
+from robotd.messages import CENTER, MAP, MERGE, PEER_STATE, MergeResult, OccupancyGrid, PeerState
+from robotd.plugins import Plugin, PluginContext
+
+AGREE_TOL = math.radians(2.0)
+"""Two merges agree when every common peer's rotation differs by at most this."""
+
+
+MapInput = tuple[str, OccupancyGrid, tuple[float, float]]
+"""A robot's name, map and centre (map frame)."""
+
+
+def compute_merge(own: MapInput, peers: list[MapInput], params: MergeParams) -> MergeOutcome:
+    """One merge cycle (runs in the process pool): our map first, so rotations bring each
+    peer into our frame."""
+    maps = [GridMap.from_occupancy(grid, center, name) for name, grid, center in [own, *peers]]
+    return merge(maps, params)
+
+
+def agree(a: dict[str, float], b: dict[str, float], tol: float = AGREE_TOL) -> bool:
+    return all(abs(wrap_angle(a[k] - b[k])) <= tol for k in a.keys() & b.keys())
+
+
+@dataclass
+class MergeTracker:
+    """Keeps the merge in use (``current``) across accepted and rejected hypotheses."""
+
+    confirmations: int = 2
+    current: dict[str, float] | None = None
+    pending: dict[str, float] | None = None
+    pending_wins: int = 0
+
+    def update(self, accepted: bool, rotations: dict[str, float]) -> dict[str, float] | None:
+        if not accepted:
+            self.pending, self.pending_wins = None, 0
+            return self.current
+        if self.current is None or agree(self.current, rotations):
+            # first merge, or a refinement (possibly with more peers) of the one in use
+            self.current = (
+                dict(rotations) if self.current is None else {**self.current, **rotations}
+            )
+            self.pending, self.pending_wins = None, 0
+            return self.current
+        if self.pending is not None and agree(self.pending, rotations):
+            self.pending_wins += 1
+        else:
+            self.pending, self.pending_wins = dict(rotations), 1
+        if self.pending_wins >= self.confirmations:
+            self.current = dict(rotations)
+            self.pending, self.pending_wins = None, 0
+        return self.current
+
+
+class MergePlugin(Plugin):
+    name = "merge"
+
+    def __init__(self, robot: RobotConfig) -> None:
+        super().__init__(robot)
+        self.cfg: MergeConfig = robot.merge
+        self.params = params_from(self.cfg)
+        self.tracker = MergeTracker(self.cfg.contradict_confirmations)
+        self._own: OccupancyGrid | None = None
+        self._center: tuple[float, float] | None = None
+        self._peers: dict[str, PeerState] = {}
+        self._dirty = asyncio.Event()
+        self._revision = 0
+        self.cycles: collections.deque[int] = collections.deque(maxlen=64)
+        """Input revision each cycle started from (for tests and the log)."""
+        self.history: collections.deque[tuple[int, MergeResult]] = collections.deque(maxlen=16)
+        """The last results published, with the input revision each was computed from."""
+
+    def _changed(self) -> None:
+        self._revision += 1
+        self._dirty.set()
+
+    async def _watch_map(self, ctx: PluginContext) -> None:
+        with ctx.bus.subscribe(MAP, mode="latest", replay_latest=True) as sub:
+            async for grid in sub:
+                if grid is not self._own:
+                    self._own = grid
+                    self._changed()
+
+    async def _watch_center(self, ctx: PluginContext) -> None:
+        with ctx.bus.subscribe(CENTER, mode="latest", replay_latest=True) as sub:
+            async for c in sub:
+                if (c.x, c.y) != self._center:
+                    self._center = (c.x, c.y)
+                    self._changed()
+
+    async def _watch_peers(self, ctx: PluginContext) -> None:
+        # replay: a peer heard before this plugin subscribed is not lost
+        with ctx.bus.subscribe(PEER_STATE, mode="queue", maxsize=256, replay_latest=True) as sub:
+            async for st in sub:
+                old = self._peers.get(st.name)
+                if st.map is None or st.center is None:
+                    continue
+                if old is None or old.map is not st.map or old.center != st.center:
+                    self._peers[st.name] = st
+                    self._changed()
+
+    def inputs(self) -> tuple[MapInput, list[MapInput]] | None:
+        """Our map and the peers' maps, or None while something is missing."""
+        if self._own is None or self._center is None or not self._peers:
+            return None
+        peers = [
+            (name, st.map, st.center)
+            for name, st in sorted(self._peers.items())
+            if st.map is not None and st.center is not None
+        ]
+        return (self.robot.name, self._own, self._center), peers
+
+    def result(self, out: MergeOutcome) -> MergeResult:
+        """The message for one cycle; the lead of the common depart point is the first
+        robot by name among those merged (§3.2.4)."""
+        current = self.tracker.update(out.accepted, out.rotations)
+        owner = min([self.robot.name, *current]) if current is not None else None
+        return MergeResult(
+            stamp=time.monotonic(),
+            accepted=out.accepted,
+            rotations=dict(out.rotations),
+            scores=dict(out.scores),
+            method=self.params.method,
+            order=out.order,
+            compute_ms=out.compute_ms,
+            current=None if current is None else dict(current),
+            depart_owner=owner,
+        )
+
+    async def _compute(self, ctx: PluginContext) -> None:
+        while True:
+            await self._dirty.wait()
+            self._dirty.clear()
+            got = self.inputs()
+            if got is None:
+                continue
+            own, peers = got
+            self.cycles.append(self._revision)
+            try:
+                out = await ctx.in_process(compute_merge, own, peers, self.params)
+            except ValueError as exc:  # an unusable map: a rejection, the merge in use stays
+                ctx.log.warning("merge impossible", error=str(exc))
+                out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
+            res = self.result(out)
+            ctx.log.info(
+                "merge", accepted=out.accepted, order=out.order, reason=out.reason,
+                ms=round(out.compute_ms, 1), current=res.current is not None,
+            )  # fmt: skip
+            self.history.append((self.cycles[-1], res))
+            ctx.bus.publish(MERGE, res)
+
+    async def run(self, ctx: PluginContext) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._watch_map(ctx), name="merge-map")
+            tg.create_task(self._watch_center(ctx), name="merge-center")
+            tg.create_task(self._watch_peers(ctx), name="merge-peers")
+            tg.create_task(self._compute(ctx), name="merge-compute")
