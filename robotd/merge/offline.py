@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from robotd.merge.grid import GridMap
+    pass
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -29,26 +29,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--translation", type=float, default=None,
                         help="translation search half-width, metres (0 = off)")  # fmt: skip
-
-
-def merged_png(maps: list[GridMap], rotations: list[float], path: Path) -> None:
-    """Fig. 3.15: every robot on its own colour channel (green, red, blue, then again),
-    occupied darker, free lighter, grey where nobody knows the cell; map 0's frame."""
-    import numpy as np
-    from PIL import Image
-
-    from robotd.merge.grid import FREE, OCC
-    from robotd.merge.verify import on_canvas
-
-    ref = maps[0]
-    half_cells = math.ceil(max(m.extent() for m in maps) / ref.resolution) + 2
-    rgb = np.full((2 * half_cells, 2 * half_cells, 3), 128, np.uint8)
-    for k, (m, th) in enumerate(zip(maps, rotations, strict=True)):
-        codes = on_canvas(m, half_cells, ref.resolution, th - m.yaw + ref.yaw, (0.0, 0.0))
-        ch = (1, 0, 2)[k % 3]
-        rgb[..., ch][codes == FREE] = 255
-        rgb[..., ch][codes == OCC] = 0
-    Image.fromarray(rgb[::-1]).save(path)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -73,6 +53,8 @@ def main(args: argparse.Namespace) -> int:
     load_ms = warm_up(params)
     out = merge(maps, params)
     if args.png is not None:
+        from robotd.merge.render import merged_png
+
         merged_png(maps, [0.0, *(out.rotations[m.name] for m in maps[1:])], args.png)
     if args.json:
         print(json.dumps({

@@ -219,18 +219,21 @@ def write_pictures(out: Path, world: World, truth: Truth, recordings: dict[str, 
         circle_radius_m=world.scene.circle_radius_m,
         starts=world.start_poses,
     )
-    from robotd.merge.render import MapLayer, render_merged_png
+    from robotd.merge.grid import GridMap
+    from robotd.merge.render import merged_png
 
     for name, rec in recordings.items():
         if rec.last_map is None or rec.center is None:
             continue
         current = rec.merges[-1].current if rec.merges else None
-        layers = [MapLayer(name, rec.last_map, (rec.center.x, rec.center.y), 0.0)]
+        maps = [GridMap.from_occupancy(rec.last_map, (rec.center.x, rec.center.y), name)]
+        rotations = [0.0]
         for peer, angle in sorted((current or {}).items()):
             state = rec.peers.get(peer)
             if state is not None and state.map is not None and state.center is not None:
-                layers.append(MapLayer(peer, state.map, state.center, angle))
-        render_merged_png(out / f"merged_{name}.png", layers)
+                maps.append(GridMap.from_occupancy(state.map, state.center, peer))
+                rotations.append(angle)
+        merged_png(maps, rotations, out / f"merged_{name}.png")
 
 
 def _fmt(value: Any, spec: str = ".2f", none: str = "–") -> str:
