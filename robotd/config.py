@@ -98,22 +98,37 @@ class SlamConfig(Section):
 
 
 class ControllerConfig(Section):
-    """Gains of the circular controller, eqs. 3.1-3.8."""
+    """Gains and tolerances of the circular controller, eqs. 3.1-3.8."""
 
     rate_hz: float = Field(10.0, gt=0.0)
     speed: float = Field(0.15, gt=0.0)
-    """|v| along the circle, m/s."""
-    p_or: float = 1.5
-    p_dist: float = 2.0
-    i_dist: float = 0.05
-    i_limit: float = Field(2.0, gt=0.0)
+    """|v| along the circle, m/s (a goal may override it)."""
+    min_speed: float = Field(0.02, gt=0.0)
+    """Floor of the slow-down ramp before a target, m/s."""
+    approach_gain: float = Field(1.0, gt=0.0)
+    """Slow-down ramp: |v| <= approach_gain · remaining distance (1/s)."""
+    p_or: float = Field(1.5, gt=0.0)
+    """Orientation gain P_or of eq. 3.2 (1/s)."""
+    p_dist: float = Field(5.0, gt=0.0)
+    """Distance gain P_dist of eq. 3.4 (rad/s per metre)."""
+    i_dist: float = Field(0.5, ge=0.0)
+    """Integral gain I_dist of eq. 3.4, on Σ ε·Δt (rad/s per metre·second)."""
+    i_limit: float = Field(1.0, gt=0.0)
     """Anti-windup: |I_dist · Σε| never exceeds this (rad/s)."""
-    p_radius: float = 1.5
+    p_radius: float = Field(1.5, gt=0.0)
+    """Gain P_radius of eq. 3.8 (1/s)."""
     radius_speed: float = Field(0.1, gt=0.0)
     align_tol_deg: float = Field(5.0, gt=0.0)
-    d_tol: float = Field(0.05, gt=0.0)
-    theta_tol_deg: float = Field(1.0, gt=0.0)
+    """A radius change drives forward once |β| is below this (eqs. 3.6-3.7)."""
+    orient_tol_deg: float = Field(2.0, gt=0.0)
+    """At the target, the camera faces the centre to within this (|α|, eq. 3.1)."""
+    d_tol: float = Field(0.03, gt=0.0)
+    """A radius change ends within this of d_target, metres."""
+    theta_tol_deg: float = Field(0.25, gt=0.0)
+    """A move along the circle ends within this of θ_target."""
     max_omega: float = Field(1.5, gt=0.0)
+    pose_timeout_s: float = Field(1.0, gt=0.0)
+    """Stop when the robot is moving and no new pose (FRAMES) arrived for this long."""
 
 
 class GuardsConfig(Section):
@@ -121,17 +136,26 @@ class GuardsConfig(Section):
 
     robot_radius: float = Field(0.18, gt=0.0)
     margin: float = Field(0.05, ge=0.0)
-    erode_cells: int = Field(1, ge=0)
+    erode_cells: int = Field(2, ge=1)
+    """Side of the square erosion element, cells: 2 drops lone cells and one-cell specks
+    but keeps walls two cells thick; 1 keeps every occupied cell."""
     occupied_threshold: int = Field(65, ge=0, le=100)
     lookahead: float = Field(0.1, gt=0.0)
+    """The map guard checks the inflated cell this far along the motion."""
     sector_deg: float = Field(40.0, gt=0.0, le=360.0)
+    """Full width of the lidar guard's sector around the motion direction."""
     sector_range: float = Field(0.45, gt=0.0)
     sector_min_points: int = Field(3, ge=1)
+    scan_timeout_s: float = Field(1.0, gt=0.0)
+    """No scan for this long: the lidar guard blocks motion (it cannot see)."""
 
 
 class SafetyConfig(Section):
     backoff_distance: float = Field(0.10, ge=0.0)
     backoff_speed: float = Field(0.1, gt=0.0)
+    mux_rate_hz: float = Field(20.0, gt=0.0)
+    """The mux re-sends its winner at this rate (feeds the base's deadman)."""
+    safety_timeout_s: float = Field(0.5, gt=0.0)
     teleop_timeout_s: float = Field(0.5, gt=0.0)
     controller_timeout_s: float = Field(0.5, gt=0.0)
 
@@ -147,6 +171,7 @@ class NavConfig(Section):
     circle_steps: int = Field(0, ge=0)
     """If > 0 and no goals are given, one full circle in this many steps."""
     circumvent_offset: float = Field(0.4, gt=0.0)
+    """Radius change of a detour around an obstacle, metres."""
     control_socket: str = "robotd.sock"
     """Unix socket for ``robotd ctl``, relative to state_dir unless absolute."""
 

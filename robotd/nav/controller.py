@@ -1,0 +1,253 @@
+"""The circular controller of §3.2.1: motion along a circle, radius change, and their sequence.
+
+Pure: :func:`step` maps (config, state, observation, Δt) to body velocities and a new state;
+no clocks, no bus. The plugin feeds it the frames and publishes what it returns.
+
+Conventions (ROS axes): base_link x forward, y left, ω counter-clockwise. Eq. 3.1 makes
+α = 0 when the centre lies on the robot's +y axis, so the camera (perpendicular to the
+forward direction) looks left at the centre and v > 0 goes counter-clockwise about it, which
+is the direction of increasing θ (the report's sign rule, :func:`robotd.frames.circle_coordinates`).
+
+The sign of the distance term. Linearising the unicycle about the circle (e = d − d_target,
+ψ = α = heading rotated towards the centre): ė = −v·ψ and ψ̇ = ω − v/d. With eq. 3.5 as
+printed (ω = −P_or·α + sign(v)·P_dist·ε, ε = d_target − d) this gives
+ë + P_or·ė − |v|·P_dist·e = const, which has a positive root: a robot too close to the
+centre would be steered further in. The report's frames must have differed from ROS axes in
+one sign; with ROS axes the distance part has to enter with the opposite sign,
+
+    ω = P_or·(−α) − sign(v)·(P_dist·ε + I_dist·Σε),
+
+giving ë + P_or·ė + |v|·P_dist·e = const, stable for any positive gains (and with the
+integral, stable while P_or·P_dist > I_dist, Routh-Hurwitz). The closed-loop tests check it.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, replace
+
+from robotd.config import ControllerConfig
+from robotd.frames import Pose2D, circle_coordinates, wrap_angle
+
+TWO_PI = 2.0 * math.pi
+ALIGN_ZERO_FACTOR = 6.0
+"""Along the circle, v falls to 0 when |α| reaches this many alignment tolerances."""
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"
+    RADIUS = "radius"
+    """Radius change: turn towards/away from the centre (v = 0), then drive (eqs. 3.6-3.8)."""
+    CIRCLE = "circle"
+    """Motion along the circle at constant |v| (eqs. 3.1-3.5)."""
+    ORIENT = "orient"
+    """Stopped at the target, turning tangential so the camera faces the centre."""
+    REACHED = "reached"
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """Where the robot is with respect to the centre, from the frame tree (§3.2, Fig. 3.5).
+
+    ``xc``, ``yc`` are the centre's coordinates in base_link (x_c_rob, y_c_rob); ``d`` and
+    ``theta`` the circle coordinates of base_link.
+    """
+
+    d: float
+    theta: float
+    xc: float
+    yc: float
+
+    @property
+    def alpha(self) -> float:
+        """Eq. 3.1: the turn that points the y axis at the centre (x axis tangential)."""
+        return math.atan2(self.xc, self.yc)
+
+    def beta(self, inwards: bool) -> float:
+        """Eq. 3.6 (towards the centre) or eq. 3.7 (away from it): the turn of the x axis."""
+        if inwards:
+            return math.atan2(self.yc, self.xc)
+        return math.atan2(-self.yc, -self.xc)
+
+
+def observe(center_base: Pose2D, center_depart: Pose2D) -> Observation:
+    """The observation from T_center_base_link and T_center_depart."""
+    xc, yc = (float(v) for v in center_base.inverse().apply((0.0, 0.0)))
+    d, theta = circle_coordinates(center_base, center_depart)
+    return Observation(d, theta, xc, yc)
+
+
+@dataclass(frozen=True, slots=True)
+class Target:
+    """A goal (d_target, θ_target); ``direction`` +1 counter-clockwise, −1 clockwise, 0 the
+    shorter way; ``speed`` |v| along the circle (None: the configured speed)."""
+
+    d: float
+    theta: float
+    speed: float | None = None
+    direction: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerState:
+    phase: Phase = Phase.IDLE
+    target: Target | None = None
+    integral: float = 0.0
+    """Σ ε·Δt of eq. 3.4 (metre-seconds)."""
+    inwards: bool = False
+    """During a radius change: towards the centre (eq. 3.6) rather than away (eq. 3.7)."""
+    direction: int = 1
+    """During a motion along the circle: sign of v (+1 counter-clockwise)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    v: float
+    omega: float
+    state: ControllerState
+
+    @property
+    def phase(self) -> Phase:
+        return self.state.phase
+
+
+def _clip(x: float, limit: float) -> float:
+    return max(-limit, min(limit, x))
+
+
+def _alignment_factor(cfg: ControllerConfig, angle: float) -> float:
+    """1 while |angle| <= align_tol, falling linearly to 0 at ALIGN_ZERO_FACTOR · align_tol."""
+    tol = math.radians(cfg.align_tol_deg)
+    excess = (abs(angle) - tol) / ((ALIGN_ZERO_FACTOR - 1.0) * tol)
+    return max(0.0, min(1.0, 1.0 - excess))
+
+
+def remaining_angle(theta: float, target: float, direction: int) -> float:
+    """Signed angle still to travel from θ to θ_target: in (−π, π] for ``direction`` 0, else
+    in [0, 2π) times ``direction`` (the way round is imposed)."""
+    delta = wrap_angle(target - theta)
+    if direction == 0:
+        return -delta if delta == -math.pi else delta
+    return direction * ((direction * (target - theta)) % TWO_PI)
+
+
+def start(cfg: ControllerConfig, target: Target, obs: Observation) -> ControllerState:
+    """The state that begins moving to ``target`` from ``obs``: radius change first if the
+    distance is off by more than the tolerance, then along the circle (§3.2.1, last paragraph)."""
+    state = ControllerState(Phase.CIRCLE, target)
+    return _enter_radius_or_circle(cfg, state, obs)
+
+
+def stop() -> ControllerState:
+    return ControllerState()
+
+
+def _enter_radius_or_circle(
+    cfg: ControllerConfig, state: ControllerState, obs: Observation
+) -> ControllerState:
+    target = state.target
+    assert target is not None
+    error = target.d - obs.d
+    if abs(error) > cfg.d_tol:
+        return replace(state, phase=Phase.RADIUS, inwards=error < 0.0)
+    return _enter_circle(cfg, state, obs)
+
+
+def _circle_speed(cfg: ControllerConfig, target: Target) -> float:
+    return cfg.speed if target.speed is None else abs(target.speed)
+
+
+def _enter_circle(
+    cfg: ControllerConfig, state: ControllerState, obs: Observation
+) -> ControllerState:
+    target = state.target
+    assert target is not None
+    rest = remaining_angle(obs.theta, target.theta, target.direction)
+    if abs(rest) <= math.radians(cfg.theta_tol_deg) and target.direction == 0:
+        return replace(state, phase=Phase.ORIENT)
+    direction = target.direction or (1 if rest >= 0.0 else -1)
+    # Bumpless start: preload the integral with the steady state I_dist·Σε = −|v|/d, the
+    # turn rate the circle itself needs, so that the loop does not have to wind it up.
+    integral = 0.0
+    if cfg.i_dist > 0.0:
+        need = -_circle_speed(cfg, target) / max(target.d, 1e-3)
+        integral = _clip(need, cfg.i_limit) / cfg.i_dist
+    return replace(state, phase=Phase.CIRCLE, direction=direction, integral=integral)
+
+
+def step(cfg: ControllerConfig, state: ControllerState, obs: Observation, dt: float) -> Command:
+    """One control period: velocities for the phase, and the next state."""
+    target = state.target
+    if target is None or state.phase in (Phase.IDLE, Phase.REACHED):
+        return Command(0.0, 0.0, state)
+    if state.phase is Phase.RADIUS:
+        return _step_radius(cfg, state, target, obs)
+    if state.phase is Phase.CIRCLE:
+        return _step_circle(cfg, state, target, obs, dt)
+    return _step_orient(cfg, state, obs)
+
+
+def _step_radius(
+    cfg: ControllerConfig, state: ControllerState, target: Target, obs: Observation
+) -> Command:
+    """Eqs. 3.6-3.8: turn with ω = P_radius·β at v = 0 until aligned, then drive forward."""
+    rest = target.d - obs.d
+    # Done once within tolerance, or once past the target (the sign of the error flipped).
+    if abs(rest) <= cfg.d_tol / 2.0 or (rest < 0.0) != state.inwards:
+        return step(cfg, _enter_circle(cfg, state, obs), obs, 0.0)
+    beta = obs.beta(state.inwards)
+    omega = _clip(cfg.p_radius * beta, cfg.max_omega)
+    v = 0.0
+    if abs(beta) < math.radians(cfg.align_tol_deg):
+        v = min(cfg.radius_speed, max(cfg.min_speed, cfg.approach_gain * abs(rest)))
+    return Command(v, omega, state)
+
+
+def _step_circle(
+    cfg: ControllerConfig, state: ControllerState, target: Target, obs: Observation, dt: float
+) -> Command:
+    """Eqs. 3.1-3.5 (distance term with the stable sign, see the module docstring)."""
+    error = target.d - obs.d
+    if abs(error) > 3.0 * cfg.d_tol:
+        # Pushed far off the circle: change radius again before going on.
+        return step(cfg, replace(state, phase=Phase.RADIUS, inwards=error < 0.0), obs, dt)
+    rest = remaining_angle(obs.theta, target.theta, state.direction)
+    tol = math.radians(cfg.theta_tol_deg)
+    overshot = target.direction == 0 and rest * state.direction < 0.0
+    if abs(rest) <= tol or overshot or abs(rest) >= TWO_PI - tol:
+        return step(cfg, replace(state, phase=Phase.ORIENT), obs, dt)
+    speed = _circle_speed(cfg, target)
+    v_abs = min(speed, max(cfg.min_speed, cfg.approach_gain * obs.d * abs(rest)))
+    # Not yet tangential (just after a radius change): turn first, drive once |α| is small,
+    # or the robot would leave the circle while it turns.
+    v_abs *= _alignment_factor(cfg, obs.alpha)
+    sign_v = float(state.direction)
+    # Anti-windup: clamp the integral term, and do not integrate while ω saturates in the
+    # direction the error pushes it (conditional integration).
+    integral = state.integral + error * dt
+    if cfg.i_dist > 0.0:
+        bound = cfg.i_limit / cfg.i_dist
+        integral = max(-bound, min(bound, integral))
+    omega_or = cfg.p_or * (-obs.alpha)  # eq. 3.2
+    omega_dist = cfg.p_dist * error + cfg.i_dist * integral  # eq. 3.4
+    omega_raw = omega_or - sign_v * omega_dist  # eq. 3.5, stable sign
+    omega = _clip(omega_raw, cfg.max_omega)
+    if omega != omega_raw and (omega_raw - omega) * (-sign_v * error) > 0.0:
+        integral = state.integral
+    return Command(sign_v * v_abs, omega, replace(state, integral=integral))
+
+
+def _step_orient(cfg: ControllerConfig, state: ControllerState, obs: Observation) -> Command:
+    """Stopped at the target: turn until the camera (the y axis) faces the centre (α → 0)."""
+    omega, done = turn_to_center(cfg, obs)
+    return Command(0.0, omega, replace(state, phase=Phase.REACHED) if done else state)
+
+
+def turn_to_center(cfg: ControllerConfig, obs: Observation) -> tuple[float, bool]:
+    """ω that turns a stopped robot tangential (camera on the centre), and whether it is
+    there: what the robot does after an obstacle stopped it (§3.2.2, last paragraph)."""
+    alpha = obs.alpha
+    if abs(alpha) <= math.radians(cfg.orient_tol_deg):
+        return 0.0, True
+    return _clip(cfg.p_or * (-alpha), cfg.max_omega), False
