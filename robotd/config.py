@@ -172,6 +172,8 @@ class NavConfig(Section):
     """If > 0 and no goals are given, one full circle in this many steps."""
     circumvent_offset: float = Field(0.4, gt=0.0)
     """Radius change of a detour around an obstacle, metres."""
+    circumvent_pass: float = Field(0.8, gt=0.0)
+    """Arc length a detour travels on the offset circle before coming back, metres."""
     control_socket: str = "robotd.sock"
     """Unix socket for ``robotd ctl``, relative to state_dir unless absolute."""
 

@@ -281,3 +281,16 @@ NAV_STATUS: Topic[NavStatus] = Topic("nav_status", NavStatus)
 DEVICE: Topic[DeviceStatus] = Topic("device", DeviceStatus)
 SAFETY: Topic[SafetyEvent] = Topic("safety", SafetyEvent)
 FRAMES: Topic[Frames] = Topic("frames", Frames)
+
+
+# Added by the navigation plugins (robotd/nav/).
+@dataclass(frozen=True, slots=True)
+class NavStop:
+    """The operator's stop (``robotd ctl stop``): drop the goal and the planner's sequence,
+    and hold still until a new goal arrives."""
+
+    stamp: float
+    reason: str = "operator"
+
+
+NAV_STOP: Topic[NavStop] = Topic("nav_stop", NavStop)
