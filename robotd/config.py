@@ -142,9 +142,10 @@ class GuardsConfig(Section):
     occupied_threshold: int = Field(65, ge=0, le=100)
     lookahead: float = Field(0.1, gt=0.0)
     """The map guard checks the inflated cell this far along the motion."""
-    sector_deg: float = Field(40.0, gt=0.0, le=360.0)
-    """Full width of the lidar guard's sector around the motion direction."""
-    sector_range: float = Field(0.45, gt=0.0)
+    sector_deg: float = Field(90.0, gt=0.0, le=360.0)
+    """Full width of the lidar guard's sector around the motion direction; ±45° spans
+    ±0.2 m at 0.3 m, about the base's width, so a Turtlebot in the way shows its shafts."""
+    sector_range: float = Field(0.5, gt=0.0)
     sector_min_points: int = Field(3, ge=1)
     scan_timeout_s: float = Field(1.0, gt=0.0)
     """No scan for this long: the lidar guard blocks motion (it cannot see)."""

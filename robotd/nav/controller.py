@@ -129,7 +129,8 @@ def remaining_angle(theta: float, target: float, direction: int) -> float:
     delta = wrap_angle(target - theta)
     if direction == 0:
         return -delta if delta == -math.pi else delta
-    return direction * ((direction * (target - theta)) % TWO_PI)
+    rest = (direction * (target - theta)) % TWO_PI
+    return direction * (rest if rest < TWO_PI else 0.0)  # x % 2π may round up to 2π
 
 
 def start(cfg: ControllerConfig, target: Target, obs: Observation) -> ControllerState:

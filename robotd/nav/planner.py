@@ -36,6 +36,7 @@ from robotd.messages import (
     NavStatus,
     NavStop,
 )
+from robotd.nav.controller import remaining_angle
 from robotd.nav.plugin import observe_tree
 from robotd.plugins import Plugin, PluginContext
 
@@ -133,10 +134,9 @@ class Planner:
             return None
         side = untried[0]
         # The detour starts from where the robot is now, but always returns to the goal's radius.
-        rest = wrap_angle(goal.theta - status.theta)
-        direction = goal.direction or (1 if rest >= 0.0 else -1)
-        if goal.direction:
-            rest = direction * ((direction * (goal.theta - status.theta)) % (2.0 * math.pi))
+        short = remaining_angle(status.theta, goal.theta, 0)
+        direction = goal.direction or (1 if short >= 0.0 else -1)
+        rest = remaining_angle(status.theta, goal.theta, direction)
         d_off = goal.d + side * self.offset
         arc = min(abs(rest), self.pass_arc / d_off)
         theta_pass = wrap_angle(status.theta + direction * arc)
