@@ -17,11 +17,10 @@ from robotd.nav import obstacles as O
 
 G = GuardsConfig()
 RES = 0.05
+ORIGIN = Pose2D(-5.0, -5.0, 0.0)
 
 
-def grid(
-    data: np.ndarray, origin: Pose2D = Pose2D(-5.0, -5.0, 0.0), version: int = 1
-) -> OccupancyGrid:
+def grid(data: np.ndarray, origin: Pose2D = ORIGIN, version: int = 1) -> OccupancyGrid:
     return OccupancyGrid(0.0, RES, origin, data.astype(np.int8), version)
 
 
@@ -64,7 +63,9 @@ def test_pretreat_drops_specks_keeps_walls_and_inflates_by_radius_plus_margin() 
     data[100:110, 10:12] = -1  # unknown: not an obstacle
     inflated = O.pretreat(grid(data), G)
     mask = inflated.inflated
-    assert not mask[20, 20] and not mask[30, 40] and not mask[105, 11]
+    assert not mask[20, 20]
+    assert not mask[30, 40]
+    assert not mask[105, 11]
     col = int(6.0 / RES)
     radius_cells = (G.robot_radius + G.margin) / RES
     assert mask[100, col]
@@ -115,7 +116,7 @@ def make_scan(points: list[tuple[float, float]], n: int = 360, far: float = 3.0)
     angles = np.linspace(-math.pi, math.pi, n, endpoint=False)
     ranges = np.full(n, far)
     for angle, rng in points:
-        i = int(round((angle + math.pi) / (2 * math.pi) * n)) % n
+        i = round((angle + math.pi) / (2 * math.pi) * n) % n
         ranges[i] = rng
     return Scan(
         0.0, angles, ranges, np.ones(n, dtype=bool), np.full(n, 40, np.uint8), 0.15, 12.0, 0.1
