@@ -204,7 +204,10 @@ class SafetyPlugin(Plugin):
     def _output(self, now: float) -> None:
         """Publish what the base should do now."""
         odom = self._odom.pose if self._odom is not None else None
+        before = self.latch.state
         override, events = self.latch.command(now, odom)
+        if self.latch.state is not before:
+            self.mux.clear()
         for event in events:
             self._report(event)
         if override is not None:
@@ -227,8 +230,8 @@ class SafetyPlugin(Plugin):
             before = self.latch.state
             events = self.latch.on_bumper(msg, now, odom)
             if self.latch.state is not before:
-                if self.latch.state is not Hazard.CLEAR:
-                    self.mux.clear()
+                # Nothing commanded before or during a hazard may resume after it.
+                self.mux.clear()
                 self._output(now)  # the override leaves with this very packet
             for event in events:
                 ctx.log.warning("safety", kind=event.kind, detail=event.detail, active=event.active)
