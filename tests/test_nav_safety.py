@@ -31,6 +31,7 @@ from robotd.nav.safety import Hazard, Mux, SafetyLatch, SafetyPlugin
 from robotd.plugins import PluginContext
 
 S = VelocitySource
+WAIT_S = 3.0
 
 
 def cmd(v: float, source: VelocitySource, stamp: float = 0.0) -> VelocityCommand:
@@ -140,12 +141,10 @@ async def running(plugin: SafetyPlugin, ctx: PluginContext) -> AsyncIterator[asy
             await task
 
 
-async def until(
-    sub: Subscription[Any], pred: Callable[[Any], bool], timeout: float = 3.0
-) -> list[Any]:
+async def until(sub: Subscription[Any], pred: Callable[[Any], bool]) -> list[Any]:
     """Messages up to and including the first that satisfies ``pred``."""
     seen = []
-    async with asyncio.timeout(timeout):
+    async with asyncio.timeout(WAIT_S):
         while True:
             msg = await sub.get()
             seen.append(msg)
