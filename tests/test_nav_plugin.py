@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import math
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -17,7 +17,6 @@ from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, dep
 from robotd.messages import (
     CMD_VEL,
     FRAMES,
-    MAP as MAP_TOPIC,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
@@ -31,6 +30,7 @@ from robotd.messages import (
     SafetyEvent,
     Scan,
 )
+from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav.plugin import NavPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext
@@ -52,12 +52,12 @@ def frames_for(base_in_map: Pose2D, stamp: float) -> Frames:
     return Frames(stamp, tree)
 
 
-def clear_scan(stamp: float, extra: list[tuple[float, float]] = ()) -> Scan:  # type: ignore[assignment]
+def clear_scan(stamp: float, extra: Sequence[tuple[float, float]] = ()) -> Scan:
     n = 360
     angles = np.linspace(-math.pi, math.pi, n, endpoint=False)
     ranges = np.full(n, 3.0)
     for angle, r in extra:
-        ranges[int(round((angle + math.pi) / (2 * math.pi) * n)) % n] = r
+        ranges[round((angle + math.pi) / (2 * math.pi) * n) % n] = r
     return Scan(stamp, angles, ranges, np.ones(n, bool), np.full(n, 40, np.uint8), 0.15, 12.0, 0.1)
 
 
