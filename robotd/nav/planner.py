@@ -7,8 +7,8 @@ known. A goal from anyone else (``robotd ctl goal``) replaces the plan.
 When navigation reports BLOCKED on the current goal, the planner detours (§3.2.2, last
 paragraph: "decreasing or increasing the distance towards the center and then continuing
 the movement along the circle"): change radius by ``circumvent_offset`` (inwards first when
-there is room), travel ``circumvent_pass`` metres of arc, come back to the original radius,
-then resume the goal. If a detour is blocked too, the other side is tried; if both are,
+there is room) from where the robot was blocked, travel ``circumvent_pass`` metres of arc
+the goal's way round, come back to the goal's radius, then resume the goal. If a detour is blocked too, the other side is tried; if both are,
 the planner gives up on that goal and waits for the operator.
 
 :class:`Planner` is pure; :class:`PlannerPlugin` wires it to the bus.
@@ -61,6 +61,8 @@ class Planner:
     side: int = 0
     """Side of the detour in progress: −1 inwards, +1 outwards, 0 none."""
     tried: set[int] = field(default_factory=set)
+    base_d: float = 0.0
+    """Radius where the robot was first blocked on the current goal."""
     current_id: int = 0
     issued: set[int] = field(default_factory=set)
     next_id: int = 1
@@ -127,7 +129,9 @@ class Planner:
             return None
         if self.side:
             self.tried.add(self.side)
-        sides = [-1, 1] if status.d - self.offset > self.min_d else [1]
+        else:
+            self.base_d = status.d  # both sides step off from where the robot was blocked
+        sides = [-1, 1] if self.base_d - self.offset > self.min_d else [1]
         untried = [s for s in sides if s not in self.tried]
         if not untried:
             self._give_up(status.reason)
@@ -137,7 +141,7 @@ class Planner:
         short = remaining_angle(status.theta, goal.theta, 0)
         direction = goal.direction or (1 if short >= 0.0 else -1)
         rest = remaining_angle(status.theta, goal.theta, direction)
-        d_off = goal.d + side * self.offset
+        d_off = self.base_d + side * self.offset
         arc = min(abs(rest), self.pass_arc / d_off)
         theta_pass = wrap_angle(status.theta + direction * arc)
         self.side = side
