@@ -157,19 +157,24 @@ async def test_plugin_starts_the_circle_when_the_centre_is_known_and_yields_to_t
         ctx.bus.publish(NAV_GOAL, operator)
         async with asyncio.timeout(5):
             assert await goals.get() == operator  # our own view of it
-        async with asyncio.timeout(5):  # the planner's goal task sees it after us
-            while plugin.planner.current_id != operator.goal_id:
-                await asyncio.sleep(0)
+        # (the planner's goal task wakes before its status task: FIFO scheduling)
         blocked = NavStatus(0.0, NavState.BLOCKED, 1.5, 1.5, operator.goal_id, "lidar")
         ctx.bus.publish(NAV_STATUS, blocked)
         async with asyncio.timeout(5):
             detour = await goals.get()
         assert detour.d == pytest.approx(1.1)  # circumvents the operator's goal too
+        # Stop: the detour is forgotten, its REACHED leads nowhere.
         ctx.bus.publish(NAV_STOP, NavStop(0.0))
+        ctx.bus.publish(NAV_STATUS, NavStatus(0.0, NavState.REACHED, 1.1, 1.5, detour.goal_id))
+        await asyncio.sleep(0)  # let those land before the next command (tasks per topic)
+        again = NavGoal(0.0, 2.0, 0.0, goal_id=(1 << 30) + 2)
+        ctx.bus.publish(NAV_GOAL, again)
+        await asyncio.sleep(0)  # one pass of the loop: the planner's woken tasks run first
+        ctx.bus.publish(NAV_STATUS, NavStatus(0.0, NavState.BLOCKED, 2.0, 1.0, again.goal_id, "x"))
         async with asyncio.timeout(5):
-            while plugin.planner.current_id != 0:
-                await asyncio.sleep(0)
-        assert plugin.planner.plan == []
+            assert await goals.get() == again
+            nxt = await goals.get()
+        assert (nxt.d, nxt.theta) == pytest.approx((1.6, 1.0))  # the new goal's detour
     finally:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):

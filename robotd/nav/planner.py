@@ -8,8 +8,9 @@ When navigation reports BLOCKED on the current goal, the planner detours (§3.2.
 paragraph: "decreasing or increasing the distance towards the center and then continuing
 the movement along the circle"): change radius by ``circumvent_offset`` (inwards first when
 there is room) from where the robot was blocked, travel ``circumvent_pass`` metres of arc
-the goal's way round, come back to the goal's radius, then resume the goal. If a detour is blocked too, the other side is tried; if both are,
-the planner gives up on that goal and waits for the operator.
+the goal's way round, come back to the goal's radius, then resume the goal. If a detour is
+blocked too, the other side is tried; if both are, the planner gives up on that goal and
+waits for the operator.
 
 :class:`Planner` is pure; :class:`PlannerPlugin` wires it to the bus.
 """
