@@ -1,0 +1,402 @@
+"""Navigation bench: the real nav and safety plugins in a closed loop, noise on.
+
+    /work/venv/bin/python bench/nav.py [--circle-s 20] [--presses 20] [--sim-goals 20]
+
+What runs where (say so next to the figures):
+
+* the base: :class:`KinematicBase`, a 50 Hz stand-in for the Kobuki driver + emulator. At
+  every 20 ms "feedback packet" it integrates a noisy unicycle (wheel slip), publishes
+  BUMPER and ODOM, and drives with the latest BASE_CMD. It satisfies :class:`BaseLink`;
+  the emulated base (robotd/sim/kobuki_emu.py on a pty with the Kobuki driver plugin, the
+  unicycle behind it as its BaseSource) plugs in by implementing the same three members.
+* the pose: FRAMES at 10 Hz from the true pose plus noise (5 mm, 0.3°), standing in for
+  SLAM + the centre broadcaster; a clear SCAN at 10 Hz feeds the lidar guard.
+* the load, in a worker thread of the same process: first a numba ``nogil`` kernel run
+  back to back (SLAM's scan matching is such a kernel) with numpy glue between calls, then,
+  as the worst case, pure-Python loops that hold the GIL.
+
+Figures: radial RMS error on a 1.5 m circle (truth sampled at 50 Hz, steady state), the
+control period (stamps of the nav plugin's CMD_VEL) without and with the load, side by
+side; θ goals on the bus and in simulated time; bumper press -> stop command latency,
+from the packet that reports the press to the base's receipt of the safety stop.
+The machine is shared (2 cores, several engineers): periods and latencies are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import contextlib
+import logging
+import math
+import statistics
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import structlog
+from numba import njit
+
+from robotd.bus import Bus, Subscription
+from robotd.config import RobotConfig, parse_config
+from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
+from robotd.messages import (
+    BASE_CMD,
+    BUMPER,
+    CMD_VEL,
+    FRAMES,
+    NAV_GOAL,
+    NAV_STATUS,
+    ODOM,
+    SCAN,
+    Bumper,
+    BumperBits,
+    Frames,
+    NavGoal,
+    NavState,
+    NavStatus,
+    Odometry,
+    Scan,
+    VelocityCommand,
+    VelocitySource,
+)
+from robotd.nav import controller as C
+from robotd.nav.plugin import NavPlugin
+from robotd.nav.safety import SafetyPlugin
+from robotd.nav.unicycle import Unicycle, UnicycleNoise
+from robotd.plugins import PluginContext, get_logger
+
+RADIUS = 1.5
+CENTER_IN_MAP = Pose2D(0.8, -0.4, 0.0)
+PACKET_S = 0.02
+
+
+class BaseLink(Protocol):
+    """What the bench needs of a base: the world it moves, a press, and its run loop."""
+
+    world: Unicycle
+
+    def press(self, bits: BumperBits) -> None: ...
+
+    async def run(self, bus: Bus) -> None: ...
+
+
+@dataclass
+class KinematicBase:
+    """A 50 Hz base without serial bytes: feedback packets in, the latest command out."""
+
+    world: Unicycle
+    bumper: BumperBits = field(default_factory=lambda: BumperBits(0))
+    samples: list[tuple[float, Pose2D]] = field(default_factory=list)
+    press_times: list[float] = field(default_factory=list)
+    stop_latencies: list[float] = field(default_factory=list)
+    _waiting_since: float | None = None
+
+    def press(self, bits: BumperBits) -> None:
+        """Press (bits != 0) or release: reported by the next feedback packet."""
+        self.bumper = bits
+
+    async def run(self, bus: Bus) -> None:
+        commands = bus.subscribe(BASE_CMD, "queue", maxsize=256, name="bench.base")
+        loop = asyncio.get_running_loop()
+        self.world.t = time.monotonic()
+        reader = asyncio.create_task(self._commands(commands), name="bench.base.cmd")
+        deadline = loop.time()
+        reported = BumperBits(0)
+        try:
+            while True:
+                now = time.monotonic()
+                self.world.advance(now)
+                self.samples.append((now, self.world.pose))
+                bits = self.bumper
+                if bits and not reported:
+                    self._waiting_since = time.monotonic()
+                    self.press_times.append(self._waiting_since)
+                reported = bits
+                bus.publish(BUMPER, Bumper(now, bumper=bits))
+                bus.publish(ODOM, Odometry(now, self.world.pose, 0.0, 0.0))
+                deadline += PACKET_S
+                await asyncio.sleep(max(0.0, deadline - loop.time()))
+        finally:
+            reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await reader
+            commands.close()
+
+    async def _commands(self, commands: Subscription[VelocityCommand]) -> None:
+        while True:
+            cmd = await commands.get()
+            received = time.monotonic()
+            since = self._waiting_since
+            if (
+                since is not None
+                and cmd.source is VelocitySource.SAFETY
+                and cmd.stamp >= since
+                and cmd.v == 0.0
+            ):
+                self.stop_latencies.append(received - since)
+                self._waiting_since = None
+            self.world.advance(received)
+            self.world.drive(cmd.v, cmd.omega)
+
+
+def frames_for(base_in_map: Pose2D, depart: Pose2D, stamp: float) -> Frames:
+    tree = (
+        FrameTree()
+        .with_edge(MAP, CENTER, CENTER_IN_MAP)
+        .with_edge(CENTER, DEPART, depart)
+        .with_edge(MAP, BASE_LINK, base_in_map)
+    )
+    return Frames(stamp, tree)
+
+
+def clear_scan(stamp: float) -> Scan:
+    n = 360
+    return Scan(
+        stamp,
+        np.linspace(-math.pi, math.pi, n, endpoint=False),
+        np.full(n, 3.0),
+        np.ones(n, bool),
+        np.full(n, 40, np.uint8),
+        0.15,
+        12.0,
+        0.1,
+    )
+
+
+async def pose_source(bus: Bus, world: Unicycle, depart: Pose2D) -> None:
+    """SLAM + centre broadcaster stand-in: noisy FRAMES and a clear SCAN at 10 Hz."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time()
+    while True:
+        now = time.monotonic()
+        world.advance(now)
+        bus.publish(FRAMES, frames_for(world.observed_pose(), depart, now))
+        bus.publish(SCAN, clear_scan(now))
+        deadline += 0.1
+        await asyncio.sleep(max(0.0, deadline - loop.time()))
+
+
+@njit(cache=True, nogil=True)
+def burn(n: int) -> float:
+    """CPU-heavy numba work without the GIL, like a scan matcher's inner loop."""
+    acc = 0.0
+    for i in range(n):
+        acc += math.sqrt(i + acc % 7.0)
+    return acc
+
+
+class Load:
+    """Back-to-back ~50 ms kernel calls in one thread, with numpy glue (GIL) between them."""
+
+    def __init__(self) -> None:
+        self.stop = threading.Event()
+        self.calls = 0
+        burn(1000)  # compile before the measurement
+        t = time.perf_counter()
+        burn(2_000_000)
+        per = (time.perf_counter() - t) / 2_000_000
+        self.n = max(1, int(0.05 / per))
+
+    def run(self) -> None:
+        rng = np.random.default_rng(0)
+        while not self.stop.is_set():
+            burn(self.n)
+            np.sort(rng.random(20_000))
+            self.calls += 1
+
+    def run_python(self) -> None:
+        """The worst case: pure-Python work holding the GIL (released every switch interval)."""
+        while not self.stop.is_set():
+            acc = 0.0
+            for i in range(200_000):
+                acc += (i % 7) * 0.5
+            self.calls += 1
+
+
+def stats_ms(xs: list[float]) -> str:
+    a = np.asarray(xs) * 1000.0
+    return (
+        f"n={a.size} median={np.median(a):.2f} p99={np.percentile(a, 99):.2f} max={a.max():.2f} ms"
+    )
+
+
+async def wait_status(
+    sub: Subscription[NavStatus], goal_id: int, until: Callable[[NavStatus], bool]
+) -> NavStatus:
+    while True:
+        s = await sub.get()
+        if s.goal_id == goal_id and until(s):
+            return s
+
+
+def circle_obs(pose: Pose2D, depart: Pose2D) -> C.Observation:
+    return C.observe(CENTER_IN_MAP.inverse() @ pose, depart)
+
+
+async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
+    bus = Bus()
+    threads = concurrent.futures.ThreadPoolExecutor(max_workers=2)
+
+    def ctx(name: str) -> PluginContext:
+        return PluginContext(name, bus, robot, get_logger(name), threads, lambda: threads)
+
+    start_center = Pose2D(RADIUS, 0.0, math.pi / 2)  # on the circle, tangential, centre left
+    depart = depart_pose(start_center)
+    world = Unicycle(CENTER_IN_MAP @ start_center, UnicycleNoise(), seed=1)
+    base = KinematicBase(world)
+    link: BaseLink = base
+    commands = bus.subscribe(CMD_VEL, "queue", maxsize=100_000, name="bench.cmd_vel")
+    statuses = bus.subscribe(NAV_STATUS, "queue", maxsize=100_000, name="bench.status")
+    load = Load()
+    tasks = [
+        asyncio.create_task(SafetyPlugin(robot).run(ctx("safety")), name="bench.safety"),
+        asyncio.create_task(NavPlugin(robot).run(ctx("nav")), name="bench.nav"),
+        asyncio.create_task(link.run(bus), name="bench.base"),
+        asyncio.create_task(pose_source(bus, world, depart), name="bench.pose"),
+    ]
+    loop = asyncio.get_running_loop()
+    try:
+        await statuses.get()
+        goal_id = 1
+        # Far along the circle, counter-clockwise: never reached during the measurement.
+        bus.publish(NAV_GOAL, NavGoal(time.monotonic(), RADIUS, math.radians(-5), None, 1, goal_id))
+        results: dict[str, tuple[list[float], list[float]]] = {}
+        phases = (("no load", None), ("numba load", load.run), ("GIL load", load.run_python))
+        for label, work in phases:
+            loaded = work is not None
+            load_future = None
+            if work is not None:
+                load.stop.clear()
+                load_future = loop.run_in_executor(threads, work)
+            while commands.get_nowait() is not None:
+                pass
+            t0 = time.monotonic()
+            base.samples.clear()
+            await asyncio.sleep(args.circle_s)
+            stamps = []
+            while (c := commands.get_nowait()) is not None:
+                if c.source is VelocitySource.CONTROLLER:
+                    stamps.append(c.stamp)
+            periods = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+            settle = t0 + (3.0 if not loaded else 0.0)
+            radial = [circle_obs(p, depart).d - RADIUS for t, p in base.samples if t >= settle]
+            results[label] = (periods, radial)
+            if load_future is not None:
+                load.stop.set()
+                await load_future
+        print("== closed loop on the bus (kinematic 50 Hz base, noisy pose at 10 Hz) ==")
+        for label, (periods, radial) in results.items():
+            rms = math.sqrt(statistics.fmean(e * e for e in radial))
+            print(f"[{label:10}] control period: {stats_ms(periods)}")
+            print(
+                f"[{label:10}] radial error on the {RADIUS} m circle: RMS {rms * 100:.2f} cm, "
+                f"max {max(abs(e) for e in radial) * 100:.2f} cm over {len(radial)} samples"
+            )
+        base_p99 = np.percentile(results["no load"][0], 99)
+        for label in ("numba load", "GIL load"):
+            ratio = np.percentile(results[label][0], 99) / base_p99
+            print(f"p99 period ratio {label} / no load: {ratio:.3f}")
+        print(f"load calls: {load.calls} (numba chunks of ~50 ms, then Python loops)")
+
+        # θ goals on the bus, with a radius change on the way.
+        errors = []
+        for d, theta_deg, direction in ((RADIUS, 40.0, 0), (1.1, 80.0, 1), (1.8, 10.0, -1)):
+            goal_id += 1
+            bus.publish(
+                NAV_GOAL,
+                NavGoal(time.monotonic(), d, math.radians(theta_deg), None, direction, goal_id),
+            )
+            async with asyncio.timeout(300):
+                s = await wait_status(
+                    statuses, goal_id, lambda s: s.state in (NavState.REACHED, NavState.BLOCKED)
+                )
+            end = circle_obs(world.pose, depart)
+            err = math.degrees(C.remaining_angle(end.theta, math.radians(theta_deg), 0))
+            errors.append(abs(err))
+            print(
+                f"goal (d={d} m, θ={theta_deg}°): {s.state.value}; truth d={end.d:.3f} m "
+                f"θ error {err:+.2f}°, camera (α) {math.degrees(end.alpha):+.1f}°"
+            )
+        print(f"θ goals on the bus: max |error| {max(errors):.2f}° over {len(errors)} goals")
+
+        # Bumper presses while driving along the circle, with the load running.
+        load.stop.clear()
+        load_future = loop.run_in_executor(threads, load.run)
+        rng = np.random.default_rng(7)
+        for _ in range(args.presses):
+            goal_id += 1
+            bus.publish(
+                NAV_GOAL, NavGoal(time.monotonic(), 1.8, math.radians(-170), None, 1, goal_id)
+            )
+            await asyncio.sleep(0.3 + 0.3 * float(rng.random()))
+            link.press(BumperBits.CENTRE)
+            async with asyncio.timeout(10):
+                await wait_status(statuses, goal_id, lambda s: s.state is NavState.BLOCKED)
+            link.press(BumperBits(0))
+            await asyncio.sleep(1.2)  # the back-off (0.1 m at 0.1 m/s) completes
+        load.stop.set()
+        await load_future
+        lat = base.stop_latencies
+        print(
+            f"bumper press -> safety stop at the base ({len(base.press_times)} presses, load on): "
+            f"{stats_ms(lat)}"
+        )
+    finally:
+        load.stop.set()
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        threads.shutdown(wait=True)
+
+
+def bench_sim_goals(robot: RobotConfig, n: int) -> None:
+    """θ goals in simulated time: the pure controller and the noisy unicycle, 10 Hz."""
+    cfg = robot.nav.controller
+    rng = np.random.default_rng(3)
+    dt = 1.0 / cfg.rate_hz
+    depart = depart_pose(Pose2D(RADIUS, 0.0, 0.0))
+    world = Unicycle(Pose2D(RADIUS, 0.0, math.pi / 2), UnicycleNoise(), seed=5)
+    theta_err, d_err, alpha = [], [], []
+    for _ in range(n):
+        target = C.Target(float(rng.uniform(0.8, 2.2)), float(rng.uniform(-math.pi, math.pi)))
+        state = C.start(cfg, target, C.observe(world.observed_pose(), depart))
+        for _ in range(20_000):
+            cmd = C.step(cfg, state, C.observe(world.observed_pose(), depart), dt)
+            state = cmd.state
+            world.drive(cmd.v, cmd.omega)
+            world.advance(world.t + dt)
+            if state.phase is C.Phase.REACHED:
+                break
+        end = C.observe(world.pose, depart)
+        theta_err.append(abs(math.degrees(C.remaining_angle(end.theta, target.theta, 0))))
+        d_err.append(abs(end.d - target.d))
+        alpha.append(abs(math.degrees(end.alpha)))
+    print(f"== {n} random goals in simulated time (pure controller, noisy unicycle) ==")
+    print(
+        f"θ error: median {np.median(theta_err):.2f}° max {max(theta_err):.2f}°; "
+        f"d error: median {np.median(d_err) * 100:.1f} cm max {max(d_err) * 100:.1f} cm; "
+        f"camera off-centre |α|: max {max(alpha):.1f}°"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--circle-s", type=float, default=20.0, help="seconds per load phase")
+    parser.add_argument("--presses", type=int, default=20)
+    parser.add_argument("--sim-goals", type=int, default=20)
+    args = parser.parse_args()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
+    robot = parse_config({"name": "bench", "state_dir": "/tmp/robotd-bench"}, "<bench>", {})
+    bench_sim_goals(robot, args.sim_goals)
+    asyncio.run(bench_bus(robot, args))
+
+
+if __name__ == "__main__":
+    main()
