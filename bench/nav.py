@@ -28,6 +28,7 @@ import argparse
 import asyncio
 import concurrent.futures
 import contextlib
+import itertools
 import logging
 import math
 import statistics
@@ -282,7 +283,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             while (c := commands.get_nowait()) is not None:
                 if c.source is VelocitySource.CONTROLLER:
                     stamps.append(c.stamp)
-            periods = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+            periods = [b - a for a, b in itertools.pairwise(stamps)]
             settle = t0 + (3.0 if not loaded else 0.0)
             radial = [circle_obs(p, depart).d - RADIUS for t, p in base.samples if t >= settle]
             results[label] = (periods, radial)
