@@ -4,11 +4,11 @@
 
 What runs where (say so next to the figures):
 
-* the base: :class:`KinematicBase`, a 50 Hz stand-in for the Kobuki driver + emulator. At
-  every 20 ms "feedback packet" it integrates a noisy unicycle (wheel slip), publishes
-  BUMPER and ODOM, and drives with the latest BASE_CMD. It satisfies :class:`BaseLink`;
-  the emulated base (robotd/sim/kobuki_emu.py on a pty with the Kobuki driver plugin, the
-  unicycle behind it as its BaseSource) plugs in by implementing the same three members.
+* the base (``--base``, both satisfy :class:`BaseLink`): ``kinematic`` (default), a 50 Hz
+  stand-in for driver + emulator that integrates a noisy unicycle (wheel slip) at every
+  20 ms "feedback packet", publishes BUMPER and ODOM and drives with the latest BASE_CMD;
+  ``emulated``, the byte-exact Kobuki emulator on a pty driven by the real Kobuki driver
+  plugin, the same unicycle behind it as its BaseSource (needs the drivers branch merged).
 * the pose: FRAMES at 10 Hz from the true pose plus noise (5 mm, 0.3°), standing in for
   SLAM + the centre broadcaster; a clear SCAN at 10 Hz feeds the lidar guard.
 * the load, in a worker thread of the same process: first a numba ``nogil`` kernel run
@@ -32,10 +32,12 @@ import itertools
 import logging
 import math
 import statistics
+import tempfile
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -70,55 +72,77 @@ from robotd.nav.plugin import NavPlugin
 from robotd.nav.safety import SafetyPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext, get_logger
+from robotd.sim.sources import BaseFeedback
 
 RADIUS = 1.5
 CENTER_IN_MAP = Pose2D(0.8, -0.4, 0.0)
 PACKET_S = 0.02
 
 
+@dataclass
+class Recorder:
+    """Truth samples at every feedback packet, and press -> stop latencies."""
+
+    samples: list[tuple[float, Pose2D]] = field(default_factory=list)
+    press_times: list[float] = field(default_factory=list)
+    stop_latencies: list[float] = field(default_factory=list)
+    _reported_at: float | None = None
+    _bits: int = 0
+
+    def packet(self, t: float, pose: Pose2D, bits: int) -> None:
+        """A feedback packet left the base at ``t``, reporting ``bits``."""
+        self.samples.append((t, pose))
+        if bits and not self._bits:
+            self._reported_at = t
+            self.press_times.append(t)
+        self._bits = bits
+
+    def stop_received(self, t: float, stamp: float | None = None) -> None:
+        """The base received a stop at ``t`` (``stamp``: when it was made, if known)."""
+        since = self._reported_at
+        if since is not None and (stamp is None or stamp >= since):
+            self.stop_latencies.append(t - since)
+            self._reported_at = None
+
+
 class BaseLink(Protocol):
-    """What the bench needs of a base: the world it moves, a press, and its run loop."""
+    """What the bench needs of a base: the world it moves, a press, its run loop, and a
+    recorder of truth and latencies."""
 
     world: Unicycle
+    rec: Recorder
 
     def press(self, bits: BumperBits) -> None: ...
 
-    async def run(self, bus: Bus) -> None: ...
+    async def run(self, ctx: PluginContext) -> None: ...
 
 
 @dataclass
 class KinematicBase:
-    """A 50 Hz base without serial bytes: feedback packets in, the latest command out."""
+    """A 50 Hz base without serial bytes: feedback packets out (BUMPER, ODOM), the latest
+    BASE_CMD in. Latency: to the base task's receipt of the safety stop."""
 
     world: Unicycle
-    bumper: BumperBits = field(default_factory=lambda: BumperBits(0))
-    samples: list[tuple[float, Pose2D]] = field(default_factory=list)
-    press_times: list[float] = field(default_factory=list)
-    stop_latencies: list[float] = field(default_factory=list)
-    _waiting_since: float | None = None
+    rec: Recorder = field(default_factory=Recorder)
 
     def press(self, bits: BumperBits) -> None:
         """Press (bits != 0) or release: reported by the next feedback packet."""
-        self.bumper = bits
+        self.world.bumper = int(bits)
 
-    async def run(self, bus: Bus) -> None:
+    async def run(self, ctx: PluginContext) -> None:
+        bus = ctx.bus
         commands = bus.subscribe(BASE_CMD, "queue", maxsize=256, name="bench.base")
         loop = asyncio.get_running_loop()
         self.world.t = time.monotonic()
         reader = asyncio.create_task(self._commands(commands), name="bench.base.cmd")
         deadline = loop.time()
-        reported = BumperBits(0)
         try:
             while True:
                 now = time.monotonic()
                 self.world.advance(now)
-                self.samples.append((now, self.world.pose))
-                bits = self.bumper
-                if bits and not reported:
-                    self._waiting_since = time.monotonic()
-                    self.press_times.append(self._waiting_since)
-                reported = bits
-                bus.publish(BUMPER, Bumper(now, bumper=bits))
+                bits = self.world.bumper
+                self.rec.packet(now, self.world.pose, bits)
+                bus.publish(BUMPER, Bumper(now, bumper=BumperBits(bits)))
                 bus.publish(ODOM, Odometry(now, self.world.pose, 0.0, 0.0))
                 deadline += PACKET_S
                 await asyncio.sleep(max(0.0, deadline - loop.time()))
@@ -132,17 +156,70 @@ class KinematicBase:
         while True:
             cmd = await commands.get()
             received = time.monotonic()
-            since = self._waiting_since
-            if (
-                since is not None
-                and cmd.source is VelocitySource.SAFETY
-                and cmd.stamp >= since
-                and cmd.v == 0.0
-            ):
-                self.stop_latencies.append(received - since)
-                self._waiting_since = None
+            if cmd.source is VelocitySource.SAFETY and cmd.v == 0.0 and cmd.omega == 0.0:
+                self.rec.stop_received(received, cmd.stamp)
             self.world.advance(received)
             self.world.drive(cmd.v, cmd.omega)
+
+
+class _Witness:
+    """The world as the Kobuki emulator's BaseSource, recording what crosses the wire."""
+
+    def __init__(self, world: Unicycle, rec: Recorder) -> None:
+        self.world, self.rec = world, rec
+
+    def command(self, t: float, left_mm_s: float, right_mm_s: float) -> None:
+        self.world.command(t, left_mm_s, right_mm_s)
+        if left_mm_s == 0.0 and right_mm_s == 0.0:
+            self.rec.stop_received(t)
+
+    def feedback(self, t: float) -> BaseFeedback:
+        fb = self.world.feedback(t)
+        self.rec.packet(t, self.world.pose, fb.bumper)
+        return fb
+
+
+@dataclass
+class EmulatedKobukiBase:
+    """The Kobuki emulator (robotd/sim/kobuki_emu.py) on a pty, driven by the real Kobuki
+    driver plugin, with the world behind it. Needs the drivers branch. Latency: from the
+    feedback packet carrying the press to the emulator decoding the stop off the wire."""
+
+    world: Unicycle
+    directory: Path
+    rec: Recorder = field(default_factory=Recorder)
+
+    def press(self, bits: BumperBits) -> None:
+        self.world.bumper = int(bits)
+
+    async def run(self, ctx: PluginContext) -> None:
+        from robotd.drivers.kobuki import KobukiPlugin
+        from robotd.sim.kobuki_emu import KobukiEmulator
+        from robotd.sim.pty import PtyPort
+
+        port = PtyPort(self.directory / "kobuki")
+        robot = ctx.robot
+        devices = robot.devices.model_copy(
+            update={"base": robot.devices.base.model_copy(update={"port": port.path})}
+        )
+        robot = robot.model_copy(update={"devices": devices})
+        driver_ctx = PluginContext(
+            "kobuki", ctx.bus, robot, get_logger("kobuki"), ctx.threads, ctx.processes
+        )
+        self.world.t = time.monotonic()
+        emu = KobukiEmulator(_Witness(self.world, self.rec))
+        tasks = [
+            asyncio.create_task(emu.serve(port), name="bench.kobuki-emu"),
+            asyncio.create_task(KobukiPlugin(robot).run(driver_ctx), name="bench.kobuki"),
+        ]
+        try:
+            await asyncio.gather(*tasks)
+        finally:
+            for task in reversed(tasks):
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            port.close()
 
 
 def frames_for(base_in_map: Pose2D, depart: Pose2D, stamp: float) -> Frames:
@@ -241,7 +318,7 @@ def circle_obs(pose: Pose2D, depart: Pose2D) -> C.Observation:
 
 async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     bus = Bus()
-    threads = concurrent.futures.ThreadPoolExecutor(max_workers=2)
+    threads = concurrent.futures.ThreadPoolExecutor(max_workers=3)
 
     def ctx(name: str) -> PluginContext:
         return PluginContext(name, bus, robot, get_logger(name), threads, lambda: threads)
@@ -249,15 +326,19 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     start_center = Pose2D(RADIUS, 0.0, math.pi / 2)  # on the circle, tangential, centre left
     depart = depart_pose(start_center)
     world = Unicycle(CENTER_IN_MAP @ start_center, UnicycleNoise(), seed=1)
-    base = KinematicBase(world)
-    link: BaseLink = base
+    link: BaseLink
+    if args.base == "emulated":
+        link = EmulatedKobukiBase(world, Path(tempfile.mkdtemp(prefix="robotd-bench-")))
+    else:
+        link = KinematicBase(world)
+    rec = link.rec
     commands = bus.subscribe(CMD_VEL, "queue", maxsize=100_000, name="bench.cmd_vel")
     statuses = bus.subscribe(NAV_STATUS, "queue", maxsize=100_000, name="bench.status")
     load = Load()
     tasks = [
         asyncio.create_task(SafetyPlugin(robot).run(ctx("safety")), name="bench.safety"),
         asyncio.create_task(NavPlugin(robot).run(ctx("nav")), name="bench.nav"),
-        asyncio.create_task(link.run(bus), name="bench.base"),
+        asyncio.create_task(link.run(ctx("base")), name="bench.base"),
         asyncio.create_task(pose_source(bus, world, depart), name="bench.pose"),
     ]
     loop = asyncio.get_running_loop()
@@ -277,7 +358,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             while commands.get_nowait() is not None:
                 pass
             t0 = time.monotonic()
-            base.samples.clear()
+            rec.samples.clear()
             await asyncio.sleep(args.circle_s)
             stamps = []
             while (c := commands.get_nowait()) is not None:
@@ -285,12 +366,12 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
                     stamps.append(c.stamp)
             periods = [b - a for a, b in itertools.pairwise(stamps)]
             settle = t0 + (3.0 if not loaded else 0.0)
-            radial = [circle_obs(p, depart).d - RADIUS for t, p in base.samples if t >= settle]
+            radial = [circle_obs(p, depart).d - RADIUS for t, p in rec.samples if t >= settle]
             results[label] = (periods, radial)
             if load_future is not None:
                 load.stop.set()
                 await load_future
-        print("== closed loop on the bus (kinematic 50 Hz base, noisy pose at 10 Hz) ==")
+        print(f"== closed loop on the bus ({args.base} base at 50 Hz, noisy pose at 10 Hz) ==")
         for label, (periods, radial) in results.items():
             rms = math.sqrt(statistics.fmean(e * e for e in radial))
             print(f"[{label:10}] control period: {stats_ms(periods)}")
@@ -342,10 +423,9 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             await asyncio.sleep(1.2)  # the back-off (0.1 m at 0.1 m/s) completes
         load.stop.set()
         await load_future
-        lat = base.stop_latencies
         print(
-            f"bumper press -> safety stop at the base ({len(base.press_times)} presses, load on): "
-            f"{stats_ms(lat)}"
+            f"bumper press -> stop at the base ({len(rec.press_times)} presses, numba load on, "
+            f"{args.base} base): {stats_ms(rec.stop_latencies)}"
         )
     finally:
         load.stop.set()
@@ -392,6 +472,12 @@ def main() -> None:
     parser.add_argument("--circle-s", type=float, default=20.0, help="seconds per load phase")
     parser.add_argument("--presses", type=int, default=20)
     parser.add_argument("--sim-goals", type=int, default=20)
+    parser.add_argument(
+        "--base",
+        choices=["kinematic", "emulated"],
+        default="kinematic",
+        help="emulated: the Kobuki emulator on a pty + the driver (needs the drivers branch)",
+    )
     args = parser.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     robot = parse_config({"name": "bench", "state_dir": "/tmp/robotd-bench"}, "<bench>", {})

@@ -31,6 +31,8 @@ from robotd.config import ControllerConfig
 from robotd.frames import Pose2D, circle_coordinates, wrap_angle
 
 TWO_PI = 2.0 * math.pi
+ARRIVE_CONFIRMATIONS = 2
+"""θ_target counts as reached when this many consecutive poses say so."""
 ALIGN_ZERO_FACTOR = 6.0
 """Along the circle, v falls to 0 when |α| reaches this many alignment tolerances."""
 
@@ -99,6 +101,8 @@ class ControllerState:
     """During a radius change: towards the centre (eq. 3.6) rather than away (eq. 3.7)."""
     direction: int = 1
     """During a motion along the circle: sign of v (+1 counter-clockwise)."""
+    arrived: int = 0
+    """Consecutive periods that found θ_target reached."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,7 +221,11 @@ def _step_circle(
     tol = math.radians(cfg.theta_tol_deg)
     overshot = target.direction == 0 and rest * state.direction < 0.0
     if abs(rest) <= tol or overshot or abs(rest) >= TWO_PI - tol:
-        return step(cfg, replace(state, phase=Phase.ORIENT), obs, dt)
+        # One noisy pose must not end the move: stop, and confirm with the next one.
+        if state.arrived + 1 >= ARRIVE_CONFIRMATIONS:
+            return step(cfg, replace(state, phase=Phase.ORIENT, arrived=0), obs, dt)
+        return Command(0.0, 0.0, replace(state, arrived=state.arrived + 1))
+    state = replace(state, arrived=0)
     speed = _circle_speed(cfg, target)
     v_abs = min(speed, max(cfg.min_speed, cfg.approach_gain * obs.d * abs(rest)))
     # Not yet tangential (just after a radius change): turn first, drive once |α| is small,
