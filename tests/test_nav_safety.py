@@ -254,18 +254,14 @@ async def test_cliff_stops_the_base_while_it_lasts(
         await until(base, lambda c: c.v == pytest.approx(0.2))
 
 
-async def test_emergency_stop_and_shutdown_publish_a_stop(
+async def test_shutdown_publishes_a_stop(
     safety_robot: Any, make_ctx: Callable[..., PluginContext]
 ) -> None:
     ctx = make_ctx(safety_robot, "safety")
     base = ctx.bus.subscribe(BASE_CMD, "queue", maxsize=1000)
-    plugin = SafetyPlugin(safety_robot)
-    async with running(plugin, ctx):
+    async with running(SafetyPlugin(safety_robot), ctx):
         ctx.bus.publish(CMD_VEL, cmd(0.2, S.CONTROLLER))
         await until(base, lambda c: c.v > 0.0)
-        plugin.emergency_stop()
-        queued = drain(base)
-        assert (queued[-1].v, queued[-1].omega, queued[-1].source) == (0.0, 0.0, S.SAFETY)
     # Cancelled: its last word is a stop.
     last = drain(base)[-1]
     assert (last.v, last.omega) == (0.0, 0.0)

@@ -260,6 +260,3 @@ class SafetyPlugin(Plugin):
                 deadline = loop.time()
                 delay = 0.0
             await asyncio.sleep(delay)
-
-    def emergency_stop(self) -> None:
-        self._publish(VelocityCommand.stop(time.monotonic()))
