@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from dataclasses import dataclass
 from typing import Any
 
 from robotd.bus import Subscription
@@ -75,12 +74,6 @@ def observe_tree(tree: FrameTree) -> Observation | None:
     return obs if obs.d > 1e-3 else None
 
 
-@dataclass
-class Blocked:
-    reason: str
-    goal_id: int
-
-
 class NavPlugin(Plugin):
     name = "nav"
 
@@ -91,7 +84,8 @@ class NavPlugin(Plugin):
         self.state: ControllerState = controller.stop()
         self.goal_id = 0
         self.pending: NavGoal | None = None
-        self.blocked: Blocked | None = None
+        self.blocked = ""
+        """Why the robot stopped (guard, safety, refused goal); "" while it may move."""
         self.stopped = False
         self.inflated: InflatedMap | None = None
         self.frames: Frames | None = None
@@ -173,7 +167,7 @@ class NavPlugin(Plugin):
             ctx.log.warning("goal refused", goal_id=goal.goal_id, reason=problem)
             self.pending = None
             self.state = controller.stop()
-            self.blocked = Blocked(f"invalid goal: {problem}", goal.goal_id)
+            self.blocked = f"invalid goal: {problem}"
             return
         ctx.log.info(
             "goal",
@@ -183,12 +177,12 @@ class NavPlugin(Plugin):
             direction=goal.direction,
         )
         self.pending = goal
-        self.blocked = None
+        self.blocked = ""
 
     def _on_stop(self, ctx: PluginContext, stop: NavStop) -> None:
         ctx.log.info("stop", reason=stop.reason)
         self.pending = None
-        self.blocked = None
+        self.blocked = ""
         self.stopped = True
         self.state = controller.stop()
 
@@ -197,7 +191,7 @@ class NavPlugin(Plugin):
             self._block(f"safety: {event.kind} ({event.detail})")
 
     def _block(self, reason: str) -> None:
-        self.blocked = Blocked(reason, self.goal_id)
+        self.blocked = reason
         self.pending = None
         self.state = controller.stop()
 
@@ -230,9 +224,9 @@ class NavPlugin(Plugin):
             self.state = controller.start(
                 self.cfg, Target(goal.d, goal.theta, goal.speed, goal.direction), obs
             )
-        if self.blocked is not None:
+        if self.blocked:
             omega, _ = controller.turn_to_center(self.cfg, obs)
-            return out(0.0, omega, NavState.BLOCKED, self.blocked.reason)
+            return out(0.0, omega, NavState.BLOCKED, self.blocked)
         if self.state.target is None:
             return out(0.0, 0.0, NavState.STOPPED if self.stopped else NavState.IDLE)
         if self.pose_wait:
