@@ -7,7 +7,6 @@ import asyncio
 import contextlib
 import json
 import math
-import os
 import socket
 import stat
 from collections.abc import AsyncIterator, Callable
@@ -198,7 +197,9 @@ async def test_cli_main_talks_to_the_daemon(
     make_ctx: Callable[..., PluginContext],
     capsys: pytest.CaptureFixture[str],
     tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    monkeypatch.delenv("ROBOTD_CONFIG", raising=False)
     ctx = make_ctx(robot, "ctl")
     goals = ctx.bus.subscribe(NAV_GOAL, "queue")
     parser = argparse.ArgumentParser(prog="robotd ctl")
@@ -228,5 +229,4 @@ async def test_cli_main_talks_to_the_daemon(
     assert "cannot reach" in capsys.readouterr().err
     args = parser.parse_args(["--config", str(tmp_path / "missing.yaml"), "stop"])
     assert ctl.main(args) == 78
-    os.environ.pop("ROBOTD_CONFIG", None)
     assert ctl.main(parser.parse_args(["status"])) == 78
