@@ -24,8 +24,8 @@ from robotd.messages import (
     NavState,
     NavStatus,
 )
-from robotd.nav import ctl
-from robotd.nav.ctl import ControlSocketPlugin
+from robotd.nav import ctl, ctl_server
+from robotd.nav.ctl_server import ControlSocketPlugin
 from robotd.plugins import PluginContext
 
 
@@ -93,6 +93,7 @@ async def test_socket_is_owner_only_and_round_trips(
     stops = ctx.bus.subscribe(NAV_STOP, "queue")
     async with serving(robot, ctx) as (_, path), client(path) as c:
         assert path == robot.state_dir / "robotd.sock"
+        assert ctl.ControlSocketPlugin is ControlSocketPlugin  # the plugin table's path
         assert stat.S_IMODE(path.stat().st_mode) == 0o600
         assert await c.request({"cmd": "center", "x": 1.25, "y": -0.5}) == {
             "ok": True,
@@ -106,7 +107,7 @@ async def test_socket_is_owner_only_and_round_trips(
         goal = goals.get_nowait()
         assert goal is not None
         assert goal.goal_id == reply["goal_id"]
-        assert goal.goal_id >= ctl.CTL_GOAL_ID_BASE
+        assert goal.goal_id >= ctl_server.CTL_GOAL_ID_BASE
         assert (goal.d, goal.direction) == (1.5, 1)
         assert goal.theta == pytest.approx(-math.pi / 2)  # wrapped
         ctx.bus.publish(

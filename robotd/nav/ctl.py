@@ -1,281 +1,43 @@
 """The operator's line to a running daemon: ``robotd ctl status | center X Y | goal D θ° | stop``.
 
-The report's operator clicked the scene centre and goals in RViz; here a local unix socket
-(owner-only, mode 0600) takes one JSON object per line and answers one per line:
-
-    {"cmd": "status"}
-    {"cmd": "center", "x": 1.2, "y": -0.4}
-    {"cmd": "goal", "d": 1.5, "theta_deg": 90, "speed": 0.1, "direction": 1}
-    {"cmd": "stop"}
-
-Replies are ``{"ok": true, ...}`` or ``{"ok": false, "error": "..."}``. A garbled, hostile
-or oversized line gets an error reply (an oversized one also closes the connection); it
-never takes the plugin down. This module is imported by ``robotd ctl``, so its top-level
-imports stay light (no numba).
+The report's operator clicked the scene centre and goals in RViz; here ``robotd ctl`` sends
+one JSON line to the daemon's unix socket (owner-only) and prints the reply; the server is
+:class:`robotd.nav.ctl_server.ControlSocketPlugin` (the ``ctl`` plugin). This module is what
+the CLI imports, so it imports only the standard library (the config when ``--config`` is
+given); the plugin class is reachable here too, loaded on first use.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
-import contextlib
 import errno
 import json
-import math
 import os
 import socket
-import stat
 import sys
-import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from robotd.config import RobotConfig
-from robotd.frames import BASE_LINK, MAP, FrameError
-from robotd.messages import (
-    CENTER,
-    FRAMES,
-    NAV_GOAL,
-    NAV_STATUS,
-    NAV_STOP,
-    SAFETY,
-    NavGoal,
-    NavStop,
-    SceneCenter,
-)
-from robotd.plugins import Plugin, PluginContext
+if TYPE_CHECKING:
+    from robotd.config import RobotConfig
 
-MAX_LINE = 4096
-MAX_CLIENTS = 8
-IDLE_TIMEOUT_S = 60.0
-MAX_COORD = 1.0e4
-"""Centre coordinates beyond this (metres) are refused as garbage."""
-CTL_GOAL_ID_BASE = 1 << 30
-"""Goal ids of operator goals, far from the planner's (which count up from 1)."""
 EX_UNAVAILABLE = 69
 
 
-class RequestError(ValueError):
-    """A request that cannot be served; its message goes back to the client."""
+def __getattr__(name: str) -> Any:
+    """``robotd.nav.ctl:ControlSocketPlugin`` (the plugin table's path) without importing
+    the daemon side for the CLI."""
+    if name == "ControlSocketPlugin":
+        from robotd.nav.ctl_server import ControlSocketPlugin
 
-
-def _number(req: dict[str, Any], key: str, *, optional: bool = False) -> float | None:
-    if key not in req or req[key] is None:
-        if optional:
-            return None
-        raise RequestError(f"missing number {key!r}")
-    value = req[key]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise RequestError(f"{key!r} must be a number")
-    value = float(value)
-    if not math.isfinite(value):
-        raise RequestError(f"{key!r} must be finite")
-    return value
-
-
-def _required(req: dict[str, Any], key: str) -> float:
-    value = _number(req, key)
-    assert value is not None
-    return value
-
-
-def parse_request(line: bytes) -> dict[str, Any]:
-    """One request line as a dict with a string ``cmd``, or RequestError."""
-    try:
-        req = json.loads(line)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise RequestError(f"not JSON: {exc}") from None
-    if not isinstance(req, dict):
-        raise RequestError("a request is a JSON object")
-    if not isinstance(req.get("cmd"), str):
-        raise RequestError("missing string 'cmd'")
-    return req
-
-
-class ControlSocketPlugin(Plugin):
-    name = "ctl"
-
-    def __init__(self, robot: RobotConfig) -> None:
-        super().__init__(robot)
-        self.path = socket_path(robot)
-        self._next_goal = CTL_GOAL_ID_BASE
-        self._writers: set[asyncio.StreamWriter] = set()
-
-    async def run(self, ctx: PluginContext) -> None:
-        sock = _bind_owner_only(self.path)
-        server = await asyncio.start_unix_server(
-            lambda r, w: self._client(ctx, r, w), sock=sock, limit=MAX_LINE
-        )
-        ctx.log.info("control socket", path=str(self.path))
-        try:
-            async with server:
-                await server.serve_forever()
-        finally:
-            for writer in list(self._writers):
-                writer.close()
-            with contextlib.suppress(FileNotFoundError):
-                self.path.unlink()
-
-    async def _client(
-        self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
-    ) -> None:
-        if len(self._writers) >= MAX_CLIENTS:
-            await _reply(writer, {"ok": False, "error": "too many clients"})
-            writer.close()
-            return
-        self._writers.add(writer)
-        try:
-            while True:
-                try:
-                    async with asyncio.timeout(IDLE_TIMEOUT_S):
-                        line = await reader.readline()
-                except ValueError:  # line longer than MAX_LINE: the stream cannot resync
-                    await _reply(writer, {"ok": False, "error": f"line over {MAX_LINE} bytes"})
-                    return
-                except TimeoutError:
-                    return
-                if not line:
-                    return
-                if not line.strip():
-                    continue
-                try:
-                    reply = self.handle(ctx, parse_request(line))
-                except RequestError as exc:
-                    reply = {"ok": False, "error": str(exc)}
-                await _reply(writer, reply)
-        except ConnectionError:
-            return
-        finally:
-            self._writers.discard(writer)
-            writer.close()
-
-    def handle(self, ctx: PluginContext, req: dict[str, Any]) -> dict[str, Any]:
-        """Serve one parsed request."""
-        cmd = req["cmd"]
-        now = time.monotonic()
-        bus = ctx.bus
-        if cmd == "status":
-            return {"ok": True, **status_snapshot(ctx, now)}
-        if cmd == "center":
-            x, y = _required(req, "x"), _required(req, "y")
-            if abs(x) > MAX_COORD or abs(y) > MAX_COORD:
-                raise RequestError(f"centre beyond {MAX_COORD:.0f} m")
-            bus.publish(CENTER, SceneCenter(now, x, y))
-            ctx.log.info("operator centre", x=x, y=y)
-            return {"ok": True, "center": [x, y]}
-        if cmd == "goal":
-            d, theta_deg = _required(req, "d"), _required(req, "theta_deg")
-            speed = _number(req, "speed", optional=True)
-            direction = req.get("direction", 0)
-            if isinstance(direction, bool) or direction not in (-1, 0, 1):
-                raise RequestError("'direction' must be -1, 0 or 1")
-            if not 0.0 < d <= 50.0:
-                raise RequestError("'d' must be in (0, 50] m")
-            if speed is not None and not 0.0 < speed <= self.robot.devices.base.max_v:
-                raise RequestError(f"'speed' must be in (0, {self.robot.devices.base.max_v}] m/s")
-            self._next_goal += 1
-            theta = math.radians(theta_deg)
-            bus.publish(
-                NAV_GOAL,
-                NavGoal(
-                    now,
-                    d,
-                    math.atan2(math.sin(theta), math.cos(theta)),
-                    speed,
-                    direction,
-                    self._next_goal,
-                ),
-            )
-            ctx.log.info("operator goal", d=d, theta_deg=theta_deg, goal_id=self._next_goal)
-            return {"ok": True, "goal_id": self._next_goal}
-        if cmd == "stop":
-            bus.publish(NAV_STOP, NavStop(now, "operator"))
-            ctx.log.info("operator stop")
-            return {"ok": True}
-        raise RequestError(f"unknown cmd {cmd[:40]!r} (status, center, goal, stop)")
-
-
-def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
-    """What ``robotd ctl status`` shows: navigation state, centre, pose, last safety event."""
-    bus = ctx.bus
-    out: dict[str, Any] = {"robot": ctx.robot.name}
-    nav = bus.latest(NAV_STATUS)
-    out["nav"] = (
-        None
-        if nav is None
-        else {
-            "state": nav.state.value,
-            "d": _finite(nav.d),
-            "theta_deg": _finite(math.degrees(nav.theta)),
-            "goal_id": nav.goal_id,
-            "reason": nav.reason,
-            "age_s": round(now - nav.stamp, 3),
-        }
-    )
-    center = bus.latest(CENTER)
-    out["center"] = None if center is None else [center.x, center.y]
-    frames = bus.latest(FRAMES)
-    pose = None
-    if frames is not None:
-        with contextlib.suppress(FrameError):
-            p = frames.tree.lookup(MAP, BASE_LINK)
-            pose = {"x": p.x, "y": p.y, "theta_deg": math.degrees(p.theta)}
-    out["pose"] = pose
-    event = bus.latest(SAFETY)
-    out["safety"] = (
-        None
-        if event is None
-        else {"kind": event.kind, "detail": event.detail, "active": event.active}
-    )
-    return out
-
-
-def _finite(x: float) -> float | None:
-    return x if math.isfinite(x) else None
-
-
-async def _reply(writer: asyncio.StreamWriter, reply: dict[str, Any]) -> None:
-    writer.write(json.dumps(reply).encode() + b"\n")
-    await writer.drain()
+        return ControlSocketPlugin
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def socket_path(robot: RobotConfig) -> Path:
     return robot.resolve(Path(robot.nav.control_socket))
 
 
-def _bind_owner_only(path: Path) -> socket.socket:
-    """A listening unix socket at ``path`` that only its owner may connect to.
-
-    Bound, chmod-ed to 0600, and only then listening, so that no one can connect while it
-    still has the umask's mode. A stale socket left by a dead daemon is replaced; a live
-    one, or anything that is not a socket, is an error.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists() or path.is_symlink():
-        if not stat.S_ISSOCK(path.lstat().st_mode):
-            raise RuntimeError(f"{path} exists and is not a socket")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.connect(str(path))
-        except OSError:
-            path.unlink()  # nobody listening: stale
-        else:
-            raise RuntimeError(f"{path}: another daemon is listening")
-        finally:
-            probe.close()
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    try:
-        sock.bind(str(path))
-        os.chmod(path, 0o600)
-        sock.listen(MAX_CLIENTS)
-        sock.setblocking(False)
-    except BaseException:
-        sock.close()
-        raise
-    return sock
-
-
-# -- the CLI side ----------------------------------------------------------------------
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     where = parser.add_mutually_exclusive_group()
     where.add_argument(
