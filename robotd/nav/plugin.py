@@ -216,9 +216,8 @@ class NavPlugin(Plugin):
 
         if obs is None:
             waiting = self.pending is not None or self.state.target is not None
-            return out(
-                0.0, 0.0, NavState.MOVING if waiting else NavState.IDLE, "no centre/pose yet"
-            )
+            state = NavState.MOVING if waiting else NavState.IDLE
+            return out(0.0, 0.0, NavState.STOPPED if self.stopped else state, "no centre/pose yet")
         if self.pending is not None:
             goal, self.pending = self.pending, None
             self.state = controller.start(
