@@ -293,7 +293,6 @@ SAFETY: Topic[SafetyEvent] = Topic("safety", SafetyEvent)
 FRAMES: Topic[Frames] = Topic("frames", Frames)
 
 
-# Added by the navigation plugins (robotd/nav/).
 @dataclass(frozen=True, slots=True)
 class NavStop:
     """The operator's stop (``robotd ctl stop``): drop the goal and the planner's sequence,
@@ -303,4 +302,19 @@ class NavStop:
     reason: str = "operator"
 
 
+@dataclass(frozen=True, slots=True)
+class PlanProgress:
+    """Where the planner is in its sequence of goals (for ``robotd ctl status``)."""
+
+    stamp: float
+    reached: int
+    total: int
+    gave_up: str = ""
+
+    @property
+    def done(self) -> bool:
+        return self.total > 0 and self.reached >= self.total
+
+
 NAV_STOP: Topic[NavStop] = Topic("nav_stop", NavStop)
+PLAN: Topic[PlanProgress] = Topic("plan", PlanProgress)

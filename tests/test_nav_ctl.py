@@ -18,11 +18,15 @@ import pytest
 from robotd.config import RobotConfig
 from robotd.messages import (
     CENTER,
+    MERGE,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    PLAN,
+    MergeResult,
     NavState,
     NavStatus,
+    PlanProgress,
 )
 from robotd.nav import ctl, ctl_server
 from robotd.nav.ctl_server import ControlSocketPlugin
@@ -119,6 +123,16 @@ async def test_socket_is_owner_only_and_round_trips(
         assert status["nav"]["state"] == "moving"
         assert status["nav"]["theta_deg"] == pytest.approx(math.degrees(0.1))
         assert status["center"] == [1.25, -0.5]
+        assert status["planner"] is None
+        assert status["merge"] == {"hypotheses": 0, "last_accepted": None, "current": None}
+        ctx.bus.publish(PLAN, PlanProgress(0.0, 8, 8))
+        ctx.bus.publish(
+            MERGE,
+            MergeResult(0.0, True, {"nevers": 0.5}, {}, "similarity", "", 2.0, {"nevers": 0.5}),
+        )
+        status = await c.request({"cmd": "status"})
+        assert status["planner"]["done"]
+        assert status["merge"]["current"] == {"nevers": pytest.approx(math.degrees(0.5))}
         assert await c.request({"cmd": "stop"}) == {"ok": True}
         assert stops.get_nowait() is not None
 

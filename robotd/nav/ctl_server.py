@@ -31,14 +31,18 @@ from robotd.frames import BASE_LINK, MAP, FrameError
 from robotd.messages import (
     CENTER,
     FRAMES,
+    MERGE,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    PLAN,
+    POSE,
     SAFETY,
     NavGoal,
     NavStop,
     SceneCenter,
 )
+from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav.ctl import socket_path
 from robotd.plugins import Plugin, PluginContext
 
@@ -223,6 +227,31 @@ def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
         if event is None
         else {"kind": event.kind, "detail": event.detail, "active": event.active}
     )
+    plan = bus.latest(PLAN)
+    out["planner"] = (
+        None
+        if plan is None
+        else {
+            "reached": plan.reached,
+            "total": plan.total,
+            "done": plan.done,
+            "gave_up": plan.gave_up,
+        }
+    )
+    grid = bus.latest(MAP_TOPIC)
+    out["slam"] = {
+        "poses": bus.stats[POSE.name].published,
+        "maps": bus.stats[MAP_TOPIC.name].published,
+        "updates": 0 if grid is None else grid.version,
+    }
+    merge = bus.latest(MERGE)
+    out["merge"] = {
+        "hypotheses": bus.stats[MERGE.name].published,
+        "last_accepted": None if merge is None else merge.accepted,
+        "current": None
+        if merge is None or merge.current is None
+        else {k: math.degrees(v) for k, v in merge.current.items()},
+    }
     return out
 
 

@@ -31,11 +31,13 @@ from robotd.messages import (
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    PLAN,
     Frames,
     NavGoal,
     NavState,
     NavStatus,
     NavStop,
+    PlanProgress,
 )
 from robotd.nav.controller import remaining_angle
 from robotd.nav.plugin import observe_tree
@@ -179,6 +181,7 @@ class PlannerPlugin(Plugin):
             nav.circumvent_offset, nav.circumvent_pass, 2.0 * nav.guards.robot_radius
         )
         self.started = False
+        self._progress: tuple[int, int, str] = (0, 0, "")
 
     async def run(self, ctx: PluginContext) -> None:
         bus = ctx.bus
@@ -198,6 +201,11 @@ class PlannerPlugin(Plugin):
                 sub.close()
 
     def _send(self, ctx: PluginContext, goal: NavGoal | None) -> None:
+        planner = self.planner
+        progress = (planner.index, len(planner.plan), planner.gave_up)
+        if progress != self._progress:
+            self._progress = progress
+            ctx.bus.publish(PLAN, PlanProgress(time.monotonic(), *progress))
         if goal is not None:
             ctx.log.info(
                 "next goal",
