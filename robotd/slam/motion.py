@@ -1,0 +1,89 @@
+"""gmapping's odometry motion model with srr / srt / str / stt: p(x_t | x_t-1, u) of eq. 2.12.
+
+The odometry increment u = (dx, dy, dtheta) is taken in the frame of the previous odometry
+pose. Its noise is Gaussian and independent per axis, with standard deviations that grow
+with the motion (gmapping's ``MotionModel::drawFromMotion``):
+
+    sigma_x     = srr |dx| + str |dtheta| + 0.3 srr |dy|
+    sigma_y     = srr |dy| + str |dtheta| + 0.3 srr |dx|
+    sigma_theta = stt |dtheta| + srt sqrt(dx^2 + dy^2)
+
+``motion_log_density`` evaluates that Gaussian at a candidate pose (the EKF-like Gaussian
+approximation the report mentions for eqs. 2.14-2.16); ``sample_motion`` draws from it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+FloatArray = npt.NDArray[np.float64]
+
+MIN_SIGMA = (1e-3, 1e-3, 1e-3)
+"""Floor of the motion stds (m, m, rad): a robot at rest still has a proper density."""
+
+
+def motion_sigmas(
+    odom_delta: FloatArray, srr: float, srt: float, str_: float, stt: float
+) -> FloatArray:
+    """Standard deviations (x, y, theta) of the increment's noise, floored at MIN_SIGMA."""
+    dx, dy, dt = (abs(float(v)) for v in odom_delta)
+    sxy = 0.3 * srr
+    sig = np.array(
+        [
+            srr * dx + str_ * dt + sxy * dy,
+            srr * dy + str_ * dt + sxy * dx,
+            stt * dt + srt * math.hypot(dx, dy),
+        ]
+    )
+    return np.asarray(np.maximum(sig, MIN_SIGMA), dtype=np.float64)
+
+
+def relative(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a^-1 * b``: pose b in the frame of pose a, angle wrapped to [-pi, pi)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2])])
+
+
+def compose(a: FloatArray, d: FloatArray) -> FloatArray:
+    """``a * d``: the increment d (in a's frame) applied to pose a."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], _wrap(a[2] + d[2])])
+
+
+def _wrap(t: float) -> float:
+    return (t + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def sample_motion(
+    prev: FloatArray, odom_delta: FloatArray, sigma: FloatArray, normals: FloatArray
+) -> FloatArray:
+    """``prev * (u + sigma * normals)``: one draw from the motion model."""
+    return compose(prev, odom_delta + sigma * normals)
+
+
+@njit(cache=True, nogil=True)
+def motion_log_density(
+    prev: FloatArray, odom_delta: FloatArray, sigma: FloatArray, pose: FloatArray
+) -> float:
+    """log p(pose | prev, u) up to a constant shared by all particles of one step."""
+    c, s = math.cos(prev[2]), math.sin(prev[2])
+    dx, dy = pose[0] - prev[0], pose[1] - prev[1]
+    ex = c * dx + s * dy - odom_delta[0]
+    ey = -s * dx + c * dy - odom_delta[1]
+    et = pose[2] - prev[2] - odom_delta[2]
+    et = (et + math.pi) % (2.0 * math.pi) - math.pi
+    return float(-0.5 * ((ex / sigma[0]) ** 2 + (ey / sigma[1]) ** 2 + (et / sigma[2]) ** 2))
+
+
+def motion_log_density_reference(
+    prev: FloatArray, odom_delta: FloatArray, sigma: FloatArray, pose: FloatArray
+) -> float:
+    """Plain-Python :func:`motion_log_density`."""
+    e = relative(prev, pose) - odom_delta
+    e[2] = _wrap(float(e[2]))
+    return float(-0.5 * np.sum((e / sigma) ** 2))
