@@ -45,7 +45,14 @@ def test_corrected_trajectory_beats_odometry() -> None:
     grid = slam.grid_map()
     assert grid.data.dtype == np.int8
     assert (grid.data == 100).sum() > 300
-    assert slam.resamples >= 1
+
+
+def test_resampling_keeps_the_filter_on_track() -> None:
+    # resampleThreshold 1: resample whenever the weights are not exactly equal (eq. 2.18)
+    slam, truth, _ = _run(seed=2, resampleThreshold=1.0)
+    assert slam.resamples > 10
+    assert slam.grids.tiles_in_use < 8 * 200  # shared tiles, not 8 whole maps per resample
+    assert loop_error(slam.trajectory()[1], truth) < 0.1
 
 
 def test_same_seed_same_result_other_seed_differs() -> None:

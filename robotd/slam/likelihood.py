@@ -1,11 +1,17 @@
 """The beam-endpoint observation model with gmapping's kernel search (report §2.3.3).
 
-For each beam, the cells in a (2k+1)^2 window around the endpoint are searched for one that
-is an obstacle (n / visits > 0.1) while the cell one step back along the beam is not; the
-beam's error is the distance from the endpoint to the mean hit point of the nearest such
-cell. ``score`` sums ``exp(-mu^2 / sigma)`` (what the hill climber maximises);
-``likelihood`` sums ``-mu^2 / lsigma`` per matched beam and ``-0.5 / lsigma`` per unmatched
-one (the log p(z | m, x) of eqs. 2.12-2.16). Both use gmapping's constants verbatim.
+For each beam, the cells in a (2k+1)^2 window around the endpoint are searched for an
+obstacle (n / visits > 0.1); the beam's error is the distance from the endpoint to the mean
+hit point of the nearest one. ``score`` sums ``exp(-mu^2 / sigma)`` (what the hill climber
+maximises); ``likelihood`` sums ``-mu^2 / lsigma`` per matched beam and ``-0.5 / lsigma``
+per unmatched one (the log p(z | m, x) of eqs. 2.12-2.16). Both use gmapping's constants.
+
+gmapping also asks that the cell one step back along the beam be free, but it computes that
+cell from a wrong offset (``world2map(pfree - phit)``), so the test practically never
+rejects a match. Done correctly on the particles' endpoint-only maps, it rejects every
+thick wall and makes the score jagged at the centimetre scale: from the reference pose on
+Intel, hill climbing then wandered 1.9 cm (median) instead of 0.3 cm, and the filter's
+error over all relations was 2.3x larger. The test is therefore left out.
 """
 
 from __future__ import annotations
@@ -96,16 +102,11 @@ def beam_errors(
         hy = ly + ranges[k] * uy
         ix = math.floor((hx - ox) / delta)
         iy = math.floor((hy - oy) / delta)
-        fx = math.floor((hx - delta * ux - ox) / delta) - ix
-        fy = math.floor((hy - delta * uy - oy) / delta) - iy
         best = -1.0
         for yy in range(-kernel, kernel + 1):
             for xx in range(-kernel, kernel + 1):
                 t, n, visits = _counts(table, cnt, ix + xx, iy + yy)
                 if visits == 0 or n <= FULLNESS * visits:
-                    continue
-                _, fn, fvisits = _counts(table, cnt, ix + xx + fx, iy + yy + fy)
-                if fvisits > 0 and fn >= FULLNESS * fvisits:
                     continue
                 cy, cx = (iy + yy) & TILE_MASK, (ix + xx) & TILE_MASK
                 mx = hx - acc[t, cy, cx, 0] / n
@@ -198,16 +199,11 @@ def beam_errors_reference(
         ux, uy = c * beams.ca[k] - s * beams.sa[k], s * beams.ca[k] + c * beams.sa[k]
         hx, hy = lx + beams.ranges[k] * ux, ly + beams.ranges[k] * uy
         ix, iy = math.floor((hx - ox) / delta), math.floor((hy - oy) / delta)
-        fx = math.floor((hx - delta * ux - ox) / delta) - ix
-        fy = math.floor((hy - delta * uy - oy) / delta) - iy
         errors = []
         for yy in range(-kernel, kernel + 1):
             for xx in range(-kernel, kernel + 1):
                 n, visits = cell(ix + xx, iy + yy)
-                fn, fvisits = cell(ix + xx + fx, iy + yy + fy)
-                occupied = visits > 0 and n > FULLNESS * visits
-                free_behind = fvisits == 0 or fn < FULLNESS * fvisits
-                if occupied and free_behind:
+                if visits > 0 and n > FULLNESS * visits:
                     mx = hx - sums[iy + yy, ix + xx, 0] / n
                     my = hy - sums[iy + yy, ix + xx, 1] / n
                     errors.append(mx * mx + my * my)
