@@ -6,7 +6,7 @@ likelihood can use the mean hit position rather than the cell centre), the numbe
 ``n / visits``; a cell never visited is unknown.
 
 The report notes that copying every particle's map on resampling costs O(N M). Here a map is
-a table of 16 x 16-cell tiles drawn from one shared pool, with a reference count per tile.
+a table of 8 x 8-cell tiles drawn from one shared pool, with a reference count per tile.
 Resampling copies only the small tile tables; a particle that writes into a tile still
 shared with others first copies that one tile (as gmapping copies the patches of its active
 area). Unallocated tiles cost nothing, so the table can grow when the robot leaves it.
@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-TILE_SHIFT = 4
+TILE_SHIFT = 3
 TILE = 1 << TILE_SHIFT
 TILE_MASK = TILE - 1
 FULLNESS = 0.1
@@ -288,7 +288,9 @@ class TiledGrids:
         margin = 2 * self.delta
         box = (xs.min() - margin, ys.min() - margin, xs.max() + margin, ys.max() + margin)
         self.ensure_covers(*box)
-        self.reserve(self.tiles_in_box(*box))
+        span = TILE * self.delta
+        per_beam = math.ceil(max_urange / span) + 2 if trace_free else 1
+        self.reserve(min(self.tiles_in_box(*box), int(ok.sum()) * per_beam + 1))
         return int(
             register_scan(
                 self.tables[particle],
