@@ -179,3 +179,51 @@ async def test_plugin_starts_the_circle_when_the_centre_is_known_and_yields_to_t
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+def test_rebase_keeps_the_waypoints_places_and_reissues_the_goal() -> None:
+    p = planner()
+    goal = p.set_plan([Waypoint(1.5, 0.5, 1), Waypoint(1.5, 1.0, 1)], 0.0)
+    assert goal is not None
+    # The depart point moved 0.3 rad counter-clockwise about the centre: every θ is 0.3 less.
+    again = p.rebase(0.3, 1.0)
+    assert again is not None
+    assert again.goal_id != goal.goal_id
+    assert again.theta == pytest.approx(0.2)
+    assert [w.theta for w in p.plan] == pytest.approx([0.2, 0.7])
+    idle = planner()
+    assert idle.rebase(0.3, 1.0) is None
+
+
+async def test_plugin_rebases_its_plan_when_the_depart_point_is_adopted(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    robot = robot_config(nav={"circle_steps": 4})
+    ctx = make_ctx(robot, "planner")
+    goals = ctx.bus.subscribe(NAV_GOAL, "queue")
+    task = asyncio.create_task(PlannerPlugin(robot).run(ctx), name="test.planner")
+    try:
+        robot_in_center = Pose2D(-1.5, 0.0, -math.pi / 2)
+        own = depart_pose(robot_in_center)
+        tree = (
+            FrameTree()
+            .with_edge(MAP, CENTER, Pose2D())
+            .with_edge(CENTER, DEPART, own)
+            .with_edge(MAP, BASE_LINK, robot_in_center)
+        )
+        ctx.bus.publish(FRAMES, Frames(0.0, tree))
+        async with asyncio.timeout(5):
+            first = await goals.get()
+        assert first.theta == pytest.approx(math.pi / 2)
+        # A merge makes us adopt a peer's depart point, a quarter turn further round.
+        adopted = depart_pose(Pose2D(0.0, -1.5, 0.0))
+        ctx.bus.publish(FRAMES, Frames(1.0, tree.with_edge(CENTER, DEPART, adopted)))
+        async with asyncio.timeout(5):
+            moved = await goals.get()
+        # Same place: a quarter turn from our start is the adopted depart itself.
+        assert moved.theta == pytest.approx(0.0, abs=1e-9)
+        assert moved.d == pytest.approx(first.d)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

@@ -25,7 +25,7 @@ from typing import Any
 
 from robotd.bus import Subscription
 from robotd.config import RobotConfig
-from robotd.frames import wrap_angle
+from robotd.frames import CENTER, DEPART, FrameError, FrameTree, wrap_angle
 from robotd.messages import (
     FRAMES,
     NAV_GOAL,
@@ -155,11 +155,28 @@ class Planner:
         ]
         return self._issue(status.stamp)
 
+    def rebase(self, delta: float, now: float) -> NavGoal | None:
+        """The depart point moved by ``delta`` about the centre (the common depart adopted
+        after a merge, §3.2.4): re-express every waypoint so it keeps its place, and
+        re-issue the goal under way."""
+        self.plan = [Waypoint(w.d, wrap_angle(w.theta - delta), w.direction) for w in self.plan]
+        self.detour = [Waypoint(w.d, wrap_angle(w.theta - delta), w.direction) for w in self.detour]
+        return self._issue(now) if self.current_id else None
+
     def _give_up(self, reason: str) -> None:
         self.gave_up = reason
         self._reset_detour()
         self.current_id = 0
         return
+
+
+def depart_bearing_of(tree: FrameTree) -> float | None:
+    """Bearing of the depart point about the centre (where θ = 0 lies)."""
+    try:
+        depart = tree.lookup(CENTER, DEPART)
+    except FrameError:
+        return None
+    return math.atan2(depart.y, depart.x)
 
 
 def plan_from_config(robot: RobotConfig, d0: float, theta0: float) -> list[Waypoint]:
@@ -219,20 +236,26 @@ class PlannerPlugin(Plugin):
             ctx.log.warning("cannot get around the obstacle", reason=self.planner.gave_up)
 
     async def _start_loop(self, ctx: PluginContext, frames: Subscription[Frames]) -> None:
-        """Start the configured plan once the centre is known; then this task ends."""
+        """Start the configured plan once the centre is known, then keep the plan's places
+        when the depart point changes."""
         robot = self.robot
-        if not robot.nav.goals and robot.nav.circle_steps == 0:
-            return
+        depart_bearing: float | None = None
         async for msg in frames:
             obs = observe_tree(msg.tree)
             if obs is None:
                 continue
-            if not self.started:
+            bearing = depart_bearing_of(msg.tree)
+            if depart_bearing is not None and bearing is not None:
+                delta = wrap_angle(bearing - depart_bearing)
+                if abs(delta) > 1e-9:
+                    ctx.log.info("depart point moved", delta_deg=round(math.degrees(delta), 2))
+                    self._send(ctx, self.planner.rebase(delta, time.monotonic()))
+            depart_bearing = bearing
+            if not self.started and (robot.nav.goals or robot.nav.circle_steps):
                 self.started = True
                 plan = plan_from_config(robot, obs.d, obs.theta)
                 ctx.log.info("plan", goals=len(plan))
                 self._send(ctx, self.planner.set_plan(plan, time.monotonic()))
-            return
 
     async def _status_loop(self, ctx: PluginContext, sub: Subscription[NavStatus]) -> None:
         async for status in sub:

@@ -199,7 +199,7 @@ def describe_status(run: RobotRun) -> str:
     )
     return (
         f"{run.name:<9} {where}  {nav.get('state', '?'):<8} "
-        f"slam {slam.get('updates', 0):>4} updates  {merge_text}"
+        f"map v{slam.get('updates', 0):<4} {merge_text}"
     )
 
 
@@ -349,6 +349,7 @@ async def wait_ready_and_click(
 
     waiters = [asyncio.create_task(one(r), name=f"ready:{r.name}") for r in runs]
     stopper = asyncio.create_task(stop.wait(), name="ready:stop")
+    reported: list[str] = []
     try:
         async with asyncio.timeout(READY_TIMEOUT_S):
             while not all(w.done() for w in waiters):
@@ -367,8 +368,9 @@ async def wait_ready_and_click(
                             f"see {run.log_path}"
                         )
                 waiting = [r.name for r in runs if r.ready_at is None]
-                if waiting:
+                if waiting and waiting != reported:
                     progress.line("waiting for READY: " + ", ".join(waiting))
+                reported = waiting
     except TimeoutError:
         raise RuntimeError(
             "daemons not READY after "

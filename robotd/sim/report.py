@@ -21,7 +21,15 @@ import numpy as np
 import numpy.typing as npt
 
 from robotd.frames import wrap_angle
-from robotd.messages import MergeResult, OccupancyGrid, PeerState, PoseStamped, SceneCenter
+from robotd.messages import (
+    MergeResult,
+    NavState,
+    NavStatus,
+    OccupancyGrid,
+    PeerState,
+    PoseStamped,
+    SceneCenter,
+)
 from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.truth import rasterize, render_truth_png
 from robotd.sim.world import Truth, read_truth
@@ -53,6 +61,8 @@ class Recording:
 
     poses: list[PoseStamped] = field(default_factory=list)
     merges: list[MergeResult] = field(default_factory=list)
+    moving_since: float | None = None
+    """When navigation first reported motion: the report's "robots starting to move"."""
     last_map: OccupancyGrid | None = None
     center: SceneCenter | None = None
     peers: dict[str, PeerState] = field(default_factory=dict)
@@ -66,9 +76,13 @@ def read_recording(state_dir: Path) -> Recording:
         rec.error = f"no recording under {state_dir / 'recordings'}"
         return rec
     try:
-        for item in read_messages(paths, {"pose", "merge", "map", "center", "peer_state"}):
+        topics = {"pose", "merge", "map", "center", "peer_state", "nav_status"}
+        for item in read_messages(paths, topics):
             msg = item.msg
-            if isinstance(msg, PoseStamped):
+            if isinstance(msg, NavStatus):
+                if rec.moving_since is None and msg.state is NavState.MOVING:
+                    rec.moving_since = msg.stamp
+            elif isinstance(msg, PoseStamped):
                 rec.poses.append(msg)
             elif isinstance(msg, MergeResult):
                 rec.merges.append(msg)
@@ -178,7 +192,8 @@ def write_report(
             "exit_code": run.exit_code,
             "recording_error": rec.error or None,
             "slam": slam_errors(truth, run.index, rec.poses),
-            "merge": merge_stats(truth, run.index, names, rec.merges, since),
+            "moving_since_s": None if rec.moving_since is None else rec.moving_since - since,
+            "merge": merge_stats(truth, run.index, names, rec.merges, rec.moving_since or since),
             "collisions": sum(1 for c in truth.collisions if c.get("robot") == run.name),
             "cpu_percent": 100.0 * run.cpu_s / wall_s if wall_s > 0 else None,
             "peak_rss_mb": run.peak_rss_mb,
@@ -233,7 +248,7 @@ def write_pictures(out: Path, world: World, truth: Truth, recordings: dict[str, 
             if state is not None and state.map is not None and state.center is not None:
                 maps.append(GridMap.from_occupancy(state.map, state.center, peer))
                 rotations.append(angle)
-        merged_png(maps, rotations, out / f"merged_{name}.png")
+        merged_png(maps, rotations, out / f"merged_{name}.png", scale=3)
 
 
 def _fmt(value: Any, spec: str = ".2f", none: str = "–") -> str:
