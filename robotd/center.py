@@ -6,11 +6,14 @@ when the centre became known), ``map → base_link`` from SLAM, and for each pee
 ``center → center/<peer>`` rotated by the merge in use (zero until the first accepted
 merge), with ``base_link/<peer>`` and ``depart/<peer>`` under it as the peer reported them.
 After the first accepted merge every robot adopts the depart point of the merge's
-``depart_owner``, so that (d, θ) names the same place on every robot.
+``depart_owner``, so that (d, θ) names the same place on every robot. The adopted point is
+held while later merges refine the rotation by less than ``ADOPT_TOL``: a depart point that
+wandered with every merge would shift every goal under the planner's feet.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,6 +29,7 @@ from robotd.frames import (
     Pose2D,
     depart_pose,
     peer_frame,
+    wrap_angle,
 )
 from robotd.messages import (
     CENTER as CENTER_TOPIC,
@@ -43,6 +47,9 @@ from robotd.messages import (
 )
 from robotd.plugins import Plugin, PluginContext
 
+ADOPT_TOL = math.radians(2.0)
+"""A merge that moves the owner's rotation by more than this moves the adopted depart."""
+
 
 @dataclass
 class CenterState:
@@ -56,6 +63,8 @@ class CenterState:
     peers: dict[str, PeerState] = field(default_factory=dict)
     rotations: dict[str, float] = field(default_factory=dict)
     depart_owner: str | None = None
+    adopted: tuple[str, float, Pose2D] | None = None
+    """(owner, rotation used, owner's depart in its centre frame) of the adopted depart."""
 
     def on_center(self, msg: SceneCenter) -> bool:
         self.center = (msg.x, msg.y)
@@ -69,6 +78,7 @@ class CenterState:
 
     def on_peer(self, msg: PeerState) -> bool:
         self.peers[msg.name] = msg
+        self._adopt()
         return True
 
     def on_merge(self, msg: MergeResult) -> bool:
@@ -77,7 +87,26 @@ class CenterState:
         self.rotations = dict(msg.current)
         if msg.depart_owner is not None:
             self.depart_owner = msg.depart_owner
+        self._adopt()
         return True
+
+    def _adopt(self) -> None:
+        owner = self.depart_owner
+        if not owner or owner == self.robot:
+            self.adopted = None
+            return
+        rotation = self.rotations.get(owner)
+        peer = self.peers.get(owner)
+        if rotation is None or peer is None or peer.depart is None:
+            return  # keep what we had until the owner's data is back
+        held = self.adopted
+        if (
+            held is None
+            or held[0] != owner
+            or abs(wrap_angle(rotation - held[1])) > ADOPT_TOL
+            or not peer.depart.is_close(held[2], 1e-6)
+        ):
+            self.adopted = (owner, rotation, peer.depart)
 
     def _maybe_set_depart(self) -> None:
         if self.own_depart_map is None and self.center and self.base_in_map is not None:
@@ -87,11 +116,9 @@ class CenterState:
 
     def depart_in_center(self) -> Pose2D | None:
         """The depart point in use: the owner's once a merge named one, else our own."""
-        owner = self.depart_owner
-        if owner and owner != self.robot and owner in self.rotations:
-            peer = self.peers.get(owner)
-            if peer is not None and peer.depart is not None:
-                return Pose2D(0.0, 0.0, self.rotations[owner]) @ peer.depart
+        if self.adopted is not None:
+            _, rotation, depart = self.adopted
+            return Pose2D(0.0, 0.0, rotation) @ depart
         if self.own_depart_map is None or self.center is None:
             return None
         center = Pose2D(self.center[0], self.center[1], 0.0)

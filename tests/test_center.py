@@ -6,6 +6,8 @@ import asyncio
 import math
 from collections.abc import Callable
 
+import pytest
+
 from robotd.center import CenterPlugin, CenterState
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D, circle_coordinates
@@ -115,3 +117,22 @@ async def test_plugin_publishes_frames(
                 pass
     finally:
         task.cancel()
+
+
+def test_adopted_depart_is_held_through_small_refinements() -> None:
+    state = CenterState("nevers")
+    state.on_pose(PoseStamped(0.0, Pose2D()))
+    state.on_center(SceneCenter(0.0, 0.0, 1.5))
+    lyon_depart = Pose2D(1.5, 0.0, math.pi)
+    state.on_peer(peer("lyon", Pose2D(1.5, 0.0, 0.0), lyon_depart))
+    state.on_merge(merge({"lyon": 1.0}, owner="lyon"))
+    first = state.tree().lookup("center", "depart")
+    state.on_merge(merge({"lyon": 1.0 + math.radians(0.5)}, owner="lyon"))
+    assert state.tree().lookup("center", "depart").is_close(first)
+    # The peer frames follow every refinement, the depart point does not.
+    assert state.tree().lookup("center", "center/lyon").theta == pytest.approx(
+        1.0 + math.radians(0.5)
+    )
+    state.on_merge(merge({"lyon": 1.0 + math.radians(5.0)}, owner="lyon"))
+    moved = state.tree().lookup("center", "depart")
+    assert moved.is_close(Pose2D(0.0, 0.0, 1.0 + math.radians(5.0)) @ lyon_depart, 1e-9)
