@@ -51,6 +51,8 @@ class RobotRun:
     ready_at: float | None = None
     center_sent_at: float | None = None
     status: dict[str, Any] = field(default_factory=dict)
+    devices: dict[str, float] = field(default_factory=dict)
+    """What the emulators delivered: lidar revolutions and base packets per second."""
     cpu_s: float = 0.0
     peak_rss_mb: float = 0.0
     exit_code: int | None = None
@@ -293,6 +295,12 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         await stop_daemons(runs, progress)
+        elapsed = time.monotonic() - started
+        for run in runs:
+            run.devices = {
+                "lidar_hz": emulators.lidars[run.index].revolutions_sent / elapsed,
+                "base_hz": emulators.bases[run.index].packets_sent / elapsed,
+            }
         await emulators.stop()
         world.close()
         for run in runs:

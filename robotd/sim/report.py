@@ -197,6 +197,7 @@ def write_report(
             "collisions": sum(1 for c in truth.collisions if c.get("robot") == run.name),
             "cpu_percent": 100.0 * run.cpu_s / wall_s if wall_s > 0 else None,
             "peak_rss_mb": run.peak_rss_mb,
+            "devices": run.devices,
         }
     usage = self_usage()
     report = {
@@ -297,22 +298,27 @@ def render_markdown(report: dict[str, Any]) -> str:
         "",
         "## Processes",
         "",
-        "| process | CPU % of one core | peak RSS MB | exit code | collisions |",
-        "| --- | --- | --- | --- | --- |",
+        "| process | CPU % of one core | peak RSS MB | exit code | collisions | "
+        "lidar revolutions/s | base packets/s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, r in report["robots"].items():
+        dev = r.get("devices") or {}
         lines.append(
             f"| {name} | {_fmt(r['cpu_percent'], '.1f')} | {_fmt(r['peak_rss_mb'], '.0f')} | "
-            f"{_fmt(r['exit_code'])} | {r['collisions']} |"
+            f"{_fmt(r['exit_code'])} | {r['collisions']} | {_fmt(dev.get('lidar_hz'))} | "
+            f"{_fmt(dev.get('base_hz'), '.1f')} |"
         )
     w = report["world"]
     lines.append(
         f"| world + emulators | {_fmt(w['cpu_percent'], '.1f')} | "
-        f"{_fmt(w['peak_rss_mb'], '.0f')} | – | {len(w['collisions'])} in all |"
+        f"{_fmt(w['peak_rss_mb'], '.0f')} | – | {len(w['collisions'])} in all | – | – |"
     )
     lines += [
         "",
-        f"Late commands (the world lagging real time): {w['late_commands']}.",
+        f"Late commands (the world lagging real time): {w['late_commands']}. The devices' "
+        "nominal rates are 5.5 revolutions/s and 50 packets/s (averaged here over the whole "
+        "run, start-up included).",
         "",
         "Pictures: `truth.png` (ground truth and trajectories), `merged_<robot>.png` "
         "(each robot's final merged map, report colour scheme, Fig. 3.15).",
