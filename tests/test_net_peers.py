@@ -33,6 +33,7 @@ from robotd.messages import (
     PeerState,
     SceneCenter,
 )
+from robotd.net import peers as peers_module
 from robotd.net import wire
 from robotd.net.peers import OFFLOAD_BYTES, PeersPlugin, backoff_delay, local_state
 from robotd.plugins import PluginContext
@@ -231,6 +232,32 @@ def test_peers_without_a_key_is_a_config_error(
     short.write_bytes(b"tiny")
     with pytest.raises(ConfigError, match="key_file"):
         PeersPlugin(robot_config(net={"peers": peers, "key_file": str(short)}))
+
+
+async def test_a_key_not_provisioned_yet_is_waited_for(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(peers_module, "KEY_RETRY_S", 0.01)
+    key = tmp_path / "later.key"
+    peers = [{"name": "nevers", "host": "127.0.0.1", "port": 1}]
+    robot = robot_config(net={"peers": peers, "key_file": str(key), "listen_port": free_port()})
+    plugin = PeersPlugin(robot)
+    assert plugin.key is None
+    task = asyncio.create_task(plugin.run(make_ctx(robot, "peers")))
+    try:
+        await asyncio.sleep(0.05)
+        assert not plugin.listening.is_set()
+        await asyncio.to_thread(key.write_text, "k" * 32)
+        async with asyncio.timeout(5):
+            await plugin.listening.wait()
+        assert plugin.key == b"k" * 32
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
 
 
 # --- three robots on loopback --------------------------------------------------------------------

@@ -34,6 +34,7 @@ import os
 import random
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from robotd import frames as fr
@@ -67,6 +68,8 @@ from robotd.plugins import Plugin, PluginContext
 
 READ_CHUNK = 64 * 1024
 OFFLOAD_BYTES = 64 * 1024
+KEY_RETRY_S = 5.0
+"""How often a robot without its fleet key file looks for it again."""
 """Frames larger than this are authenticated and decoded in a worker thread."""
 
 
@@ -144,11 +147,16 @@ class PeersPlugin(Plugin):
         self.net = robot.net
         self.limits = Limits.from_config(self.net)
         self.key: bytes | None = None
+        self.key_path: Path | None = None
         if self.net.key_file is not None:
+            self.key_path = robot.resolve(self.net.key_file)
             try:
-                self.key = load_key(robot.resolve(self.net.key_file))
+                self.key = load_key(self.key_path)
             except KeyFileError as exc:
-                raise ConfigError([f"net.key_file: {exc}"]) from None
+                # A key not provisioned yet is waited for (the robot works alone meanwhile);
+                # a key that is there but unusable is a configuration error.
+                if self.key_path.exists():
+                    raise ConfigError([f"net.key_file: {exc}"]) from None
         elif self.net.peers:
             raise ConfigError(["net.key_file: required when net.peers is not empty"])
         self.session = os.urandom(SESSION_BYTES)
@@ -167,6 +175,7 @@ class PeersPlugin(Plugin):
         self._map_lock = asyncio.Lock()
         self._map_src: OccupancyGrid | None = None
         self._map_wire: CompressedMap | None = None
+        self._key_missing_logged = False
 
     def snapshot(self) -> dict[str, Any]:
         """Counters for status reports (plain data)."""
@@ -178,10 +187,12 @@ class PeersPlugin(Plugin):
         }
 
     async def run(self, ctx: PluginContext) -> None:
-        if self.key is None or not self.net.peers:
+        if not self.net.peers:
             ctx.log.info("peers.idle", reason="no peers configured")
             await asyncio.get_running_loop().create_future()
             return
+        while self.key is None:
+            await self._wait_for_key(ctx)
         server = await asyncio.start_server(
             lambda r, w: self._spawn(ctx, r, w),
             self.net.listen_host,
@@ -202,6 +213,24 @@ class PeersPlugin(Plugin):
             if self._inbound:
                 await asyncio.wait(self._inbound)
             await server.wait_closed()
+
+    async def _wait_for_key(self, ctx: PluginContext) -> None:
+        """No fleet key file yet: say so, work alone, and look again every few seconds."""
+        assert self.key_path is not None
+        try:
+            self.key = await ctx.in_thread(load_key, self.key_path)
+        except KeyFileError as exc:
+            if not self._key_missing_logged:
+                ctx.log.error(
+                    "peers.no_key",
+                    error=str(exc),
+                    hint="create it on every robot: head -c 32 /dev/urandom | base64 > FILE",
+                    retry_s=KEY_RETRY_S,
+                )
+                self._key_missing_logged = True
+            await asyncio.sleep(KEY_RETRY_S)
+        else:
+            ctx.log.info("peers.key_loaded", path=str(self.key_path))
 
     # --- receiving ---------------------------------------------------------------------------
 
