@@ -10,16 +10,19 @@ import signal
 import socket
 import sys
 from collections.abc import Callable, Iterator
+from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Any, ClassVar
 
 import pytest
 import structlog
+from pydantic import BaseModel, ConfigDict, Field
 
-from robotd.config import RobotConfig
+from robotd import plugins as plugins_module
+from robotd.config import ConfigError, RobotConfig
 from robotd.daemon import EX_SOFTWARE, Daemon, Timings
 from robotd.messages import BASE_CMD, VelocityCommand
-from robotd.plugins import Plugin, PluginContext
+from robotd.plugins import ENTRY_POINT_GROUP, Plugin, PluginContext
 from robotd.systemd import Notifier
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -277,3 +280,42 @@ async def test_cli_daemon_starts_logs_pipeline_and_stops_on_sigterm(tmp_path: Pa
     assert '"pipeline": ["center"]' in start
     assert "signal SIGTERM" in rest
     assert '"stopped"' in rest
+
+
+class ThirdParty(Plugin):
+    """A plugin from another package, with its own config section (the report's future
+    gesture-recognition layer would be one)."""
+
+    name = "gestures"
+
+    class Config(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        camera: str = "kinect"
+        fps: int = Field(15, gt=0)
+
+    config_model = Config
+
+    async def run(self, ctx: PluginContext) -> None:
+        await asyncio.Event().wait()
+
+
+def test_third_party_plugins_come_from_entry_points(
+    robot_config: Callable[..., RobotConfig], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ep = EntryPoint("gestures", f"{__name__}:ThirdParty", ENTRY_POINT_GROUP)
+    monkeypatch.setattr(plugins_module, "entry_points", lambda group: [ep])
+    robot = robot_config(pipeline=["gestures"], plugins={"gestures": {"fps": 30}})
+    daemon = Daemon.from_config(robot)
+    (sup,) = daemon.supervised
+    assert isinstance(sup.plugin, ThirdParty)
+    assert sup.plugin.config == ThirdParty.Config(fps=30)
+    assert "gestures" in plugins_module.available_plugins()
+    bad = robot_config(pipeline=["gestures"], plugins={"gestures": {"fps": 0, "x": 1}})
+    with pytest.raises(ConfigError) as info:
+        Daemon.from_config(bad)
+    assert info.value.lines == [
+        "plugins.gestures.fps: Input should be greater than 0",
+        "plugins.gestures.x: Extra inputs are not permitted",
+    ]
+    with pytest.raises(ConfigError, match=r"pipeline\[0\]: no plugin named 'nothing'"):
+        Daemon.from_config(robot_config(pipeline=["nothing"]))
