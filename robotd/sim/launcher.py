@@ -21,6 +21,7 @@ import json
 import math
 import os
 import secrets
+import shutil
 import signal
 import socket
 import sys
@@ -267,6 +268,8 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     for i, name in enumerate(world.names):
         directory = spec.out / name
         directory.mkdir(exist_ok=True)
+        # A previous run in the same folder must not leak into this one's scoring.
+        shutil.rmtree(directory / "state" / "recordings", ignore_errors=True)
         notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_NONBLOCK)
         notify_path = directory / "notify.sock"
         notify_path.unlink(missing_ok=True)
