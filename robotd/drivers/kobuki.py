@@ -24,7 +24,7 @@ import numpy as np
 import serial
 
 from robotd.config import BaseConfig, RobotConfig
-from robotd.drivers.serial import PortClosed, SerialPort
+from robotd.drivers.serial import Backoff, PortClosed, SerialPort, open_when_present
 from robotd.frames import Pose2D, wrap_angle
 from robotd.messages import (
     BASE_CMD,
@@ -591,19 +591,17 @@ class KobukiPlugin(Plugin):
                 await commands
 
     async def _connect_loop(self, ctx: PluginContext) -> None:
-        backoff = self.BACKOFF_MIN_S
-        announced_down = False
+        backoff = Backoff(self.BACKOFF_MIN_S, self.cfg.reconnect_max_s)
+        announce: bool = True
+
+        def missing(exc: OSError) -> None:
+            ctx.device("base", False, f"cannot open {self.cfg.port}: {exc}")
+            ctx.log.warning("base port unavailable", port=self.cfg.port, error=str(exc))
+
         while True:
-            try:
-                port = SerialPort.open(self.cfg.port, self.cfg.baud)
-            except OSError as exc:
-                if not announced_down:
-                    ctx.device("base", False, f"cannot open {self.cfg.port}: {exc}")
-                    ctx.log.warning("base port unavailable", port=self.cfg.port, error=str(exc))
-                    announced_down = True
-                await asyncio.sleep(backoff)
-                backoff = min(2.0 * backoff, self.cfg.reconnect_max_s)
-                continue
+            port = await open_when_present(
+                self.cfg.port, self.cfg.baud, backoff, missing if announce else None
+            )
             self.stats.connects += 1
             self._port = port
             packets_before = self.stats.packets
@@ -621,11 +619,10 @@ class KobukiPlugin(Plugin):
                 if self.alive:
                     self.alive = False
                     ctx.device("base", False, "link lost")
-            announced_down = True
+            announce = False  # the loss was logged; the port's absence needs no second line
             if self.stats.packets > packets_before:
-                backoff = self.BACKOFF_MIN_S
-            await asyncio.sleep(backoff)
-            backoff = min(2.0 * backoff, self.cfg.reconnect_max_s)
+                backoff.reset()
+            await backoff.wait()
 
     async def _session(self, ctx: PluginContext, port: SerialPort) -> None:
         finder = PacketFinder()

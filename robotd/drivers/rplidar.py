@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from robotd.config import LidarConfig, RobotConfig
-from robotd.drivers.serial import PortClosed, SerialPort
+from robotd.drivers.serial import Backoff, PortClosed, SerialPort, open_when_present
 from robotd.messages import SCAN, Scan
 from robotd.plugins import Plugin, PluginContext
 
@@ -900,19 +900,17 @@ class RplidarPlugin(Plugin):
         self._streaming = False
 
     async def run(self, ctx: PluginContext) -> None:
-        backoff = self.BACKOFF_MIN_S
-        announced_down = False
+        backoff = Backoff(self.BACKOFF_MIN_S, self.cfg.reconnect_max_s)
+        announce = True
+
+        def missing(exc: OSError) -> None:
+            ctx.device("lidar", False, f"cannot open {self.cfg.port}: {exc}")
+            ctx.log.warning("lidar port unavailable", port=self.cfg.port, error=str(exc))
+
         while True:
-            try:
-                port = SerialPort.open(self.cfg.port, self.cfg.baud)
-            except OSError as exc:
-                if not announced_down:
-                    ctx.device("lidar", False, f"cannot open {self.cfg.port}: {exc}")
-                    ctx.log.warning("lidar port unavailable", port=self.cfg.port, error=str(exc))
-                    announced_down = True
-                await asyncio.sleep(backoff)
-                backoff = min(2.0 * backoff, self.cfg.reconnect_max_s)
-                continue
+            port = await open_when_present(
+                self.cfg.port, self.cfg.baud, backoff, missing if announce else None
+            )
             self.stats.connects += 1
             self._streaming = False
             try:
@@ -921,14 +919,13 @@ class RplidarPlugin(Plugin):
                 self.stats.link_errors += 1
                 ctx.log.warning("lidar link lost", error=str(exc), kind=type(exc).__name__)
                 ctx.device("lidar", False, str(exc))
-                announced_down = True
+                announce = False
             finally:
                 port.close()
             if self._streaming:
-                backoff = self.BACKOFF_MIN_S
-                announced_down = True
-            await asyncio.sleep(backoff)
-            backoff = min(2.0 * backoff, self.cfg.reconnect_max_s)
+                backoff.reset()
+                announce = False
+            await backoff.wait()
 
     async def _start(self, client: RplidarClient, motor: Motor | None) -> Motor:
         """Health (with RESET on protection stop), info, motor, SCAN (§1.10 steps 1-2)."""

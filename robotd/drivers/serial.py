@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import errno
 import os
+from collections.abc import Callable
 
 import serial
 
@@ -200,3 +201,38 @@ class SerialPort:
         self.stream.close()
         with contextlib.suppress(OSError):  # a vanished device: nothing left to release
             self._ser.close()
+
+
+class Backoff:
+    """Exponential delays between reconnection attempts; reset after a good session."""
+
+    def __init__(self, initial_s: float, maximum_s: float) -> None:
+        self.initial_s = initial_s
+        self.maximum_s = maximum_s
+        self.delay_s = initial_s
+
+    def reset(self) -> None:
+        self.delay_s = self.initial_s
+
+    async def wait(self) -> None:
+        await asyncio.sleep(self.delay_s)
+        self.delay_s = min(2.0 * self.delay_s, self.maximum_s)
+
+
+async def open_when_present(
+    path: str,
+    baud: int,
+    backoff: Backoff,
+    on_missing: Callable[[OSError], None] | None = None,
+) -> SerialPort:
+    """Open the port, waiting with backoff while it cannot be opened (unplugged, not yet
+    enumerated); ``on_missing`` hears about it once, so the log says what is missing
+    without repeating itself."""
+    while True:
+        try:
+            return SerialPort.open(path, baud)
+        except OSError as exc:
+            if on_missing is not None:
+                on_missing(exc)
+                on_missing = None
+            await backoff.wait()
