@@ -333,8 +333,9 @@ def write_table(out: Path, reports: Sequence[dict[str, Any]]) -> None:
         "# robotd sim --world all: Table 3.1, measured",
         "",
         "Accepted matches and false positives are summed over the robots; time to first "
-        "match is the mean over robots of the first correct merge of all peers. The report's "
-        "own figures (real robots, 2016) are in brackets.",
+        "match is the mean, over the robots that found one, of the time from the start of "
+        "their motion to their first correct merge of all peers, and how many robots found "
+        "one. The report's own figures (real robots, 2016) are in brackets.",
         "",
         "| scene | accepted | false positives | % false validation | time to first match s |",
         "| --- | --- | --- | --- | --- |",
@@ -346,7 +347,7 @@ def write_table(out: Path, reports: Sequence[dict[str, Any]]) -> None:
         fp = sum(r["merge"]["false_accepted"] for r in robots)
         firsts = [r["merge"]["first_correct_s"] for r in robots]
         known = [f for f in firsts if f is not None]
-        mean_first = sum(known) / len(known) if len(known) == len(firsts) and known else None
+        mean_first = sum(known) / len(known) if known else None
         pct = 100.0 * fp / acc if acc else 0.0
         ref = REPORT_TABLE_3_1.get(rep.get("table_scene") or 0)
         label = f"{rep.get('table_scene') or '-'} - {ref[0] if ref else rep['scene']}"
@@ -354,7 +355,8 @@ def write_table(out: Path, reports: Sequence[dict[str, Any]]) -> None:
         rows.append(
             f"| {label} | {acc} ({ref[1] if ref else '–'}) | {fp} ({ref[2] if ref else '–'}) | "
             f"{pct:.1f} ({ref[3] if ref else '–'}) | "
-            f"{_fmt(mean_first, '.1f', 'never')} ({ref_first}) |"
+            f"{_fmt(mean_first, '.1f', 'never')} ({ref_first}); "
+            f"{len(known)}/{len(firsts)} robots |"
         )
         summary.append(
             {
@@ -364,6 +366,7 @@ def write_table(out: Path, reports: Sequence[dict[str, Any]]) -> None:
                 "false_positives": fp,
                 "false_validation_percent": pct,
                 "time_to_first_match_s": mean_first,
+                "robots_with_a_match": len(known),
                 "report": ref,
             }
         )
