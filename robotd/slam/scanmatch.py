@@ -9,6 +9,10 @@ finds the peak of the likelihood, i.e. the region L of eq. 2.13.
 lasamplerange/step) with the observation likelihood times the odometry motion model, and
 returns mean (eq. 2.14), covariance (eq. 2.15) and log normaliser eta (eq. 2.16), which is
 the particle's weight factor (eq. 2.17).
+
+numba's on-disk cache is checked against each function's own file only: after editing
+likelihood.py or motion.py, delete robotd/slam/__pycache__/*.nb[ic] or these kernels keep
+the old code inlined.
 """
 
 from __future__ import annotations
