@@ -269,6 +269,7 @@ class RecordConfig(Section):
             "scan",
             "odom",
             "pose",
+            "slam_status",
             "map",
             "frames",
             "center",

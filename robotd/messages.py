@@ -303,6 +303,21 @@ class NavStop:
 
 
 @dataclass(frozen=True, slots=True)
+class SlamStatus:
+    """SLAM is done with the scan stamped ``stamp``: ``pose`` is its estimate there
+    (base_link in map), ``processed`` whether the filter updated on it (else it moved too
+    little); ``updates`` and ``dropped`` count filter updates and scans skipped while busy.
+    Replay waits for one per scan, which is what makes it deterministic."""
+
+    stamp: float
+    pose: Pose2D
+    processed: bool
+    updates: int
+    dropped: int
+    neff: float = math.nan
+
+
+@dataclass(frozen=True, slots=True)
 class PlanProgress:
     """Where the planner is in its sequence of goals (for ``robotd ctl status``)."""
 
@@ -317,4 +332,5 @@ class PlanProgress:
 
 
 NAV_STOP: Topic[NavStop] = Topic("nav_stop", NavStop)
+SLAM_STATUS: Topic[SlamStatus] = Topic("slam_status", SlamStatus)
 PLAN: Topic[PlanProgress] = Topic("plan", PlanProgress)

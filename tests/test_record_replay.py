@@ -20,12 +20,14 @@ import pytest
 from robotd import messages as m
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
-from robotd.plugins import Plugin, PluginContext
+from robotd.plugins import Plugin, PluginContext, load_plugin
 from robotd.record import replay as replay_mod
 from robotd.record.plugin import RecordPlugin
 from robotd.record.reader import read_config, read_messages
 from robotd.record.replay import ReplayError, compare, replay
+from robotd.slam.plugin import SlamPlugin
 from tests._record_data import grid, odom, scan
+from tests.slam_world import cast, loop_path, noisy_odometry, scan_angles
 
 
 class SeededSlam(Plugin):
@@ -48,18 +50,20 @@ class SeededSlam(Plugin):
             pose = await ctx.in_thread(last.compose, nudge)
             ctx.bus.publish(m.POSE, m.PoseStamped(s.stamp, pose))
             count += 1
+            ctx.bus.publish(m.SLAM_STATUS, m.SlamStatus(s.stamp, pose, True, count, 0))
             if count % 10 == 0:
                 ctx.bus.publish(m.MAP, grid(s.stamp, count, np.random.default_rng(count)))
 
 
 class ChattySlam(SeededSlam):
-    """Also publishes a dead-reckoned pose on every odometry message, as some SLAMs do."""
+    """Also publishes a dead-reckoned status on every odometry message: answers that do not
+    belong to the scan just fed must be skipped."""
 
     async def run(self, ctx: PluginContext) -> None:
         async with asyncio.TaskGroup() as tg:
             tg.create_task(super().run(ctx))
             async for o in ctx.bus.subscribe(m.ODOM, "queue", maxsize=1000):
-                ctx.bus.publish(m.POSE, m.PoseStamped(o.stamp, o.pose))
+                ctx.bus.publish(m.SLAM_STATUS, m.SlamStatus(o.stamp, o.pose, False, 0, 0))
 
 
 class BrokenSlam(Plugin):
@@ -229,3 +233,61 @@ def test_cli_rejects_a_file_that_is_not_a_recording(
     replay_mod.configure_parser(parser)
     assert replay_mod.main(parser.parse_args([str(bogus), "--slam"])) == 1
     assert "x.mcap" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+async def test_replay_through_the_real_slam_reproduces_the_live_run(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    tmp_path: Path,
+) -> None:
+    """The SLAM plugin itself, live then replayed: with every scan processed live (we wait
+    for each answer), the replay reproduces the live trajectory exactly (tolerance 0)."""
+    robot = robot_config(
+        record={"directory": str(tmp_path / "rec")},
+        slam={
+            "particles": 4,
+            "linearUpdate": 0.0,
+            "angularUpdate": 0.0,
+            "maxUrange": 10.0,
+            "map_update_interval": 0.2,
+            "seed": 3,
+        },
+    )
+    recorder = RecordPlugin(robot)
+    rctx = make_ctx(robot, "record")
+    bus = rctx.bus
+    statuses = bus.subscribe(m.SLAM_STATUS, "queue", maxsize=1000)
+    tasks = [
+        asyncio.create_task(recorder.run(rctx), name="record"),
+        asyncio.create_task(SlamPlugin(robot).run(make_ctx(robot, "slam")), name="slam"),
+    ]
+    truth = loop_path(40)[:16]
+    odometry = noisy_odometry(truth, seed=2)
+    angles = scan_angles(180)
+    try:
+        await recorder.subscribed.wait()
+        for k, (true_pose, odo) in enumerate(zip(truth, odometry, strict=True)):
+            stamp = 100.0 + 0.2 * k
+            bus.publish(m.ODOM, m.Odometry(stamp, Pose2D(*odo.tolist()), 0.0, 0.0))
+            await asyncio.sleep(0)  # the devices publish from callbacks of their own
+            ranges = cast(true_pose, angles)
+            bus.publish(
+                m.SCAN,
+                m.Scan(stamp, angles, ranges, ranges > 0, np.full(180, 47, np.uint8), 0.1, 12, 0.2),
+            )
+            async with asyncio.timeout(240 if k == 0 else 20):
+                while (await statuses.get()).stamp < stamp:
+                    pass
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    assert recorder.recorder is not None
+    files = recorder.recorder.files
+    result = await replay(read_messages(files), read_config(files[0]), load_plugin("slam"), None)
+    assert result.scans == len(truth)
+    diff = compare(result.trajectory, result.recorded)
+    assert diff.matched == len(truth)
+    assert diff.max_translation == 0.0
+    assert diff.max_rotation == 0.0

@@ -14,13 +14,11 @@ from robotd.frames import Pose2D
 from robotd.messages import MAP, ODOM, POSE, SCAN, Odometry, Scan
 from robotd.plugins import PluginContext
 from robotd.slam.plugin import OdometryBuffer, SlamPlugin
-from tests.slam_world import cast, compose, loop_path, scan_angles
-
-MOUNT = np.array([0.1, 0.0, 0.0])
+from tests.slam_world import cast, loop_path, scan_angles
 
 
 def _scan(stamp: float, pose: np.ndarray, angles: np.ndarray) -> Scan:
-    ranges = cast(compose(pose, MOUNT), angles)
+    ranges = cast(pose, angles)  # a Scan is in base_link (the driver handles the mount)
     valid = ranges > 0.0
     return Scan(stamp, angles, ranges, valid, np.full(angles.shape, 47, np.uint8), 0.15, 12.0, 0.1)
 
@@ -49,7 +47,6 @@ async def test_plugin_publishes_pose_and_map_without_blocking(
             "angularUpdate": 0.0,
             "maxUrange": 10.0,
         },
-        devices={"lidar": {"mount_x": float(MOUNT[0])}},
     )
     ctx = make_ctx(robot, "slam")
     plugin = SlamPlugin(robot)

@@ -36,8 +36,8 @@ from robotd.messages import (
     NAV_STATUS,
     NAV_STOP,
     PLAN,
-    POSE,
     SAFETY,
+    SLAM_STATUS,
     NavGoal,
     NavStop,
     SceneCenter,
@@ -238,11 +238,11 @@ def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
             "gave_up": plan.gave_up,
         }
     )
-    grid = bus.latest(MAP_TOPIC)
+    slam = bus.latest(SLAM_STATUS)
     out["slam"] = {
-        "poses": bus.stats[POSE.name].published,
+        "updates": 0 if slam is None else slam.updates,
+        "dropped_scans": 0 if slam is None else slam.dropped,
         "maps": bus.stats[MAP_TOPIC.name].published,
-        "updates": 0 if grid is None else grid.version,
     }
     merge = bus.latest(MERGE)
     out["merge"] = {

@@ -3,9 +3,10 @@
 The recording's config builds the same SLAM (and merge) plugins the robot ran, on a bus of
 their own; the recorded messages are published in the order the robot received them. The
 feed is lock-step, so a replay does not depend on this machine's speed: after each scan it
-waits for the pose SLAM publishes for it (the SLAM plugin's contract: a ``pose`` for each
-``scan`` consumed, stamped with the scan's stamp) before publishing anything else, so no
-scan is coalesced away and every scan sees exactly the odometry recorded before it.
+waits for SLAM's ``slam_status`` for it (the SLAM plugin's contract: one per ``scan``
+consumed, stamped with the scan's stamp, once the filter is done with it) before publishing
+anything else, so no scan is coalesced away and every scan sees exactly the odometry
+recorded before it.
 With ``--merge``, each recorded peer state waits in the same way for the merge plugin's
 result (one ``merge`` per ``peer_state``; one left unanswered within ``--timeout`` is
 counted and the feed goes on). Without ``--slam``, merging gets the map recorded live.
@@ -42,11 +43,11 @@ from robotd.messages import (
     MERGE,
     ODOM,
     PEER_STATE,
-    POSE,
     SCAN,
+    SLAM_STATUS,
     MergeResult,
     OccupancyGrid,
-    PoseStamped,
+    SlamStatus,
 )
 from robotd.plugins import Plugin, PluginContext, get_logger, load_plugin
 from robotd.record.codec import to_jsonable
@@ -101,7 +102,9 @@ class ReplayResult:
     trajectory: list[tuple[float, Pose2D]] = field(default_factory=list)
     """(scan stamp, pose SLAM published for it)."""
     recorded: list[tuple[float, Pose2D]] = field(default_factory=list)
-    """The poses recorded live, (stamp, pose)."""
+    """The poses recorded live, (stamp, pose): SLAM's answers per scan (``slam_status``)
+    where the recording has them, else its published ``pose``."""
+    recorded_status: list[tuple[float, Pose2D]] = field(default_factory=list)
     final_map: OccupancyGrid | None = None
     merges: list[MergeResult] = field(default_factory=list)
     scans: int = 0
@@ -163,13 +166,13 @@ async def _race(
     raise NoAnswer(f"nothing after {limit_s:.0f} s while {what}")
 
 
-async def _pose_for(poses: Subscription[PoseStamped], stamp: float) -> PoseStamped:
-    """The pose answering the scan stamped ``stamp``: poses stamped earlier answer older
-    inputs (a SLAM that also publishes between scans) and are skipped."""
+async def _status_for(statuses: Subscription[SlamStatus], stamp: float) -> SlamStatus:
+    """SLAM's answer to the scan stamped ``stamp`` (its ``slam_status``); answers stamped
+    earlier belong to older scans and are skipped."""
     while True:
-        pose = await poses.get()
-        if pose.stamp >= stamp:
-            return pose
+        status = await statuses.get()
+        if status.stamp >= stamp:
+            return status
 
 
 async def replay(
@@ -185,7 +188,7 @@ async def replay(
     ``answer_s`` bounds the wait for a plugin's answer (a pose per scan)."""
     bus = ReplayBus()
     result = ReplayResult()
-    poses = bus.subscribe(POSE, "queue", maxsize=1 << 20, name="replay")
+    statuses = bus.subscribe(SLAM_STATUS, "queue", maxsize=1 << 20, name="replay")
     merges = bus.subscribe(MERGE, "queue", maxsize=1 << 20, name="replay")
     threads = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="replay")
     pools: list[concurrent.futures.ProcessPoolExecutor] = []
@@ -211,16 +214,18 @@ async def replay(
         for rec in recording:
             if rec.topic == "pose":
                 result.recorded.append((rec.msg.stamp, rec.msg.pose))
+            elif rec.topic == "slam_status":
+                result.recorded_status.append((rec.msg.stamp, rec.msg.pose))
             elif slam is not None and rec.topic == "odom":
                 bus.publish(ODOM, rec.msg)
             elif slam is not None and rec.topic == "scan":
                 bus.publish(SCAN, rec.msg)
                 # the first answer may wait for kernels to compile (numba, cold cache)
                 limit = answer_s * (FIRST_ANSWER_FACTOR if result.scans == 0 else 1)
-                pose = await _race(
-                    _pose_for(poses, rec.msg.stamp), plugins, limit, f"on scan {rec.seq}"
+                status = await _race(
+                    _status_for(statuses, rec.msg.stamp), plugins, limit, f"on scan {rec.seq}"
                 )
-                result.trajectory.append((rec.msg.stamp, pose.pose))
+                result.trajectory.append((rec.msg.stamp, status.pose))
                 last_scan = rec.msg.stamp
                 result.scans += 1
                 if progress is not None:
@@ -249,6 +254,8 @@ async def replay(
             finally:
                 maps.close()
         result.final_map = final
+        if result.recorded_status:
+            result.recorded = result.recorded_status
         while (m := merges.get_nowait()) is not None:
             result.merges.append(m)
     finally:
@@ -355,7 +362,7 @@ def main(args: argparse.Namespace) -> int:
         slam = load_plugin("slam") if args.slam else None
         merge = load_plugin("merge") if args.merge else None
         robot = with_seed(robot, args.seed, args.out / "state")
-        topics = {"scan", "odom", "pose", "map", "peer_state", "center", "frames"}
+        topics = {"scan", "odom", "pose", "slam_status", "map", "peer_state", "center", "frames"}
         progress = _Progress(count_messages(paths, "scan")) if slam else None
         result = asyncio.run(
             replay(

@@ -202,7 +202,7 @@ def describe_status(run: RobotRun) -> str:
     )
     return (
         f"{run.name:<9} {where}  {nav.get('state', '?'):<8} "
-        f"map v{slam.get('updates', 0):<4} {merge_text}"
+        f"slam {slam.get('updates', 0):>4} updates  {merge_text}"
     )
 
 

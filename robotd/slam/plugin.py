@@ -19,7 +19,18 @@ import numpy as np
 from robotd.bus import Subscription
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
-from robotd.messages import MAP, ODOM, POSE, SCAN, OccupancyGrid, Odometry, PoseStamped, Scan
+from robotd.messages import (
+    MAP,
+    ODOM,
+    POSE,
+    SCAN,
+    SLAM_STATUS,
+    OccupancyGrid,
+    Odometry,
+    PoseStamped,
+    Scan,
+    SlamStatus,
+)
 from robotd.plugins import Plugin, PluginContext
 from robotd.slam.rbpf import Rbpf, StepInfo
 
@@ -73,8 +84,9 @@ class SlamPlugin(Plugin):
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        lidar = robot.devices.lidar
-        self.slam = Rbpf(robot.slam, laser=(lidar.mount_x, lidar.mount_y))
+        # Scans arrive as ranges and bearings from base_link's origin (the lidar driver
+        # re-expresses an off-centre mount), so the filter's laser sits at the origin.
+        self.slam = Rbpf(robot.slam)
         self.odometry = OdometryBuffer()
         self.anchor: Anchor | None = None
         self.map_version = 0
@@ -106,6 +118,10 @@ class SlamPlugin(Plugin):
         async for scan in scans:
             odom = self.odometry.at(scan.stamp)
             if odom is None:
+                # No odometry yet: nothing to do with the scan, but it gets its answer.
+                pose = self.anchor.map_pose if self.anchor is not None else Pose2D()
+                status = SlamStatus(scan.stamp, pose, False, self.updates, self.dropped_scans)
+                ctx.bus.publish(SLAM_STATUS, status)
                 continue
             if self.anchor is not None:
                 pose = self.anchor.extrapolate(odom)
@@ -133,6 +149,13 @@ class SlamPlugin(Plugin):
                 self.anchor = anchor
                 if first:
                     ctx.bus.publish(POSE, PoseStamped(scan.stamp, anchor.map_pose))
+            pose = anchor.map_pose if info.processed else anchor.extrapolate(odom)
+            ctx.bus.publish(
+                SLAM_STATUS,
+                SlamStatus(
+                    scan.stamp, pose, info.processed, self.updates, self.dropped_scans, info.neff
+                ),
+            )
 
     def _update(self, scan: Scan, odom: Pose2D) -> tuple[StepInfo, Anchor]:
         """One filter step (worker thread)."""
