@@ -155,6 +155,11 @@ class GuardsConfig(Section):
     ±0.2 m at 0.3 m, about the base's width, so a Turtlebot in the way shows its shafts."""
     sector_range: float = Field(0.5, gt=0.0)
     sector_min_points: int = Field(3, ge=1)
+    flank_deg: float = Field(180.0, gt=0.0, le=360.0)
+    """Full width of the close flank check: the whole half-plane the robot moves into."""
+    flank_range: float = Field(0.30, gt=0.0)
+    """Returns this close (from the lidar) anywhere in the flank sector block motion too:
+    a robot parked beside the path touches the base's side, outside the narrow sector."""
     scan_timeout_s: float = Field(1.0, gt=0.0)
     """No scan for this long: the lidar guard blocks motion (it cannot see)."""
 

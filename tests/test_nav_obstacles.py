@@ -174,3 +174,13 @@ def test_lidar_guard_ignores_invalid_returns_and_pure_rotation() -> None:
 def test_sector_wraps_around_pi() -> None:
     scan = make_scan([(math.pi - 0.01, 0.3), (-math.pi + 0.01, 0.3), (math.pi - 0.05, 0.3)])
     assert O.sector_count(scan, math.pi, math.radians(40), 0.45) == 3
+
+
+def test_lidar_guard_fires_on_something_brushing_the_flank() -> None:
+    """A robot parked beside the path shows close returns outside the narrow sector ahead:
+    driving on would brush the base's side (the simulator's first collision, fixed)."""
+    flank = [(math.radians(a), 0.26) for a in (60.0, 62.0, 64.0)]
+    scan = make_scan(flank)
+    assert O.sector_count(scan, 0.0, math.radians(G.sector_deg), G.sector_range) == 0
+    assert O.lidar_blocked(scan, 1.0, G) == 3
+    assert O.lidar_blocked(scan, -1.0, G) == 0  # backing away from it is fine

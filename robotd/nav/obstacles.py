@@ -177,9 +177,13 @@ def sector_count(scan: Scan, heading: float, sector: float, max_range: float) ->
 
 def lidar_blocked(scan: Scan, direction: float, cfg: GuardsConfig) -> int:
     """The number of close returns ahead of the motion if it reaches the threshold, else 0
-    (Fig. 3.7: a Turtlebot shows as a few points from its shafts)."""
+    (Fig. 3.7: a Turtlebot shows as a few points from its shafts). Two sectors: the narrow
+    one ahead out to ``sector_range``, and the whole half-plane ahead at ``flank_range``,
+    where something beside the path would brush the base's side."""
     if direction == 0.0:
         return 0
     heading = 0.0 if direction > 0.0 else math.pi
-    n = sector_count(scan, heading, math.radians(cfg.sector_deg), cfg.sector_range)
+    ahead = sector_count(scan, heading, math.radians(cfg.sector_deg), cfg.sector_range)
+    flank = sector_count(scan, heading, math.radians(cfg.flank_deg), cfg.flank_range)
+    n = max(ahead, flank)
     return n if n >= cfg.sector_min_points else 0

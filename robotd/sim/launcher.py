@@ -241,7 +241,7 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     """Run one scene with N robots; returns the report (also written to spec.out)."""
     from robotd.config import ControllerConfig
     from robotd.sim.emulators import start_emulators
-    from robotd.sim.report import write_report
+    from robotd.sim.report import own_cpu_s, write_report
     from robotd.sim.scene import load_scene
     from robotd.sim.world import World, WorldParams
 
@@ -287,6 +287,7 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop_requested.set)
     started = time.monotonic()
+    cpu_at_start = own_cpu_s()
     try:
         for run in runs:
             await start_daemon(run)
@@ -309,9 +310,10 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         for run in runs:
             run.notify.close()
     wall_s = time.monotonic() - started
+    world_cpu_s = own_cpu_s() - cpu_at_start
     progress.line("scoring the run against ground truth...")
     return await asyncio.to_thread(
-        write_report, spec.out, world, runs, wall_s, moving_since, motion_s
+        write_report, spec.out, world, runs, wall_s, moving_since, motion_s, world_cpu_s
     )
 
 

@@ -165,11 +165,16 @@ def merge_stats(
     }
 
 
-def self_usage() -> dict[str, float]:
+def own_cpu_s() -> float:
+    """CPU seconds this process (the world and its emulators) has used so far."""
     times = os.times()
+    return times.user + times.system
+
+
+def own_peak_rss_mb() -> float:
     with Path("/proc/self/status").open() as f:
         hwm = next((line for line in f if line.startswith("VmHWM:")), "VmHWM: 0 kB")
-    return {"cpu_s": times.user + times.system, "peak_rss_mb": int(hwm.split()[1]) / 1024}
+    return int(hwm.split()[1]) / 1024
 
 
 def write_report(
@@ -179,6 +184,7 @@ def write_report(
     wall_s: float,
     since: float,
     motion_s: float,
+    world_cpu_s: float,
 ) -> dict[str, Any]:
     """Score the mission, write report.json, report.md and the PNGs; return the report."""
     truth = read_truth(out / "truth.jsonl")
@@ -199,7 +205,6 @@ def write_report(
             "peak_rss_mb": run.peak_rss_mb,
             "devices": run.devices,
         }
-    usage = self_usage()
     report = {
         "scene": world.scene.name,
         "table_scene": world.scene.table_scene,
@@ -208,8 +213,8 @@ def write_report(
         "wall_s": wall_s,
         "motion_s": motion_s,
         "world": {
-            "cpu_percent": 100.0 * usage["cpu_s"] / wall_s if wall_s > 0 else None,
-            "peak_rss_mb": usage["peak_rss_mb"],
+            "cpu_percent": 100.0 * world_cpu_s / wall_s if wall_s > 0 else None,
+            "peak_rss_mb": own_peak_rss_mb(),
             "late_commands": world.late_commands,
             "collisions": [
                 {k: c[k] for k in ("t", "robot", "hit", "bumper") if k in c}
