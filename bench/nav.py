@@ -38,7 +38,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import structlog
@@ -296,6 +296,37 @@ class Load:
             self.calls += 1
 
 
+class SlamLoad:
+    """The real thing: our gmapping (30 particles, every scan) on a real laser log, looped in
+    a worker thread of the same process, as the SLAM plugin runs it on a robot."""
+
+    def __init__(self, log: Path) -> None:
+        from robotd.config import SlamConfig
+        from robotd.slam.carmen import CarmenLog, LaserReading
+
+        self.config = SlamConfig(
+            particles=30, linearUpdate=0.0, angularUpdate=0.0, maxUrange=49.9, maxRange=49.9
+        )
+        self.scans = [r for r in CarmenLog(log) if isinstance(r, LaserReading)][:400]
+        self.stop = threading.Event()
+        self.calls = 0
+        self.run_once(5)  # compile (or load the cached kernels) before the measurement
+
+    def run_once(self, limit: int | None = None) -> None:
+        from robotd.slam.rbpf import Rbpf
+
+        slam = Rbpf(self.config)
+        for r in self.scans[:limit]:
+            if self.stop.is_set():
+                return
+            slam.process(r.stamp, r.odom, r.angles, r.ranges)
+            self.calls += 1
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            self.run_once()
+
+
 def stats_ms(xs: list[float]) -> str:
     a = np.asarray(xs) * 1000.0
     return (
@@ -335,6 +366,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     commands = bus.subscribe(CMD_VEL, "queue", maxsize=100_000, name="bench.cmd_vel")
     statuses = bus.subscribe(NAV_STATUS, "queue", maxsize=100_000, name="bench.status")
     load = Load()
+    slam_load = SlamLoad(args.slam_log) if args.slam_log.is_file() else None
     tasks = [
         asyncio.create_task(SafetyPlugin(robot).run(ctx("safety")), name="bench.safety"),
         asyncio.create_task(NavPlugin(robot).run(ctx("nav")), name="bench.nav"),
@@ -348,12 +380,20 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
         # Far along the circle, counter-clockwise: never reached during the measurement.
         bus.publish(NAV_GOAL, NavGoal(time.monotonic(), RADIUS, math.radians(-5), None, 1, goal_id))
         results: dict[str, tuple[list[float], list[float]]] = {}
-        phases = (("no load", None), ("numba load", load.run), ("GIL load", load.run_python))
+        phases: list[tuple[str, Any]] = [
+            ("no load", None),
+            ("numba load", load.run),
+            ("GIL load", load.run_python),
+        ]
+        if slam_load is not None:
+            phases.append(("SLAM load", slam_load.run))
         for label, work in phases:
             loaded = work is not None
             load_future = None
             if work is not None:
                 load.stop.clear()
+                if slam_load is not None:
+                    slam_load.stop.clear()
                 load_future = loop.run_in_executor(threads, work)
             while commands.get_nowait() is not None:
                 pass
@@ -370,6 +410,8 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             results[label] = (periods, radial)
             if load_future is not None:
                 load.stop.set()
+                if slam_load is not None:
+                    slam_load.stop.set()
                 await load_future
         print(f"== closed loop on the bus ({args.base} base at 50 Hz, noisy pose at 10 Hz) ==")
         for label, (periods, radial) in results.items():
@@ -380,7 +422,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
                 f"max {max(abs(e) for e in radial) * 100:.2f} cm over {len(radial)} samples"
             )
         base_p99 = np.percentile(results["no load"][0], 99)
-        for label in ("numba load", "GIL load"):
+        for label in [p for p, _ in phases if p != "no load"]:
             ratio = np.percentile(results[label][0], 99) / base_p99
             print(f"p99 period ratio {label} / no load: {ratio:.3f}")
         print(f"load calls: {load.calls} (numba chunks of ~50 ms, then Python loops)")
@@ -470,6 +512,13 @@ def bench_sim_goals(robot: RobotConfig, n: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--circle-s", type=float, default=20.0, help="seconds per load phase")
+    parser.add_argument(
+        "--slam-log",
+        type=Path,
+        default=Path(__file__).resolve().parents[2]
+        / "shared/datasets/carmen/intel-corrected.log.gz",
+        help="CARMEN log the real-SLAM load phase loops over (phase skipped if absent)",
+    )
     parser.add_argument("--presses", type=int, default=20)
     parser.add_argument("--sim-goals", type=int, default=20)
     parser.add_argument(
