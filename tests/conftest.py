@@ -15,7 +15,9 @@ from robotd.bus import Bus
 from robotd.config import RobotConfig, parse_config
 from robotd.plugins import PluginContext, get_logger
 
-SLOW_CALLBACK_S = 0.25
+SLOW_CALLBACK_S = 0.5
+"""Long enough that a worker thread holding the GIL on a cold start (first imports, first
+compression) does not count; far shorter than any CPU job that belongs off the loop."""
 
 
 class _SlowCallbacks(logging.Handler):
