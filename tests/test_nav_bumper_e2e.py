@@ -86,6 +86,7 @@ async def test_bumper_press_stops_reverses_and_stops_the_emulated_base(
                 await next_packet(emu)
                 if (0.0, 0.0) in after():
                     world.bumper = 0  # released once stopped
+            world.bumper = 0  # backing away frees it (stop and reverse may share one packet wait)
             while (ev := await events.get()).active:
                 pass
             # The controller fell silent: what follows the back-off is a stop.
