@@ -103,7 +103,7 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
             "--duration",
             "30",
             "--out",
-            str(out),
+            "run",  # relative, as `make demo` passes it
         ],
         capture_output=True,
         text=True,
@@ -121,6 +121,7 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
         assert robot["slam"]["poses"] > 5
         assert robot["slam"]["trans_max_m"] < 0.5
         assert robot["collisions"] == 0
+        assert robot["merge"]["hypotheses"] > 0  # the peers' maps arrived and were tried
         assert robot["cpu_percent"] > 0
         assert (out / f"merged_{name}.png").exists()
     assert report["world"]["late_commands"] == 0

@@ -496,7 +496,8 @@ def main(args: argparse.Namespace) -> int:
         worlds = [n for n in scene_names() if load_scene(n).table_scene is not None]
     else:
         worlds = [args.world]
-    out = args.out or Path("runs") / f"{stamp}-{args.world}"
+    # Absolute: the generated configs name files that each daemon resolves on its own.
+    out = (args.out or Path("runs") / f"{stamp}-{args.world}").resolve()
     progress = Progress()
     reports = []
     try:
