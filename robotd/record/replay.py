@@ -100,16 +100,22 @@ class ReplayBus(Bus):
 @dataclass
 class ReplayResult:
     trajectory: list[tuple[float, Pose2D]] = field(default_factory=list)
-    """(scan stamp, pose SLAM published for it)."""
-    recorded: list[tuple[float, Pose2D]] = field(default_factory=list)
-    """The poses recorded live, (stamp, pose): SLAM's answers per scan (``slam_status``)
-    where the recording has them, else its published ``pose``."""
+    """(scan stamp, SLAM's answer for it)."""
+    recorded_pose: list[tuple[float, Pose2D]] = field(default_factory=list)
+    """The poses SLAM published live, (stamp, pose)."""
     recorded_status: list[tuple[float, Pose2D]] = field(default_factory=list)
+    """SLAM's live answers per scan (``slam_status``), where the recording has them."""
     final_map: OccupancyGrid | None = None
     merges: list[MergeResult] = field(default_factory=list)
     scans: int = 0
     unanswered: int = 0
     """Peer states after which the merge plugin published nothing within the time allowed."""
+
+    @property
+    def recorded(self) -> list[tuple[float, Pose2D]]:
+        """The live trajectory to compare with: SLAM's per-scan answers if recorded, else
+        the poses it published."""
+        return self.recorded_status or self.recorded_pose
 
 
 @dataclass(frozen=True)
@@ -213,7 +219,7 @@ async def replay(
         last_scan = -math.inf
         for rec in recording:
             if rec.topic == "pose":
-                result.recorded.append((rec.msg.stamp, rec.msg.pose))
+                result.recorded_pose.append((rec.msg.stamp, rec.msg.pose))
             elif rec.topic == "slam_status":
                 result.recorded_status.append((rec.msg.stamp, rec.msg.pose))
             elif slam is not None and rec.topic == "odom":
@@ -254,8 +260,6 @@ async def replay(
             finally:
                 maps.close()
         result.final_map = final
-        if result.recorded_status:
-            result.recorded = result.recorded_status
         while (m := merges.get_nowait()) is not None:
             result.merges.append(m)
     finally:

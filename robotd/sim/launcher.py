@@ -30,6 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from robotd.config import DEFAULT_PIPELINE
+from robotd.sim.report import read_proc_usage
+
 DEFAULT_WORLD = "chair_and_box"
 CIRCLE_STEPS = 8
 READY_TIMEOUT_S = 120.0
@@ -89,10 +92,7 @@ def robot_config(
     run: RobotRun, fleet: list[RobotRun], key_file: Path, record: bool
 ) -> dict[str, Any]:
     """The YAML a simulated robot runs with: a real config, only ports and paths differ."""
-    pipeline = ["kobuki", "rplidar", "slam", "safety", "center", "nav", "planner", "ctl"]
-    pipeline += ["peers", "merge"]
-    if record:
-        pipeline.append("record")
+    pipeline = [*DEFAULT_PIPELINE, "record"] if record else list(DEFAULT_PIPELINE)
     return {
         "name": run.name,
         "state_dir": str(run.state_dir),
@@ -130,20 +130,6 @@ def write_fleet_key(path: Path) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(secrets.token_hex(32) + "\n")
-
-
-def read_proc_usage(pid: int) -> tuple[float, float] | None:
-    """(CPU seconds, peak RSS MB) of a live process, from /proc."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        status = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return None
-    ticks = os.sysconf("SC_CLK_TCK")
-    cpu = (int(stat[11]) + int(stat[12])) / ticks  # utime, stime
-    hwm = next((line for line in status.splitlines() if line.startswith("VmHWM:")), "")
-    rss_mb = int(hwm.split()[1]) / 1024 if hwm else 0.0
-    return cpu, rss_mb
 
 
 class Progress:

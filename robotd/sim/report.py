@@ -171,10 +171,18 @@ def own_cpu_s() -> float:
     return times.user + times.system
 
 
-def own_peak_rss_mb() -> float:
-    with Path("/proc/self/status").open() as f:
-        hwm = next((line for line in f if line.startswith("VmHWM:")), "VmHWM: 0 kB")
-    return int(hwm.split()[1]) / 1024
+def read_proc_usage(pid: int) -> tuple[float, float] | None:
+    """(CPU seconds, peak RSS MB) of a live process, from /proc."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    ticks = os.sysconf("SC_CLK_TCK")
+    cpu = (int(stat[11]) + int(stat[12])) / ticks  # utime, stime
+    hwm = next((line for line in status.splitlines() if line.startswith("VmHWM:")), "")
+    rss_mb = int(hwm.split()[1]) / 1024 if hwm else 0.0
+    return cpu, rss_mb
 
 
 def write_report(
@@ -214,7 +222,7 @@ def write_report(
         "motion_s": motion_s,
         "world": {
             "cpu_percent": 100.0 * world_cpu_s / wall_s if wall_s > 0 else None,
-            "peak_rss_mb": own_peak_rss_mb(),
+            "peak_rss_mb": (read_proc_usage(os.getpid()) or (0.0, 0.0))[1],
             "late_commands": world.late_commands,
             "collisions": [
                 {k: c[k] for k in ("t", "robot", "hit", "bumper") if k in c}
