@@ -249,6 +249,8 @@ class PeersPlugin(Plugin):
         )
         self._inbound.add(task)
         task.add_done_callback(self._inbound.discard)
+        # A task cancelled before its first step never runs its own cleanup: close here too.
+        task.add_done_callback(lambda _task: writer.close())
 
     async def _receive(
         self,
