@@ -280,6 +280,7 @@ def main() -> int:
         ("similarity", params),
         ("similarity, no translation", replace(params, translation=0.0)),
         ("similarity, no polish", replace(params, polish=False)),
+        ("similarity, every cell coarse", replace(params, coarse_subset=False)),
         ("hough", replace(params, method="hough")),
     ):
         print(line(f"{name} [all]", evaluate(cases, p)))

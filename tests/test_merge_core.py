@@ -18,7 +18,7 @@ from robotd.merge.evidence import (
     tolerance_marks_py,
 )
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
-from robotd.merge.similarity import Prepared, agreement_counts_py, counts, scan
+from robotd.merge.similarity import Prepared, agreement_counts_py, counts, omega, scan
 from robotd.merge.synthetic import robot_map, room
 from robotd.merge.verify import MergeParams, merge, on_canvas, superpose, superpose_codes
 
@@ -123,10 +123,23 @@ def test_two_pillar_room_with_objects_merges_within_0_2_deg(method: str, n: int)
         assert err_deg(out.rotations[f"r{k}"], k) <= 0.2
 
 
-def test_merge_without_translation_search_or_polish() -> None:
-    out = merge(maps(True), MergeParams(translation=0.0, polish=False))
+def test_merge_with_the_plain_search_of_the_report() -> None:
+    # no translation search, no polish, every occupied cell in the coarse search
+    out = merge(maps(True), MergeParams(translation=0.0, polish=False, coarse_subset=False))
     assert out.accepted, out.reason
     assert max(err_deg(out.rotations[f"r{k}"], k) for k in (1, 2)) <= 0.2
+
+
+@pytest.mark.parametrize("objects", [True, False])
+def test_coarse_subset_finds_the_coarse_peak_of_all_cells(objects: bool) -> None:
+    a, b = (Prepared.of(m, 5.7) for m in maps(objects, 2))
+    angles = np.radians(np.arange(360.0))
+    best = [
+        math.degrees(angles[int(np.argmax(omega(*scan(a, b, angles, coarse=coarse))))])
+        for coarse in (False, True)
+    ]
+    assert len(a.roi_coarse) < 0.6 * len(a.roi)
+    assert abs((best[0] - best[1] + 180.0) % 360.0 - 180.0) <= 1.0, best
 
 
 @pytest.mark.parametrize("n", [2, 3])
@@ -134,6 +147,14 @@ def test_symmetric_room_without_objects_is_rejected(n: int) -> None:
     out = merge(maps(False, n), MergeParams())
     assert not out.accepted
     assert "180" in out.reason
+
+
+def test_flip_margin_at_own_shifts_is_antisymmetric() -> None:
+    a, b = (Evidence.of(m, Prepared.of(m, 5.7).occ, 2, 3) for m in maps(True, 2))
+    th, t, f = math.radians(truth(1)), (0.05, -0.05), (-0.1, 0.0)
+    margin, votes = flip_margin(a, b, th, t, f)
+    assert votes > 0
+    assert flip_margin(a, b, th + math.pi, f, t) == (-margin, votes)
 
 
 def test_flip_evidence_favours_truth_only_with_objects() -> None:
@@ -192,12 +213,17 @@ def test_cropping_keeps_geometry() -> None:
 def test_superposition_kernel_matches_canvas_reference() -> None:
     a, b = maps(True, 2)
     half_cells = 40
-    got = superpose(a, b, 0.7, (0.05, -0.05), half_cells * a.resolution).codes
+    prep = [Prepared.of(m, 5.7) for m in (a, b)]
+    got = superpose(*prep, 0.7, (0.05, -0.05), half_cells * a.resolution).codes
     ref = superpose_codes(
         on_canvas(a, half_cells, a.resolution, 0.0, (0.0, 0.0)),
         on_canvas(b, half_cells, a.resolution, 0.7, (0.05, -0.05)),
     )
-    assert np.array_equal(got, ref)
+    centre = np.arange(2 * half_cells) + 0.5 - half_cells
+    ref[np.hypot(*np.meshgrid(centre, centre)) > half_cells] = UNKNOWN
+    assert (got != UNKNOWN).sum() > 1000
+    # the kernel floors by truncation on its padded rasters: a lookup on a border may differ
+    assert np.count_nonzero(got != ref) <= 3
 
 
 @settings(max_examples=15, deadline=None)
@@ -205,12 +231,16 @@ def test_superposition_kernel_matches_canvas_reference() -> None:
     theta=st.floats(-math.pi, math.pi),
     tx=st.floats(-0.1, 0.1),
     ty=st.floats(-0.1, 0.1),
+    fx=st.floats(-0.1, 0.1),
+    fy=st.floats(-0.1, 0.1),
 )
-def test_flip_margin_kernel_matches_reference(theta: float, tx: float, ty: float) -> None:
+def test_flip_margin_kernel_matches_reference(
+    theta: float, tx: float, ty: float, fx: float, fy: float
+) -> None:
     a, b = maps(True, 2)
     ev = [Evidence.of(m, Prepared.of(m, 5.7).occ, 2, 3) for m in (a, b)]
-    got = flip_margin(ev[0], ev[1], theta, (tx, ty))
-    ref = flip_margin_py(a, b, theta, (tx, ty), 2, 3)
+    got = flip_margin(ev[0], ev[1], theta, (tx, ty), (fx, fy))
+    ref = flip_margin_py(a, b, theta, (tx, ty), (fx, fy), 2, 3)
     # float32 cell offsets in the kernel: a point on a cell border may fall either way
     assert abs(got[0] - ref[0]) <= 3
     assert abs(got[1] - ref[1]) <= 3

@@ -57,7 +57,8 @@ def tolerance_marks(codes: UInt8Array, r: int) -> UInt8Array:
     """NEAR where an occupied cell lies within r cells (Chebyshev), CLEAR where all the
     (2r+1)² cells about it are free (outside the map counts as not free).
 
-    Box counts by running sums along rows, then along columns: O(cells) for any r.
+    Box counts by running sums along each row, then a running sum of whole rows down the
+    columns (row by row, so that every pass reads memory in order): O(cells) for any r.
     """
     h, w = codes.shape
     occ_rows = np.zeros((h, w), np.int32)
@@ -79,20 +80,23 @@ def tolerance_marks(codes: UInt8Array, r: int) -> UInt8Array:
             free_rows[i, j] = nf
     full = (2 * r + 1) ** 2
     out = np.zeros((h, w), np.uint8)
-    for j in range(w):
-        no = 0
-        nf = 0
-        for i in range(min(r, h)):
-            no += occ_rows[i, j]
-            nf += free_rows[i, j]
-        for i in range(h):
-            if i + r < h:
-                no += occ_rows[i + r, j]
-                nf += free_rows[i + r, j]
-            if i - r - 1 >= 0:
-                no -= occ_rows[i - r - 1, j]
-                nf -= free_rows[i - r - 1, j]
-            out[i, j] = (NEAR if no > 0 else 0) | (CLEAR if nf == full else 0)
+    occ_box = np.zeros(w, np.int32)
+    free_box = np.zeros(w, np.int32)
+    for i in range(min(r, h)):
+        for j in range(w):
+            occ_box[j] += occ_rows[i, j]
+            free_box[j] += free_rows[i, j]
+    for i in range(h):
+        if i + r < h:
+            for j in range(w):
+                occ_box[j] += occ_rows[i + r, j]
+                free_box[j] += free_rows[i + r, j]
+        if i - r - 1 >= 0:
+            for j in range(w):
+                occ_box[j] -= occ_rows[i - r - 1, j]
+                free_box[j] -= free_rows[i - r - 1, j]
+        for j in range(w):
+            out[i, j] = (NEAR if occ_box[j] > 0 else 0) | (CLEAR if free_box[j] == full else 0)
     return out
 
 
@@ -107,12 +111,23 @@ def _mark_at(marks: UInt8Array, cx: float, cy: float, inv_res: float, x: float, 
 
 @njit(cache=True, nogil=True)
 def breaking_mask(
-    pts: Points, marks: UInt8Array, cx: float, cy: float, inv_res: float
+    pts: Points, codes: UInt8Array, cx: float, cy: float, inv_res: float, r: int
 ) -> BoolArray:
-    """Occupied cells (centre-relative ``pts``) whose mirror about the centre is CLEAR."""
+    """Occupied cells (centre-relative ``pts``) whose mirror about the centre is CLEAR at
+    tolerance r: every cell of the (2r+1)² window about the mirror point free (outside the
+    map is not free). Looked up at the few mirror points rather than marked map-wide."""
+    h, w = codes.shape
     out = np.zeros(pts.shape[0], np.bool_)
     for k in range(pts.shape[0]):
-        out[k] = _mark_at(marks, cx, cy, inv_res, -pts[k, 0], -pts[k, 1]) & CLEAR != 0
+        col = math.floor(cx - pts[k, 0] * inv_res)
+        row = math.floor(cy - pts[k, 1] * inv_res)
+        if row < r or col < r or row + r >= h or col + r >= w:
+            continue
+        clear = True
+        for i in range(row - r, row + r + 1):
+            for j in range(col - r, col + r + 1):
+                clear &= codes[i, j] == FREE
+        out[k] = clear
     return out
 
 
@@ -165,16 +180,21 @@ def flip_margin_kernel(
     s: float,
     tx: float,
     ty: float,
+    fx: float,
+    fy: float,
 ) -> tuple[int, int]:
-    """Margin of θ over θ + π from both maps' symmetry-breaking cells, and votes cast.
+    """Margin of (θ, t) over (θ + π, f) from both maps' symmetry-breaking cells, and votes cast.
 
-    B's cells go into A by p = R(θ) q + t, A's into B by the inverse q = R(-θ) p - R(-θ) t.
-    Under θ + π the first become -p + 2t, the second exactly -q.
+    B's cells go into A by p = R(θ) q + t, A's into B by the inverse q = R(-θ)(p - t).
+    Under (θ + π, f) the first become -p + t + f, the second -q - R(-θ)(t - f).
     """
     itx = -(c * tx + s * ty)
     ity = -(-s * tx + c * ty)
-    ma, na = _votes(pa, marks_b, cb_x, cb_y, inv_res_b, c, -s, itx, ity, 0.0, 0.0)
-    mb, nb = _votes(pb, marks_a, ca_x, ca_y, inv_res_a, c, s, tx, ty, 2.0 * tx, 2.0 * ty)
+    dx, dy = tx - fx, ty - fy
+    amx = -(c * dx + s * dy)
+    amy = -(-s * dx + c * dy)
+    ma, na = _votes(pa, marks_b, cb_x, cb_y, inv_res_b, c, -s, itx, ity, amx, amy)
+    mb, nb = _votes(pb, marks_a, ca_x, ca_y, inv_res_a, c, s, tx, ty, tx + fx, ty + fy)
     return ma + mb, na + nb
 
 
@@ -194,21 +214,31 @@ class Evidence:
 
     @classmethod
     def of(cls, m: GridMap, occ: Points, r_vote: int, r_mirror: int) -> Evidence:
-        marks = tolerance_marks(m.codes, r_vote)
         cx, cy = m.center_cells()
         inv = 1.0 / m.resolution
-        mirror = tolerance_marks(m.codes, r_mirror) if r_mirror != r_vote else marks
-        mask = breaking_mask(occ, mirror, cx, cy, inv)
-        return cls(marks, np.ascontiguousarray(occ[mask]), cx, cy, inv)
+        mask = breaking_mask(occ, m.codes, cx, cy, inv, r_mirror)
+        return cls(tolerance_marks(m.codes, r_vote), np.ascontiguousarray(occ[mask]), cx, cy, inv)
 
 
 def flip_margin(
-    a: Evidence, b: Evidence, theta: float, t: tuple[float, float] = (0.0, 0.0)
+    a: Evidence,
+    b: Evidence,
+    theta: float,
+    t: tuple[float, float] = (0.0, 0.0),
+    t_flip: tuple[float, float] | None = None,
 ) -> tuple[int, int]:
-    """(margin, votes) of θ over θ + 180° for B rotated into A."""
+    """(margin, votes) of θ shifted by t over θ + 180° shifted by ``t_flip`` (default t) for
+    B rotated into A.
+
+    Each hypothesis should be judged at its own best shift: with the centres off by a few
+    centimetres, a symmetric scene's flip explains the maps as well as the truth, but only
+    at another shift, and judged at the truth's shift it would lose for no reason. With
+    each at its own, the margin of θ is minus the margin of θ + 180°.
+    """
+    f = t if t_flip is None else t_flip
     return flip_margin_kernel(
         a.breaking, a.marks, a.cx, a.cy, a.inv_res, b.breaking, b.marks, b.cx, b.cy, b.inv_res,
-        math.cos(theta), math.sin(theta), t[0], t[1],
+        math.cos(theta), math.sin(theta), t[0], t[1], f[0], f[1],
     )  # fmt: skip
 
 
@@ -217,11 +247,12 @@ def flip_margin_py(
     b: GridMap,
     theta: float,
     t: tuple[float, float],
+    t_flip: tuple[float, float],
     r_vote: int,
     r_mirror: int,
 ) -> tuple[int, int]:
     """Plain-Python reference of :func:`flip_margin`, written from the definitions: both
-    hypotheses θ and θ + π applied explicitly to every symmetry-breaking cell."""
+    hypotheses (θ, t) and (θ + π, t_flip) applied explicitly to every symmetry-breaking cell."""
 
     def mark(m: GridMap, marks: UInt8Array, x: float, y: float) -> int:
         cx, cy = m.center_cells()
@@ -241,13 +272,13 @@ def flip_margin_py(
             if not mark(src, own_mirror, -x0, -y0) & CLEAR:
                 continue
             votes = []
-            for th in (theta, theta + math.pi):
+            for th, sh in ((theta, t), (theta + math.pi, t_flip)):
                 c, s = math.cos(th), math.sin(th)
                 if inverse:  # A's cell into B: q = R(-θ)(p - t)
-                    x, y = x0 - t[0], y0 - t[1]
+                    x, y = x0 - sh[0], y0 - sh[1]
                     q = (c * x + s * y, -s * x + c * y)
                 else:  # B's cell into A: p = R(θ) q + t
-                    q = (c * x0 - s * y0 + t[0], s * x0 + c * y0 + t[1])
+                    q = (c * x0 - s * y0 + sh[0], s * x0 + c * y0 + sh[1])
                 votes.append(vote(mark(dst, other, *q)))
             margin += votes[0] - votes[1]
             cast += votes[0] != 0 or votes[1] != 0

@@ -59,7 +59,8 @@ class GridMap:
 
     def occupied_offsets(self) -> FloatArray:
         """Occupied cell centres relative to the centre, metres, grid axes: (N, 2)."""
-        rows, cols = np.nonzero(self.codes == OCC)
+        # flat indices of a boolean vector: several times faster than a 2-D np.nonzero
+        rows, cols = np.divmod(np.flatnonzero(self.codes.ravel() == OCC), self.width)
         cx, cy = self.center_cells()
         return np.column_stack(((cols + 0.5 - cx), (rows + 0.5 - cy))) * self.resolution
 

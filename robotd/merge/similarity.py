@@ -139,8 +139,12 @@ def agreement_counts_py(
 def omega(agr: int | npt.NDArray[Any], dis: int | npt.NDArray[Any]) -> FloatArray:
     """ω̃ (eq. 3.11), 0 where nothing was counted."""
     agr_f = np.asarray(agr, np.float64)
-    n = agr_f + np.asarray(dis, np.float64)
-    return np.divide(agr_f, n, out=np.zeros_like(n), where=n > 0)
+    return agr_f / np.maximum(agr_f + np.asarray(dis, np.float64), 1.0)
+
+
+def omega_of(agr: int, dis: int) -> float:
+    """ω̃ of one pair of counts (plain floats: cheaper than a 0-d array)."""
+    return agr / (agr + dis) if agr + dis else 0.0
 
 
 def padded_raster(m: GridMap, radius: float) -> tuple[UInt8Array, float, float]:
@@ -156,6 +160,17 @@ def padded_raster(m: GridMap, radius: float) -> tuple[UInt8Array, float, float]:
     if ys < ye and xs < xe:
         out[ys - y0 : ye - y0, xs - x0 : xe - x0] = m.codes[ys:ye, xs:xe]
     return out, cx - x0, cy - y0
+
+
+SQRT2 = math.sqrt(2.0)
+COARSE_EVERY = 2
+"""The coarse search looks at every second occupied cell: it only has to land within the
+fine span of the best angle, which half the cells do as well (bench/merge.py), in half
+the time; the fine search and the verification use them all."""
+
+
+def coarse_subset(pts: F32Array) -> F32Array:
+    return np.ascontiguousarray(pts[::COARSE_EVERY])
 
 
 def _norm_max(pts: F32Array) -> float:
@@ -183,6 +198,8 @@ class Prepared:
     occ: F32Array
     roi: F32Array
     reach: F32Array
+    roi_coarse: F32Array
+    reach_coarse: F32Array
     half: float
     occ_r: float
     reach_r: float
@@ -199,8 +216,9 @@ class Prepared:
         reach = np.ascontiguousarray(occ[near])
         return cls(
             m, raster.ravel(), raster.shape[1], ox, oy, 1.0 / m.resolution, radius,
-            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach, half,
-            _norm_max(occ), _norm_max(reach),
+            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach,
+            coarse_subset(occ[inside]), coarse_subset(reach), half, _norm_max(occ),
+            _norm_max(reach),
         )  # fmt: skip
 
     @classmethod
@@ -217,22 +235,25 @@ class Prepared:
         reach = np.ascontiguousarray(occ[near])
         return cls(
             m, m.codes.ravel(), n, n / 2, n / 2, 1.0 / m.resolution, (n / 2 - 1) * m.resolution,
-            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach, half,
-            _norm_max(occ), _norm_max(reach),
+            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach,
+            coarse_subset(occ[inside]), coarse_subset(reach), half, _norm_max(occ),
+            _norm_max(reach),
         )  # fmt: skip
 
 
 def scan_poses(
-    a: Prepared, b: Prepared, poses: FloatArray, *, roi: bool
+    a: Prepared, b: Prepared, poses: FloatArray, *, roi: bool, coarse: bool = False
 ) -> tuple[IntArray, IntArray]:
-    """(agr, dis) of B brought into A by each (θ, tx, ty), on A's ROI or the whole maps."""
+    """(agr, dis) of B brought into A by each (θ, tx, ty), on A's ROI or the whole maps;
+    ``coarse``: on A's ROI, with the subset of cells of the coarse search."""
     poses = np.ascontiguousarray(poses, np.float64).reshape(-1, 3)
     shift = float(np.max(np.hypot(poses[:, 1], poses[:, 2]))) if len(poses) else 0.0
-    pa, pa_r, pb, pb_r, half = (
-        (a.roi, a.half * math.sqrt(2.0), b.reach, b.reach_r, a.half)
-        if roi
-        else (a.occ, a.occ_r, b.occ, b.occ_r, 1e9)
-    )
+    if coarse:
+        pa, pa_r, pb, pb_r, half = a.roi_coarse, a.half * SQRT2, b.reach_coarse, b.reach_r, a.half
+    elif roi:
+        pa, pa_r, pb, pb_r, half = a.roi, a.half * SQRT2, b.reach, b.reach_r, a.half
+    else:
+        pa, pa_r, pb, pb_r, half = a.occ, a.occ_r, b.occ, b.occ_r, 1e9
     if pa_r + shift > b.radius or pb_r + shift > a.radius:
         raise ValueError("points reach beyond the prepared raster; prepare with a larger radius")
     return scan_agreement(
@@ -258,10 +279,15 @@ def counts(
 
 
 def scan(
-    a: Prepared, b: Prepared, angles: FloatArray, t: tuple[float, float] = (0.0, 0.0)
+    a: Prepared,
+    b: Prepared,
+    angles: FloatArray,
+    t: tuple[float, float] = (0.0, 0.0),
+    *,
+    coarse: bool = False,
 ) -> tuple[IntArray, IntArray]:
     """(agr, dis) on A's ROI for each angle (the brute-force search)."""
-    return scan_poses(a, b, poses_of(angles, t), roi=True)
+    return scan_poses(a, b, poses_of(angles, t), roi=True, coarse=coarse)
 
 
 @dataclass(frozen=True, slots=True)
@@ -313,7 +339,8 @@ def refine(
     poses = np.vstack([poses_of(angles, t) for t in shifts])
     agr, dis = scan_poses(a, b, poses, roi=True)
     i = int(np.argmax(omega(agr, dis)))
-    return Candidate(float(poses[i, 0]), float(omega(agr[i], dis[i])), (poses[i, 1], poses[i, 2]))
+    score = omega_of(int(agr[i]), int(dis[i]))
+    return Candidate(float(poses[i, 0]), score, (float(poses[i, 1]), float(poses[i, 2])))
 
 
 def coarse_angles(step: float) -> FloatArray:
@@ -327,19 +354,15 @@ def align_similarity(
     coarse_step: float,
     fine_step: float,
     fine_span: float,
-    peaks: int,
-    translation: float = 0.0,
-    t_step: float = 0.05,
-) -> list[Candidate]:
-    """Brute force over 360° in ``coarse_step``, then refine the best ``peaks`` maxima.
+    coarse_subset: bool = True,
+) -> Candidate:
+    """Brute force over 360° in ``coarse_step`` (on the coarse subset of the cells unless
+    told otherwise), then refine the best angle on all of them (§3.3.1).
 
-    The report keeps only the best angle; the runners-up are kept as well so that the
-    verification (verify.py) can compare the best against its rivals (the 180° flips).
+    Only the best angle is kept, as in the report: the 180° rival that a symmetric scene
+    offers is examined on the whole maps by the verification (verify.py).
     """
     angles = coarse_angles(coarse_step)
-    agr, dis = scan(a, b, angles)
-    sc = omega(agr, dis)
-    return [
-        refine(a, b, float(angles[i]), fine_span, fine_step, translation, t_step)
-        for i in circular_peaks(sc, peaks)
-    ]
+    agr, dis = scan(a, b, angles, coarse=coarse_subset)
+    best = float(angles[int(np.argmax(omega(agr, dis)))])
+    return refine(a, b, best, fine_span, fine_step)

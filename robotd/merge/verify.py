@@ -36,6 +36,7 @@ from robotd.merge.similarity import (
     align_similarity,
     counts,
     omega,
+    omega_of,
     poses_of,
     refine,
     scan_poses,
@@ -71,9 +72,9 @@ class MergeParams:
     translation_step: float = 0.05
     vote_cells: int = 2
     mirror_cells: int = 3
-    peaks: int = 1
     same_tol: float = math.radians(2.0)
     polish: bool = True
+    coarse_subset: bool = True
 
 
 @njit(cache=True, nogil=True)
@@ -130,13 +131,15 @@ def on_canvas(
 
 @njit(cache=True, nogil=True)
 def superpose_kernel(
-    codes_a: UInt8Array,
-    acx: float,
-    acy: float,
+    flat_a: UInt8Array,
+    width_a: int,
+    oa_x: float,
+    oa_y: float,
     inv_res_a: float,
-    codes_b: UInt8Array,
-    bcx: float,
-    bcy: float,
+    flat_b: UInt8Array,
+    width_b: int,
+    ob_x: float,
+    ob_y: float,
     inv_res_b: float,
     n: int,
     res: float,
@@ -145,25 +148,25 @@ def superpose_kernel(
     tx: float,
     ty: float,
 ) -> UInt8Array:
-    """A and B (rotated by (c, s), shifted by t) superposed on an n x n canvas centred on
-    the centre, in one pass: the rule of :func:`superpose_codes`."""
+    """A and B (rotated by (c, s), shifted by t) superposed on the disc inscribed in an
+    n x n canvas centred on the centre, in one pass: the rule of :func:`superpose_codes`.
+
+    ``flat_*`` are the padded rasters of :class:`Prepared` (the caller checks that the
+    disc fits in them), so no lookup needs a bounds check and truncation is a floor.
+    """
     out = np.zeros((n, n), np.uint8)
     half = n / 2.0
     for i in range(n):
-        py = (i + 0.5 - half) * res
-        for j in range(n):
+        yc = i + 0.5 - half
+        chord = math.sqrt(max(half * half - yc * yc, 0.0))
+        py = yc * res
+        row_a = int(oa_y + py * inv_res_a) * width_a
+        for j in range(max(int(half - chord + 0.5), 0), min(int(half + chord + 0.5), n)):
             px = (j + 0.5 - half) * res
-            va = UNKNOWN
-            col = math.floor(acx + px * inv_res_a)
-            row = math.floor(acy + py * inv_res_a)
-            if 0 <= row < codes_a.shape[0] and 0 <= col < codes_a.shape[1]:
-                va = codes_a[row, col]
+            va = flat_a[row_a + int(oa_x + px * inv_res_a)]
             x, y = px - tx, py - ty
-            vb = UNKNOWN
-            col = math.floor(bcx + (c * x + s * y) * inv_res_b)
-            row = math.floor(bcy + (-s * x + c * y) * inv_res_b)
-            if 0 <= row < codes_b.shape[0] and 0 <= col < codes_b.shape[1]:
-                vb = codes_b[row, col]
+            col = int(ob_x + (c * x + s * y) * inv_res_b)
+            vb = flat_b[int(ob_y + (-s * x + c * y) * inv_res_b) * width_b + col]
             if va == OCC or vb == OCC:
                 out[i, j] = OCC
             elif va == FREE and vb == FREE:
@@ -172,20 +175,22 @@ def superpose_kernel(
 
 
 def superpose(
-    a: GridMap, b: GridMap, theta: float, t: tuple[float, float], half_side: float
+    a: Prepared, b: Prepared, theta: float, t: tuple[float, float], half_side: float
 ) -> GridMap:
-    """B rotated into A and superposed with A on a square of half side ``half_side``
-    centred on the centre (whose cell coordinates are then exactly the canvas middle)."""
-    res = a.resolution
+    """B rotated into A and superposed with A on the disc of radius ``half_side`` about the
+    centre, on a square canvas centred on it (whose cell coordinates are then exactly the
+    canvas middle); cells outside the disc are unknown."""
+    res = a.map.resolution
     half_cells = math.ceil(half_side / res)
-    acx, acy = a.center_cells()
-    bcx, bcy = b.center_cells()
+    reach = half_cells * res
+    if reach > a.radius or reach + math.hypot(*t) > b.radius:
+        raise ValueError("the superposition reaches beyond the prepared rasters")
     codes = superpose_kernel(
-        a.codes, acx, acy, 1.0 / res, b.codes, bcx, bcy, 1.0 / b.resolution, 2 * half_cells,
-        res, math.cos(theta), math.sin(theta), t[0], t[1],
+        a.flat, a.width, a.ox, a.oy, a.inv_res, b.flat, b.width, b.ox, b.oy, b.inv_res,
+        2 * half_cells, res, math.cos(theta), math.sin(theta), t[0], t[1],
     )  # fmt: skip
     o = -half_cells * res
-    return GridMap(codes, res, (o, o), (0.0, 0.0), 0.0, f"{a.name}+{b.name}")
+    return GridMap(codes, res, (o, o), (0.0, 0.0), 0.0, f"{a.map.name}+{b.map.name}")
 
 
 @dataclass
@@ -224,18 +229,24 @@ class Merger:
         maps = [m.cropped() for m in maps]
         self.maps = maps
         self.p = params
+        res = max(m.resolution for m in maps)
+        self.disc = 0.5 * params.roi_size * math.sqrt(2.0) + 2.0 * res
+        """Radius of the superpositions: the ROI's circumcircle and a margin."""
         self.radius = (
-            max(m.extent() for m in maps)
+            max(max(m.extent() for m in maps), self.disc + res)
             + math.sqrt(2.0) * params.translation
-            + 2.0 * max(m.resolution for m in maps)
+            + 2.0 * res
         )
+        """What the rasters cover: every map, a superposition, each moved by a shift."""
         self.prep = [Prepared.of(m, params.roi_size, self.radius) for m in maps]
         self.evidence = [
             Evidence.of(m, pr.occ, params.vote_cells, params.mirror_cells)
             for m, pr in zip(maps, self.prep, strict=True)
         ]
-        self._pairs: dict[tuple[int, int, int], Pair] = {}
-        self.shifts = shift_grid(params.translation, params.translation_step)
+        self._fits: dict[tuple[int, int, int], tuple[int, int, tuple[float, float]]] = {}
+        shifts = shift_grid(params.translation, params.translation_step)
+        self.shift_poses = np.array([(0.0, tx, ty) for tx, ty in shifts])
+        """(0, tx, ty) for every shift of the translation search; a pair fills in its angle."""
 
     # -- alignment ------------------------------------------------------------------------
     def align(self, a: Prepared, b: Prepared) -> Candidate:
@@ -248,18 +259,16 @@ class Merger:
                 a, b, fine_step=p.fine_step, fine_span=p.fine_span,
                 verify=lambda th: counts(a, b, th, roi=not whole),
             )  # fmt: skip
-        else:
-            cands = align_similarity(
-                a, b, coarse_step=p.coarse_step, fine_step=p.fine_step, fine_span=p.fine_span,
-                peaks=p.peaks,
-            )  # fmt: skip
-        return cands[0]
+            return cands[0]
+        return align_similarity(
+            a, b, coarse_step=p.coarse_step, fine_step=p.fine_step, fine_span=p.fine_span,
+            coarse_subset=p.coarse_subset,
+        )  # fmt: skip
 
     def superposed(self, i: int, j: int, c: Candidate) -> Prepared:
         """Map j rotated into map i and superposed with it, over i's ROI disc."""
-        half = 0.5 * self.p.roi_size * math.sqrt(2.0) + 2.0 * self.maps[i].resolution
-        return Prepared.of_canvas(superpose(self.maps[i], self.maps[j], c.theta, c.t, half),
-                                  self.p.roi_size)  # fmt: skip
+        canvas = superpose(self.prep[i], self.prep[j], c.theta, c.t, self.disc)
+        return Prepared.of_canvas(canvas, self.p.roi_size)
 
     def hypotheses(self) -> list[Hypothesis]:
         """The three orders of eq. 3.10 for three maps; trees of pairwise alignments for any N."""
@@ -300,20 +309,27 @@ class Merger:
         return out
 
     # -- verification ---------------------------------------------------------------------
-    def pair(self, i: int, j: int, delta: float) -> Pair:
-        """ν_ij, agr+dis and the flip margin of map j rotated by delta into map i."""
+    def fit(self, i: int, j: int, delta: float) -> tuple[int, int, tuple[float, float]]:
+        """Whole-map (agr, dis) of map j rotated by delta into map i at its best shift,
+        and that shift (memoised per 0.1°)."""
         key = (i, j, round(math.degrees(wrap(delta)) * 10.0))
-        hit = self._pairs.get(key)
+        hit = self._fits.get(key)
         if hit is None:
-            poses = np.array([[delta, tx, ty] for tx, ty in self.shifts])
+            poses = self.shift_poses.copy()
+            poses[:, 0] = delta
             agr, dis = scan_poses(self.prep[i], self.prep[j], poses, roi=False)
-            nu = omega(agr, dis)
-            k = int(np.argmax(nu))
-            best = (float(nu[k]), int(agr[k] + dis[k]), (float(poses[k, 1]), float(poses[k, 2])))
-            fm, votes = flip_margin(self.evidence[i], self.evidence[j], delta, best[2])
-            hit = Pair(best[0], best[1], fm, votes, best[2])
-            self._pairs[key] = hit
+            k = int(np.argmax(omega(agr, dis)))
+            hit = (int(agr[k]), int(dis[k]), (float(poses[k, 1]), float(poses[k, 2])))
+            self._fits[key] = hit
         return hit
+
+    def pair(self, i: int, j: int, delta: float) -> Pair:
+        """ν_ij, agr+dis and the flip margin of map j rotated by delta into map i, each of
+        delta and delta + 180° at its own best shift."""
+        g, d, t = self.fit(i, j, delta)
+        _, _, t_flip = self.fit(i, j, delta + math.pi)
+        fm, votes = flip_margin(self.evidence[i], self.evidence[j], delta, t, t_flip)
+        return Pair(omega_of(g, d), g + d, fm, votes, t)
 
     def score(self, h: Hypothesis) -> None:
         n = len(h.thetas)
@@ -367,10 +383,22 @@ class Merger:
         """Fine search of each map's angle (±fine_span) on the whole maps against all the
         others, pooled agr / (agr + dis), each pair at its best shift: far walls give the
         angle a longer lever arm than the ROI, the shift absorbs the centre error. Run twice:
-        the second pass uses the shifts re-estimated at the polished angles."""
+        the second pass uses the shifts re-estimated at the first pass's angles.
+
+        The flip evidence stays the unpolished hypothesis's: its flips were decided there
+        (:meth:`resolve_flips`), and the polish moves each angle by two fine spans at most.
+        """
+        thetas = self.polish_pass(self.polish_pass(list(h.thetas)))
+        pairs = {}
+        for (i, j), before in h.pairs.items():
+            g, d, t = self.fit(i, j, thetas[j] - thetas[i])
+            pairs[(i, j)] = Pair(omega_of(g, d), g + d, before.flip, before.votes, t)
+        return Hypothesis(tuple(thetas), h.order, pairs, h.flip_margin)
+
+    def polish_pass(self, thetas: list[float]) -> list[float]:
         p = self.p
-        n = len(h.thetas)
-        thetas = list(h.thetas)
+        n = len(thetas)
+        thetas = list(thetas)
         steps = round(p.fine_span / p.fine_step)
         offsets = p.fine_step * np.arange(-steps, steps + 1)
         for k in range(1, n):
@@ -381,17 +409,14 @@ class Merger:
                     continue
                 a, b = min(j, k), max(j, k)
                 delta = thetas[b] - thetas[a]
-                t = self.pair(a, b, delta).t
+                t = self.fit(a, b, delta)[2]
                 sign = 1.0 if k == b else -1.0
                 angles = np.asarray(delta + sign * offsets, np.float64)
                 agr, dis = scan_poses(self.prep[a], self.prep[b], poses_of(angles, t), roi=False)
                 agr_sum += agr
                 n_sum += agr + dis
             thetas[k] += float(offsets[int(np.argmax(omega(agr_sum, n_sum - agr_sum)))])
-        out = Hypothesis(tuple(thetas), h.order)
-        self.score(out)
-        out.flip_margin = h.flip_margin
-        return out
+        return thetas
 
     def distinct(self, hyps: list[Hypothesis]) -> list[Hypothesis]:
         """Hypotheses that differ from every earlier one by more than a fine step."""
@@ -416,6 +441,20 @@ class Merger:
             for v in h.pairs.values()
         )
 
+    def polished(self, hyps: list[Hypothesis]) -> list[Hypothesis]:
+        """The promising hypotheses polished, one per group of the same merge: the
+        best-scoring one stands for its group, whose others would climb to the same
+        optimum, and only a *different* rival can make the decision ambiguous (:meth:`run`)."""
+        out: list[Hypothesis] = []
+        representatives: list[Hypothesis] = []
+        for h in sorted(hyps, key=lambda h: h.nu_sum, reverse=True):
+            if not self.promising(h):
+                out.append(h)
+            elif not any(self.same(h, r) for r in representatives):
+                representatives.append(h)
+                out.append(self.polish(h))
+        return out
+
     def check(self, h: Hypothesis) -> None:
         p = self.p
         bad = [
@@ -439,7 +478,7 @@ class Merger:
         """The chosen hypothesis (accepted or the best rejected) and all scored ones."""
         hyps = self.distinct([self.resolve_flips(h) for h in self.distinct(self.hypotheses())])
         if self.p.polish:
-            hyps = [self.polish(self.polish(h)) if self.promising(h) else h for h in hyps]
+            hyps = self.polished(hyps)
         for h in hyps:
             self.check(h)
         ranked = sorted(hyps, key=lambda h: (h.accepted, h.nu_sum), reverse=True)
