@@ -64,10 +64,15 @@ def test_scan_refuses_points_beyond_the_raster() -> None:
         counts(Prepared.of(a, 2.0, 4.0), Prepared.of(b, 2.0, 0.5), 0.3, roi=False)
 
 
-@pytest.mark.parametrize("r", [1, 2, 3])
-def test_tolerance_marks_match_reference(r: int) -> None:
-    codes = random_map(r).codes
-    assert np.array_equal(tolerance_marks(codes, r), tolerance_marks_py(codes, r))
+@pytest.mark.parametrize("r", [0, 1, 2, 3])
+@pytest.mark.parametrize("room_map", [False, True])
+def test_tolerance_marks_match_reference(r: int, room_map: bool) -> None:
+    # random cells have few all-free windows; a robot's room map has many
+    codes = maps(True, 1)[0].codes if room_map else random_map(r).codes
+    marks = tolerance_marks(codes, r)
+    assert np.array_equal(marks, tolerance_marks_py(codes, r))
+    if room_map:
+        assert np.count_nonzero(marks & 2) > 1000
 
 
 def test_hough_spectrum_matches_reference() -> None:
