@@ -219,7 +219,9 @@ def test_superposition_kernel_matches_canvas_reference() -> None:
     a, b = maps(True, 2)
     half_cells = 40
     prep = [Prepared.of(m, 5.7) for m in (a, b)]
-    got = superpose(*prep, 0.7, (0.05, -0.05), half_cells * a.resolution).codes
+    canvas, occ = superpose(*prep, 0.7, (0.05, -0.05), half_cells * a.resolution)
+    got = canvas.codes
+    assert np.allclose(occ, canvas.occupied_offsets(), atol=1e-6)
     ref = superpose_codes(
         on_canvas(a, half_cells, a.resolution, 0.0, (0.0, 0.0)),
         on_canvas(b, half_cells, a.resolution, 0.7, (0.05, -0.05)),

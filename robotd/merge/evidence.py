@@ -57,46 +57,41 @@ def tolerance_marks(codes: UInt8Array, r: int) -> UInt8Array:
     """NEAR where an occupied cell lies within r cells (Chebyshev), CLEAR where all the
     (2r+1)² cells about it are free (outside the map counts as not free).
 
-    Box counts by running sums along each row, then a running sum of whole rows down the
-    columns (row by row, so that every pass reads memory in order): O(cells) for any r.
+    A dilation of the occupied cells and an erosion of the free ones, separable: OR and
+    AND over the row window, then over the column window. Each pass runs along whole
+    rows of bytes, which the compiler vectorises; r is a few cells, so the (2r+1)
+    passes per row cost less than running counts would.
     """
     h, w = codes.shape
-    occ_rows = np.zeros((h, w), np.int32)
-    free_rows = np.zeros((h, w), np.int32)
+    k = 2 * r + 1
+    # NEAR bit: occupied, CLEAR bit: free (the codes' two bits swapped); padding neither
+    cells = np.zeros((h + 2 * r, w + 2 * r), np.uint8)
     for i in range(h):
-        no = 0
-        nf = 0
-        for j in range(min(r, w)):
-            no += codes[i, j] == OCC
-            nf += codes[i, j] == FREE
         for j in range(w):
-            if j + r < w:
-                no += codes[i, j + r] == OCC
-                nf += codes[i, j + r] == FREE
-            if j - r - 1 >= 0:
-                no -= codes[i, j - r - 1] == OCC
-                nf -= codes[i, j - r - 1] == FREE
-            occ_rows[i, j] = no
-            free_rows[i, j] = nf
-    full = (2 * r + 1) ** 2
-    out = np.zeros((h, w), np.uint8)
-    occ_box = np.zeros(w, np.int32)
-    free_box = np.zeros(w, np.int32)
-    for i in range(min(r, h)):
+            v = codes[i, j]
+            cells[i + r, j + r] = (v >> 1) | ((v & 1) << 1)
+    rows = np.empty((h + 2 * r, w), np.uint8)
+    near = np.empty(w, np.uint8)
+    clear = np.empty(w, np.uint8)
+    for i in range(h + 2 * r):
+        near[:] = 0
+        clear[:] = CLEAR
+        for d in range(k):
+            for j in range(w):
+                near[j] |= cells[i, j + d]
+                clear[j] &= cells[i, j + d]
         for j in range(w):
-            occ_box[j] += occ_rows[i, j]
-            free_box[j] += free_rows[i, j]
+            rows[i, j] = (near[j] & NEAR) | clear[j]
+    out = np.empty((h, w), np.uint8)
     for i in range(h):
-        if i + r < h:
+        near[:] = 0
+        clear[:] = CLEAR
+        for d in range(k):
             for j in range(w):
-                occ_box[j] += occ_rows[i + r, j]
-                free_box[j] += free_rows[i + r, j]
-        if i - r - 1 >= 0:
-            for j in range(w):
-                occ_box[j] -= occ_rows[i - r - 1, j]
-                free_box[j] -= free_rows[i - r - 1, j]
+                near[j] |= rows[i + d, j]
+                clear[j] &= rows[i + d, j]
         for j in range(w):
-            out[i, j] = (NEAR if occ_box[j] > 0 else 0) | (CLEAR if free_box[j] == full else 0)
+            out[i, j] = (near[j] & NEAR) | clear[j]
     return out
 
 
@@ -126,7 +121,11 @@ def breaking_mask(
         clear = True
         for i in range(row - r, row + r + 1):
             for j in range(col - r, col + r + 1):
-                clear &= codes[i, j] == FREE
+                if codes[i, j] != FREE:
+                    clear = False
+                    break
+            if not clear:
+                break
         out[k] = clear
     return out
 

@@ -31,6 +31,10 @@ F32Array = npt.NDArray[np.float32]
 UInt8Array = npt.NDArray[np.uint8]
 
 
+WHOLE = 1e9
+"""``half`` of a whole-map scan: no square limits the counting."""
+
+
 @njit(cache=True, nogil=True)
 def scan_agreement(
     pa: F32Array,
@@ -67,8 +71,9 @@ def scan_agreement(
     # per pose: first the raster indices (a loop the compiler vectorises), then the lookups
     ia = np.empty(ax.shape[0], np.int32)
     ib = np.empty(bx.shape[0], np.int32)
-    mb = np.empty(bx.shape[0], np.uint8)
-    h = np.float32(half * inv_res_a)
+    clip = half < WHOLE
+    mb = np.ones(bx.shape[0], np.uint8)
+    h = np.float32(min(half, WHOLE) * inv_res_a)
     wb = np.int32(width_b)
     wa = np.int32(width_a)
     for i in range(n):
@@ -87,11 +92,17 @@ def scan_agreement(
         for k in range(ax.shape[0]):
             row = np.int32(oby - s * ax[k] + c * ay[k])
             ia[k] = row * wb + np.int32(obx + c * ax[k] + s * ay[k])
-        for k in range(bx.shape[0]):
-            x = c * bx[k] - s * by[k]
-            y = s * bx[k] + c * by[k]
-            mb[k] = (abs(x + sx) <= h) & (abs(y + sy) <= h)
-            ib[k] = np.int32(oay + y) * wa + np.int32(oax + x)
+        if clip:
+            for k in range(bx.shape[0]):
+                x = c * bx[k] - s * by[k]
+                y = s * bx[k] + c * by[k]
+                mb[k] = (abs(x + sx) <= h) & (abs(y + sy) <= h)
+                ib[k] = np.int32(oay + y) * wa + np.int32(oax + x)
+        else:
+            for k in range(bx.shape[0]):
+                x = c * bx[k] - s * by[k]
+                y = s * bx[k] + c * by[k]
+                ib[k] = np.int32(oay + y) * wa + np.int32(oax + x)
         g = 0
         d = 0
         for k in range(ia.shape[0]):
@@ -169,12 +180,42 @@ fine span of the best angle, which half the cells do as well (bench/merge.py), i
 the time; the fine search and the verification use them all."""
 
 
-def coarse_subset(pts: F32Array) -> F32Array:
-    return np.ascontiguousarray(pts[::COARSE_EVERY])
-
-
-def _norm_max(pts: F32Array) -> float:
-    return float(np.max(np.hypot(pts[:, 0], pts[:, 1]))) if len(pts) else 0.0
+@njit(cache=True, nogil=True)
+def split_points(
+    occ: F32Array, half: float, reach: float, every: int
+) -> tuple[F32Array, F32Array, F32Array, F32Array, float, float]:
+    """From a map's occupied offsets, in one pass: those in the square ROI of half side
+    ``half``, those within ``reach`` of the centre, every ``every``-th of each (the coarse
+    search's subsets), and the largest distance from the centre of all and of the reach."""
+    n = occ.shape[0]
+    in_roi = np.empty(n, np.int64)
+    in_reach = np.empty(n, np.int64)
+    n_roi = 0
+    n_reach = 0
+    occ_r2 = 0.0
+    reach_r2 = 0.0
+    for k in range(n):
+        x = float(occ[k, 0])
+        y = float(occ[k, 1])
+        d2 = x * x + y * y
+        occ_r2 = max(occ_r2, d2)
+        if abs(x) <= half and abs(y) <= half:
+            in_roi[n_roi] = k
+            n_roi += 1
+        if d2 <= reach * reach:
+            in_reach[n_reach] = k
+            n_reach += 1
+            reach_r2 = max(reach_r2, d2)
+    roi = occ[in_roi[:n_roi]]
+    near = occ[in_reach[:n_reach]]
+    return (
+        roi,
+        near,
+        roi[::every].copy(),
+        near[::every].copy(),
+        math.sqrt(occ_r2),
+        math.sqrt(reach_r2),
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,37 +248,44 @@ class Prepared:
     @classmethod
     def of(cls, m: GridMap, roi_size: float, radius: float | None = None) -> Prepared:
         """``radius`` defaults to the map's own extent; a merge passes the largest of all."""
-        half = 0.5 * roi_size
-        occ = m.occupied_offsets().astype(np.float32)
-        inside = np.all(np.abs(occ) <= half, axis=1)
-        near = np.hypot(occ[:, 0], occ[:, 1]) <= half * math.sqrt(2.0) + m.resolution
-        radius = max(radius if radius is not None else m.extent(), half * math.sqrt(2.0))
+        radius = max(radius if radius is not None else m.extent(), 0.5 * roi_size * SQRT2)
         raster, ox, oy = padded_raster(m, radius)
-        reach = np.ascontiguousarray(occ[near])
-        return cls(
-            m, raster.ravel(), raster.shape[1], ox, oy, 1.0 / m.resolution, radius,
-            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach,
-            coarse_subset(occ[inside]), coarse_subset(reach), half, _norm_max(occ),
-            _norm_max(reach),
-        )  # fmt: skip
+        occ = m.occupied_offsets().astype(np.float32)
+        return cls.of_raster(m, raster.ravel(), raster.shape[1], ox, oy, radius, occ, roi_size)
 
     @classmethod
-    def of_canvas(cls, m: GridMap, roi_size: float) -> Prepared:
+    def of_canvas(cls, m: GridMap, roi_size: float, occ: F32Array | None = None) -> Prepared:
         """A square canvas centred on its centre (a superposition) used as its own raster:
-        only its ROI is ever looked up, so it needs no padded copy."""
-        half = 0.5 * roi_size
+        only its ROI is ever looked up, so it needs no padded copy. ``occ``: its occupied
+        offsets, when whoever drew it has them already."""
         n = m.width
         if m.height != n or n % 2 or m.center_cells() != (n / 2, n / 2):
             raise ValueError("a canvas must be square and centred on its centre")
-        occ = m.occupied_offsets().astype(np.float32)
-        inside = np.all(np.abs(occ) <= half, axis=1)
-        near = np.hypot(occ[:, 0], occ[:, 1]) <= half * math.sqrt(2.0) + m.resolution
-        reach = np.ascontiguousarray(occ[near])
+        if occ is None:
+            occ = m.occupied_offsets().astype(np.float32)
+        radius = (n / 2 - 1) * m.resolution
+        return cls.of_raster(m, m.codes.ravel(), n, n / 2, n / 2, radius, occ, roi_size)
+
+    @classmethod
+    def of_raster(
+        cls,
+        m: GridMap,
+        flat: UInt8Array,
+        width: int,
+        ox: float,
+        oy: float,
+        radius: float,
+        occ: F32Array,
+        roi_size: float,
+    ) -> Prepared:
+        half = 0.5 * roi_size
+        occ = np.ascontiguousarray(occ, np.float32)
+        roi, reach, roi_coarse, reach_coarse, occ_r, reach_r = split_points(
+            occ, half, half * SQRT2 + m.resolution, COARSE_EVERY
+        )
         return cls(
-            m, m.codes.ravel(), n, n / 2, n / 2, 1.0 / m.resolution, (n / 2 - 1) * m.resolution,
-            np.ascontiguousarray(occ), np.ascontiguousarray(occ[inside]), reach,
-            coarse_subset(occ[inside]), coarse_subset(reach), half, _norm_max(occ),
-            _norm_max(reach),
+            m, flat, width, ox, oy, 1.0 / m.resolution, radius, occ, roi, reach, roi_coarse,
+            reach_coarse, half, occ_r, reach_r,
         )  # fmt: skip
 
 
@@ -253,7 +301,7 @@ def scan_poses(
     elif roi:
         pa, pa_r, pb, pb_r, half = a.roi, a.half * SQRT2, b.reach, b.reach_r, a.half
     else:
-        pa, pa_r, pb, pb_r, half = a.occ, a.occ_r, b.occ, b.occ_r, 1e9
+        pa, pa_r, pb, pb_r, half = a.occ, a.occ_r, b.occ, b.occ_r, WHOLE
     if pa_r + shift > b.radius or pb_r + shift > a.radius:
         raise ValueError("points reach beyond the prepared raster; prepare with a larger radius")
     return scan_agreement(

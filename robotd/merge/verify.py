@@ -44,6 +44,7 @@ from robotd.merge.similarity import (
 )
 
 UInt8Array = npt.NDArray[np.uint8]
+F32Array = npt.NDArray[np.float32]
 
 TWO_PI = 2.0 * math.pi
 POLISH_SLACK_NU = 0.15
@@ -147,14 +148,17 @@ def superpose_kernel(
     s: float,
     tx: float,
     ty: float,
-) -> UInt8Array:
+) -> tuple[UInt8Array, F32Array]:
     """A and B (rotated by (c, s), shifted by t) superposed on the disc inscribed in an
-    n x n canvas centred on the centre, in one pass: the rule of :func:`superpose_codes`.
+    n x n canvas centred on the centre, in one pass: the rule of :func:`superpose_codes`;
+    and the occupied cells' centres about the centre (metres, row-major order).
 
     ``flat_*`` are the padded rasters of :class:`Prepared` (the caller checks that the
     disc fits in them), so no lookup needs a bounds check and truncation is a floor.
     """
     out = np.zeros((n, n), np.uint8)
+    occ = np.empty((n * n, 2), np.float32)
+    count = 0
     half = n / 2.0
     for i in range(n):
         yc = i + 0.5 - half
@@ -169,28 +173,31 @@ def superpose_kernel(
             vb = flat_b[int(ob_y + (-s * x + c * y) * inv_res_b) * width_b + col]
             if va == OCC or vb == OCC:
                 out[i, j] = OCC
+                occ[count, 0] = px
+                occ[count, 1] = py
+                count += 1
             elif va == FREE and vb == FREE:
                 out[i, j] = FREE
-    return out
+    return out, occ[:count].copy()
 
 
 def superpose(
     a: Prepared, b: Prepared, theta: float, t: tuple[float, float], half_side: float
-) -> GridMap:
+) -> tuple[GridMap, F32Array]:
     """B rotated into A and superposed with A on the disc of radius ``half_side`` about the
     centre, on a square canvas centred on it (whose cell coordinates are then exactly the
-    canvas middle); cells outside the disc are unknown."""
+    canvas middle; cells outside the disc are unknown), and its occupied offsets."""
     res = a.map.resolution
     half_cells = math.ceil(half_side / res)
     reach = half_cells * res
     if reach > a.radius or reach + math.hypot(*t) > b.radius:
         raise ValueError("the superposition reaches beyond the prepared rasters")
-    codes = superpose_kernel(
+    codes, occ = superpose_kernel(
         a.flat, a.width, a.ox, a.oy, a.inv_res, b.flat, b.width, b.ox, b.oy, b.inv_res,
         2 * half_cells, res, math.cos(theta), math.sin(theta), t[0], t[1],
     )  # fmt: skip
     o = -half_cells * res
-    return GridMap(codes, res, (o, o), (0.0, 0.0), 0.0, f"{a.map.name}+{b.map.name}")
+    return GridMap(codes, res, (o, o), (0.0, 0.0), 0.0, f"{a.map.name}+{b.map.name}"), occ
 
 
 @dataclass
@@ -267,8 +274,8 @@ class Merger:
 
     def superposed(self, i: int, j: int, c: Candidate) -> Prepared:
         """Map j rotated into map i and superposed with it, over i's ROI disc."""
-        canvas = superpose(self.prep[i], self.prep[j], c.theta, c.t, self.disc)
-        return Prepared.of_canvas(canvas, self.p.roi_size)
+        canvas, occ = superpose(self.prep[i], self.prep[j], c.theta, c.t, self.disc)
+        return Prepared.of_canvas(canvas, self.p.roi_size, occ)
 
     def hypotheses(self) -> list[Hypothesis]:
         """The three orders of eq. 3.10 for three maps; trees of pairwise alignments for any N."""
@@ -309,24 +316,36 @@ class Merger:
         return out
 
     # -- verification ---------------------------------------------------------------------
-    def fit(self, i: int, j: int, delta: float) -> tuple[int, int, tuple[float, float]]:
+    def fit(
+        self, i: int, j: int, delta: float, *, with_flip: bool = False
+    ) -> tuple[int, int, tuple[float, float]]:
         """Whole-map (agr, dis) of map j rotated by delta into map i at its best shift,
-        and that shift (memoised per 0.1°)."""
-        key = (i, j, round(math.degrees(wrap(delta)) * 10.0))
-        hit = self._fits.get(key)
-        if hit is None:
-            poses = self.shift_poses.copy()
-            poses[:, 0] = delta
-            agr, dis = scan_poses(self.prep[i], self.prep[j], poses, roi=False)
-            k = int(np.argmax(omega(agr, dis)))
-            hit = (int(agr[k]), int(dis[k]), (float(poses[k, 1]), float(poses[k, 2])))
-            self._fits[key] = hit
-        return hit
+        and that shift, memoised per 0.1°; ``with_flip`` fits delta + 180° in the same
+        scan when delta is new (:meth:`pair` needs both)."""
+        hit = self._fits.get(self.fit_key(i, j, delta))
+        if hit is not None:
+            return hit
+        angles = (delta, delta + math.pi) if with_flip else (delta,)
+        m = len(self.shift_poses)
+        poses = np.vstack([self.shift_poses] * len(angles))
+        for side, angle in enumerate(angles):
+            poses[side * m : (side + 1) * m, 0] = angle
+        agr, dis = scan_poses(self.prep[i], self.prep[j], poses, roi=False)
+        nu = omega(agr, dis)
+        for side, angle in enumerate(angles):
+            k = side * m + int(np.argmax(nu[side * m : (side + 1) * m]))
+            fitted = (int(agr[k]), int(dis[k]), (float(poses[k, 1]), float(poses[k, 2])))
+            self._fits[self.fit_key(i, j, angle)] = fitted
+        return self._fits[self.fit_key(i, j, delta)]
+
+    @staticmethod
+    def fit_key(i: int, j: int, delta: float) -> tuple[int, int, int]:
+        return (i, j, round(math.degrees(wrap(delta)) * 10.0))
 
     def pair(self, i: int, j: int, delta: float) -> Pair:
         """ν_ij, agr+dis and the flip margin of map j rotated by delta into map i, each of
         delta and delta + 180° at its own best shift."""
-        g, d, t = self.fit(i, j, delta)
+        g, d, t = self.fit(i, j, delta, with_flip=True)
         _, _, t_flip = self.fit(i, j, delta + math.pi)
         fm, votes = flip_margin(self.evidence[i], self.evidence[j], delta, t, t_flip)
         return Pair(omega_of(g, d), g + d, fm, votes, t)
