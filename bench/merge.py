@@ -1,6 +1,7 @@
 """Map-merge benchmark (§3.3): cycle time against a dense implementation, and accuracy.
 
-    /work/venv/bin/python bench/merge.py [--cases DIR] [--repeats 5] [--dense-cases 12]
+    .venv/bin/python bench/merge.py [--cases DIR] [--repeats 5] [--dense-cases 12]
+                                    [--sim RUN_DIR ...]
 
 * time: the full three-robot cycle (three orders of eq. 3.10, two alignments each, coarse
   1° + fine 0.1°, flip evidence, whole-map verification and polish) on the dev cases with
@@ -44,6 +45,9 @@ from robotd.merge.verify import (
     warm_up,
     wrap,
 )
+from robotd.messages import OccupancyGrid, SceneCenter
+from robotd.record.reader import read_messages
+from robotd.sim.world import read_truth
 
 TARBALL = Path("/work/shared/merge-cases/dev-cases.tar.gz")
 TOL_DEG = 2.0
@@ -102,6 +106,41 @@ def synthetic_cases(n: int, seed: int) -> list[tuple[str, list[GridMap], dict[st
     return out
 
 
+def sim_cases(run: Path, every: int) -> list[tuple[str, list[GridMap], dict[str, object]]]:
+    """Three-robot cases from a ``robotd sim`` output folder: at every ``every``-th map
+    update of the first robot, the newest map of each robot with its clicked centre, and
+    the true rotations from the world's truth log. The label is "sim": a case counts as a
+    false accept when accepted more than 2° off, and as a true accept when accepted within."""
+    truth = read_truth(run / "truth.jsonl")
+    robots = truth.header["robots"]
+    assert isinstance(robots, list)
+    names = [str(r["name"]) for r in robots]
+    maps: dict[str, list[OccupancyGrid]] = {}
+    centres: dict[str, SceneCenter] = {}
+    for name in names:
+        maps[name] = []
+        paths = sorted((run / name / "state" / "recordings").glob("*.mcap"))
+        for item in read_messages(paths, {"map", "center"}):
+            if isinstance(item.msg, OccupancyGrid):
+                maps[name].append(item.msg)
+            elif isinstance(item.msg, SceneCenter) and name not in centres:
+                centres[name] = item.msg
+    out: list[tuple[str, list[GridMap], dict[str, object]]] = []
+    for k, ref in enumerate(maps[names[0]][::every]):
+        latest = [max((g for g in maps[n] if g.stamp <= ref.stamp), key=lambda g: g.stamp,
+                      default=None) for n in names]  # fmt: skip
+        if any(g is None for g in latest) or any(n not in centres for n in names):
+            continue
+        case = [
+            GridMap.from_occupancy(g, (centres[n].x, centres[n].y), n)
+            for g, n in zip(latest, names, strict=True)
+            if g is not None
+        ]
+        rot = {n: math.degrees(truth.merge_angle(0, i)) for i, n in enumerate(names) if i}
+        out.append((f"{run.name}_{k:03d}", case, {"rotations_deg": rot, "label": "sim"}))
+    return out
+
+
 def judge(
     truth: dict[str, object], accepted: bool, rotations: dict[str, float]
 ) -> tuple[str, float]:
@@ -113,7 +152,7 @@ def judge(
         return {"positive": "MISS", "negative": "CR"}.get(str(label), "REJ"), err
     if err > TOL_DEG:
         return "FA", err
-    return ("TA" if label == "positive" else "OK"), err
+    return ("TA" if label in ("positive", "sim") else "OK"), err
 
 
 def evaluate(
@@ -127,7 +166,7 @@ def evaluate(
         ms.append(out.compute_ms)
         if oc == "TA":
             errs.append(err)
-    pos = sum(1 for _, _, t in cases if t["label"] == "positive")
+    pos = sum(1 for _, _, t in cases if t["label"] in ("positive", "sim"))
     return {
         "cases": len(cases),
         "positives": pos,
@@ -242,6 +281,14 @@ def main() -> int:
     ap.add_argument("--synthetic", type=int, default=40)
     ap.add_argument("--tune", action="store_true", help="2-fold threshold tuning (slow)")
     ap.add_argument("--timing-only", action="store_true", help="skip the accuracy runs")
+    ap.add_argument(
+        "--sim",
+        type=Path,
+        action="append",
+        default=[],
+        help="a `robotd sim` output folder: time and score its robots' maps too",
+    )
+    ap.add_argument("--sim-every", type=int, default=4, help="every n-th map of the first robot")
     args = ap.parse_args()
 
     params = params_from(MergeConfig())
@@ -269,6 +316,21 @@ def main() -> int:
           f"{statistics.median(o_prep):.2f} ms ({statistics.median(o_cpu):.2f} ms CPU): ratio "
           f"{statistics.median(d_prep) / statistics.median(o_prep):.0f}x wall, "
           f"{statistics.median(d_cpu) / statistics.median(o_cpu):.0f}x CPU")  # fmt: skip
+    for run in args.sim:
+        sim = sim_cases(run, args.sim_every)
+        if not sim:
+            print(f"sim   : {run}: no case (no recording with maps of every robot?)")
+            continue
+        full, prep, cpu = time_cycles(sim, params, args.repeats)
+        cells = statistics.median(
+            float(sum(int(np.count_nonzero(m.codes == OCC)) for m in maps)) for _, maps, _ in sim
+        )
+        print(f"sim   : {run.name}: {len(sim)} cases of the simulated mission ({cells:.0f} "
+              f"occupied cells per case, median): median cycle {statistics.median(prep):.2f} ms "
+              f"prepared, {statistics.median(full):.2f} ms including map preparation "
+              f"(p90 {np.percentile(prep, 90):.2f} / "
+              f"{np.percentile(full, 90):.2f} ms)")  # fmt: skip
+        print(line(f"sim {run.name}", evaluate(sim, params)))
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
     if args.timing_only:

@@ -20,7 +20,16 @@ from robotd.merge.evidence import (
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.similarity import Prepared, agreement_counts_py, counts, omega, scan
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.verify import MergeParams, merge, on_canvas, superpose, superpose_codes
+from robotd.merge.verify import (
+    Hypothesis,
+    MergeParams,
+    Merger,
+    Pair,
+    merge,
+    on_canvas,
+    superpose,
+    superpose_codes,
+)
 
 
 def random_map(seed: int, shape: tuple[int, int] = (60, 70)) -> GridMap:
@@ -251,3 +260,21 @@ def test_flip_margin_kernel_matches_reference(
     # float32 cell offsets in the kernel: a point on a cell border may fall either way
     assert abs(got[0] - ref[0]) <= 3
     assert abs(got[1] - ref[1]) <= 3
+
+
+def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
+    merger = Merger(maps(True, 2), MergeParams())
+
+    def hyp(deg: float, nu: float, margin: int) -> Hypothesis:
+        pairs = {(0, 1): Pair(nu, 900, 0, 0)}
+        return Hypothesis((0.0, math.radians(deg)), f"at {deg}", pairs, margin)
+
+    better, worse, apart = hyp(10.0, 0.75, 4), hyp(12.5, 0.5, 8), hyp(20.0, 0.5, 8)
+    hyps = [better, worse, apart]
+    for h in hyps:
+        merger.check(h)
+    assert [h.accepted for h in hyps] == [False, True, True]
+    merger.refuse_worse_fits_of_ambiguous(hyps)
+    # 2.5° from an ambiguous better fit: the same evidence; 10° away: another merge
+    assert [h.accepted for h in hyps] == [False, False, True]
+    assert "better fit at 10.0" in worse.reason

@@ -488,10 +488,35 @@ class Merger:
         else:
             h.accepted, h.reason = True, "ok"
 
-    def same(self, a: Hypothesis, b: Hypothesis) -> bool:
-        return all(
-            abs(wrap(x - y)) <= self.p.same_tol for x, y in zip(a.thetas, b.thetas, strict=True)
-        )
+    def same(self, a: Hypothesis, b: Hypothesis, tol: float | None = None) -> bool:
+        tol = self.p.same_tol if tol is None else tol
+        return all(abs(wrap(x - y)) <= tol for x, y in zip(a.thetas, b.thetas, strict=True))
+
+    def refuse_worse_fits_of_ambiguous(self, hyps: list[Hypothesis]) -> None:
+        """Refuse an accepted hypothesis when a better-fitting one of nearly the same merge
+        (within twice ``same_tol``) was refused as 180°-ambiguous: the two differ by an
+        alignment error, so their symmetry-breaking evidence is the same evidence, and a
+        margin that only the worse fit reaches is noise."""
+        p = self.p
+        for h in hyps:
+            if not h.accepted:
+                continue
+            better = next(
+                (
+                    o
+                    for o in hyps
+                    if o.flip_margin < p.flip_min
+                    and o.nu_sum > h.nu_sum
+                    and self.same(o, h, 2.0 * p.same_tol)
+                ),
+                None,
+            )
+            if better is not None:
+                h.accepted = False
+                h.reason = (
+                    f"180° ambiguity: the better fit {better.order} of this merge has "
+                    f"flip margin {better.flip_margin}"
+                )
 
     def run(self) -> tuple[Hypothesis, list[Hypothesis]]:
         """The chosen hypothesis (accepted or the best rejected) and all scored ones."""
@@ -500,6 +525,7 @@ class Merger:
             hyps = self.polished(hyps)
         for h in hyps:
             self.check(h)
+        self.refuse_worse_fits_of_ambiguous(hyps)
         ranked = sorted(hyps, key=lambda h: (h.accepted, h.nu_sum), reverse=True)
         best = ranked[0]
         if best.accepted:
