@@ -51,6 +51,7 @@ def scan_agreement(
     inv_res_a: float,
     half: float,
     poses: FloatArray,
+    weight_b: int,
 ) -> tuple[IntArray, IntArray]:
     """(agr, dis) of eq. 3.11 for B brought into A by each pose (θ, tx, ty) of ``poses``.
 
@@ -59,7 +60,8 @@ def scan_agreement(
     the inner loops free of bounds checks and branches. The codes are chosen so that
     ``code >> 1`` is "occupied" and ``code & 1`` "free". Counting is limited to A's square
     of half side ``half`` about the centre (``pa`` must already lie in it). A's cells go
-    into B by q = R(-θ)(p - t), B's into A by p = R(θ) q + t.
+    into B by q = R(-θ)(p - t), B's into A by p = R(θ) q + t. B's disagreements count
+    ``weight_b`` times each, for a B side subsampled that much more sparsely than A's.
     """
     n = poses.shape[0]
     agr = np.zeros(n, np.int64)
@@ -109,10 +111,11 @@ def scan_agreement(
             v = flat_b[ia[k]]
             g += v >> 1
             d += v & 1
+        db = 0
         for k in range(ib.shape[0]):
-            d += flat_a[ib[k]] & mb[k]
+            db += flat_a[ib[k]] & mb[k]
         agr[i] = g
-        dis[i] = d
+        dis[i] = d + weight_b * db
     return agr, dis
 
 
@@ -175,18 +178,23 @@ def padded_raster(m: GridMap, radius: float) -> tuple[UInt8Array, float, float]:
 
 SQRT2 = math.sqrt(2.0)
 COARSE_EVERY = 2
-"""The coarse search looks at every second occupied cell: it only has to land within the
-fine span of the best angle, which half the cells do as well (bench/merge.py), in half
-the time; the fine search and the verification use them all."""
+REACH_SPARSER = 2
+"""The coarse search looks at every second occupied cell of A's ROI and every fourth of B's
+reach (counting each of those disagreements twice, so that ω̃ is estimated without bias):
+it only has to land within the fine span of the best angle, which these subsets do as
+well (bench/merge.py) in a third of the time. B's side is thinned more because it is the
+larger: the ROI's circumcircle against its square, and all of a room's walls. The fine
+search and the verification use every cell."""
 
 
 @njit(cache=True, nogil=True)
 def split_points(
-    occ: F32Array, half: float, reach: float, every: int
+    occ: F32Array, half: float, reach: float, every_roi: int, every_reach: int
 ) -> tuple[F32Array, F32Array, F32Array, F32Array, float, float]:
     """From a map's occupied offsets, in one pass: those in the square ROI of half side
-    ``half``, those within ``reach`` of the centre, every ``every``-th of each (the coarse
-    search's subsets), and the largest distance from the centre of all and of the reach."""
+    ``half``, those within ``reach`` of the centre, every ``every_*``-th of each (the
+    coarse search's subsets), and the largest distance from the centre of all and of the
+    reach."""
     n = occ.shape[0]
     in_roi = np.empty(n, np.int64)
     in_reach = np.empty(n, np.int64)
@@ -211,8 +219,8 @@ def split_points(
     return (
         roi,
         near,
-        roi[::every].copy(),
-        near[::every].copy(),
+        roi[::every_roi].copy(),
+        near[::every_reach].copy(),
         math.sqrt(occ_r2),
         math.sqrt(reach_r2),
     )
@@ -281,7 +289,7 @@ class Prepared:
         half = 0.5 * roi_size
         occ = np.ascontiguousarray(occ, np.float32)
         roi, reach, roi_coarse, reach_coarse, occ_r, reach_r = split_points(
-            occ, half, half * SQRT2 + m.resolution, COARSE_EVERY
+            occ, half, half * SQRT2 + m.resolution, COARSE_EVERY, COARSE_EVERY * REACH_SPARSER
         )
         return cls(
             m, flat, width, ox, oy, 1.0 / m.resolution, radius, occ, roi, reach, roi_coarse,
@@ -306,7 +314,7 @@ def scan_poses(
         raise ValueError("points reach beyond the prepared raster; prepare with a larger radius")
     return scan_agreement(
         pa, b.flat, b.width, b.ox, b.oy, b.inv_res, pb, a.flat, a.width, a.ox, a.oy, a.inv_res,
-        half, poses,
+        half, poses, REACH_SPARSER if coarse else 1,
     )  # fmt: skip
 
 

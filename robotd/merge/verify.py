@@ -38,7 +38,6 @@ from robotd.merge.similarity import (
     omega,
     omega_of,
     poses_of,
-    refine,
     scan_poses,
     shift_grid,
 )
@@ -363,6 +362,8 @@ class Merger:
 
         The margin of a variant over another is the sum of the pairwise flip margins of the
         pairs whose relative angle differs by 180°, i.e. those with exactly one map flipped.
+        A variant keeps the flipped angles as they are, so that its pairs are the ones
+        already fitted as the flip sides; the polish refines it on the whole maps.
         """
         n = len(h.thetas)
         self.score(h)
@@ -383,20 +384,10 @@ class Merger:
         margin = min((best_support - v for s, v in support.items() if s != best), default=0)
         if best:
             thetas = tuple(th + math.pi if k in best else th for k, th in enumerate(h.thetas))
-            h = Hypothesis(self.refine_all(thetas), h.order + "+flip")
+            h = Hypothesis(thetas, h.order + "+flip")
             self.score(h)
         h.flip_margin = int(margin)
         return h
-
-    def refine_all(self, thetas: tuple[float, ...]) -> tuple[float, ...]:
-        """Fine search of each map's angle against map 0 after a flip (the flip of a refined
-        angle is only as good as the scene's symmetry)."""
-        p = self.p
-        out = [0.0]
-        for k in range(1, len(thetas)):
-            c = refine(self.prep[0], self.prep[k], thetas[k], p.fine_span, p.fine_step)
-            out.append(c.theta)
-        return tuple(out)
 
     def polish(self, h: Hypothesis) -> Hypothesis:
         """Fine search of each map's angle (±fine_span) on the whole maps against all the
