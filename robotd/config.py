@@ -260,8 +260,11 @@ class MergeConfig(Section):
     translation_search: float = Field(0.10, ge=0.0)
     """Half-width of the translation search about the centre, metres (0 = off)."""
     translation_step: float = Field(0.05, gt=0.0)
-    contradict_confirmations: int = Field(2, ge=1)
-    """Accepts in a row a hypothesis contradicting the current merge needs to replace it."""
+    confirmations: int = Field(2, ge=1)
+    """Accepts in a row that a change of the merge in use needs: its first rotations, a new
+    peer, or a rotation contradicting it."""
+    flip_switch: int = Field(12, ge=0)
+    """Symmetry-breaking votes a change turning a merged peer by 180° must win by."""
 
 
 class RecordConfig(Section):

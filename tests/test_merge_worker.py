@@ -38,16 +38,30 @@ def peer(name: str, m: GridMap, seq: int) -> PeerState:
     return PeerState(name, 0.0, seq, m.center, None, None, grid_of(m, seq))
 
 
-def test_tracker_keeps_good_merge_and_needs_two_contradicting_wins() -> None:
-    t = MergeTracker(confirmations=2)
+def test_tracker_keeps_good_merge_and_confirms_every_change() -> None:
+    t = MergeTracker(confirmations=2, flip_switch=12)
     assert t.update(False, {"b": 1.0}) is None
-    assert t.update(True, {"b": 1.0}) == {"b": 1.0}
-    assert t.update(False, {"b": 2.0}) == {"b": 1.0}  # a rejection never unsets
-    assert t.update(True, {"b": 1.01, "c": 0.5}) == {"b": 1.01, "c": 0.5}  # refinement
-    assert t.update(True, {"b": 1.01 + math.pi}) == {"b": 1.01, "c": 0.5}  # first win
-    assert t.update(False, {}) == {"b": 1.01, "c": 0.5}  # the row is broken
-    assert t.update(True, {"b": 1.01 + math.pi}) == {"b": 1.01, "c": 0.5}
-    assert t.update(True, {"b": 1.02 + math.pi}) == {"b": 1.02 + math.pi}  # second in a row
+    assert t.update(True, {"b": 1.0}) is None  # a first merge waits for its confirmation
+    assert t.update(True, {"b": 1.01}) == {"b": 1.01}
+    assert t.update(False, {"b": 2.0}) == {"b": 1.01}  # a rejection never unsets
+    assert t.update(True, {"b": 1.0}) == {"b": 1.0}  # refinement: at once
+    assert t.update(True, {"b": 1.0, "c": 0.5}) == {"b": 1.0}  # a new peer is a change
+    assert t.update(True, {"b": 1.0, "c": 0.51}) == {"b": 1.0, "c": 0.51}
+    assert t.update(True, {"b": 1.5}) == {"b": 1.0, "c": 0.51}  # contradiction: first win
+    assert t.update(False, {}) == {"b": 1.0, "c": 0.51}  # the row is broken
+    assert t.update(True, {"b": 1.5}) == {"b": 1.0, "c": 0.51}
+    assert t.update(True, {"b": 1.51}) == {"b": 1.51}  # second in a row: replaces
+
+
+def test_tracker_turns_a_merged_peer_by_180_only_on_strong_evidence() -> None:
+    t = MergeTracker(confirmations=2, flip_switch=12)
+    t.update(True, {"b": 1.0}, 8)
+    t.update(True, {"b": 1.0}, 8)
+    flipped = {"b": 1.0 + math.pi}
+    for _ in range(3):  # as well supported as the merge in use: never enough
+        assert t.update(True, flipped, 8) == {"b": 1.0}
+    assert t.update(True, flipped, 12) == {"b": 1.0}
+    assert t.update(True, flipped, 13) == flipped
 
 
 async def next_merge(sub: object, plugin: MergePlugin, revision: int) -> MergeResult:
@@ -81,6 +95,10 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
             await asyncio.sleep(0)
         res = await next_merge(results, plugin, plugin._revision)
         assert len(plugin.cycles) < 5
+        assert res.accepted, res.scores
+        assert plugin.history[0][1].current is None  # the first merge waits for confirmation
+        ctx.bus.publish(PEER_STATE, peer("nevers", good[1], 6))
+        res = await next_merge(results, plugin, plugin._revision)
         assert res.accepted, res.scores
         assert res.current is not None
         assert res.depart_owner == "lyon"

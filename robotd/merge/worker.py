@@ -2,9 +2,9 @@
 
 The work runs in the daemon's process pool, one cycle at a time; inputs arriving during a
 cycle only replace each other, so the next cycle starts from the newest maps. A rejected
-hypothesis never unsets the merge in use, and an accepted one that contradicts it must win
-``contradict_confirmations`` times in a row before it replaces it (the report: "several
-rejections between two correctly validated alignments have no consequences").
+hypothesis never unsets the merge in use (the report: "several rejections between two
+correctly validated alignments have no consequences"), and what would change it must be
+accepted ``confirmations`` times in a row first (:class:`MergeTracker`).
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from robotd.plugins import Plugin, PluginContext
 
 AGREE_TOL = math.radians(2.0)
 """Two merges agree when every common peer's rotation differs by at most this."""
+FLIP_TOL = math.radians(20.0)
+"""Two merges flip a peer when its rotations differ by 180° within this."""
 
 
 MapInput = tuple[str, OccupancyGrid, tuple[float, float]]
@@ -41,32 +43,48 @@ def agree(a: dict[str, float], b: dict[str, float], tol: float = AGREE_TOL) -> b
     return all(abs(wrap_angle(a[k] - b[k])) <= tol for k in a.keys() & b.keys())
 
 
+def flips(a: dict[str, float], b: dict[str, float], tol: float = FLIP_TOL) -> bool:
+    """Whether some common peer is turned by about 180° between a and b."""
+    return any(abs(wrap_angle(a[k] - b[k] + math.pi)) <= tol for k in a.keys() & b.keys())
+
+
 @dataclass
 class MergeTracker:
-    """Keeps the merge in use (``current``) across accepted and rejected hypotheses."""
+    """Keeps the merge in use (``current``) across accepted and rejected hypotheses.
+
+    Whatever would change it, its first rotations, a peer it does not have yet or a rotation
+    contradicting it, must be accepted ``confirmations`` times in a row, agreeing with each
+    other, before it is taken; an accepted refinement of it (the same peers, within 2°) is
+    taken at once, and a rejection never unsets it. A change that turns a peer of the merge
+    in use by 180° must also win by ``flip_switch`` symmetry-breaking votes: in a symmetric
+    scene the flip is the likely mistake, and the merge in use won its own confirmations.
+    """
 
     confirmations: int = 2
+    flip_switch: int = 12
     current: dict[str, float] | None = None
     pending: dict[str, float] | None = None
     pending_wins: int = 0
 
-    def update(self, accepted: bool, rotations: dict[str, float]) -> dict[str, float] | None:
-        if not accepted:
+    def update(
+        self, accepted: bool, rotations: dict[str, float], flip_margin: float = 0.0
+    ) -> dict[str, float] | None:
+        cur = self.current or {}
+        if not accepted or (flips(cur, rotations) and flip_margin < self.flip_switch):
             self.pending, self.pending_wins = None, 0
             return self.current
-        if self.current is None or agree(self.current, rotations):
-            # first merge, or a refinement (possibly with more peers) of the one in use
-            self.current = (
-                dict(rotations) if self.current is None else {**self.current, **rotations}
-            )
+        if self.current is not None and rotations.keys() <= cur.keys() and agree(cur, rotations):
+            self.current = {**cur, **rotations}
             self.pending, self.pending_wins = None, 0
             return self.current
-        if self.pending is not None and agree(self.pending, rotations):
+        same = self.pending is not None and self.pending.keys() == rotations.keys()
+        if same and self.pending is not None and agree(self.pending, rotations):
             self.pending_wins += 1
         else:
-            self.pending, self.pending_wins = dict(rotations), 1
+            self.pending_wins = 1
+        self.pending = dict(rotations)
         if self.pending_wins >= self.confirmations:
-            self.current = dict(rotations)
+            self.current = {**cur, **rotations} if agree(cur, rotations) else dict(rotations)
             self.pending, self.pending_wins = None, 0
         return self.current
 
@@ -78,7 +96,7 @@ class MergePlugin(Plugin):
         super().__init__(robot)
         self.cfg: MergeConfig = robot.merge
         self.params = params_from(self.cfg)
-        self.tracker = MergeTracker(self.cfg.contradict_confirmations)
+        self.tracker = MergeTracker(self.cfg.confirmations, self.cfg.flip_switch)
         self._own: OccupancyGrid | None = None
         self._center: tuple[float, float] | None = None
         self._peers: dict[str, PeerState] = {}
@@ -132,7 +150,8 @@ class MergePlugin(Plugin):
     def result(self, out: MergeOutcome) -> MergeResult:
         """The message for one cycle; the lead of the common depart point is the first
         robot by name among those merged (§3.2.4)."""
-        current = self.tracker.update(out.accepted, out.rotations)
+        margin = out.scores.get("flip_margin", 0.0)
+        current = self.tracker.update(out.accepted, out.rotations, margin)
         owner = min([self.robot.name, *current]) if current is not None else None
         return MergeResult(
             stamp=time.monotonic(),
