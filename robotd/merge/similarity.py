@@ -178,13 +178,13 @@ def padded_raster(m: GridMap, radius: float) -> tuple[UInt8Array, float, float]:
 
 SQRT2 = math.sqrt(2.0)
 COARSE_EVERY = 2
+"""The coarse 1° search looks at every second occupied cell of A's ROI: it only has to land
+within the fine span of the best angle, which the subsets do as well as all the cells
+(bench/merge.py) in a third of the time. The fine search and the verification use them all."""
 REACH_SPARSER = 2
-"""The coarse search looks at every second occupied cell of A's ROI and every fourth of B's
-reach (counting each of those disagreements twice, so that ω̃ is estimated without bias):
-it only has to land within the fine span of the best angle, which these subsets do as
-well (bench/merge.py) in a third of the time. B's side is thinned more because it is the
-larger: the ROI's circumcircle against its square, and all of a room's walls. The fine
-search and the verification use every cell."""
+"""...and at every (COARSE_EVERY · REACH_SPARSER)-th of B's reach, each of those
+disagreements counted REACH_SPARSER times so that ω̃ is estimated without bias: B's side
+is the larger one (the ROI's circumcircle against its square; a room's walls)."""
 
 
 @njit(cache=True, nogil=True)
