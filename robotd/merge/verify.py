@@ -452,15 +452,16 @@ class Merger:
         )
 
     def polished(self, hyps: list[Hypothesis]) -> list[Hypothesis]:
-        """The promising hypotheses polished, one per group of the same merge: the
-        best-scoring one stands for its group, whose others would climb to the same
-        optimum, and only a *different* rival can make the decision ambiguous (:meth:`run`)."""
+        """The promising hypotheses polished, one per group of the same merge (within twice
+        ``same_tol``, the polish's reach): the best-scoring one stands for its group, whose
+        others would climb to the same optimum, and only a *different* rival can make the
+        decision ambiguous (:meth:`run`)."""
         out: list[Hypothesis] = []
         representatives: list[Hypothesis] = []
         for h in sorted(hyps, key=lambda h: h.nu_sum, reverse=True):
             if not self.promising(h):
                 out.append(h)
-            elif not any(self.same(h, r) for r in representatives):
+            elif not any(self.same(h, r, 2.0 * self.p.same_tol) for r in representatives):
                 representatives.append(h)
                 out.append(self.polish(h))
         return out
