@@ -248,6 +248,8 @@ class MergeConfig(Section):
     """Whole-map agr + dis cells every pair must have."""
     flip_min: int = Field(8, ge=0)
     """Symmetry-breaking votes (cells) by which a hypothesis must beat each 180° flip."""
+    pair_dissent: int = Field(2, ge=1)
+    """Votes against its own relative angle that make any one pair refuse a hypothesis."""
     sum_margin: float = Field(0.05, ge=0.0)
     """Σν by which the best hypothesis must beat a distinct accepted rival."""
     vote_cells: int = Field(2, ge=0)

@@ -278,3 +278,21 @@ def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
     # 2.5° from an ambiguous better fit: the same evidence; 10° away: another merge
     assert [h.accepted for h in hyps] == [False, False, True]
     assert "better fit at 10.0" in worse.reason
+
+
+def test_a_pair_whose_evidence_dissents_refuses_the_merge() -> None:
+    merger = Merger(maps(True, 3), MergeParams(pair_dissent=2))
+
+    def hyp(flips: tuple[int, int, int]) -> Hypothesis:
+        pairs = {
+            k: Pair(0.7, 900, f, 20) for k, f in zip(((0, 1), (0, 2), (1, 2)), flips, strict=True)
+        }
+        return Hypothesis((0.0, 1.0, 2.0), "h", pairs, 20)
+
+    agreeing, silent, dissenting = hyp((30, 10, 4)), hyp((30, 10, -1)), hyp((30, 10, -2))
+    for h in (agreeing, silent, dissenting):
+        merger.check(h)
+    assert agreeing.accepted
+    assert silent.accepted
+    assert not dissenting.accepted
+    assert "pair 12 dissents by 2" in dissenting.reason

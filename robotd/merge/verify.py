@@ -10,6 +10,9 @@ every cycle by construction; its checks are:
 * no flip of any subset of the maps by 180° is as well supported by the symmetry-breaking
   evidence (evidence.py): the flip of one map changes all pairs it belongs to, so a weak
   pair is outvoted by the others — the cycle argument against a 180° error on one pair;
+* and no pair's own evidence is against its relative angle by ``pair_dissent`` votes or
+  more: when the pairs disagree, one map's evidence is not to be trusted (a corrupted map's
+  ghost walls look like symmetry-breaking objects), and outvoting it is a guess;
 * the best hypothesis must beat every distinct accepted rival by a margin in Σν.
 
 Angles are radians in the grids' axes here; :func:`merge` reports map-frame angles.
@@ -64,6 +67,7 @@ class MergeParams:
     nu_min: float = 0.40
     n_min: int = 100
     flip_min: int = 8
+    pair_dissent: int = 2
     sum_margin: float = 0.05
     coarse_step: float = math.radians(1.0)
     fine_step: float = math.radians(0.1)
@@ -477,6 +481,9 @@ class Merger:
             h.accepted, h.reason = False, "below threshold: " + ", ".join(bad)
         elif h.flip_margin < p.flip_min:
             h.accepted, h.reason = False, f"180° ambiguity: flip margin {h.flip_margin}"
+        elif (worst := min(h.pairs.items(), key=lambda kv: kv[1].flip))[1].flip <= -p.pair_dissent:
+            (i, j), v = worst
+            h.accepted, h.reason = False, f"180° ambiguity: pair {i}{j} dissents by {-v.flip}"
         else:
             h.accepted, h.reason = True, "ok"
 
@@ -571,6 +578,7 @@ def params_from(
         nu_min=cfg.nu_min,
         n_min=cfg.n_min,
         flip_min=cfg.flip_min,
+        pair_dissent=cfg.pair_dissent,
         sum_margin=cfg.sum_margin,
         coarse_step=math.radians(cfg.coarse_step_deg),
         fine_step=math.radians(cfg.fine_step_deg),
