@@ -75,7 +75,7 @@ def scan_agreement(
     ib = np.empty(bx.shape[0], np.int32)
     clip = half < WHOLE
     mb = np.ones(bx.shape[0], np.uint8)
-    h = np.float32(min(half, WHOLE) * inv_res_a)
+    h = np.float32(half * inv_res_a)
     wb = np.int32(width_b)
     wa = np.int32(width_a)
     for i in range(n):
