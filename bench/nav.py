@@ -44,6 +44,7 @@ import numpy as np
 import structlog
 from numba import njit
 
+from robotd.aio import cancel_and_wait
 from robotd.bus import Bus, Subscription
 from robotd.config import RobotConfig, parse_config
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
@@ -147,9 +148,7 @@ class KinematicBase:
                 deadline += PACKET_S
                 await asyncio.sleep(max(0.0, deadline - loop.time()))
         finally:
-            reader.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await reader
+            await cancel_and_wait(reader)
             commands.close()
 
     async def _commands(self, commands: Subscription[VelocityCommand]) -> None:
@@ -215,10 +214,7 @@ class EmulatedKobukiBase:
         try:
             await asyncio.gather(*tasks)
         finally:
-            for task in reversed(tasks):
-                task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
+            await cancel_and_wait(*reversed(tasks))
             port.close()
 
 

@@ -8,6 +8,7 @@ import random
 from collections.abc import AsyncIterator, Coroutine
 from typing import Any
 
+from robotd.aio import cancel_and_wait
 from robotd.bus import Subscription
 from robotd.messages import DeviceStatus
 
@@ -23,10 +24,7 @@ async def running(*coros: Coroutine[Any, Any, None]) -> AsyncIterator[list[async
     try:
         yield tasks
     finally:
-        for task in reversed(tasks):
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_and_wait(*reversed(tasks))
 
 
 async def device_event(sub: Subscription[DeviceStatus], device: str, up: bool) -> DeviceStatus:

@@ -4,7 +4,6 @@ sd_notify readiness and watchdog, and the real CLI stopping cleanly on SIGTERM."
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import os
 import signal
 import socket
@@ -19,6 +18,7 @@ import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
 from robotd import plugins as plugins_module
+from robotd.aio import cancel_and_wait
 from robotd.config import ConfigError, RobotConfig
 from robotd.daemon import EX_SOFTWARE, Daemon, Timings
 from robotd.messages import BASE_CMD, VelocityCommand
@@ -190,9 +190,7 @@ async def test_shutdown_in_stages_names_stuck_tasks(
         Stubborn.stubborn = False
         for sup in daemon.supervised:
             if sup.task is not None and not sup.task.done():
-                sup.task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await sup.task
+                await cancel_and_wait(sup.task)
     # Controllers stop before drivers, and the last thing the base hears is a stop.
     assert FakeBase.order == ["controller", "base"]
     assert FakeBase.commands[-1].v == 0.0

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 from collections.abc import Callable
 
 import numpy as np
 
+from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.merge.grid import FREE, OCC, GridMap
@@ -111,9 +111,7 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
         assert res.current == {"nevers": first}
         assert res.depart_owner == "lyon"
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
         results.close()
 
 
@@ -142,7 +140,5 @@ async def test_worker_skips_an_unusable_peer_map(
         assert res.accepted
         assert not task.done()
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
         results.close()

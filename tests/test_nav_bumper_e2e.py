@@ -9,13 +9,13 @@ nothing forward in between.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
+from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.messages import CMD_VEL, SAFETY, BumperBits, VelocityCommand
@@ -92,10 +92,7 @@ async def test_bumper_press_stops_reverses_and_stops_the_emulated_base(
             # The controller fell silent: what follows the back-off is a stop.
             await emu.changes.wait_until(lambda: after()[-1] == (0.0, 0.0))
     finally:
-        for task in reversed(tasks):
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_and_wait(*reversed(tasks))
         port.close()
     sent = after()
     first_stop = sent.index((0.0, 0.0))

@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 
+from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.messages import (
     CENTER,
@@ -52,9 +53,7 @@ async def serving(
                 break
         yield plugin, plugin.path
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
 
 
 class Client:

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 from collections.abc import Callable
 
 import pytest
 
+from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
 from robotd.messages import (
@@ -176,9 +176,7 @@ async def test_plugin_starts_the_circle_when_the_centre_is_known_and_yields_to_t
             nxt = await goals.get()
         assert (nxt.d, nxt.theta) == pytest.approx((1.6, 1.0))  # the new goal's detour
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
 
 
 def test_rebase_keeps_the_waypoints_places_and_reissues_the_goal() -> None:
@@ -224,6 +222,4 @@ async def test_plugin_rebases_its_plan_when_the_depart_point_is_adopted(
         assert moved.theta == pytest.approx(0.0, abs=1e-9)
         assert moved.d == pytest.approx(first.d)
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
 from robotd.messages import (
@@ -229,9 +230,7 @@ async def world_on_bus(ctx: PluginContext, world: Unicycle) -> AsyncIterator[Non
     try:
         yield
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
         commands.close()
 
 
@@ -270,6 +269,4 @@ async def test_plugin_on_the_bus_reaches_a_goal_and_pretreats_maps_off_loop(
                 while (s := await statuses.get()).state is not NavState.STOPPED:
                     pass
         finally:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            await cancel_and_wait(task)

@@ -9,6 +9,7 @@ from typing import Any
 
 import pytest
 
+from robotd.aio import cancel_and_wait
 from robotd.bus import Subscription
 from robotd.config import SafetyConfig
 from robotd.frames import Pose2D
@@ -136,9 +137,7 @@ async def running(plugin: SafetyPlugin, ctx: PluginContext) -> AsyncIterator[asy
     try:
         yield task
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
 
 
 async def until(sub: Subscription[Any], pred: Callable[[Any], bool]) -> list[Any]:

@@ -18,6 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from robotd.aio import cancel_and_wait
 from robotd.bus import Bus, Subscription
 from robotd.config import ConfigError, RobotConfig
 from robotd.frames import FrameTree, Pose2D
@@ -109,9 +110,7 @@ class Robot:
         raise AssertionError("subscription closed")
 
     async def stop(self) -> None:
-        self.task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await self.task
+        await cancel_and_wait(self.task)
         self.states.close()
 
 
@@ -255,9 +254,7 @@ async def test_a_key_not_provisioned_yet_is_waited_for(
             await plugin.listening.wait()
         assert plugin.key == b"k" * 32
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
 
 
 # --- three robots on loopback --------------------------------------------------------------------
@@ -341,9 +338,7 @@ async def test_restarted_peer_old_map_is_forgotten(fleet: Fleet) -> None:
         assert back.map is None
         assert back.merge is None
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        await cancel_and_wait(task)
 
 
 # --- hostile clients ---------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import serial
 
+from robotd.aio import cancel_and_wait
 from robotd.config import BaseConfig, RobotConfig
 from robotd.drivers.serial import Backoff, PortClosed, SerialPort, open_when_present
 from robotd.frames import Pose2D, wrap_angle
@@ -586,9 +587,7 @@ class KobukiPlugin(Plugin):
         try:
             await self._connect_loop(ctx)
         finally:
-            commands.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await commands
+            await cancel_and_wait(commands)
 
     async def _connect_loop(self, ctx: PluginContext) -> None:
         backoff = Backoff(self.BACKOFF_MIN_S, self.cfg.reconnect_max_s)
