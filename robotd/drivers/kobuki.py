@@ -25,7 +25,7 @@ import serial
 
 from robotd.aio import cancel_and_wait
 from robotd.config import BaseConfig, RobotConfig
-from robotd.drivers.serial import Backoff, PortClosed, SerialPort, open_when_present
+from robotd.drivers.serial import Backoff, LinkStalled, PortClosed, SerialPort, open_when_present
 from robotd.frames import Pose2D, wrap_angle
 from robotd.messages import (
     BASE_CMD,
@@ -485,10 +485,6 @@ def _delta16(now: int, last: int) -> int:
 
 
 # --------------------------------------------------------------------------- plugin
-
-
-class LinkStalled(ConnectionError):
-    """The port is open but no valid packet came for ``reopen_after_s``."""
 
 
 @dataclass

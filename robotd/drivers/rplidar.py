@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from robotd.config import LidarConfig, RobotConfig
-from robotd.drivers.serial import Backoff, PortClosed, SerialPort, open_when_present
+from robotd.drivers.serial import Backoff, LinkStalled, PortClosed, SerialPort, open_when_present
 from robotd.messages import SCAN, Scan
 from robotd.plugins import Plugin, PluginContext
 
@@ -739,10 +739,6 @@ def revolution_to_scan(
 
 class LidarError(Exception):
     """The lidar answered, but not usably (a protection stop that RESET does not clear)."""
-
-
-class LinkStalled(ConnectionError):
-    """The port is open but the lidar stopped answering."""
 
 
 @dataclass

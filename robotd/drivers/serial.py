@@ -27,6 +27,10 @@ class PortClosed(ConnectionError):
     """The port is gone (device unplugged, pty master closed) or was closed locally."""
 
 
+class LinkStalled(ConnectionError):
+    """The port is open but the device stopped answering: the driver reopens it."""
+
+
 class FdStream:
     """Buffered async reading and non-blocking writing on one file descriptor.
 
