@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from robotd.config import MergeConfig
 from robotd.merge import hough
 from robotd.merge.evidence import (
     Evidence,
@@ -27,6 +28,7 @@ from robotd.merge.verify import (
     Pair,
     merge,
     on_canvas,
+    params_from,
     superpose,
     superpose_codes,
 )
@@ -296,3 +298,9 @@ def test_a_pair_whose_evidence_dissents_refuses_the_merge() -> None:
     assert silent.accepted
     assert not dissenting.accepted
     assert "pair 12 dissents by 2" in dissenting.reason
+
+
+def test_merge_params_defaults_are_the_config_defaults() -> None:
+    # MergeParams repeats the config's defaults in SI units for the kernels and the tests;
+    # this keeps the two from drifting apart
+    assert params_from(MergeConfig()) == MergeParams()
