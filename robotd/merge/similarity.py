@@ -262,15 +262,13 @@ class Prepared:
         return cls.of_raster(m, raster.ravel(), raster.shape[1], ox, oy, radius, occ, roi_size)
 
     @classmethod
-    def of_canvas(cls, m: GridMap, roi_size: float, occ: F32Array | None = None) -> Prepared:
+    def of_canvas(cls, m: GridMap, roi_size: float, occ: F32Array) -> Prepared:
         """A square canvas centred on its centre (a superposition) used as its own raster:
         only its ROI is ever looked up, so it needs no padded copy. ``occ``: its occupied
-        offsets, when whoever drew it has them already."""
+        offsets, which the superposition kernel hands over as it draws."""
         n = m.width
         if m.height != n or n % 2 or m.center_cells() != (n / 2, n / 2):
             raise ValueError("a canvas must be square and centred on its centre")
-        if occ is None:
-            occ = m.occupied_offsets().astype(np.float32)
         radius = (n / 2 - 1) * m.resolution
         return cls.of_raster(m, m.codes.ravel(), n, n / 2, n / 2, radius, occ, roi_size)
 
