@@ -52,6 +52,9 @@ from robotd.sim.world import read_truth
 TARBALL = Path("/work/shared/merge-cases/dev-cases.tar.gz")
 TOL_DEG = 2.0
 TUNE_ARCS = {5, 20, 45}
+SHOULD_MERGE = ("positive", "sim")
+"""Labels of cases whose correct accept is a true accept (a simulated mission's maps are
+labelled "sim": the truth is known, whether they hold enough evidence is not)."""
 
 
 def ensure_cases(folder: Path, tarball: Path) -> Path:
@@ -152,7 +155,7 @@ def judge(
         return {"positive": "MISS", "negative": "CR"}.get(str(label), "REJ"), err
     if err > TOL_DEG:
         return "FA", err
-    return ("TA" if label in ("positive", "sim") else "OK"), err
+    return ("TA" if label in SHOULD_MERGE else "OK"), err
 
 
 def evaluate(
@@ -166,7 +169,7 @@ def evaluate(
         ms.append(out.compute_ms)
         if oc == "TA":
             errs.append(err)
-    pos = sum(1 for _, _, t in cases if t["label"] in ("positive", "sim"))
+    pos = sum(1 for _, _, t in cases if t["label"] in SHOULD_MERGE)
     return {
         "cases": len(cases),
         "positives": pos,
