@@ -9,7 +9,8 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from collections.abc import Callable, MutableMapping
+import time
+from collections.abc import Callable, Hashable, MutableMapping
 from typing import Any, TextIO
 
 import structlog
@@ -84,3 +85,36 @@ def configure_logging(
         cache_logger_on_first_use=False,
     )
     logging.basicConfig(level=max(numeric, logging.INFO), stream=out, force=True)
+
+
+class Throttle:
+    """At most one log line per ``period_s`` for each key of an event that can repeat at
+    loop or cycle rate (a refused connection, a blocked planner), with the count held back.
+
+    ``allow(key)`` returns None while the key is held back, else how many of its events were
+    held back since its last line (0 the first time), to log as ``suppressed=``. The first
+    event of a key always passes, so a change that matters is never delayed.
+    """
+
+    def __init__(self, period_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if period_s <= 0.0:
+            raise ValueError("period_s must be positive")
+        self.period_s = period_s
+        self._clock = clock
+        self._last: dict[Hashable, float] = {}
+        self._held: dict[Hashable, int] = {}
+
+    def allow(self, key: Hashable = None) -> int | None:
+        now = self._clock()
+        last = self._last.get(key)
+        if last is not None and now - last < self.period_s:
+            self._held[key] = self._held.get(key, 0) + 1
+            return None
+        self._last[key] = now
+        return self._held.pop(key, 0)
+
+    def forget(self, key: Hashable = None) -> int:
+        """Drop a key (its condition ended); returns how many of its events were held back,
+        so the caller can say so in the line that reports the end."""
+        self._last.pop(key, None)
+        return self._held.pop(key, 0)

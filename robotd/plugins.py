@@ -26,6 +26,7 @@ from pydantic import BaseModel, ValidationError
 from robotd.bus import Bus
 from robotd.config import ConfigError, RobotConfig
 from robotd.messages import DEVICE, DeviceStatus
+from robotd.state import StateStore
 
 R = TypeVar("R")
 
@@ -64,6 +65,11 @@ class PluginContext:
     @property
     def state_dir(self) -> Path:
         return self.robot.state_dir
+
+    @property
+    def store(self) -> StateStore:
+        """Where this robot keeps what must survive a restart (see :mod:`robotd.state`)."""
+        return StateStore(self.robot.state_dir / "state")
 
     def device(self, device: str, up: bool, detail: str = "") -> None:
         """Report a device link state (the daemon sends READY=1 once all are up)."""
