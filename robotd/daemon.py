@@ -268,12 +268,19 @@ class Daemon:
 
     # -- health --------------------------------------------------------------------------
 
-    def healthy(self) -> tuple[bool, str]:
+    def healthy(self, now: float | None = None) -> tuple[bool, str]:
+        now = time.monotonic() if now is None else now
         for sup in self.supervised:
             if sup.state == "backoff":
                 return False, f"{sup.name} restarting ({sup.last_error})"
             if sup.state == "running" and not sup.ctx.healthy:
                 return False, f"{sup.name}: {sup.ctx.health_reason}"
+            limit = type(sup.plugin).heartbeat_s
+            if limit is not None and sup.state == "running":
+                beat = sup.ctx.last_beat
+                since = now - (sup.ctx.started if beat is None else beat)
+                if since > limit:
+                    return False, f"{sup.name}: loop silent for {since:.1f} s"
         return True, "running"
 
     async def _ready_watch(self) -> None:

@@ -54,12 +54,19 @@ class Scan:
 
 @dataclass(frozen=True, slots=True)
 class Odometry:
-    """Dead-reckoned pose of base_link in the odom frame, and the body velocities."""
+    """Dead-reckoned pose of base_link in the odom frame, and the body velocities.
+
+    ``epoch`` names the odom frame: it stays the same for as long as the pose is continuous
+    (across a reopened link, and across a daemon restart while the base stayed powered) and
+    changes whenever the driver had to start the odom frame afresh, so a consumer that
+    remembers a pose in odom knows whether it still means the same place.
+    """
 
     stamp: float
     pose: Pose2D
     v: float
     omega: float
+    epoch: int = 0
 
 
 class BumperBits(enum.IntFlag):

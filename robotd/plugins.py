@@ -61,6 +61,8 @@ class PluginContext:
     healthy: bool = True
     health_reason: str = ""
     started: float = field(default_factory=time.monotonic)
+    last_beat: float | None = None
+    """When this plugin's loop last said it is alive (:meth:`beat`); None: not yet."""
 
     @property
     def state_dir(self) -> Path:
@@ -74,6 +76,11 @@ class PluginContext:
     def device(self, device: str, up: bool, detail: str = "") -> None:
         """Report a device link state (the daemon sends READY=1 once all are up)."""
         self.bus.publish(DEVICE, DeviceStatus(time.monotonic(), device, up, detail))
+
+    def beat(self) -> None:
+        """This plugin's loop is alive: called every period by the plugins whose loops must
+        tick for the robot to be safe (``Plugin.heartbeat_s``); the watchdog checks it."""
+        self.last_beat = time.monotonic()
 
     def set_health(self, ok: bool, reason: str = "") -> None:
         """Mark this plugin (un)healthy; the systemd watchdog is fed only while all are."""
@@ -101,6 +108,10 @@ class Plugin:
     """Third-party plugins: the model of their section in ``RobotConfig.plugins``."""
     devices: ClassVar[tuple[str, ...]] = ()
     """Devices this plugin brings up; READY=1 waits for all of them."""
+    heartbeat_s: ClassVar[float | None] = None
+    """If set, the daemon is healthy (and feeds systemd's watchdog) only while this plugin
+    called ``ctx.beat()`` within this many seconds: the loops a moving robot depends on
+    (the controller, the velocity mux, the base link) set it."""
     shutdown_stage: ClassVar[int] = 0
     """Stage 0 stops first (consumers, controllers), then 1 (drivers), so the base's last
     command is a stop."""

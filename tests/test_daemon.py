@@ -317,3 +317,24 @@ def test_third_party_plugins_come_from_entry_points(
     ]
     with pytest.raises(ConfigError, match=r"pipeline\[0\]: no plugin named 'nothing'"):
         Daemon.from_config(robot_config(pipeline=["nothing"]))
+
+
+async def test_a_silent_heartbeat_makes_the_daemon_unhealthy(tmp_path: Path) -> None:
+    class Ticking(Plugin):
+        name = "ticking"
+        heartbeat_s = 0.5
+
+        async def run(self, ctx: PluginContext) -> None:
+            await asyncio.Event().wait()
+
+    robot = RobotConfig(name="r", state_dir=tmp_path, pipeline=[], critical=[])
+    daemon = Daemon(robot, {"ticking": Ticking})
+    sup = daemon.supervised[0]
+    sup.state = "running"
+    t0 = sup.ctx.started
+    assert daemon.healthy(t0 + 0.4) == (True, "running")
+    ok, why = daemon.healthy(t0 + 0.6)
+    assert not ok
+    assert why.startswith("ticking: loop silent for 0.6 s")
+    sup.ctx.beat()
+    assert daemon.healthy(sup.ctx.last_beat + 0.4) == (True, "running")  # type: ignore[operator]
