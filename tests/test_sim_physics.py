@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from robotd.frames import Pose2D
 from robotd.sim import physics as ph
 from robotd.sim.raycast import disc_clearance
-from robotd.sim.scene import Circle, Segment, load_scene, start_poses
+from robotd.sim.scene import Arc, Circle, Polyline, Scene, Segment, load_scene, start_poses
 from robotd.sim.world import World, WorldParams, read_truth
 from tests.sim_helpers import QUIET, box_room
 
@@ -248,7 +248,9 @@ def test_no_command_sequence_makes_robots_overlap_anything(
         world.step_to(k * 0.05)
         xy = np.array([world.pose(i).as_array()[:2] for i in range(3)])
         for i in range(3):
-            gap = disc_clearance(*xy[i], RADIUS, geo.solid_segments, geo.solid_circles)[0]
+            gap = disc_clearance(
+                *xy[i], RADIUS, geo.solid_segments, geo.solid_circles, geo.solid_arcs
+            )[0]
             assert gap >= 0.0
             for j in range(i):
                 assert np.linalg.norm(xy[i] - xy[j]) >= 2 * RADIUS
@@ -272,3 +274,39 @@ def test_true_merge_angle_maps_peer_centre_frame_into_ours(tmp_path: Path) -> No
             rotated = Pose2D(0.0, 0.0, psi).apply(in_centre_frame(peer))
             np.testing.assert_allclose(rotated, in_centre_frame(ours), atol=1e-12)
     assert truth.merge_angle(0, 1) == pytest.approx(2 * math.pi / 3)
+
+
+def round_room(radius: float = 2.0) -> Scene:
+    wall = Arc(type="arc", label="wall", center=(0.0, 0.0), radius=radius)
+    return Scene("round", "test round room", None, (0.0, 0.0), 1.0, -90.0, (wall,))
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 37.0, -120.0])
+def test_driving_into_a_round_wall_stops_at_it(heading_deg: float) -> None:
+    heading = math.radians(heading_deg)
+    world = World(round_room(), poses=[Pose2D(0.3, -0.2, heading)], params=QUIET)
+    world.command(0, 0.0, 250.0, 250.0)
+    fb = world.feedback(0, 12.0)
+    assert fb.bumper == ph.BUMPER_CENTRE
+    gap = 2.0 - RADIUS - math.hypot(world.pose(0).x, world.pose(0).y)
+    assert 0.0 <= gap < 0.002
+    assert [c.hit for c in world.collisions] == ["wall"]
+
+
+def test_the_inner_corner_of_an_l_shaped_room_stops_the_robot() -> None:
+    # An L: the square (-3, -3)..(3, 3) without its upper right quarter (0, 0)..(3, 3).
+    points = [(-3.0, -3.0), (3.0, -3.0), (3.0, 0.0), (0.0, 0.0), (0.0, 3.0), (-3.0, 3.0)]
+    wall = Polyline(type="polyline", label="wall", closed=True, points=points)
+    scene = Scene("l", "test L room", None, (-1.0, -1.0), 1.0, -90.0, (wall,))
+    # Heading diagonally at the re-entrant corner (0, 0) from the lower right arm.
+    world = World(scene, poses=[Pose2D(1.5, -1.5, math.radians(135.0))], params=QUIET)
+    world.command(0, 0.0, 200.0, 200.0)
+    world.feedback(0, 15.0)
+    x, y = world.pose(0).x, world.pose(0).y
+    assert [c.hit for c in world.collisions] == ["wall"]
+    assert -RADIUS - 0.002 < y <= -RADIUS  # stopped below the wall y = 0 (x > 0 there)
+    assert x == pytest.approx(-y, abs=1e-6)
+    geo = world.geometry
+    assert disc_clearance(x, y, RADIUS, geo.solid_segments, geo.solid_circles, geo.solid_arcs)[
+        0
+    ] == pytest.approx(0.0, abs=0.002)

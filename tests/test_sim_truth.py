@@ -61,3 +61,22 @@ def test_truth_png_with_trajectories(tmp_path: Path) -> None:
     assert img.shape == (130 * 3, 150 * 3, 3)
     green = (img[:, :, 1] > 150) & (img[:, :, 0] < 50) & (img[:, :, 2] < 50)
     assert green.sum() > 50
+
+
+def test_raster_of_an_l_shaped_and_a_round_room() -> None:
+    from robotd.sim.scene import Arc, Polyline, Scene
+
+    points = [(-3.0, -3.0), (3.0, -3.0), (3.0, 0.0), (0.0, 0.0), (0.0, 3.0), (-3.0, 3.0)]
+    wall = Polyline(type="polyline", label="wall", closed=True, points=points)
+    grid = rasterize(Scene("l", "", None, (-1.5, -1.5), 1.0, -90.0, (wall,)), 0.05)
+    assert value_at(grid, -1.5, 1.5) == FREE
+    assert value_at(grid, 1.5, -1.5) == FREE
+    assert value_at(grid, 1.5, 1.5) == UNKNOWN  # the missing quarter, beyond the walls
+    assert value_at(grid, 1.5, 0.0) == OCCUPIED
+    ring = Arc(type="arc", label="wall", center=(1.0, 0.0), radius=2.0)
+    grid = rasterize(Scene("round", "", None, (1.0, 0.0), 1.0, -90.0, (ring,)), 0.05)
+    assert grid.origin == (-1.25, -2.25)
+    assert value_at(grid, 1.0, 0.0) == FREE
+    assert value_at(grid, -0.7, 1.7) == UNKNOWN  # a corner of the bounding box
+    assert value_at(grid, 3.0 - 0.01, 0.0) == OCCUPIED
+    assert value_at(grid, 1.0 + 2.0 * np.cos(2.0) * 0.999, 2.0 * np.sin(2.0) * 0.999) == OCCUPIED

@@ -98,11 +98,12 @@ def robot_clearance(
     consts: FloatArray,
     segs: FloatArray,
     circles: FloatArray,
+    arcs: FloatArray,
     robot_label0: int,
 ) -> tuple[float, int, float, float]:
     """Gap of robot ``i``'s disc at (x, y) to the scene and to the other robots' discs."""
     radius = consts[C_RADIUS]
-    gap, label, px, py = disc_clearance(x, y, radius, segs, circles)
+    gap, label, px, py = disc_clearance(x, y, radius, segs, circles, arcs)
     for j in range(state.shape[0]):
         if j == i:
             continue
@@ -125,6 +126,7 @@ def step_robot(
     noise: FloatArray,
     segs: FloatArray,
     circles: FloatArray,
+    arcs: FloatArray,
     robot_label0: int,
 ) -> None:
     """Advance robot ``i`` by one step ``consts[C_DT]`` in place (module docstring)."""
@@ -143,10 +145,10 @@ def step_robot(
     my = ds * math.sin(mid)
     frac = 1.0
     if ds != 0.0:
-        gap0 = robot_clearance(i, s[X], s[Y], state, consts, segs, circles, robot_label0)[0]
-        gap1 = robot_clearance(i, s[X] + mx, s[Y] + my, state, consts, segs, circles, robot_label0)[
-            0
-        ]
+        gap0 = robot_clearance(i, s[X], s[Y], state, consts, segs, circles, arcs, robot_label0)[0]
+        gap1 = robot_clearance(
+            i, s[X] + mx, s[Y] + my, state, consts, segs, circles, arcs, robot_label0
+        )[0]
         if gap1 < 0.0 and gap1 < gap0:
             lo, hi = 0.0, 1.0
             if gap0 >= 0.0:
@@ -160,6 +162,7 @@ def step_robot(
                         consts,
                         segs,
                         circles,
+                        arcs,
                         robot_label0,
                     )[0]
                     if g < 0.0:
@@ -181,7 +184,9 @@ def step_robot(
     s[GR] = rate * params[i, GYRO_SCALE] + s[GB] + consts[C_GYRO_NOISE] * noise[2]
     s[GH] += s[GR] * dt
     s[GB] += consts[C_GYRO_RW] * math.sqrt(dt) * noise[3]
-    gap, label, px, py = robot_clearance(i, s[X], s[Y], state, consts, segs, circles, robot_label0)
+    gap, label, px, py = robot_clearance(
+        i, s[X], s[Y], state, consts, segs, circles, arcs, robot_label0
+    )
     if gap < consts[C_CONTACT]:
         s[HIT] = label
         s[BUMP] = bumper_bits(s[X], s[Y], s[TH], px, py)
@@ -198,6 +203,7 @@ def advance(
     noise: FloatArray,
     segs: FloatArray,
     circles: FloatArray,
+    arcs: FloatArray,
     robot_label0: int,
     hist: FloatArray,
     k0: int,
@@ -209,7 +215,7 @@ def advance(
     length = hist.shape[0]
     for m in range(noise.shape[0]):
         for i in range(state.shape[0]):
-            step_robot(i, state, params, consts, noise[m, i], segs, circles, robot_label0)
+            step_robot(i, state, params, consts, noise[m, i], segs, circles, arcs, robot_label0)
         hist[(k0 + m + 1) % length, :, :] = state
 
 

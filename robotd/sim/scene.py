@@ -1,13 +1,16 @@
-"""Scenes of the simulated world: the report's room (Fig. 3.12) and Table 3.1's eight set-ups.
+"""Scenes of the simulated world: the report's room (Fig. 3.12), Table 3.1's eight set-ups and
+the scene library (other room shapes, symmetries, clutter, radii and fleet sizes).
 
 A scene file in ``configs/worlds/*.yaml`` lists primitives in world coordinates (metres,
-counter-clockwise degrees). A file may ``extends:`` another one (the room) and add objects.
+counter-clockwise degrees). A file may ``extends:`` another one (the room) and add objects,
+and may declare its cases in the scene library (``suite``: which half, robots, seeds).
 Each primitive says whether the lidar sees it (``visible``) and whether the robot's disc
 bumps into it (``solid``): a chair is four thin visible legs and a centre post (the report
 sees "three legs and a center point", §3.3.3) over an invisible but solid seat footprint.
 
 :func:`compile_scene` turns the primitives into the flat arrays the numba kernels take:
-segments ``(M, 5)`` = x1, y1, x2, y2, label id; circles ``(K, 4)`` = cx, cy, r, label id.
+segments ``(M, 5)`` = x1, y1, x2, y2, label id; circles ``(K, 4)`` = cx, cy, r, label id;
+arcs ``(A, 6)`` = cx, cy, r, start, span (radians), label id (:mod:`robotd.sim.raycast`).
 """
 
 from __future__ import annotations
@@ -16,12 +19,20 @@ import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, ValidationError
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveFloat,
+    TypeAdapter,
+    ValidationError,
+    model_validator,
+)
 
 from robotd.frames import Pose2D
 
@@ -87,7 +98,46 @@ class Chair(_Primitive):
     """0 for a chair without a visible centre."""
 
 
-Primitive = Annotated[Segment | Polyline | Box | Circle | Chair, Field(discriminator="type")]
+class Arc(_Primitive):
+    """A thin curved wall: the circle's counter-clockwise part from ``start_deg`` to
+    ``end_deg`` (a whole round wall by default), seen and hit from either side."""
+
+    type: Literal["arc"]
+    center: Point
+    radius: PositiveFloat
+    start_deg: float = 0.0
+    end_deg: float = 360.0
+
+    @model_validator(mode="after")
+    def _span(self) -> Arc:
+        if not 0.0 < self.end_deg - self.start_deg <= 360.0:
+            raise ValueError("an arc needs 0 < end_deg - start_deg <= 360")
+        return self
+
+
+AnyPrimitive = Segment | Polyline | Box | Circle | Chair | Arc
+Primitive = Annotated[AnyPrimitive, Field(discriminator="type")]
+
+
+class SuiteCase(BaseModel):
+    """One run of a scene in the library: how many robots, which seed."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    robots: int = Field(ge=2, le=6)
+    seed: int = Field(ge=0)
+    subsets: tuple[str, ...] = ()
+    """Further named subsets this case belongs to (``smoke``: the default quick run)."""
+
+
+class SuiteEntry(BaseModel):
+    """A scene's place in the library: its half and its cases."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    split: Literal["tune", "holdout"]
+    """Merging, SLAM and navigation are tuned on ``tune``; ``holdout`` is only reported."""
+    cases: tuple[SuiteCase, ...] = Field(min_length=1)
 
 
 class SceneFile(BaseModel):
@@ -107,6 +157,8 @@ class SceneFile(BaseModel):
     first_angle_deg: float | None = None
     """Polar angle about the centre of the first robot's start position."""
     objects: list[Primitive] = Field(default_factory=list)
+    suite: SuiteEntry | None = None
+    """This file's cases in the scene library (not inherited through ``extends``)."""
 
 
 @dataclass(frozen=True)
@@ -119,7 +171,44 @@ class Scene:
     center: Point
     circle_radius_m: float
     first_angle_deg: float
-    primitives: tuple[Segment | Polyline | Box | Circle | Chair, ...]
+    primitives: tuple[AnyPrimitive, ...]
+    suite: SuiteEntry | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The resolved scene as plain JSON (a run folder keeps it: :func:`scene_from_json`)."""
+        return {
+            "name": self.name,
+            "description": self.description,
+            "table_scene": self.table_scene,
+            "center": list(self.center),
+            "circle_radius_m": self.circle_radius_m,
+            "first_angle_deg": self.first_angle_deg,
+            "objects": [p.model_dump(mode="json") for p in self.primitives],
+            "suite": None if self.suite is None else self.suite.model_dump(mode="json"),
+        }
+
+
+_PRIMITIVES: TypeAdapter[list[AnyPrimitive]] = TypeAdapter(list[Primitive])
+
+
+def scene_from_json(data: dict[str, Any]) -> Scene:
+    """The scene :meth:`Scene.to_json` wrote, exactly."""
+    try:
+        prims = _PRIMITIVES.validate_python(data["objects"])
+        suite = None if data.get("suite") is None else SuiteEntry.model_validate(data["suite"])
+        cx, cy = data["center"]
+        return Scene(
+            str(data["name"]),
+            str(data["description"]),
+            data["table_scene"],
+            (float(cx), float(cy)),
+            float(data["circle_radius_m"]),
+            float(data["first_angle_deg"]),
+            tuple(prims),
+            suite,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SceneError(f"not a scene: {exc}") from exc
 
 
 class SceneError(ValueError):
@@ -171,7 +260,7 @@ def load_scene(name: str | Path, worlds_dir: Path = WORLDS_DIR) -> Scene:
                 return value
         return default
 
-    prims: list[Segment | Polyline | Box | Circle | Chair] = []
+    prims: list[AnyPrimitive] = []
     for item in reversed(chain):
         prims.extend(item.objects)
     labels = [p.label for p in prims]
@@ -184,13 +273,24 @@ def load_scene(name: str | Path, worlds_dir: Path = WORLDS_DIR) -> Scene:
     assert isinstance(center, tuple)
     assert isinstance(radius, float)
     assert isinstance(first, float)
-    return Scene(top.name, top.description, top.table_scene, center, radius, first, tuple(prims))
+    return Scene(
+        top.name, top.description, top.table_scene, center, radius, first, tuple(prims), top.suite
+    )
 
 
 def _box_corners(center: Point, size: tuple[float, float], angle_deg: float) -> FloatArray:
     hx, hy = size[0] / 2.0, size[1] / 2.0
     local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
     return Pose2D(center[0], center[1], math.radians(angle_deg)).apply(local)
+
+
+def _arc_extremes(center: Point, radius: float, start: float, span: float) -> FloatArray:
+    """The arc's end points and the axis-extreme points it passes: its bounding box."""
+    first = start % (2.0 * math.pi)
+    angles = [start, start + span]
+    angles += [k * math.pi / 2 for k in range(9) if 0.0 <= k * math.pi / 2 - first <= span]
+    a = np.array(angles)
+    return np.stack([center[0] + radius * np.cos(a), center[1] + radius * np.sin(a)], axis=1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -202,6 +302,8 @@ class Geometry:
     visible_circles: FloatArray
     solid_segments: FloatArray
     solid_circles: FloatArray
+    visible_arcs: FloatArray
+    solid_arcs: FloatArray
     polygons: tuple[FloatArray, ...]
     """Closed outlines (boxes, filled polylines) whose inside nobody can see."""
     discs: FloatArray
@@ -211,12 +313,15 @@ class Geometry:
 
 
 def compile_scene(scene: Scene) -> Geometry:
-    """Flatten primitives into segment and circle arrays for ray casting and collisions."""
+    """Flatten primitives into segment, circle and arc arrays for ray casting and collisions."""
     labels: list[str] = []
     vis_seg: list[list[float]] = []
     vis_circ: list[list[float]] = []
     sol_seg: list[list[float]] = []
     sol_circ: list[list[float]] = []
+    vis_arc: list[list[float]] = []
+    sol_arc: list[list[float]] = []
+    extremes: list[FloatArray] = []
     polygons: list[FloatArray] = []
     discs: list[list[float]] = []
 
@@ -258,6 +363,15 @@ def compile_scene(scene: Scene) -> Geometry:
             polygons.append(corners)
         elif isinstance(prim, Circle):
             add_circle(prim.center, prim.radius, lid, vis, sol)
+        elif isinstance(prim, Arc):
+            start = math.radians(prim.start_deg)
+            span = math.radians(prim.end_deg - prim.start_deg)
+            row = [prim.center[0], prim.center[1], prim.radius, start, span, lid]
+            if vis:
+                vis_arc.append(row)
+            if sol:
+                sol_arc.append(row)
+            extremes.append(_arc_extremes(prim.center, prim.radius, start, span))
         else:
             # The legs stand at the corners of the seat, whose outline stops the robot.
             s = prim.leg_spacing
@@ -271,7 +385,7 @@ def compile_scene(scene: Scene) -> Geometry:
     def arr(rows: list[list[float]], width: int) -> FloatArray:
         return np.array(rows, dtype=np.float64).reshape(-1, width)
 
-    all_pts = [arr(vis_seg + sol_seg, 5)[:, :4].reshape(-1, 2)]
+    all_pts = [arr(vis_seg + sol_seg, 5)[:, :4].reshape(-1, 2), *extremes]
     for c in arr(vis_circ + sol_circ, 4):
         all_pts.append(np.array([[c[0] - c[2], c[1] - c[2]], [c[0] + c[2], c[1] + c[2]]]))
     pts = np.vstack(all_pts)
@@ -284,6 +398,8 @@ def compile_scene(scene: Scene) -> Geometry:
         arr(vis_circ, 4),
         arr(sol_seg, 5),
         arr(sol_circ, 4),
+        arr(vis_arc, 6),
+        arr(sol_arc, 6),
         tuple(polygons),
         arr(discs, 3),
         (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),

@@ -2,7 +2,9 @@
 
 The raster is what a perfect lidar map would hold, in the ROS int8 convention of
 :class:`robotd.messages.OccupancyGrid`: 100 where a visible primitive's outline crosses the
-cell, -1 inside closed shapes (never observable) and outside the scene's bounds, 0 elsewhere.
+cell, 0 in the free space the robots can reach (cells 4-connected to their start positions
+without crossing an outline), -1 everywhere else: inside closed shapes, beyond the walls of
+a room that does not fill its bounding box (an L, a round hall), outside the bounds.
 Row r, column c covers ``origin + (c, r) · resolution``, rows going up in y.
 """
 
@@ -18,7 +20,7 @@ import numpy.typing as npt
 
 from robotd.frames import Pose2D
 from robotd.messages import OccupancyGrid
-from robotd.sim.scene import Geometry, Scene, compile_scene
+from robotd.sim.scene import Scene, compile_scene, start_poses
 
 FloatArray = npt.NDArray[np.float64]
 Int8Array = npt.NDArray[np.int8]
@@ -58,11 +60,33 @@ def _points_in_polygon(points: FloatArray, poly: FloatArray) -> npt.NDArray[np.b
     return inside
 
 
-def rasterize(
-    scene: Scene | Geometry, resolution: float = 0.05, margin_m: float = 0.25
-) -> TruthGrid:
+def reachable(
+    passable: npt.NDArray[np.bool_], seeds: npt.NDArray[np.int64]
+) -> npt.NDArray[np.bool_]:
+    """Cells 4-connected to the seed cells (rows, cols) through passable cells.
+
+    4-connectivity, because a rasterised outline is only 8-connected: a 4-connected fill
+    never leaks through it diagonally.
+    """
+    region = np.zeros_like(passable)
+    for r, c in seeds:
+        if 0 <= r < passable.shape[0] and 0 <= c < passable.shape[1] and passable[r, c]:
+            region[r, c] = True
+    while True:
+        grown = region.copy()
+        grown[1:, :] |= region[:-1, :]
+        grown[:-1, :] |= region[1:, :]
+        grown[:, 1:] |= region[:, :-1]
+        grown[:, :-1] |= region[:, 1:]
+        grown &= passable
+        if np.array_equal(grown, region):
+            return region
+        region = grown
+
+
+def rasterize(scene: Scene, resolution: float = 0.05, margin_m: float = 0.25) -> TruthGrid:
     """Ground-truth occupancy grid of a scene (module docstring)."""
-    geo = scene if isinstance(scene, Geometry) else compile_scene(scene)
+    geo = compile_scene(scene)
     xmin, ymin, xmax, ymax = geo.bounds
     origin = (xmin - margin_m, ymin - margin_m)
     width = math.ceil((xmax - xmin + 2 * margin_m) / resolution)
@@ -82,8 +106,7 @@ def rasterize(
         hidden |= _points_in_polygon(centres, poly)
     for cx, cy, r in geo.discs:
         hidden |= np.hypot(centres[:, 0] - cx, centres[:, 1] - cy) < r
-    flat = grid.data.reshape(-1)
-    flat[inside & ~hidden] = FREE
+    open_cells = (inside & ~hidden).reshape(height, width)
     step = resolution / 4
     samples: list[FloatArray] = []
     for x1, y1, x2, y2, _ in geo.visible_segments:
@@ -94,10 +117,19 @@ def rasterize(
         n = max(16, math.ceil(2 * math.pi * r / step))
         a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
         samples.append(np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], axis=1))
+    for cx, cy, r, start, span, _ in geo.visible_arcs:
+        n = max(16, math.ceil(span * r / step) + 1)
+        a = np.linspace(start, start + span, n)
+        samples.append(np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], axis=1))
+    outline = np.zeros((height, width), dtype=bool)
     if samples:
         idx = grid.cell(np.vstack(samples))
         ok = (idx[:, 0] >= 0) & (idx[:, 0] < width) & (idx[:, 1] >= 0) & (idx[:, 1] < height)
-        grid.data[idx[ok, 1], idx[ok, 0]] = OCCUPIED
+        outline[idx[ok, 1], idx[ok, 0]] = True
+    starts = start_poses(scene.center, 8, scene.circle_radius_m, scene.first_angle_deg)
+    seeds = grid.cell(np.array([[p.x, p.y] for p in starts]))[:, ::-1]
+    grid.data[reachable(open_cells & ~outline, seeds)] = FREE
+    grid.data[outline] = OCCUPIED
     return grid
 
 

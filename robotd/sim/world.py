@@ -199,6 +199,7 @@ class World:
                 self._consts,
                 self.geometry.solid_segments,
                 self.geometry.solid_circles,
+                self.geometry.solid_arcs,
                 self._robot_label0,
             )
             if gap < 0.0:
@@ -252,6 +253,7 @@ class World:
                 noise,
                 self.geometry.solid_segments,
                 self.geometry.solid_circles,
+                self.geometry.solid_arcs,
                 self._robot_label0,
                 self._hist,
                 self._k,
@@ -344,6 +346,7 @@ class World:
             world_angle,
             self.geometry.visible_segments,
             np.vstack(circles),
+            self.geometry.visible_arcs,
         )
         valid = np.isfinite(true)
         sigma = lid.sigma_m + lid.sigma_rel * np.where(valid, true, 0.0)
