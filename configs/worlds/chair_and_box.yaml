@@ -6,3 +6,4 @@ table_scene: 5
 objects:
   - {type: chair, label: chair_1, center: [0.75, 0.4], angle_deg: 20.0}
   - {type: box, label: box_1, center: [0.65, -0.45], size: [0.30, 0.22], angle_deg: 15.0}
+suite: {split: tune, cases: [{robots: 3, seed: 105}]}

@@ -6,3 +6,4 @@ table_scene: 6
 objects:
   - {type: chair, label: chair_1, center: [0.75, 0.35], angle_deg: 20.0}
   - {type: box, label: box_1, center: [-0.75, -0.35], size: [0.30, 0.22], angle_deg: 20.0}
+suite: {split: tune, cases: [{robots: 5, seed: 106}]}

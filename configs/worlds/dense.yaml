@@ -10,3 +10,4 @@ objects:
   - {type: box, label: box_1, center: [-0.6, -0.5], size: [0.30, 0.22], angle_deg: 15.0}
   - {type: box, label: overturned_chair, center: [0.3, -0.65], size: [0.80, 0.45], angle_deg: -20.0}
   - {type: circle, label: bin, center: [-0.85, 0.15], radius: 0.15}
+suite: {split: tune, cases: [{robots: 4, seed: 109}]}

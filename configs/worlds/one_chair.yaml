@@ -5,3 +5,4 @@ extends: room
 table_scene: 2
 objects:
   - {type: chair, label: chair_1, center: [0.75, 0.35], angle_deg: 20.0}
+suite: {split: tune, cases: [{robots: 3, seed: 102}]}

@@ -6,3 +6,4 @@ extends: room
 table_scene: 4
 objects:
   - {type: box, label: overturned_chair, center: [-0.5, 0.45], size: [0.80, 0.45], angle_deg: 30.0}
+suite: {split: tune, cases: [{robots: 3, seed: 104}]}

@@ -20,3 +20,4 @@ objects:
     label: pillar_2
     center: [-2.4, -1.0]
     size: [0.35, 0.35]
+suite: {split: tune, cases: [{robots: 2, seed: 101}]}

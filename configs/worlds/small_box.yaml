@@ -5,3 +5,4 @@ extends: room
 table_scene: 3
 objects:
   - {type: box, label: box_1, center: [0.7, 0.4], size: [0.30, 0.22], angle_deg: 15.0}
+suite: {split: tune, cases: [{robots: 4, seed: 103}]}

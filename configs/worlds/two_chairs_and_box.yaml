@@ -7,3 +7,4 @@ objects:
   - {type: chair, label: chair_1, center: [0.75, 0.35], angle_deg: 20.0}
   - {type: chair, label: chair_2, center: [-0.2, 0.8], angle_deg: -10.0}
   - {type: box, label: box_1, center: [-0.6, -0.5], size: [0.30, 0.22], angle_deg: 15.0}
+suite: {split: tune, cases: [{robots: 6, seed: 108}]}

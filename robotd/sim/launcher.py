@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robotd.config import DEFAULT_PIPELINE
+from robotd.config import DEFAULT_PIPELINE, RecordConfig
 from robotd.sim.report import read_proc_usage
 
 DEFAULT_WORLD = "chair_and_box"
@@ -114,6 +114,7 @@ def robot_config(
             "ymax": 6.0,
         },
         "nav": {"circle_steps": CIRCLE_STEPS},
+        "record": {"topics": [*RecordConfig().topics, "plan"]},  # the report's mission state
         "net": {
             "listen_host": "127.0.0.1",
             "listen_port": run.port,
@@ -468,6 +469,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="σ per axis of the operator's centre click, metres",
     )
     parser.add_argument("--no-record", action="store_true", help="do not record MCAP files")
+    parser.add_argument(
+        "--suite",
+        nargs="?",
+        const="smoke",
+        metavar="NAME",
+        help="run the scene library's cases (all, tune, holdout, smoke, a scene; NAME:K/N a "
+        "part) into --out (default runs/suite-NAME), resuming; prints one table",
+    )
+    parser.add_argument("--rescore", type=Path, metavar="DIR", help="score a run folder again")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -477,6 +487,19 @@ def main(args: argparse.Namespace) -> int:
     if args.robots < 1:
         print("robotd sim: --robots must be at least 1", file=sys.stderr)
         return 2
+    if args.rescore is not None or args.suite is not None:
+        from robotd.sim import suite
+
+        if args.rescore is not None:
+            return suite.rescore(args.rescore, Progress())
+        out = (args.out or Path("runs") / f"suite-{args.suite}").resolve()
+        try:
+            return suite.run_suite(args.suite, out, args.duration, args.center_error, Progress())
+        except ValueError as exc:
+            print(f"robotd sim: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            return 130
     stamp = time.strftime("%Y%m%d-%H%M%S")
     if args.world == "all":
         worlds = [n for n in scene_names() if load_scene(n).table_scene is not None]

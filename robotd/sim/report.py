@@ -1,10 +1,16 @@
 """Score a simulated mission against the world's ground truth: report.json, report.md, PNGs.
 
 Every number comes from the robots' own recordings (what each daemon published: poses,
-merge results, maps) compared with the truth log the world wrote; nothing is taken from the
-daemons' word about themselves. SLAM error is measured in each robot's map frame (its start
-pose); a merge is correct when every rotation is within ``MERGE_TOL_DEG`` of the true one
-(the merge cases' criterion).
+merge results, maps, mission progress) compared with the truth log the world wrote; nothing
+is taken from the daemons' word about themselves. SLAM error is measured in each robot's map
+frame (its start pose); a merge is correct when every rotation is within ``MERGE_TOL_DEG`` of
+the true one (the merge cases' criterion). A merge *in use* (``MergeResult.current``, what
+the robot navigates and fuses with) is judged the same way on every cycle.
+
+A run folder is re-scorable on its own (``robotd sim --rescore DIR``): ``truth.jsonl``
+holds the scene, the seed, the robots' names and start poses; ``run.json`` what the launcher
+measured live (wall time, CPU, exit codes, faults); each ``<robot>/`` its config and its
+recordings. :func:`score_run` reads only those.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from robotd.config import ConfigError, load_config
 from robotd.frames import wrap_angle
 from robotd.messages import (
     MergeResult,
@@ -27,19 +34,25 @@ from robotd.messages import (
     NavStatus,
     OccupancyGrid,
     PeerState,
+    PlanProgress,
     PoseStamped,
     SceneCenter,
 )
 from robotd.record.reader import RecordingError, read_messages
+from robotd.sim.scene import SceneError, scene_from_json
 from robotd.sim.truth import rasterize, render_truth_png
 from robotd.sim.world import Truth, read_truth
 
 if TYPE_CHECKING:
     from robotd.sim.launcher import RobotRun
+    from robotd.sim.scene import Scene
     from robotd.sim.world import World
 
 FloatArray = npt.NDArray[np.float64]
 MERGE_TOL_DEG = 2.0
+RUN_FILE = "run.json"
+"""What the launcher measured live, beside truth.jsonl (module docstring)."""
+MISSION_FIELDS = ("completed", "goals_reached", "goals_total", "detours", "time_s")
 
 # Table 3.1 of the report: accepted matches, false positives, % false validation, time to
 # first match (s; None where the report has "n.A.").
@@ -66,22 +79,36 @@ class Recording:
     last_map: OccupancyGrid | None = None
     center: SceneCenter | None = None
     peers: dict[str, PeerState] = field(default_factory=dict)
+    plans: list[PlanProgress] = field(default_factory=list)
+    blocked: int = 0
+    """Times navigation went BLOCKED: each one starts a detour (or the planner gives up)."""
+    missions: list[Any] = field(default_factory=list)
+    """Messages on the "mission" topic (the planner's mission state), whatever their type."""
     error: str = ""
 
 
 def read_recording(state_dir: Path) -> Recording:
+    """What one robot published, from its MCAP files (the only reader of recordings here)."""
     rec = Recording()
     paths = sorted((state_dir / "recordings").glob("*.mcap"))
     if not paths:
         rec.error = f"no recording under {state_dir / 'recordings'}"
         return rec
+    nav_state: NavState | None = None
     try:
-        topics = {"pose", "merge", "map", "center", "peer_state", "nav_status"}
+        topics = {"pose", "merge", "map", "center", "peer_state", "nav_status", "plan", "mission"}
         for item in read_messages(paths, topics):
             msg = item.msg
-            if isinstance(msg, NavStatus):
+            if item.topic == "mission":
+                rec.missions.append(msg)
+            elif isinstance(msg, NavStatus):
                 if rec.moving_since is None and msg.state is NavState.MOVING:
                     rec.moving_since = msg.stamp
+                if msg.state is NavState.BLOCKED and nav_state is not NavState.BLOCKED:
+                    rec.blocked += 1
+                nav_state = msg.state
+            elif isinstance(msg, PlanProgress):
+                rec.plans.append(msg)
             elif isinstance(msg, PoseStamped):
                 rec.poses.append(msg)
             elif isinstance(msg, MergeResult):
@@ -140,7 +167,8 @@ def merge_stats(
     truth: Truth, i: int, names: Sequence[str], merges: Sequence[MergeResult], since: float
 ) -> dict[str, Any]:
     """Accepted and falsely accepted hypotheses, and the time to the first correct merge
-    of every peer (the report's Table 3.1 columns, for one robot)."""
+    of every peer (the report's Table 3.1 columns, for one robot); and the merge cycles
+    whose merge in use (``current``) is wrong, which is what misleads the robot."""
     peers = [n for n in names if n != names[i]]
     accepted = false = 0
     first_correct: float | None = None
@@ -154,11 +182,24 @@ def merge_stats(
         complete = all(p in errs for p in peers)
         if not wrong and complete and first_correct is None:
             first_correct = m.stamp - since
+    in_use = wrong_in_use = 0
+    first_wrong_in_use: float | None = None
+    for m in merges:
+        if not m.current:
+            continue
+        in_use += 1
+        if any(e > MERGE_TOL_DEG for e in merge_errors_deg(truth, i, names, m.current).values()):
+            wrong_in_use += 1
+            if first_wrong_in_use is None:
+                first_wrong_in_use = m.stamp - since
     final = merges[-1].current if merges else None
     return {
         "hypotheses": len(merges),
         "accepted": accepted,
         "false_accepted": false,
+        "cycles_in_use": in_use,
+        "cycles_wrong_in_use": wrong_in_use,
+        "first_wrong_in_use_s": first_wrong_in_use,
         "first_correct_s": first_correct,
         "final_rotations_deg": {k: math.degrees(v) for k, v in (final or {}).items()},
         "final_errors_deg": merge_errors_deg(truth, i, names, final or {}),
@@ -185,6 +226,47 @@ def read_proc_usage(pid: int) -> tuple[float, float] | None:
     return cpu, rss_mb
 
 
+def mission_stats(rec: Recording, since: float, goals_planned: int | None) -> dict[str, Any]:
+    """Per robot ``{completed, goals_reached, goals_total, detours, time_s}``.
+
+    From the last message on the "mission" topic where it has these fields; the rest is
+    derived from the planner's progress ("plan") and navigation's BLOCKED episodes (each one
+    a detour or a give-up), with the goals the robot's config plans when nothing says more.
+    ``time_s`` counts from the start of motion to the plan's completion.
+    """
+    plan = rec.plans[-1] if rec.plans else None
+    done_at = next((p.stamp for p in rec.plans if p.done), None)
+    derived: dict[str, Any] = {
+        "completed": plan.done if plan is not None else False,
+        "goals_reached": plan.reached if plan is not None else 0,
+        "goals_total": plan.total if plan is not None and plan.total else goals_planned,
+        "detours": rec.blocked,
+        "time_s": None if done_at is None else done_at - since,
+        "gave_up": plan.gave_up if plan is not None and plan.gave_up else None,
+        "source": "plan" if plan is not None else "none",
+    }
+    if rec.missions:
+        last = rec.missions[-1]
+        for key in (*MISSION_FIELDS, "gave_up"):
+            value = getattr(last, key, None)
+            if value is not None:
+                derived[key] = value
+        derived["source"] = "mission"
+    if derived["completed"] and derived["time_s"] is None and rec.missions:
+        stamp = getattr(rec.missions[-1], "stamp", None)
+        derived["time_s"] = None if stamp is None else stamp - since
+    return derived
+
+
+def planned_goals(config_path: Path) -> int | None:
+    """How many goals the robot's config plans (``nav.goals``, else ``nav.circle_steps``)."""
+    try:
+        nav = load_config(config_path, environ={}).nav
+    except ConfigError:
+        return None
+    return len(nav.goals) or nav.circle_steps or None
+
+
 def write_report(
     out: Path,
     world: World,
@@ -193,60 +275,148 @@ def write_report(
     since: float,
     motion_s: float,
     world_cpu_s: float,
+    faults: Sequence[dict[str, Any]] = (),
 ) -> dict[str, Any]:
-    """Score the mission, write report.json, report.md and the PNGs; return the report."""
-    truth = read_truth(out / "truth.jsonl")
-    names = list(world.names)
-    robots: dict[str, Any] = {}
-    recordings: dict[str, Recording] = {}
-    for run in runs:
-        rec = read_recording(run.state_dir)
-        recordings[run.name] = rec
-        robots[run.name] = {
-            "exit_code": run.exit_code,
-            "recording_error": rec.error or None,
-            "slam": slam_errors(truth, run.index, rec.poses),
-            "moving_since_s": None if rec.moving_since is None else rec.moving_since - since,
-            "merge": merge_stats(truth, run.index, names, rec.merges, rec.moving_since or since),
-            "collisions": sum(1 for c in truth.collisions if c.get("robot") == run.name),
-            "cpu_percent": 100.0 * run.cpu_s / wall_s if wall_s > 0 else None,
-            "peak_rss_mb": run.peak_rss_mb,
-            "devices": run.devices,
-        }
-    report = {
-        "scene": world.scene.name,
-        "table_scene": world.scene.table_scene,
-        "robots_n": len(names),
-        "seed": world.seed,
+    """Keep what was measured live in ``run.json``, then score the folder (:func:`score_run`).
+
+    ``faults``: what was done to the run on purpose (injected faults), as JSON objects.
+    """
+    measured = {
         "wall_s": wall_s,
+        "since": since,
         "motion_s": motion_s,
         "world": {
-            "cpu_percent": 100.0 * world_cpu_s / wall_s if wall_s > 0 else None,
+            "cpu_s": world_cpu_s,
             "peak_rss_mb": (read_proc_usage(os.getpid()) or (0.0, 0.0))[1],
             "late_commands": world.late_commands,
+        },
+        "robots": [
+            {
+                "name": run.name,
+                "directory": os.path.relpath(run.directory, out),
+                "exit_code": run.exit_code,
+                "cpu_s": run.cpu_s,
+                "peak_rss_mb": run.peak_rss_mb,
+                "devices": run.devices,
+            }
+            for run in runs
+        ],
+        "faults": list(faults),
+    }
+    (out / RUN_FILE).write_text(json.dumps(measured, indent=2) + "\n")
+    return score_run(out)
+
+
+def read_run(out: Path, names: Sequence[str]) -> dict[str, Any]:
+    """``run.json``, or (a run killed before it was written) what the folder implies."""
+    try:
+        data = json.loads((out / RUN_FILE).read_text())
+    except (OSError, ValueError):
+        data = {}
+    if not isinstance(data, dict):
+        data = {}
+    data.setdefault("robots", [{"name": n, "directory": n} for n in names])
+    data.setdefault("world", {})
+    data.setdefault("faults", [])
+    return data
+
+
+def score_run(out: Path) -> dict[str, Any]:
+    """Score a finished run folder on its own; write report.json, report.md and the PNGs.
+
+    The same folder always gives the same report.json (``robotd sim --rescore``).
+    """
+    truth = read_truth(out / "truth.jsonl")
+    header = truth.header
+    if "scene_def" not in header:
+        raise SceneError(f"{out / 'truth.jsonl'}: no scene in its header (an older run?)")
+    scene = scene_from_json(header["scene_def"])  # type: ignore[arg-type]
+    names = truth.names
+    run = read_run(out, names)
+    wall_s = run.get("wall_s")
+    since = run.get("since")
+    robots: dict[str, Any] = {}
+    recordings: dict[str, Recording] = {}
+    for entry in run["robots"]:
+        name = entry["name"]
+        index = names.index(name)
+        directory = out / entry.get("directory", name)
+        rec = read_recording(directory / "state")
+        recordings[name] = rec
+        start = since if since is not None else rec.moving_since or truth.times[0]
+        cpu_s = entry.get("cpu_s")
+        robots[name] = {
+            "exit_code": entry.get("exit_code"),
+            "recording_error": rec.error or None,
+            "slam": slam_errors(truth, index, rec.poses),
+            "moving_since_s": None if rec.moving_since is None else rec.moving_since - start,
+            "mission": mission_stats(rec, start, planned_goals(directory / "robotd.yaml")),
+            "merge": merge_stats(truth, index, names, rec.merges, rec.moving_since or start),
+            "collisions": sum(1 for c in truth.collisions if c.get("robot") == name),
+            "cpu_percent": 100.0 * cpu_s / wall_s if wall_s and cpu_s is not None else None,
+            "peak_rss_mb": entry.get("peak_rss_mb"),
+            "devices": entry.get("devices") or {},
+        }
+    world = run["world"]
+    world_cpu = world.get("cpu_s")
+    report: dict[str, Any] = {
+        "scene": scene.name,
+        "table_scene": scene.table_scene,
+        "robots_n": len(names),
+        "seed": header.get("seed"),
+        "wall_s": wall_s,
+        "motion_s": run.get("motion_s"),
+        "world": {
+            "cpu_percent": 100.0 * world_cpu / wall_s if wall_s and world_cpu is not None else None,
+            "peak_rss_mb": world.get("peak_rss_mb"),
+            "late_commands": world.get("late_commands"),
             "collisions": [
                 {k: c[k] for k in ("t", "robot", "hit", "bumper") if k in c}
                 for c in truth.collisions
             ],
         },
         "robots": robots,
+        "faults": run["faults"],
     }
+    report["summary"] = summarize(report)
     (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
-    write_pictures(out, world, truth, recordings)
+    write_pictures(out, scene, truth, recordings)
     (out / "report.md").write_text(render_markdown(report))
     return report
 
 
-def write_pictures(out: Path, world: World, truth: Truth, recordings: dict[str, Recording]) -> None:
-    grid = rasterize(world.scene, 0.05)
-    trajectories = {name: truth.poses[:, i, :2] for i, name in enumerate(world.names)}
+def summarize(report: dict[str, Any]) -> dict[str, Any]:
+    """The run in one row (the suite's table): the issue's targets, worst robot first."""
+    robots = list(report["robots"].values())
+    slam = [r["slam"] for r in robots if r["slam"].get("poses")]
+    firsts = [r["merge"]["first_correct_s"] for r in robots]
+    found = [f for f in firsts if f is not None]
+    return {
+        "robots": len(robots),
+        "missions_completed": sum(bool(r["mission"]["completed"]) for r in robots),
+        "collisions": len(report["world"]["collisions"]),
+        "cycles_wrong_in_use": sum(r["merge"]["cycles_wrong_in_use"] for r in robots),
+        "false_accepts": sum(r["merge"]["false_accepted"] for r in robots),
+        "accepted": sum(r["merge"]["accepted"] for r in robots),
+        "slam_mean_m": max((s["trans_mean_m"] for s in slam), default=None),
+        "slam_heading_max_deg": max((s["rot_max_deg"] for s in slam), default=None),
+        "first_merge_s": sum(found) / len(found) if found else None,
+        "robots_merged": len(found),
+    }
+
+
+def write_pictures(
+    out: Path, scene: Scene, truth: Truth, recordings: dict[str, Recording]
+) -> None:
+    grid = rasterize(scene, 0.05)
+    trajectories = {name: truth.poses[:, i, :2] for i, name in enumerate(truth.names)}
     render_truth_png(
         out / "truth.png",
         grid,
         trajectories,
-        center=world.scene.center,
-        circle_radius_m=world.scene.circle_radius_m,
-        starts=world.start_poses,
+        center=scene.center,
+        circle_radius_m=scene.circle_radius_m,
+        starts=[truth.start(i) for i in range(len(truth.names))],
     )
     from robotd.merge.grid import GridMap
     from robotd.merge.render import merged_png
@@ -274,12 +444,34 @@ def _fmt(value: Any, spec: str = ".2f", none: str = "–") -> str:
 
 
 def render_markdown(report: dict[str, Any]) -> str:
+    wall = report.get("wall_s")
     lines = [
         f"# robotd sim: scene `{report['scene']}`, {report['robots_n']} robots",
         "",
-        f"Seed {report['seed']}; wall time {report['wall_s']:.0f} s. Every figure below is "
-        "measured against the world's ground truth (truth.jsonl).",
+        f"Seed {report['seed']}; wall time {_fmt(wall, '.0f', 'unknown')} s. Every figure "
+        "below is measured against the world's ground truth (truth.jsonl).",
         "",
+        "## Missions",
+        "",
+        "| robot | completed | goals reached | detours | time s |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    unfinished = []
+    for name, r in report["robots"].items():
+        m = r["mission"]
+        total = _fmt(m["goals_total"], "d", "?")
+        lines.append(
+            f"| {name} | {'yes' if m['completed'] else '**no**'} | "
+            f"{m['goals_reached']} of {total} | {m['detours']} | {_fmt(m['time_s'], '.0f')} |"
+        )
+        if not m["completed"]:
+            why = f"; gave up: {m['gave_up']}" if m.get("gave_up") else ""
+            unfinished.append(
+                f"**{name} did not complete its mission**: {m['goals_reached']} of {total} "
+                f"goals reached{why}."
+            )
+    lines += ["", *(unfinished or ["Every robot completed its mission."]), ""]
+    lines += [
         "## SLAM trajectory error (map frame)",
         "",
         "| robot | poses | trans mean m | trans max m | final m | rot mean ° | rot max ° |",
@@ -296,17 +488,24 @@ def render_markdown(report: dict[str, Any]) -> str:
         "",
         "## Map merging",
         "",
-        "| robot | hypotheses | accepted | falsely accepted | first correct merge s | "
-        "final rotation errors ° |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "A cycle with a wrong merge in use is one whose merge in use (`MergeResult.current`, "
+        f"what the robot navigates and fuses with) has a peer more than {MERGE_TOL_DEG:.0f}° "
+        "off the truth.",
+        "",
+        "| robot | hypotheses | accepted | falsely accepted | cycles with a merge in use | "
+        "with a wrong merge in use | first correct merge s | final rotation errors ° |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, r in report["robots"].items():
         m = r["merge"]
         errs = ", ".join(f"{k} {v:.2f}" for k, v in sorted(m["final_errors_deg"].items()))
+        wrong = m["cycles_wrong_in_use"]
         lines.append(
             f"| {name} | {m['hypotheses']} | {m['accepted']} | {m['false_accepted']} | "
+            f"{m['cycles_in_use']} | {f'**{wrong}**' if wrong else 0} | "
             f"{_fmt(m['first_correct_s'], '.1f', 'never')} | {errs or '–'} |"
         )
+    lines += faults_markdown(report.get("faults") or [])
     lines += [
         "",
         "## Processes",
@@ -329,15 +528,30 @@ def render_markdown(report: dict[str, Any]) -> str:
     )
     lines += [
         "",
-        f"Late commands (the world lagging real time): {w['late_commands']}. The devices' "
-        "nominal rates are 5.5 revolutions/s and 50 packets/s (averaged here over the whole "
-        "run, start-up included).",
+        f"Late commands (the world lagging real time): {_fmt(w['late_commands'])}. The "
+        "devices' nominal rates are 5.5 revolutions/s and 50 packets/s (averaged here over "
+        "the whole run, start-up included).",
         "",
         "Pictures: `truth.png` (ground truth and trajectories), `merged_<robot>.png` "
         "(each robot's final merged map, report colour scheme, Fig. 3.15).",
         "",
     ]
     return "\n".join(lines)
+
+
+def faults_markdown(faults: Sequence[dict[str, Any]]) -> list[str]:
+    """The faults injected into the run, one row each (none: no section)."""
+    if not faults:
+        return []
+    keys = sorted({k for f in faults for k in f})
+    return [
+        "",
+        "## Faults injected",
+        "",
+        "| " + " | ".join(keys) + " |",
+        "| " + " | ".join("---" for _ in keys) + " |",
+        *("| " + " | ".join(_fmt(f.get(k)) for k in keys) + " |" for f in faults),
+    ]
 
 
 def write_table(out: Path, reports: Sequence[dict[str, Any]]) -> None:

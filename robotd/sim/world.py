@@ -402,6 +402,7 @@ class World:
         """The run's set-up, as the truth log's header records it."""
         return {
             "scene": self.scene.name,
+            "scene_def": self.scene.to_json(),
             "seed": self.seed,
             "t0": self.t0,
             "dt": self.dt,
@@ -549,6 +550,12 @@ class Truth:
         )
         out[..., 2] = (out[..., 2] + np.pi) % (2 * np.pi) - np.pi
         return out
+
+    @property
+    def names(self) -> list[str]:
+        """The robots' names, in the world's index order."""
+        robots = self.header.get("robots")
+        return [str(r["name"]) for r in robots] if isinstance(robots, list) else []
 
     def start(self, i: int) -> Pose2D:
         robots = self.header["robots"]
