@@ -7,7 +7,10 @@ Simulated time runs as fast as the CPU
 allows; the figures are CPU milliseconds per simulated second (lower is better, 1000 means
 just real time on one core) and the real-time factor (simulated / wall seconds).
 
-    /work/venv/bin/python bench/sim.py [--scene NAME] [--robots N] [--seconds S] [--repeats R]
+    .venv/bin/python bench/sim.py [--scene NAME[,NAME...]] [--robots N] [--seconds S] [--repeats R]
+
+Several scenes (e.g. ``two_chairs_and_box,stadium``: straight walls against round ones) are
+run interleaved, repeat by repeat, so their figures compare within one run.
 
 The machine is shared by several engineers: figures vary run to run; medians are printed.
 """
@@ -101,19 +104,27 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
+    scenes = args.scene.split(",")
     c0 = time.perf_counter()
-    run(args.scene, args.robots, 1.0, seed=0)  # numba load/compile and first calls
+    run(scenes[0], args.robots, 1.0, seed=0)  # numba load/compile and first calls
     warm = time.perf_counter() - c0
     print(f"warm-up (numba cache load or compile + 1 s simulated): {warm:.2f} s")
-    results = [run(args.scene, args.robots, args.seconds, seed=k) for k in range(args.repeats)]
-    print(
-        f"scene {args.scene}, {args.robots} robots, {args.seconds:.0f} simulated s x {args.repeats}"
-        " runs (medians; shared machine, expect noise)"
-    )
-    for key in results[0]:
-        values = [r[key] for r in results]
-        med = statistics.median(values)
-        print(f"  {key:24s} median {med:10.2f}   min {min(values):10.2f}   max {max(values):10.2f}")
+    results: dict[str, list[dict[str, float]]] = {name: [] for name in scenes}
+    for k in range(args.repeats):
+        for name in scenes:
+            results[name].append(run(name, args.robots, args.seconds, seed=k))
+    for name, runs in results.items():
+        print(
+            f"scene {name}, {args.robots} robots, {args.seconds:.0f} simulated s x "
+            f"{args.repeats} runs (medians; shared machine, expect noise)"
+        )
+        for key in runs[0]:
+            values = [r[key] for r in runs]
+            med = statistics.median(values)
+            print(
+                f"  {key:24s} median {med:10.2f}   min {min(values):10.2f}   "
+                f"max {max(values):10.2f}"
+            )
 
 
 if __name__ == "__main__":

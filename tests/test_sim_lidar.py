@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from robotd.frames import Pose2D
-from robotd.sim.scene import Circle, load_scene
+from robotd.sim.scene import Arc, Circle, Scene, load_scene
 from robotd.sim.world import LidarModel, World, WorldParams
 from tests.sim_helpers import QUIET, box_room
 
@@ -200,3 +200,25 @@ def test_reads_from_threads_match_a_sequential_run() -> None:
     for th in threads:
         th.join()
     assert results == expected
+
+
+def test_a_round_room_is_seen_at_its_radius_and_a_stadium_end_bends() -> None:
+    wall = Arc(type="arc", label="wall", center=(0.0, 0.0), radius=2.5)
+    room = Scene("round", "", None, (0.0, 0.0), 1.0, -90.0, (wall,))
+    world = World(room, poses=[Pose2D(0.0, 0.0, 0.7)], params=QUIET)
+    rev = world.lidar(0).revolution(0.0)
+    np.testing.assert_allclose(rev.distances_mm, 2500.0, atol=1e-6)
+    # Off the middle, each ray ends on the circle: |p + d·u| = 2.5 m.
+    world = World(room, poses=[Pose2D(1.0, 0.5, -0.3)], params=QUIET)
+    rev = world.lidar(0).revolution(0.0)
+    phi = -0.3 - np.radians(rev.angles_deg)
+    ends = np.array([1.0, 0.5]) + (rev.distances_mm / 1000.0)[:, None] * np.column_stack(
+        [np.cos(phi), np.sin(phi)]
+    )
+    np.testing.assert_allclose(np.hypot(ends[:, 0], ends[:, 1]), 2.5, atol=1e-6)
+    scene = load_scene("stadium")
+    world = World(scene, 6, params=QUIET)
+    for i in range(6):
+        rev = world.lidar(i).revolution(0.0)
+        assert np.all(rev.distances_mm > 0)  # closed all round, nothing beyond 12 m
+        assert rev.distances_mm.max() < 12000.0

@@ -405,9 +405,7 @@ def summarize(report: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def write_pictures(
-    out: Path, scene: Scene, truth: Truth, recordings: dict[str, Recording]
-) -> None:
+def write_pictures(out: Path, scene: Scene, truth: Truth, recordings: dict[str, Recording]) -> None:
     grid = rasterize(scene, 0.05)
     trajectories = {name: truth.poses[:, i, :2] for i, name in enumerate(truth.names)}
     render_truth_png(
