@@ -310,3 +310,21 @@ def test_the_inner_corner_of_an_l_shaped_room_stops_the_robot() -> None:
     assert disc_clearance(x, y, RADIUS, geo.solid_segments, geo.solid_circles, geo.solid_arcs)[
         0
     ] == pytest.approx(0.0, abs=0.002)
+
+
+def test_a_truth_log_cut_short_by_a_kill_is_read_up_to_its_last_whole_line(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "truth.jsonl"
+    with World(load_scene("round_small"), truth_path=path, params=QUIET) as world:
+        world.command(0, 0.0, 100.0, 100.0)
+        world.step_to(2.0)
+    whole = read_truth(path)
+    text = path.read_text()
+    path.write_text(text + '{"type": "poses", "t": 2.05, "po')
+    cut = read_truth(path)
+    assert cut.names == whole.names == ["lyon", "nevers", "auckland"]
+    np.testing.assert_array_equal(cut.poses, whole.poses)
+    path.write_text('{"type": "po\n' + text)
+    with pytest.raises(json.JSONDecodeError):
+        read_truth(path)

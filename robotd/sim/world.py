@@ -579,22 +579,31 @@ class Truth:
 
 
 def read_truth(path: Path) -> Truth:
-    """Read a truth JSON-lines file written by :class:`World`."""
+    """Read a truth JSON-lines file written by :class:`World` (a killed run's too: its last
+    line may be cut short)."""
     header: dict[str, object] = {}
     times: list[float] = []
     poses: list[list[list[float]]] = []
     collisions: list[dict[str, object]] = []
     with path.open() as f:
-        for line in f:
+        lines = f.read().split("\n")
+    for k, line in enumerate(lines):
+        if not line:
+            continue
+        try:
             rec = json.loads(line)
-            kind = rec.get("type")
-            if kind == "header":
-                header = rec
-            elif kind == "poses":
-                times.append(rec["t"])
-                poses.append(rec["poses"])
-            elif kind == "collision":
-                collisions.append(rec)
+        except ValueError:
+            if k == len(lines) - 1:
+                break  # the line a killed run was writing
+            raise
+        kind = rec.get("type")
+        if kind == "header":
+            header = rec
+        elif kind == "poses":
+            times.append(rec["t"])
+            poses.append(rec["poses"])
+        elif kind == "collision":
+            collisions.append(rec)
     robots = header.get("robots")
     n = len(robots) if isinstance(robots, list) else 0
     return Truth(header, np.array(times), np.array(poses).reshape(-1, n, 3), collisions)
