@@ -100,6 +100,10 @@ def case_row(case: Case, report: dict[str, Any] | None, error: str = "") -> dict
     return row
 
 
+def _worst(rows: list[dict[str, Any]], key: str) -> float | None:
+    return max((r[key] for r in rows if r[key] is not None), default=None)
+
+
 def _f(value: Any, spec: str) -> str:
     return "–" if value is None else format(value, spec)
 
@@ -134,8 +138,8 @@ def render_table(rows: list[dict[str, Any]]) -> str:
             f"{sum(r['collisions'] for r in done)} | "
             f"{sum(r['cycles_wrong_in_use'] for r in done)} | "
             f"{sum(r['false_accepts'] for r in done)} ({sum(r['accepted'] for r in done)}) | "
-            f"{_f(max(r['slam_mean_m'] or 0.0 for r in done), '.3f')} | "
-            f"{_f(max(r['slam_heading_max_deg'] or 0.0 for r in done), '.1f')} | |"
+            f"{_f(_worst(done, 'slam_mean_m'), '.3f')} | "
+            f"{_f(_worst(done, 'slam_heading_max_deg'), '.1f')} | |"
         )
     return "\n".join(lines) + "\n"
 
