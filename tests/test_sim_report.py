@@ -193,10 +193,11 @@ def test_suite_table_rows_and_half_totals() -> None:
 
 
 @pytest.mark.timeout(900)
-def test_a_suite_case_runs_resumes_and_rescores_to_the_same_report(tmp_path: Path) -> None:
+def test_suite_case_resumes_and_rescores(tmp_path: Path) -> None:
     """One library case through the real CLI, cut short: its folder holds everything the
     scorer needs, so --rescore (from another working directory) writes report.json byte
-    for byte again; a second --suite finds the case done and does not run it."""
+    for byte again; a second --suite finds the case done and does not run it. (Short
+    names: the control sockets' paths must stay within AF_UNIX's 108 bytes.)"""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
 
     def sim(*args: str) -> subprocess.CompletedProcess[str]:
@@ -210,8 +211,8 @@ def test_a_suite_case_runs_resumes_and_rescores_to_the_same_report(tmp_path: Pat
             check=False,
         )
 
-    out = tmp_path / "suite"
-    first = sim("--suite", "corridor-2r-s4", "--duration", "15", "--out", "suite")
+    out = tmp_path / "s"
+    first = sim("--suite", "corridor-2r-s4", "--duration", "15", "--out", "s")
     assert first.returncode == 0, first.stderr[-3000:]
     case = out / "corridor-2r-s4"
     report = (case / "report.json").read_text()
@@ -228,7 +229,7 @@ def test_a_suite_case_runs_resumes_and_rescores_to_the_same_report(tmp_path: Pat
 
     (case / "report.json").write_text("{}")
     (case / "truth.png").unlink()
-    moved = tmp_path / "moved"
+    moved = tmp_path / "m"
     case.rename(moved)
     again = sim("--rescore", str(moved))
     assert again.returncode == 0, again.stderr[-3000:]
@@ -236,7 +237,7 @@ def test_a_suite_case_runs_resumes_and_rescores_to_the_same_report(tmp_path: Pat
     assert (moved / "truth.png").exists()
 
     moved.rename(case)
-    resumed = sim("--suite", "corridor-2r-s4", "--out", "suite")
+    resumed = sim("--suite", "corridor-2r-s4", "--out", "s")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "1 done already" in resumed.stderr
     assert (case / "report.json").read_text() == report
