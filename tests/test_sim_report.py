@@ -225,7 +225,7 @@ def test_suite_case_resumes_and_rescores(tmp_path: Path) -> None:
         assert robot["merge"]["cycles_wrong_in_use"] >= 0
     assert "did not complete its mission" in (case / "report.md").read_text()
     assert "| corridor-2r-s4 | tune | 2 | 0/2 |" in first.stdout
-    assert (out / "suite.md").read_text().count("corridor-2r-s4") == 1
+    assert (out / "suite.md").read_text().count("| corridor-2r-s4 |") == 1
 
     (case / "report.json").write_text("{}")
     (case / "truth.png").unlink()
