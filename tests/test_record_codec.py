@@ -4,17 +4,27 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any
+import typing
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
+import typing_extensions
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from robotd import messages as m
 from robotd.frames import FrameTree, Pose2D
-from robotd.record.codec import CodecError, decode, decode_array, encode_array, to_jsonable
+from robotd.record.codec import (
+    CodecError,
+    decode,
+    decode_array,
+    encode_array,
+    expand_aliases,
+    to_jsonable,
+)
 
 floats = st.floats(allow_nan=True, allow_infinity=True)
 finite = st.floats(-1e6, 1e6)
@@ -145,3 +155,59 @@ def test_bad_arrays_raise_codec_error() -> None:
     with pytest.raises(CodecError):
         decode_array({**good, "b64": "not base64!"})
     assert decode_array(good).tolist() == [0.0, 1.0, 2.0, 3.0]
+
+
+# The hints of robotd's messages as numpy >= 2.5 spells them on Python >= 3.12: NDArray is a
+# PEP 695 alias there (``type NDArray[S] = ndarray[..., dtype[S]]``). Built with
+# typing_extensions' TypeAliasType, so every Python checks what 3.12 and 3.13 see.
+_S = TypeVar("_S", bound=np.generic)
+AliasArray = typing_extensions.TypeAliasType(
+    "AliasArray", np.ndarray[tuple[Any, ...], np.dtype[_S]], type_params=(_S,)
+)
+AliasFloats = typing_extensions.TypeAliasType("AliasFloats", AliasArray[np.float64])
+ALIAS_MAKERS = [typing_extensions.TypeAliasType]
+if hasattr(typing, "TypeAliasType"):
+    ALIAS_MAKERS.append(typing.TypeAliasType)
+
+
+@dataclass(frozen=True)
+class AliasedArrays:
+    floats: AliasArray[np.float64]
+    nested: AliasFloats
+    maybe: AliasArray[np.int8] | None
+    listed: list[AliasArray[np.uint8]]
+
+
+def test_arrays_behind_type_aliases_decode() -> None:
+    msg = AliasedArrays(
+        np.array([0.5, -0.0, np.nan]), np.arange(3.0), np.arange(4, dtype=np.int8), []
+    )
+    back = roundtrip(msg)
+    assert same(back, msg)
+    assert back.maybe.dtype == np.int8
+    assert (
+        roundtrip(AliasedArrays(msg.floats, msg.nested, None, [np.zeros(2, np.uint8)])).maybe
+        is None
+    )
+
+
+@pytest.mark.parametrize("make_alias", ALIAS_MAKERS, ids=lambda f: f.__module__)
+def test_alias_expansion_matches_the_plain_hint(make_alias: Any) -> None:
+    alias = make_alias("Arr", np.ndarray[tuple[Any, ...], np.dtype[_S]], type_params=(_S,))
+    assert expand_aliases(alias[np.float64]) == np.ndarray[tuple[Any, ...], np.dtype[np.float64]]
+    assert expand_aliases(int) is int
+
+
+def test_an_array_of_the_wrong_dtype_is_rejected() -> None:
+    doc = to_jsonable(
+        m.Scan(0.0, *(np.zeros(3),) * 2, np.ones(3, bool), np.zeros(3, np.uint8), 0, 1, 0)
+    )
+    doc["angles"] = encode_array(np.zeros(3, np.float32))
+    with pytest.raises(
+        CodecError, match=r"Scan\.angles: expected an array of float64, got float32"
+    ):
+        decode(m.Scan, doc)
+    doc["angles"] = encode_array(np.zeros(3))
+    doc["valid"] = encode_array(np.ones(3, np.uint8))
+    with pytest.raises(CodecError, match=r"Scan\.valid: expected an array of bool"):
+        decode(m.Scan, doc)

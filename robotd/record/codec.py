@@ -6,6 +6,11 @@ recorded message is also written as plain JSON: dataclass fields by name, numpy 
 ``{"dtype", "shape", "b64"}`` (little-endian bytes), enums by value, non-finite floats as the
 strings ``"nan"``, ``"inf"``, ``"-inf"`` (JSON has no literal for them). Decoding is driven by
 the dataclass's type hints, so the JSON stays readable in Foxglove's raw message panel.
+
+Type hints are taken for what they mean, not for how one Python and numpy spell them: a
+``type X[T] = ...`` alias (PEP 695; numpy ≥ 2.5 defines ``NDArray`` so on Python ≥ 3.12) is
+expanded to what it stands for before it is looked at, and an array comes back only with the
+dtype its hint names.
 """
 
 from __future__ import annotations
@@ -98,6 +103,69 @@ def _hints(cls: type[Any]) -> dict[str, Any]:
     return hints
 
 
+_MAX_ALIAS_DEPTH = 16
+
+
+def _is_type_alias(tp: Any) -> bool:
+    """A ``type X[T] = ...`` alias itself (``typing.TypeAliasType``, or typing_extensions' on
+    older Pythons). A subscripted alias is not one: it is a generic alias whose origin is."""
+    return (
+        not isinstance(tp, type)
+        and typing.get_origin(tp) is None
+        and hasattr(tp, "__value__")
+        and hasattr(tp, "__type_params__")
+    )
+
+
+def _substitute(value: Any, bound: dict[Any, Any]) -> Any:
+    params = getattr(value, "__parameters__", ())
+    if not params:
+        return value
+    try:
+        return value[tuple(bound[p] for p in params)]
+    except (KeyError, TypeError) as exc:
+        raise CodecError(f"cannot expand type alias {value!r}: {exc!r}") from None
+
+
+def expand_aliases(tp: Any) -> Any:
+    """``tp`` with any type alias at its top expanded (``NDArray[np.float64]`` spelled as a
+    PEP 695 alias becomes ``np.ndarray[Any, np.dtype[np.float64]]``); the arguments inside
+    are expanded when the decoder reaches them."""
+    for _ in range(_MAX_ALIAS_DEPTH):
+        origin = typing.get_origin(tp)
+        if _is_type_alias(tp):
+            tp = tp.__value__
+        elif origin is not None and _is_type_alias(origin):
+            params = origin.__type_params__
+            args = typing.get_args(tp)
+            if len(params) != len(args):
+                raise CodecError(f"type alias {tp!r}: {len(args)} arguments for {len(params)}")
+            tp = _substitute(origin.__value__, dict(zip(params, args, strict=True)))
+        else:
+            return tp
+    raise CodecError(f"type alias {tp!r} nested deeper than {_MAX_ALIAS_DEPTH}")
+
+
+def _array_scalar(tp: Any) -> type[np.generic] | None:
+    """The scalar type ``np.ndarray[shape, np.dtype[S]]`` names, if it names a concrete one."""
+    args = typing.get_args(tp)
+    if len(args) != 2:
+        return None
+    dtype_args = typing.get_args(expand_aliases(args[1]))
+    scalar = dtype_args[0] if len(dtype_args) == 1 else None
+    if isinstance(scalar, type) and issubclass(scalar, np.generic):
+        return scalar
+    return None
+
+
+def _decode_typed_array(tp: Any, doc: Any) -> np.ndarray[Any, Any]:
+    arr = decode_array(doc)
+    scalar = _array_scalar(tp)
+    if scalar is not None and not np.issubdtype(arr.dtype, scalar):
+        raise CodecError(f"expected an array of {scalar.__name__}, got {arr.dtype}")
+    return arr
+
+
 def _decode_float(doc: Any) -> float:
     if isinstance(doc, str) and doc in _NON_FINITE:
         return _NON_FINITE[doc]
@@ -108,6 +176,7 @@ def _decode_float(doc: Any) -> float:
 
 def from_jsonable(tp: Any, doc: Any) -> Any:
     """Rebuild a value of type ``tp`` from :func:`to_jsonable`'s output."""
+    tp = expand_aliases(tp)
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if tp is Any:
@@ -139,7 +208,7 @@ def from_jsonable(tp: Any, doc: Any) -> Any:
             raise CodecError(f"expected a string, got {doc!r}")
         return doc
     if origin is np.ndarray or tp is np.ndarray:
-        return decode_array(doc)
+        return _decode_typed_array(tp, doc)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         try:
             return tp(doc)
