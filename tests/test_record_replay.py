@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -99,6 +100,22 @@ class CountingMerge(Plugin):
             )
 
 
+class ProcessMerge(Plugin):
+    """Stands in for MergePlugin's use of ``ctx.in_process``: says which process is the
+    parent of the worker it ran in."""
+
+    name = "merge"
+
+    async def run(self, ctx: PluginContext) -> None:
+        peers = ctx.bus.subscribe(m.PEER_STATE, "queue", maxsize=100)
+        async for state in peers:
+            parent = await ctx.in_process(os.getppid)
+            ctx.bus.publish(
+                m.MERGE,
+                m.MergeResult(state.received, False, {}, {}, "similarity", str(parent), 0.0),
+            )
+
+
 async def live_run(robot: RobotConfig, make_ctx: Callable[..., PluginContext]) -> list[Path]:
     """A 'field run': sensors, the seeded SLAM and the recorder on one bus."""
     recorder = RecordPlugin(robot)
@@ -184,6 +201,17 @@ async def test_replay_with_merge_only_feeds_recorded_maps_and_peers(
     # peer states came at scans 5, 15, 25, 35; our first map at scan 10: fed in bus order
     assert [r.accepted for r in result.merges] == [False, True, True, True]
     assert result.unanswered == 0
+
+
+async def test_replay_never_forks_itself_for_process_work(recording: list[Path]) -> None:
+    """Merging runs in a process pool; a fork of the replay (which holds SLAM's and the
+    loop's threads) can deadlock, so the pool's workers come from a fork server."""
+    robot = read_config(recording[0])
+    result = await replay(read_messages(recording), robot, SeededSlam, ProcessMerge)
+    assert len(result.merges) == 4
+    parents = {r.order for r in result.merges}
+    assert all(p.isdigit() for p in parents)
+    assert str(os.getpid()) not in parents
 
 
 async def test_a_plugin_that_dies_stops_the_replay(recording: list[Path]) -> None:

@@ -25,6 +25,7 @@ import collections
 import concurrent.futures
 import json
 import math
+import multiprocessing
 import sys
 from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
@@ -110,6 +111,8 @@ class ReplayResult:
     scans: int = 0
     unanswered: int = 0
     """Peer states after which the merge plugin published nothing within the time allowed."""
+    recovered: list[str] = field(default_factory=list)
+    """What was recovered from files not closed (a daemon killed while recording)."""
 
     @property
     def recorded(self) -> list[tuple[float, Pose2D]]:
@@ -181,6 +184,17 @@ async def _status_for(statuses: Subscription[SlamStatus], stamp: float) -> SlamS
             return status
 
 
+def _started_process_pool() -> concurrent.futures.ProcessPoolExecutor:
+    """A one-process pool whose worker is up (starting it takes a second or more, which
+    belongs off the loop). Forkserver, as the daemon's: a fork of a process that holds the
+    loop's and numba's threads can deadlock (Python >= 3.12 warns of it)."""
+    pool = concurrent.futures.ProcessPoolExecutor(
+        1, mp_context=multiprocessing.get_context("forkserver")
+    )
+    pool.submit(int).result()
+    return pool
+
+
 async def replay(
     recording: Iterable[Any],
     robot: RobotConfig,
@@ -198,10 +212,12 @@ async def replay(
     merges = bus.subscribe(MERGE, "queue", maxsize=1 << 20, name="replay")
     threads = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="replay")
     pools: list[concurrent.futures.ProcessPoolExecutor] = []
+    if merge is not None:  # merging computes in a process: start it before the plugins
+        pools.append(await asyncio.to_thread(_started_process_pool))
 
     def processes() -> concurrent.futures.Executor:
         if not pools:
-            pools.append(concurrent.futures.ProcessPoolExecutor(1))
+            pools.append(_started_process_pool())
         return pools[0]
 
     plugins: list[asyncio.Task[None]] = []
@@ -310,6 +326,7 @@ def write_outputs(result: ReplayResult, out: Path) -> TrajectoryDiff:
         "max_rotation_rad": diff.max_rotation,
         "merges": len(result.merges),
         "unanswered_peer_states": result.unanswered,
+        "recovered_files": result.recovered,
         "map": None
         if result.final_map is None
         else {"width": result.final_map.width, "height": result.final_map.height},
@@ -368,9 +385,10 @@ def main(args: argparse.Namespace) -> int:
         robot = with_seed(robot, args.seed, args.out / "state")
         topics = {"scan", "odom", "pose", "slam_status", "map", "peer_state", "center", "frames"}
         progress = _Progress(count_messages(paths, "scan")) if slam else None
+        recording = read_messages(paths, topics)
         result = asyncio.run(
             replay(
-                read_messages(paths, topics),
+                recording,
                 robot,
                 slam,
                 merge,
@@ -384,6 +402,9 @@ def main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 78
+    result.recovered = recording.damage()
+    for line in result.recovered:
+        print(f"robotd replay: {line}", file=sys.stderr)
     diff = write_outputs(result, args.out)
     print(
         f"replayed {result.scans} scans, {len(result.merges)} merge results -> {args.out}\n"
