@@ -123,11 +123,14 @@ def sim_cases(run: Path, every: int) -> list[tuple[str, list[GridMap], dict[str,
     for name in names:
         maps[name] = []
         paths = sorted((run / name / "state" / "recordings").glob("*.mcap"))
-        for item in read_messages(paths, {"map", "center"}):
+        stream = read_messages(paths, {"map", "center"})
+        for item in stream:
             if isinstance(item.msg, OccupancyGrid):
                 maps[name].append(item.msg)
             elif isinstance(item.msg, SceneCenter) and name not in centres:
                 centres[name] = item.msg
+        for line in stream.damage():
+            print(f"{name}'s recording: {line}")
     out: list[tuple[str, list[GridMap], dict[str, object]]] = []
     for k, ref in enumerate(maps[names[0]][::every]):
         latest = [max((g for g in maps[n] if g.stamp <= ref.stamp), key=lambda g: g.stamp,

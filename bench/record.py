@@ -3,11 +3,15 @@
 
 Prints (1) the writer thread's time per message of each kind (median of batches), and the
 CPU share that implies at those rates; (2) a real-time run of the record plugin on an
-event loop, measured side by side with the same traffic and no recorder: process CPU
-seconds per wall second with and without, and the event loop's worst lag. The machine is
-shared and noisy: figures vary from run to run.
+event loop, measured side by side with the same traffic and no recorder, and with the
+recorder flushing its chunk every ``record.flush_s`` (0.5 s, the default) and practically
+never (10 s): process CPU seconds per wall second, the event loop's worst lag and the
+file's growth; (3) what a SIGKILL loses: a real daemon recording traffic at those rates
+(``tests/_record_data.py``) is killed after a random 3-10 s, ``--kills`` times, and the
+file it leaves is read back: kill time minus the delivery time of the last message
+recovered (median and worst). The machine is shared and noisy: figures vary from run to run.
 
-    /work/venv/bin/python bench/record.py [--seconds 20]
+    .venv/bin/python bench/record.py [--seconds 20] [--kills 9]
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ import argparse
 import asyncio
 import concurrent.futures
 import datetime as dt
+import random
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -25,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from robotd import messages as m
 from robotd.bus import Bus
 from robotd.config import RobotConfig, parse_config
@@ -32,7 +40,9 @@ from robotd.frames import Pose2D
 from robotd.plugins import PluginContext, get_logger
 from robotd.record.convert import epoch_offset
 from robotd.record.plugin import Recorder, RecordPlugin
+from robotd.record.reader import read_messages
 from robotd.record.sink import BusItem
+from tests._record_data import kill_mid_recording
 
 SCAN_HZ, ODOM_HZ, MAP_PERIOD_S = 5.5, 50.0, 5.0
 
@@ -58,9 +68,13 @@ def make_odom(k: int) -> m.Odometry:
     return m.Odometry(k / ODOM_HZ, Pose2D(0.001 * k, 0.0, 0.0005 * k), 0.1, 0.05)
 
 
-def robot(directory: Path) -> RobotConfig:
+def robot(directory: Path, flush_s: float = 0.5) -> RobotConfig:
     return parse_config(
-        {"name": "bench", "state_dir": str(directory), "record": {"directory": "rec"}},
+        {
+            "name": "bench",
+            "state_dir": str(directory),
+            "record": {"directory": "rec", "flush_s": flush_s},
+        },
         environ={},
     )
 
@@ -68,7 +82,7 @@ def robot(directory: Path) -> RobotConfig:
 def per_item(directory: Path) -> dict[str, float]:
     """Median seconds the writer spends on one message of each kind."""
     rng = np.random.default_rng(0)
-    rec = Recorder(robot(directory), epoch_offset(), dt.datetime.now(dt.UTC))
+    rec = Recorder(robot(directory), epoch_offset(), dt.datetime.now(dt.UTC), get_logger("record"))
     rec.open()
     kinds: dict[str, Callable[[int], Any]] = {
         "scan": lambda i: make_scan(i, rng),
@@ -93,14 +107,17 @@ def per_item(directory: Path) -> dict[str, float]:
     return out
 
 
-async def realtime(directory: Path, seconds: float, with_recorder: bool) -> tuple[float, float]:
-    """(CPU seconds per wall second, worst loop lag in s) for paced daemon-rate traffic."""
+async def realtime(
+    directory: Path, seconds: float, flush_s: float | None
+) -> tuple[float, float, int]:
+    """(CPU seconds per wall second, worst loop lag in s, bytes recorded) for paced
+    daemon-rate traffic; no recorder if ``flush_s`` is None."""
     bus = Bus()
-    r = robot(directory)
+    r = robot(directory, flush_s or 0.5)
     threads = concurrent.futures.ThreadPoolExecutor(2)
     ctx = PluginContext("record", bus, r, get_logger("record"), threads, lambda: threads)
     task = None
-    if with_recorder:
+    if flush_s is not None:
         plugin = RecordPlugin(r)
         task = asyncio.create_task(plugin.run(ctx))
         await plugin.subscribed.wait()
@@ -129,12 +146,30 @@ async def realtime(directory: Path, seconds: float, with_recorder: bool) -> tupl
         await asyncio.gather(task, return_exceptions=True)
     cpu = time.process_time() - cpu0
     threads.shutdown()
-    return cpu / wall, lag
+    size = sum(f.stat().st_size for f in (directory / "rec").glob("*.mcap"))
+    return cpu / wall, lag, size
+
+
+def kill_losses(kills: int, seed: int = 0) -> list[float]:
+    """Seconds between SIGKILL and the delivery of the last message read back, per kill."""
+    rng = random.Random(seed)
+    losses = []
+    for _ in range(kills):
+        with tempfile.TemporaryDirectory() as tmp:
+            killed = kill_mid_recording(Path(tmp), rng.randint(17, 55))
+            stream = read_messages(killed.files)
+            last = max((r.recv for r in stream), default=None)
+            if last is None:
+                print(f"  nothing recovered: {stream.damage()}")
+                continue
+            losses.append(killed.killed_at - last)
+    return losses
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--kills", type=int, default=9)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         costs = per_item(Path(tmp) / "a")
@@ -144,19 +179,27 @@ def main() -> None:
         rates = {"scan": SCAN_HZ, "odom": ODOM_HZ, "pose": SCAN_HZ, "map": 1 / MAP_PERIOD_S}
         share = sum(costs[n] * rates[n] for n in rates)
         print(f"implied writer CPU share at daemon rates: {100 * share:.2f} % of one core")
-        base, base_lag = asyncio.run(realtime(Path(tmp) / "b", args.seconds, False))
-        rec, rec_lag = asyncio.run(realtime(Path(tmp) / "c", args.seconds, True))
-        files = sorted((Path(tmp) / "c" / "rec").glob("*.mcap"))
-        size = sum(f.stat().st_size for f in files)
-        print(f"real-time run, {args.seconds:.0f} s each, same traffic:")
-        print(
-            f"  without recorder: {100 * base:6.2f} % CPU, worst loop lag {base_lag * 1e3:6.1f} ms"
-        )
-        print(f"  with recorder:    {100 * rec:6.2f} % CPU, worst loop lag {rec_lag * 1e3:6.1f} ms")
-        print(f"  recorder's share: {100 * (rec - base):6.2f} % of one core")
-        rate = size / args.seconds
-        print(f"  file growth: {rate / 1024:.1f} KiB/s ({rate * 3600 / 2**20:.0f} MiB/h)")
-        print("(shared, noisy machine: compare the two lines of one run, not across runs)")
+        print(f"real-time runs, {args.seconds:.0f} s each, same traffic:")
+        base = None
+        for label, flush_s in (("no recorder", None), ("flush 10 s", 10.0), ("flush 0.5 s", 0.5)):
+            directory = Path(tmp) / label.replace(" ", "_")
+            cpu, lag, size = asyncio.run(realtime(directory, args.seconds, flush_s))
+            base = cpu if base is None else base
+            rate = size / args.seconds
+            print(
+                f"  {label:12s} {100 * cpu:6.2f} % CPU (recorder {100 * (cpu - base):5.2f} %), "
+                f"worst loop lag {lag * 1e3:6.1f} ms, file {rate / 1024:6.1f} KiB/s "
+                f"({rate * 3600 / 2**20:5.0f} MiB/h)"
+            )
+    if args.kills:
+        losses = kill_losses(args.kills)
+        if losses:
+            print(
+                f"SIGKILL of a recording daemon, {len(losses)} kills: data lost (kill time - "
+                f"last message read back) median {statistics.median(losses):.3f} s, "
+                f"worst {max(losses):.3f} s"
+            )
+    print("(shared, noisy machine: compare the lines of one run, not across runs)")
 
 
 if __name__ == "__main__":

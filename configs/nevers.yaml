@@ -2,6 +2,8 @@
 # Check with: robotd config check configs/nevers.yaml
 name: nevers
 state_dir: /var/lib/robotd
+# robotd's default pipeline, and the recorder
+pipeline: [kobuki, rplidar, slam, safety, center, nav, planner, ctl, peers, merge, record]
 devices:
   lidar:
     port: /dev/rplidar        # udev rule deploy/99-robotd.rules
@@ -30,5 +32,10 @@ net:
 merge:
   method: similarity
   roi_size: 5.7
+record:
+  directory: recordings       # under state_dir
+  max_file_mb: 256            # rotated at this size
+  max_total_mb: 16384         # oldest files removed first: about 3 days at about 200 MiB/h
+  flush_s: 0.5                # a SIGKILL loses about this much of the newest data
 log:
   level: info

@@ -1,17 +1,34 @@
-"""Synthetic bus traffic for the record tests: a robot driving a slow arc past walls."""
+"""Synthetic bus traffic for the record tests: a robot driving a slow arc past walls.
+
+:func:`drive` publishes a run as fast as the loop allows; :class:`TrafficPlugin` publishes
+one at the daemon's rates inside a real ``robotd`` process (loaded through an entry point,
+as a third-party plugin is: :func:`traffic_daemon`), so that a test or a bench can kill that
+process with SIGKILL in the middle of a recording.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from robotd import messages as m
 from robotd.bus import Bus, Topic
 from robotd.frames import FrameTree, Pose2D
+from robotd.plugins import ENTRY_POINT_GROUP, Plugin, PluginContext
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SCAN_N = 360
 
@@ -79,3 +96,112 @@ async def drive(bus: Bus, scans: int = 60, seed: int = 0) -> Counter[str]:
             pub(m.SAFETY, m.SafetyEvent(s.stamp, "bumper", "left"))
         await asyncio.sleep(0)
     return sent
+
+
+START_TIMEOUT_S = 120.0
+ODOM_PER_SCAN = 9
+"""Odometry at 50 Hz, scans at 5.5 Hz."""
+ODOM_PERIOD_S = 0.02
+MAP_EVERY = 11
+"""A map (and a peer's state) every 11 scans, about every 2 s."""
+
+
+def traffic_scan(i: int, stamp: float) -> m.Scan:
+    """Scan ``i`` of a traffic run: its samples depend on ``i`` alone, so a test can
+    rebuild every scan it expects back."""
+    s = scan(i, np.random.default_rng(i))
+    return m.Scan(stamp, s.angles, s.ranges, s.valid, s.quality, 0.15, 12.0, 0.18)
+
+
+class TrafficPlugin(Plugin):
+    """Publishes scans, odometry, poses, maps and peer states at the daemon's rates, stamped
+    with ``time.monotonic()``, and prints ``scan I STAMP`` to stdout after each scan."""
+
+    name = "traffic"
+
+    async def run(self, ctx: PluginContext) -> None:
+        bus = ctx.bus
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        k = 0
+        while True:
+            now = time.monotonic()
+            bus.publish(m.ODOM, odom(k, now))
+            if k % ODOM_PER_SCAN == 0:
+                i = k // ODOM_PER_SCAN
+                bus.publish(m.SCAN, traffic_scan(i, now))
+                bus.publish(m.POSE, m.PoseStamped(now, Pose2D(0.01 * i, 0.0, 0.01 * i)))
+                if i % MAP_EVERY == 0:
+                    rng = np.random.default_rng(i)
+                    bus.publish(m.MAP, grid(now, i, rng))
+                    state = m.PeerState(
+                        "nevers", now, i, (0.5, 0.5), Pose2D(), None, grid(now, i, rng)
+                    )
+                    bus.publish(m.PEER_STATE, state)
+                print(f"scan {i} {now!r}", flush=True)
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * ODOM_PERIOD_S - loop.time()))
+
+
+def traffic_daemon(directory: Path, **record: Any) -> tuple[list[str], dict[str, str]]:
+    """The command line and environment of a real ``robotd`` daemon whose pipeline is the
+    traffic plugin and the recorder (files in ``directory/state/recordings``)."""
+    site = directory / "site"
+    dist = site / "robotd_traffic-0.dist-info"
+    dist.mkdir(parents=True, exist_ok=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: robotd-traffic\nVersion: 0\n")
+    (dist / "entry_points.txt").write_text(
+        f"[{ENTRY_POINT_GROUP}]\ntraffic = tests._record_data:TrafficPlugin\n"
+    )
+    config = {
+        "name": "lyon",
+        "state_dir": str(directory / "state"),
+        "pipeline": ["traffic", "record"],
+        "critical": [],
+        "record": record,
+    }
+    path = directory / "robot.yaml"
+    path.write_text(yaml.safe_dump(config))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    env.pop("NOTIFY_SOCKET", None)
+    cmd = [sys.executable, "-m", "robotd", "--config", str(path), "--log-format", "json"]
+    return cmd, env
+
+
+@dataclass(frozen=True)
+class Killed:
+    state_dir: Path
+    files: list[Path]
+    published_scans: int
+    killed_at: float
+
+
+def kill_mid_recording(directory: Path, after_scans: int, **record: Any) -> Killed:
+    """Run :func:`traffic_daemon`, SIGKILL it once it has published ``after_scans`` scans
+    (and noted the time), and list the files it left."""
+    cmd, env = traffic_daemon(directory, **record)
+    with (directory / "daemon.log").open("wb") as log:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, env=env, cwd=ROOT)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + START_TIMEOUT_S
+    published = 0
+    try:
+        while published < after_scans:
+            line = proc.stdout.readline().decode()
+            if not line:
+                log_text = (directory / "daemon.log").read_text()[-2000:]
+                raise RuntimeError(f"the daemon ended before it was killed: {log_text}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"fewer than {after_scans} scans in {START_TIMEOUT_S} s")
+            if line.startswith("scan "):
+                published = int(line.split()[1]) + 1
+        killed_at = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()
+    if proc.returncode != -signal.SIGKILL:
+        raise RuntimeError(f"the daemon ended with {proc.returncode}, not by SIGKILL")
+    files = sorted((directory / "state" / "recordings").glob("*.mcap"))
+    return Killed(directory / "state", files, published, killed_at)

@@ -3,24 +3,39 @@
 from __future__ import annotations
 
 import asyncio
+import datetime as dt
 import json
+import os
 import random
+import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 import structlog
+import structlog.testing
 from mcap.reader import make_reader
 
-from robotd.config import ConfigError, RobotConfig
+from robotd.config import DEFAULT_PIPELINE, ConfigError, RobotConfig, load_config
 from robotd.plugins import PluginContext, load_plugin
 from robotd.record.codec import to_jsonable
 from robotd.record.logs import forward_to_recorders
-from robotd.record.plugin import CONFIG_ATTACHMENT, METADATA_NAME, RecordPlugin
+from robotd.record.plugin import (
+    CONFIG_ATTACHMENT,
+    MB,
+    METADATA_NAME,
+    Recorder,
+    RecordPlugin,
+    oldest_to_remove,
+    stored_recordings,
+)
 from robotd.record.reader import read_config, read_messages
-from robotd.record.sink import KNOWN_TOPICS
-from tests._record_data import drive
+from robotd.record.sink import KNOWN_TOPICS, BusItem, SinkWorker
+from tests._record_data import ROOT, drive, scan
 
 Ctx = Callable[..., PluginContext]
 
@@ -199,3 +214,127 @@ def test_unknown_topic_is_a_config_error(robot_config: Callable[..., RobotConfig
 def test_builtin_names_load() -> None:
     assert load_plugin("record") is RecordPlugin
     assert load_plugin("live").name == "live"
+
+
+def stored(tmp_path: Path, name: str, size: int, age_s: float) -> Path:
+    path = tmp_path / name
+    path.write_bytes(b"\0" * size)
+    t = time.time() - age_s
+    os.utime(path, (t, t))
+    return path
+
+
+def test_oldest_recordings_are_removed_first_until_the_rest_fit(tmp_path: Path) -> None:
+    files = [
+        stored(tmp_path, "lyon-20240101T000000Z-000.mcap", 300, age_s=500),
+        stored(tmp_path, "lyon-20240101T000000Z-001.mcap", 300, age_s=400),
+        stored(tmp_path, "lyon-20240102T000000Z.2-000.mcap", 300, age_s=300),
+        stored(tmp_path, "nevers-20240103T000000Z-000.mcap", 300, age_s=300),  # same mtime
+        stored(tmp_path, "lyon-20240104T000000Z-000.mcap", 300, age_s=100),
+    ]
+    stored(tmp_path, "best-run-ever.mcap", 10_000, age_s=10_000)  # not the recorder's
+    stored(tmp_path, "lyon-20240101T000000Z-000.txt", 10_000, age_s=10_000)
+    found = stored_recordings(tmp_path)
+    assert sorted(f.path for f in found) == sorted(files)
+    remove = oldest_to_remove(found, 700)
+    assert [f.path for f in remove] == files[:3]
+    assert oldest_to_remove(found, 1500) == []
+    assert [f.path for f in oldest_to_remove(found, 0)] == files
+
+
+async def test_recording_keeps_under_the_total_cap_removing_the_oldest(
+    robot_config: Callable[..., RobotConfig], make_ctx: Ctx, tmp_path: Path, recorded_logs: None
+) -> None:
+    directory = tmp_path / "rec"
+    directory.mkdir()
+    earlier = [
+        stored(directory, f"lyon-20240101T00000{i}Z-000.mcap", 60_000, age_s=1000 - i)
+        for i in range(4)
+    ]
+    foreign = stored(directory, "keep-me.mcap", 500_000, age_s=5000)
+    cap_mb, file_mb = 0.35, 0.1
+    robot = robot_config(
+        record={"directory": str(directory), "max_file_mb": file_mb, "max_total_mb": cap_mb}
+    )
+    with structlog.testing.capture_logs() as logged:
+        plugin, _ = await record(robot, make_ctx, scans=120)
+    assert plugin.recorder is not None
+    recorder = plugin.recorder
+    assert len(recorder.files) >= 5
+    left = {f.path for f in stored_recordings(directory)}
+    assert not left & set(earlier)  # the earlier runs went first
+    assert foreign.exists()
+    assert recorder.files[-1] in left
+    assert recorder.files[-2] in left
+    gone = set(earlier) | (set(recorder.files) - left)
+    assert recorder.removed_files == len(gone)
+    total = sum(f.size for f in stored_recordings(directory))
+    assert total <= cap_mb * MB + 16 * 1024  # the last file's summary, written on close
+    removals = [e for e in logged if e["event"] == "recording removed to stay under the cap"]
+    assert sorted(e["file"] for e in removals) == sorted(p.name for p in gone)
+    assert [e["removed"] for e in removals] == list(range(1, len(gone) + 1))
+
+
+def test_a_chunk_goes_to_disk_once_its_oldest_message_is_flush_s_old(
+    robot_config: Callable[..., RobotConfig], tmp_path: Path
+) -> None:
+    robot = robot_config(record={"directory": str(tmp_path / "rec"), "flush_s": 5.0})
+    recorder = Recorder(robot, 0.0, dt.datetime.now(dt.UTC), structlog.get_logger())
+    recorder.open()
+    try:
+        rng = np.random.default_rng(0)
+        for i in range(5):
+            recorder.handle(BusItem(i + 1, "scan", scan(i, rng), float(i)))
+        assert recorder.flush_if_due() is False  # the first is not 5 s old yet
+        stream = read_messages(recorder.files)
+        assert list(stream) == []
+        assert "cut off" in stream.damage()[0]
+        assert recorder.flush_if_due(time.monotonic() + 5.0) is True
+        assert recorder.flush_if_due(time.monotonic() + 10.0) is False  # nothing new
+        assert [r.seq for r in read_messages(recorder.files)] == [1, 2, 3, 4, 5]
+    finally:
+        recorder.close()
+    stream = read_messages(recorder.files)
+    assert len(list(stream)) == 5
+    assert stream.damage() == []
+    assert stream.files[0].complete
+
+
+def test_the_idle_writer_thread_flushes() -> None:
+    calls = threading.Semaphore(0)
+    worker = SinkWorker(lambda item: None, idle=calls.release, idle_s=0.01)
+    thread = threading.Thread(target=worker.run)
+    thread.start()
+    try:
+        assert calls.acquire(timeout=30)
+        assert calls.acquire(timeout=30)
+    finally:
+        worker.stop()
+        thread.join()
+
+
+@pytest.mark.parametrize(
+    ("record", "message"),
+    [
+        ({"max_file_mb": 256, "max_total_mb": 400}, "must hold at least two files"),
+        ({"flush_s": 0}, "greater than 0"),
+        ({"flush_s": 60}, "less than or equal to 10"),
+        ({"max_total_mb": float("inf")}, "finite number"),
+        ({"max_file_mb": float("nan")}, "finite number"),
+    ],
+)
+def test_record_settings_that_cannot_work_are_config_errors(
+    robot_config: Callable[..., RobotConfig], record: dict[str, Any], message: str
+) -> None:
+    with pytest.raises(ConfigError, match=message):
+        robot_config(record=record)
+
+
+@pytest.mark.parametrize("name", ["lyon", "nevers", "auckland"])
+def test_shipped_robots_record_under_a_cap(name: str) -> None:
+    robot = load_config(ROOT / "configs" / f"{name}.yaml")
+    # the default pipeline and the recorder: a plugin added to the default needs adding here
+    assert robot.pipeline == [*DEFAULT_PIPELINE, "record"]
+    record = robot.record
+    assert record.max_total_mb >= 2 * record.max_file_mb
+    assert record.flush_s <= 1.0  # a SIGKILL loses at most about this much

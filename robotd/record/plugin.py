@@ -4,6 +4,11 @@ Each file opens with the robot's config (attachment ``robotd.yaml``) and a ``rob
 metadata record, so a file on its own says which robot, which settings and which clock
 offset produced it. Conversion and writing run on a thread of the plugin's own (the SDK
 compresses chunks synchronously); the event loop only enqueues.
+
+A robot runs for weeks and may be killed at any moment, so: the open chunk is written out
+at least every ``record.flush_s`` (a SIGKILL loses about that much, and the reader
+recovers the rest by streaming, :mod:`robotd.record.reader`), and before each file is
+opened the oldest recordings are removed until everything fits in ``record.max_total_mb``.
 """
 
 from __future__ import annotations
@@ -13,7 +18,10 @@ import concurrent.futures
 import dataclasses
 import datetime as dt
 import itertools
+import re
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +52,10 @@ MIN_CHUNK = 16 * 1024
 MAX_CHUNK = 1024 * 1024
 STOP_TIMEOUT_S = 30.0
 REPORT_PERIOD_S = 10.0
+MB = 1024 * 1024
+RECORDING_NAME = re.compile(r"^.+-\d{8}T\d{6}Z(\.\d+)?-\d{3}\.mcap$")
+"""How the recorder names its files (``ROBOT-YYYYmmddTHHMMSSZ[.N]-NNN.mcap``): the only
+files retention removes."""
 
 
 def config_yaml(robot: RobotConfig) -> bytes:
@@ -72,31 +84,79 @@ def check_topics(names: list[str]) -> None:
         raise ConfigError([f"record.topics: unknown topics {unknown} (known: {known})"])
 
 
+@dataclass(frozen=True, slots=True)
+class StoredFile:
+    path: Path
+    size: int
+    mtime: float
+
+
+def oldest_to_remove(files: Sequence[StoredFile], budget: int) -> list[StoredFile]:
+    """The files to remove, oldest first (last written; then by name), so that the rest
+    take at most ``budget`` bytes: the newest data is what a robot's owner wants."""
+    total = sum(f.size for f in files)
+    remove = []
+    for f in sorted(files, key=lambda f: (f.mtime, f.path.name)):
+        if total <= budget:
+            break
+        remove.append(f)
+        total -= f.size
+    return remove
+
+
+def stored_recordings(directory: Path) -> list[StoredFile]:
+    """The recorder's files in ``directory`` (named as it names them), with size and mtime."""
+    out = []
+    for path in directory.glob("*.mcap"):
+        if not RECORDING_NAME.match(path.name):
+            continue
+        try:
+            st = path.stat()
+        except FileNotFoundError:  # removed meanwhile
+            continue
+        out.append(StoredFile(path, st.st_size, st.st_mtime))
+    return out
+
+
 class Recorder:
     """The MCAP files of one run (used by the writer thread only).
 
-    Rotation: the SDK holds a chunk in memory until it reaches ``chunk_size``, so the file
-    on disk lags the data. The recorder adds an estimate of what it wrote since the file last
-    grew, and of the next message, and starts a new file before the sum would pass
-    ``max_bytes``: files stay under the limit unless one message alone is larger.
+    Rotation: the SDK holds a chunk in memory until it reaches ``chunk_size`` or is flushed,
+    so the file on disk lags the data. The recorder adds an estimate of what it wrote since
+    the file last grew, and of the next message, and starts a new file before the sum would
+    pass ``max_bytes``: files stay under the limit unless one message alone is larger.
+
+    Flushing: a chunk is written out once its oldest message is ``flush_s`` old (checked
+    after each message, and by the writer thread when it is idle, :meth:`flush_if_due`).
+    Retention: :meth:`open` first removes the oldest recordings in the directory (this
+    run's and earlier runs') until the others and one full file fit in ``max_total_bytes``.
     """
 
-    def __init__(self, robot: RobotConfig, offset: float, started: dt.datetime) -> None:
+    def __init__(self, robot: RobotConfig, offset: float, started: dt.datetime, log: Any) -> None:
         self.robot = robot
-        self.directory = robot.resolve(robot.record.directory)
-        self.max_bytes = int(robot.record.max_file_mb * 1024 * 1024)
+        settings = robot.record
+        self.directory = robot.resolve(settings.directory)
+        self.max_bytes = int(settings.max_file_mb * MB)
+        self.max_total_bytes = int(settings.max_total_mb * MB)
+        self.flush_s = settings.flush_s
         self.chunk_size = max(MIN_CHUNK, min(MAX_CHUNK, self.max_bytes // 8))
         self.offset = offset
         self.started = started
+        self.log = log
         self.context = foxglove.Context()
         self.channels = ChannelWriter(self.context, offset)
         self.files: list[Path] = []
+        self.removed_files = 0
+        self.removed_bytes = 0
+        """Recordings removed to keep the total cap (since this recorder started)."""
         self._writer: Any = None
         self._config = config_yaml(robot)
         self._stem = f"{robot.name}-{started.strftime('%Y%m%dT%H%M%SZ')}"
         self._size = 0
         self._unflushed = 0
         self._messages = 0
+        self._pending_since: float | None = None
+        """When the oldest message not yet on disk was written (None: all are)."""
 
     @property
     def path(self) -> Path | None:
@@ -112,8 +172,32 @@ class Recorder:
             path = self.directory / f"{self._stem}-{index:03d}.mcap"
         return path
 
+    def make_room(self) -> None:
+        """Remove the oldest recordings until the rest and one full new file fit the cap;
+        one log line per file removed."""
+        stored = stored_recordings(self.directory)
+        for f in oldest_to_remove(stored, self.max_total_bytes - self.max_bytes):
+            try:
+                f.path.unlink()
+            except FileNotFoundError:
+                continue
+            except OSError as exc:  # the recording goes on; the cap is exceeded, say so
+                self.log.warning("cannot remove an old recording", file=str(f.path), error=str(exc))
+                continue
+            self.removed_files += 1
+            self.removed_bytes += f.size
+            self.log.info(
+                "recording removed to stay under the cap",
+                file=f.path.name,
+                mb=round(f.size / MB, 1),
+                max_total_mb=self.robot.record.max_total_mb,
+                removed=self.removed_files,
+                removed_mb=round(self.removed_bytes / MB, 1),
+            )
+
     def open(self) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
+        self.make_room()
         path = self._next_path()
         # compression on this thread only: the netbook has two cores and SLAM needs them
         options = MCAPWriteOptions(chunk_size=self.chunk_size, profile="", compression_threads=0)
@@ -136,11 +220,13 @@ class Recorder:
                 "epoch_offset": repr(self.offset),
             },
         )
+        self._writer.flush()  # the config is on disk before the first message
         self.files.append(path)
         self.channels.new_file()
         self._size = path.stat().st_size
         self._unflushed = 0
         self._messages = 0
+        self._pending_since = None
 
     def close(self) -> None:
         if self._writer is not None:
@@ -152,8 +238,27 @@ class Recorder:
         if self._messages and self._size + self._unflushed + est >= self.max_bytes:
             self.close()
             self.open()
+            self.log.info("recording rotated", file=str(self.files[-1]), index=len(self.files) - 1)
+        now = time.monotonic()
         self.channels.write(item)
         self._messages += 1
+        if self._pending_since is None:
+            self._pending_since = now
+        if not self.flush_if_due(now):
+            self._grown(est)
+
+    def flush_if_due(self, now: float | None = None) -> bool:
+        """Write the open chunk out if its oldest message is ``flush_s`` old; True if so."""
+        if self._pending_since is None or self._writer is None:
+            return False
+        if (time.monotonic() if now is None else now) - self._pending_since < self.flush_s:
+            return False
+        self._writer.flush()
+        self._pending_since = None
+        self._grown(0)
+        return True
+
+    def _grown(self, est: int) -> None:
         size = self.files[-1].stat().st_size
         if size != self._size:  # a chunk went to disk
             self._size, self._unflushed = size, 0
@@ -184,8 +289,13 @@ class RecordPlugin(Plugin):
     async def run(self, ctx: PluginContext) -> None:
         started = dt.datetime.now(dt.UTC)
         seq = itertools.count(1)
-        recorder = self.recorder = Recorder(self.robot, epoch_offset(), started)
-        worker = self.worker = SinkWorker(recorder.handle, self.settings.queue_size)
+        recorder = self.recorder = Recorder(self.robot, epoch_offset(), started, ctx.log)
+        worker = self.worker = SinkWorker(
+            recorder.handle,
+            self.settings.queue_size,
+            idle=recorder.flush_if_due,
+            idle_s=self.settings.flush_s / 4,
+        )
         subs = [
             ctx.bus.subscribe(
                 KNOWN_TOPICS[name], "queue", maxsize=256, name="record", replay_latest=True

@@ -187,11 +187,21 @@ class SinkWorker:
     The event loop only enqueues (``submit`` never blocks); when the worker falls behind, the
     oldest items are dropped and counted, so a slow disk costs history, never the loop. The
     owner runs :meth:`run` in a dedicated one-thread executor and awaits it, so an error in
-    the worker surfaces in the plugin's ``run``.
+    the worker surfaces in the plugin's ``run``. ``idle`` is called on that thread whenever
+    no item came for ``idle_s`` (the recorder writes its chunk out then).
     """
 
-    def __init__(self, handle: Callable[[Item], None], maxsize: int = 4096) -> None:
+    def __init__(
+        self,
+        handle: Callable[[Item], None],
+        maxsize: int = 4096,
+        *,
+        idle: Callable[[], object] | None = None,
+        idle_s: float = 0.1,
+    ) -> None:
         self._handle = handle
+        self._idle = idle
+        self._idle_s = idle_s
         self._queue: queue.Queue[Item | None] = queue.Queue(maxsize)
         self._lock = threading.Lock()
         self.drops = 0
@@ -219,8 +229,14 @@ class SinkWorker:
 
     def run(self) -> None:
         """The worker loop (blocking): handle items until :meth:`stop`."""
+        timeout = None if self._idle is None else self._idle_s
         while True:
-            item = self._queue.get()
+            try:
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                if self._idle is not None:
+                    self._idle()
+                continue
             if item is None:
                 return
             self._handle(item)

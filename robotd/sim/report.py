@@ -67,6 +67,8 @@ class Recording:
     center: SceneCenter | None = None
     peers: dict[str, PeerState] = field(default_factory=dict)
     error: str = ""
+    recovered: list[str] = field(default_factory=list)
+    """What was recovered from files the daemon did not close (killed while recording)."""
 
 
 def read_recording(state_dir: Path) -> Recording:
@@ -75,9 +77,10 @@ def read_recording(state_dir: Path) -> Recording:
     if not paths:
         rec.error = f"no recording under {state_dir / 'recordings'}"
         return rec
+    topics = {"pose", "merge", "map", "center", "peer_state", "nav_status"}
+    stream = read_messages(paths, topics)
     try:
-        topics = {"pose", "merge", "map", "center", "peer_state", "nav_status"}
-        for item in read_messages(paths, topics):
+        for item in stream:
             msg = item.msg
             if isinstance(msg, NavStatus):
                 if rec.moving_since is None and msg.state is NavState.MOVING:
@@ -97,6 +100,7 @@ def read_recording(state_dir: Path) -> Recording:
                 rec.peers[msg.name] = msg
     except RecordingError as exc:
         rec.error = str(exc)
+    rec.recovered = stream.damage()
     return rec
 
 
@@ -205,6 +209,7 @@ def write_report(
         robots[run.name] = {
             "exit_code": run.exit_code,
             "recording_error": rec.error or None,
+            "recording_recovered": rec.recovered,
             "slam": slam_errors(truth, run.index, rec.poses),
             "moving_since_s": None if rec.moving_since is None else rec.moving_since - since,
             "merge": merge_stats(truth, run.index, names, rec.merges, rec.moving_since or since),
@@ -337,6 +342,14 @@ def render_markdown(report: dict[str, Any]) -> str:
         "(each robot's final merged map, report colour scheme, Fig. 3.15).",
         "",
     ]
+    notes = [
+        f"- {name}: {line}"
+        for name, r in report["robots"].items()
+        for line in ([r["recording_error"]] if r.get("recording_error") else [])
+        + r.get("recording_recovered", [])
+    ]
+    if notes:
+        lines += ["## Recordings", "", *notes, ""]
     return "\n".join(lines)
 
 
