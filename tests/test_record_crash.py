@@ -82,3 +82,20 @@ async def test_the_sim_report_reads_the_killed_file(killed: Killed) -> None:
     assert rec.last_map is not None
     [note] = rec.recovered
     assert "not closed (cut off" in note
+
+
+def test_a_damaged_chunk_ends_the_read_there_and_says_so(killed: Killed, tmp_path: Path) -> None:
+    [path] = killed.files
+    whole = list(read_messages(killed.files))
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 64] = bytes(64)  # zeros over part of a compressed chunk
+    damaged = tmp_path / path.name
+    damaged.write_bytes(bytes(data))
+    stream = read_messages([damaged])
+    back = list(stream)
+    [status] = stream.files
+    assert "damaged after byte" in status.problem
+    assert status.read_bytes < middle
+    assert 0 < len(back) < len(whole)
+    assert [r.seq for r in back] == [r.seq for r in whole[: len(back)]]

@@ -63,10 +63,11 @@ class FileRead:
     complete: bool = False
     """Read up to its footer: the recorder closed it."""
     problem: str = ""
-    """Why reading stopped before the footer."""
+    """Why reading stopped before the footer: ``not closed (cut off ...)`` for a file whose
+    writer was killed, ``damaged after byte N (...)`` for bytes that do not parse."""
 
     def describe(self) -> str:
-        """One line saying what was recovered from a file that was not closed."""
+        """One line saying what was recovered from a file not read to its end."""
         if self.complete:
             return f"{self.path.name}: complete, {self.messages} messages"
         span = (
@@ -76,7 +77,7 @@ class FileRead:
         )
         lost = self.size - self.read_bytes
         return (
-            f"{self.path.name}: not closed ({self.problem}); recovered {self.messages} "
+            f"{self.path.name}: {self.problem}; recovered {self.messages} "
             f"messages{span} from {self.read_bytes} of {self.size} bytes "
             f"({lost} unreadable at the end)"
         )
@@ -117,7 +118,7 @@ def _records(path: Path, status: FileRead) -> Iterator[Any]:
         head = f.read(len(MAGIC))
         if head != MAGIC:
             if MAGIC.startswith(head):  # empty, or cut off inside the magic
-                status.problem = "cut off before its first record"
+                status.problem = "not closed (cut off before its first record)"
                 return
             raise RecordingError(f"{path}: cannot read: not an MCAP file")
         f.seek(0)
@@ -147,8 +148,8 @@ def _problem(exc: BaseException, offset: int) -> str:
     # The writer starts a chunk with a placeholder length it fills in when the chunk is
     # done: an unfinished chunk claims more bytes than the file has.
     if isinstance(exc, EndOfFile | RecordLengthLimitExceeded):
-        return f"cut off in the record after byte {offset}"
-    return f"damaged after byte {offset}: {type(exc).__name__}: {exc}"[:200]
+        return f"not closed (cut off in the record after byte {offset})"
+    return f"damaged after byte {offset} ({type(exc).__name__}: {str(exc)[:120]})"
 
 
 def read_config(path: Path) -> RobotConfig:
