@@ -32,6 +32,7 @@ from foxglove.mcap import MCAPWriteOptions
 
 from robotd import __version__
 from robotd.config import ConfigError, RobotConfig
+from robotd.log import Throttle
 from robotd.messages import OccupancyGrid
 from robotd.plugins import Plugin, PluginContext
 from robotd.record import logs
@@ -52,6 +53,7 @@ MIN_CHUNK = 16 * 1024
 MAX_CHUNK = 1024 * 1024
 STOP_TIMEOUT_S = 30.0
 REPORT_PERIOD_S = 10.0
+DROPS_LOG_PERIOD_S = 60.0
 MB = 1024 * 1024
 RECORDING_NAME = re.compile(r"^.+-\d{8}T\d{6}Z(\.\d+)?-\d{3}\.mcap$")
 """How the recorder names its files (``ROBOT-YYYYmmddTHHMMSSZ[.N]-NNN.mcap``): the only
@@ -335,11 +337,13 @@ class RecordPlugin(Plugin):
 
     @staticmethod
     async def _report(ctx: PluginContext, recorder: Recorder, worker: SinkWorker) -> None:
-        """Say when the writer thread falls behind and drops messages."""
+        """Say when the writer thread falls behind and drops messages: the first drops within
+        ``REPORT_PERIOD_S``, then one line a minute while it goes on."""
         reported = 0
+        throttle = Throttle(DROPS_LOG_PERIOD_S)
         while True:
             await asyncio.sleep(REPORT_PERIOD_S)
-            if worker.drops > reported:
+            if worker.drops > reported and throttle.allow() is not None:
                 ctx.log.warning(
                     "recorder falling behind: messages dropped",
                     dropped=worker.drops - reported,
