@@ -85,6 +85,8 @@ class Recording:
     missions: list[Any] = field(default_factory=list)
     """Messages on the "mission" topic (the planner's mission state), whatever their type."""
     error: str = ""
+    recovered: list[str] = field(default_factory=list)
+    """What was recovered from files the daemon did not close (killed while recording)."""
 
 
 def read_recording(state_dir: Path) -> Recording:
@@ -95,9 +97,10 @@ def read_recording(state_dir: Path) -> Recording:
         rec.error = f"no recording under {state_dir / 'recordings'}"
         return rec
     nav_state: NavState | None = None
+    topics = {"pose", "merge", "map", "center", "peer_state", "nav_status", "plan", "mission"}
+    stream = read_messages(paths, topics)
     try:
-        topics = {"pose", "merge", "map", "center", "peer_state", "nav_status", "plan", "mission"}
-        for item in read_messages(paths, topics):
+        for item in stream:
             msg = item.msg
             if item.topic == "mission":
                 rec.missions.append(msg)
@@ -124,6 +127,7 @@ def read_recording(state_dir: Path) -> Recording:
                 rec.peers[msg.name] = msg
     except RecordingError as exc:
         rec.error = str(exc)
+    rec.recovered = stream.damage()
     return rec
 
 
@@ -348,6 +352,7 @@ def score_run(out: Path) -> dict[str, Any]:
         robots[name] = {
             "exit_code": entry.get("exit_code"),
             "recording_error": rec.error or None,
+            "recording_recovered": rec.recovered,
             "slam": slam_errors(truth, index, rec.poses),
             "moving_since_s": None if rec.moving_since is None else rec.moving_since - start,
             "mission": mission_stats(rec, start, planned_goals(directory / "robotd.yaml")),
@@ -534,6 +539,14 @@ def render_markdown(report: dict[str, Any]) -> str:
         "(each robot's final merged map, report colour scheme, Fig. 3.15).",
         "",
     ]
+    notes = [
+        f"- {name}: {line}"
+        for name, r in report["robots"].items()
+        for line in ([r["recording_error"]] if r.get("recording_error") else [])
+        + r.get("recording_recovered", [])
+    ]
+    if notes:
+        lines += ["## Recordings", "", *notes, ""]
     return "\n".join(lines)
 
 
