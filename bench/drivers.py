@@ -27,24 +27,32 @@ import numpy as np
 
 from robotd.bus import Bus
 from robotd.config import parse_config
-from robotd.drivers.kobuki import (
-    CoreSensors,
+from robotd.drivers.kobuki.motion import (
     DiffDriveOdometry,
+)
+from robotd.drivers.kobuki.plugin import (
+    KobukiPlugin,
+)
+from robotd.drivers.kobuki.protocol import (
+    CoreSensors,
     FeedbackPacket,
     Inertia,
-    KobukiPlugin,
     PacketFinder,
     decode_feedback,
     encode_packet,
 )
-from robotd.drivers.rplidar import (
+from robotd.drivers.rplidar.plugin import (
+    RplidarPlugin,
+)
+from robotd.drivers.rplidar.protocol import (
     Capsule,
     CapsuleDecoder,
-    RevolutionAssembler,
-    RplidarPlugin,
     SampleDecoder,
     encode_samples,
     frame_offsets_reference,
+)
+from robotd.drivers.rplidar.revolutions import (
+    RevolutionAssembler,
     revolution_to_scan,
 )
 from robotd.messages import BUMPER, ODOM, SCAN

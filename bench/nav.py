@@ -192,7 +192,7 @@ class EmulatedKobukiBase:
         self.world.bumper = int(bits)
 
     async def run(self, ctx: PluginContext) -> None:
-        from robotd.drivers.kobuki import KobukiPlugin
+        from robotd.drivers.kobuki.plugin import KobukiPlugin
         from robotd.sim.kobuki_emu import KobukiEmulator
         from robotd.sim.pty import PtyPort
 

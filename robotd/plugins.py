@@ -33,8 +33,8 @@ R = TypeVar("R")
 ENTRY_POINT_GROUP = "robotd.plugins"
 
 BUILTIN: dict[str, str] = {
-    "kobuki": "robotd.drivers.kobuki:KobukiPlugin",
-    "rplidar": "robotd.drivers.rplidar:RplidarPlugin",
+    "kobuki": "robotd.drivers.kobuki.plugin:KobukiPlugin",
+    "rplidar": "robotd.drivers.rplidar.plugin:RplidarPlugin",
     "slam": "robotd.slam.plugin:SlamPlugin",
     "safety": "robotd.nav.safety:SafetyPlugin",
     "center": "robotd.center:CenterPlugin",

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import rplidar  # rplidar-roboticia
 
-from robotd.drivers.kobuki import (
+from robotd.drivers.kobuki.protocol import (
     BaseControl,
     FeedbackPacket,
     PacketFinder,
@@ -27,7 +27,7 @@ from robotd.drivers.kobuki import (
     encode_request_extra,
     encode_sound_sequence,
 )
-from robotd.drivers.rplidar import (
+from robotd.drivers.rplidar.protocol import (
     ACC_BOARD_DESCRIPTOR,
     HEALTH_DESCRIPTOR,
     SCAN_DESCRIPTOR,

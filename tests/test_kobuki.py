@@ -15,15 +15,19 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from robotd.config import RobotConfig
-from robotd.drivers.kobuki import (
+from robotd.drivers.kobuki.motion import (
+    DiffDriveOdometry,
+)
+from robotd.drivers.kobuki.plugin import (
+    KobukiPlugin,
+)
+from robotd.drivers.kobuki.protocol import (
     STOP_FRAME,
     TICK_TO_RAD,
     BaseControl,
     CoreSensors,
-    DiffDriveOdometry,
     FeedbackPacket,
     Inertia,
-    KobukiPlugin,
     OtherCommand,
     PacketFinder,
     RequestExtra,

@@ -25,7 +25,7 @@ from robotd.plugins import PluginContext
 
 kobuki_emu = pytest.importorskip("robotd.sim.kobuki_emu", reason="needs the drivers branch")
 pty = pytest.importorskip("robotd.sim.pty", reason="needs the drivers branch")
-kobuki = pytest.importorskip("robotd.drivers.kobuki", reason="needs the drivers branch")
+kobuki = pytest.importorskip("robotd.drivers.kobuki.plugin", reason="needs the drivers branch")
 
 WAIT_S = 10.0
 

@@ -16,7 +16,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robotd.config import RobotConfig
-from robotd.drivers.rplidar import (
+from robotd.drivers.rplidar.plugin import (
+    RplidarPlugin,
+)
+from robotd.drivers.rplidar.protocol import (
     EXPRESS_DESCRIPTOR,
     HEALTH_DESCRIPTOR,
     INFO_DESCRIPTOR,
@@ -31,9 +34,6 @@ from robotd.drivers.rplidar import (
     Health,
     Request,
     RequestParser,
-    Revolution,
-    RevolutionAssembler,
-    RplidarPlugin,
     SampleDecoder,
     SampleRate,
     Samples,
@@ -44,6 +44,10 @@ from robotd.drivers.rplidar import (
     find_descriptor,
     frame_offsets,
     frame_offsets_reference,
+)
+from robotd.drivers.rplidar.revolutions import (
+    Revolution,
+    RevolutionAssembler,
     in_sequence,
     revolution_to_scan,
 )

@@ -17,7 +17,7 @@ import math
 import time
 from collections.abc import Callable
 
-from robotd.drivers.kobuki import (
+from robotd.drivers.kobuki.protocol import (
     BaseControl,
     CoreSensors,
     Extra,

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robotd.drivers.rplidar import (
+from robotd.drivers.rplidar.protocol import (
     ACC_BOARD_DESCRIPTOR,
     CAPSULE_SAMPLES,
     EXPRESS_DESCRIPTOR,

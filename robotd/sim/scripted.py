@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from robotd.drivers.kobuki import TICK_TO_RAD, WHEEL_BASE_M, WHEEL_RADIUS_M
+from robotd.drivers.kobuki.protocol import TICK_TO_RAD, WHEEL_BASE_M, WHEEL_RADIUS_M
 from robotd.sim.sources import BaseFeedback, LidarRevolution
 
 F64Array = npt.NDArray[np.float64]

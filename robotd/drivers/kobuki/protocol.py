@@ -1,0 +1,390 @@
+"""Yujin Kobuki wire protocol (docs/protocols.md §2): framing, the packet finder, feedback
+sub-payloads, commands and the Base Control (speed, radius) semantics.
+
+Framing is ``AA 55 LEN PAYLOAD CS`` both ways; the payload is a list of (ID, SUBLEN, DATA)
+sub-payloads. Pure: struct only, no numpy, no asyncio, no serial port, so the emulator and
+``robotd base stop`` import it cheaply.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+from dataclasses import dataclass, field
+
+STX = b"\xaa\x55"
+MIN_LEN = 3
+"""Smallest payload: one sub-payload with one data byte (§2.2)."""
+
+WHEEL_BASE_M = 0.230
+WHEEL_RADIUS_M = 0.035
+TICK_TO_RAD: float = struct.unpack("<f", struct.pack("<f", 0.002436916871363930187454))[0]
+"""kobuki_core writes it as a float literal, so it is float32 (§2.7)."""
+COMPATIBLE_FIRMWARE_MAJOR = 1
+
+
+class Feedback(enum.IntEnum):
+    CORE_SENSORS = 0x01
+    INERTIA = 0x04
+    HARDWARE_VERSION = 0x0A
+    FIRMWARE_VERSION = 0x0B
+    UDID = 0x13
+
+
+class Command(enum.IntEnum):
+    BASE_CONTROL = 0x01
+    SOUND_SEQUENCE = 0x04
+    REQUEST_EXTRA = 0x09
+
+
+class Extra(enum.IntFlag):
+    HARDWARE_VERSION = 0x01
+    FIRMWARE_VERSION = 0x02
+    UDID = 0x08
+
+
+class Sound(enum.IntEnum):
+    ON = 0
+    OFF = 1
+    RECHARGE = 2
+    BUTTON = 3
+    ERROR = 4
+    CLEANING_START = 5
+    CLEANING_END = 6
+
+
+# --------------------------------------------------------------------------- framing
+
+
+def xor(data: bytes | bytearray) -> int:
+    out = 0
+    for b in data:
+        out ^= b
+    return out
+
+
+def encode_packet(payload: bytes) -> bytes:
+    """``AA 55 LEN PAYLOAD CS`` with CS = XOR of LEN and the payload (§2.2)."""
+    if not MIN_LEN <= len(payload) <= 255:
+        raise ValueError(f"payload length {len(payload)} outside {MIN_LEN}..255")
+    body = bytes((len(payload),)) + payload
+    return STX + body + bytes((xor(body),))
+
+
+def sub_payload(ident: int, data: bytes) -> bytes:
+    return bytes((ident, len(data))) + data
+
+
+@dataclass
+class PacketFinder:
+    """kobuki_core's packet finder (§2.2): hunt AA 55, take LEN and LEN+1 more bytes, check
+    the XOR.
+
+    kobuki_core drops a failed candidate whole and hunts on after it, so a packet whose LEN
+    was damaged (or that was truncated) takes the packets its LEN covers along with it, up
+    to 256 bytes. With ``rescan`` (the default) the hunt resumes just after the failed
+    candidate's AA instead, which finds those packets again: only damaged packets are lost.
+    ``rescan=False`` is kobuki_core's behaviour exactly.
+    """
+
+    rescan: bool = True
+    packets: int = 0
+    bad_checksum: int = 0
+    bad_length: int = 0
+    bytes_skipped: int = 0
+    _buf: bytearray = field(default_factory=bytearray)
+
+    def feed(self, data: bytes) -> list[bytes]:
+        self._buf += data
+        buf = self._buf
+        out: list[bytes] = []
+        pos = 0
+        while True:
+            i = buf.find(STX, pos)
+            if i < 0:
+                keep = len(buf) - 1 if len(buf) > pos and buf[-1] == STX[0] else len(buf)
+                self.bytes_skipped += keep - pos
+                pos = keep
+                break
+            self.bytes_skipped += i - pos
+            pos = i
+            if len(buf) - pos < 3:
+                break
+            n = buf[pos + 2]
+            if n < MIN_LEN:
+                self.bad_length += 1
+                self.bytes_skipped += 3
+                pos += 3
+                continue
+            end = pos + 3 + n + 1
+            if end > len(buf):
+                break
+            if xor(buf[pos + 2 : end]):
+                self.bad_checksum += 1
+                skip = 1 if self.rescan else end - pos
+                self.bytes_skipped += skip
+                pos += skip
+                continue
+            out.append(bytes(buf[pos + 3 : end - 1]))
+            self.packets += 1
+            pos = end
+        del buf[:pos]
+        return out
+
+
+def split_sub_payloads(payload: bytes) -> tuple[list[tuple[int, bytes]], int]:
+    """(ID, DATA) pairs in order, and how many bytes at the end could not be parsed: as in
+    kobuki_core, a tail under 3 bytes or a SUBLEN running past the payload ends the walk."""
+    out: list[tuple[int, bytes]] = []
+    pos = 0
+    while len(payload) - pos >= 3:
+        ident, n = payload[pos], payload[pos + 1]
+        if pos + 2 + n > len(payload):
+            break
+        out.append((ident, payload[pos + 2 : pos + 2 + n]))
+        pos += 2 + n
+    return out, len(payload) - pos
+
+
+# --------------------------------------------------------------------------- feedback
+
+
+@dataclass(frozen=True, slots=True)
+class CoreSensors:
+    """Basic Sensor Data, ID 0x01, 15 bytes (§2.4)."""
+
+    timestamp_ms: int
+    bumper: int
+    wheel_drop: int
+    cliff: int
+    left_encoder: int
+    right_encoder: int
+    left_pwm: int = 0
+    right_pwm: int = 0
+    buttons: int = 0
+    charger: int = 0
+    battery_dv: int = 0
+    """Battery voltage in 0.1 V."""
+    over_current: int = 0
+
+    FORMAT = "<HBBBHHbbBBBB"
+
+    def encode(self) -> bytes:
+        return sub_payload(
+            Feedback.CORE_SENSORS,
+            struct.pack(
+                self.FORMAT,
+                self.timestamp_ms & 0xFFFF,
+                self.bumper,
+                self.wheel_drop,
+                self.cliff,
+                self.left_encoder & 0xFFFF,
+                self.right_encoder & 0xFFFF,
+                self.left_pwm,
+                self.right_pwm,
+                self.buttons,
+                self.charger,
+                self.battery_dv,
+                self.over_current,
+            ),
+        )
+
+    @classmethod
+    def decode(cls, data: bytes) -> CoreSensors:
+        return cls(*struct.unpack(cls.FORMAT, data))
+
+
+@dataclass(frozen=True, slots=True)
+class Inertia:
+    """Inertial sensor, ID 0x04, 7 bytes: angle and rate in hundredths of a degree (§2.5)."""
+
+    angle_cdeg: int
+    rate_cdeg_s: int
+
+    def encode(self) -> bytes:
+        return sub_payload(
+            Feedback.INERTIA, struct.pack("<hh", self.angle_cdeg, self.rate_cdeg_s) + bytes(3)
+        )
+
+    @classmethod
+    def decode(cls, data: bytes) -> Inertia:
+        angle, rate = struct.unpack_from("<hh", data)
+        return cls(angle, rate)
+
+    @property
+    def angle_rad(self) -> float:
+        return math.radians(self.angle_cdeg / 100.0)
+
+    @property
+    def rate_rad_s(self) -> float:
+        return math.radians(self.rate_cdeg_s / 100.0)
+
+
+@dataclass(frozen=True, slots=True)
+class Version:
+    """Hardware/firmware version (IDs 0x0A/0x0B): patch, minor, major (+ a zero byte)."""
+
+    major: int
+    minor: int
+    patch: int
+
+    def encode(self, ident: int) -> bytes:
+        return sub_payload(ident, bytes((self.patch, self.minor, self.major, 0)))
+
+    @classmethod
+    def decode(cls, data: bytes) -> Version:
+        # Old firmware sends 2 bytes (patch, minor) and no major (§2.3).
+        patch, minor = data[0], data[1]
+        major = data[2] if len(data) >= 3 else 0
+        return cls(major, minor, patch)
+
+    def __str__(self) -> str:
+        return f"{self.major}.{self.minor}.{self.patch}"
+
+
+@dataclass(frozen=True, slots=True)
+class FeedbackPacket:
+    """What one feedback packet carried; absent sub-payloads are None."""
+
+    core: CoreSensors | None = None
+    inertia: Inertia | None = None
+    hardware: Version | None = None
+    firmware: Version | None = None
+    udid: tuple[int, int, int] | None = None
+    malformed: int = 0
+    """Sub-payloads skipped: a known ID with the wrong SUBLEN, or a truncated tail."""
+
+    def encode(self) -> bytes:
+        """The payload (no framing) in the order the base sends it."""
+        parts = []
+        if self.core is not None:
+            parts.append(self.core.encode())
+        if self.inertia is not None:
+            parts.append(self.inertia.encode())
+        if self.hardware is not None:
+            parts.append(self.hardware.encode(Feedback.HARDWARE_VERSION))
+        if self.firmware is not None:
+            parts.append(self.firmware.encode(Feedback.FIRMWARE_VERSION))
+        if self.udid is not None:
+            parts.append(sub_payload(Feedback.UDID, struct.pack("<III", *self.udid)))
+        return b"".join(parts)
+
+
+def decode_feedback(payload: bytes) -> FeedbackPacket:
+    """Parse the sub-payloads we use; unknown IDs are skipped by their SUBLEN (§2.2)."""
+    core = inertia = hardware = firmware = udid = None
+    pieces, leftover = split_sub_payloads(payload)
+    malformed = 1 if leftover else 0
+    for ident, data in pieces:
+        n = len(data)
+        if ident == Feedback.CORE_SENSORS and n == 15:
+            core = CoreSensors.decode(data)
+        elif ident == Feedback.INERTIA and n == 7:
+            inertia = Inertia.decode(data)
+        elif ident == Feedback.HARDWARE_VERSION and n in (2, 4):
+            hardware = Version.decode(data)
+        elif ident == Feedback.FIRMWARE_VERSION and n in (2, 4):
+            firmware = Version.decode(data)
+        elif ident == Feedback.UDID and n == 12:
+            a, b, c = struct.unpack("<III", data)
+            udid = (a, b, c)
+        elif ident in Feedback._value2member_map_:
+            malformed += 1
+    return FeedbackPacket(core, inertia, hardware, firmware, udid, malformed)
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def encode_base_control(speed_mm_s: int, radius_mm: int) -> bytes:
+    return encode_packet(
+        sub_payload(Command.BASE_CONTROL, struct.pack("<hh", speed_mm_s, radius_mm))
+    )
+
+
+STOP_FRAME = encode_base_control(0, 0)
+
+
+def encode_sound_sequence(sequence: int) -> bytes:
+    return encode_packet(sub_payload(Command.SOUND_SEQUENCE, bytes((sequence,))))
+
+
+def encode_request_extra(flags: int) -> bytes:
+    return encode_packet(sub_payload(Command.REQUEST_EXTRA, struct.pack("<H", flags)))
+
+
+@dataclass(frozen=True, slots=True)
+class BaseControl:
+    speed_mm_s: int
+    radius_mm: int
+
+
+@dataclass(frozen=True, slots=True)
+class SoundSequence:
+    sequence: int
+
+
+@dataclass(frozen=True, slots=True)
+class RequestExtra:
+    flags: int
+
+
+@dataclass(frozen=True, slots=True)
+class OtherCommand:
+    ident: int
+    data: bytes
+
+
+AnyCommand = BaseControl | SoundSequence | RequestExtra | OtherCommand
+
+
+def decode_commands(payload: bytes) -> list[AnyCommand]:
+    """Host→base sub-payloads, as the firmware (our emulator) reads them."""
+    out: list[AnyCommand] = []
+    for ident, data in split_sub_payloads(payload)[0]:
+        if ident == Command.BASE_CONTROL and len(data) == 4:
+            speed, radius = struct.unpack("<hh", data)
+            out.append(BaseControl(speed, radius))
+        elif ident == Command.SOUND_SEQUENCE and len(data) == 1:
+            out.append(SoundSequence(data[0]))
+        elif ident == Command.REQUEST_EXTRA and len(data) == 2:
+            out.append(RequestExtra(struct.unpack("<H", data)[0]))
+        else:
+            out.append(OtherCommand(ident, bytes(data)))
+    return out
+
+
+def _to_int16(x: float) -> int:
+    """Clamp to int16, then truncate toward zero (kobuki_core's conversion)."""
+    return int(max(-32768.0, min(32767.0, x)))
+
+
+def velocity_to_base_control(
+    v: float, omega: float, wheel_base_m: float = WHEEL_BASE_M
+) -> BaseControl:
+    """kobuki_core's (speed, radius) from body velocities (§2.6): the speed of the outer
+    wheel in mm/s and the turn radius in mm (0 straight, 1 spin in place)."""
+    b_mm = 1000.0 * wheel_base_m
+    if abs(omega) < 1e-4:
+        return BaseControl(_to_int16(1000.0 * v), 0)
+    radius = 1000.0 * v / omega
+    if abs(v) < 1e-4 or abs(radius) <= 1.0:
+        return BaseControl(_to_int16(b_mm * omega / 2.0), 1)
+    speed = (radius + b_mm / 2.0) * omega if radius > 0 else (radius - b_mm / 2.0) * omega
+    return BaseControl(_to_int16(speed), _to_int16(radius))
+
+
+def base_control_to_wheels(
+    cmd: BaseControl, wheel_base_m: float = WHEEL_BASE_M
+) -> tuple[float, float]:
+    """(left, right) wheel speeds in mm/s: the inverse of :func:`velocity_to_base_control`,
+    as the firmware applies it (§2.6, derived)."""
+    speed, radius = float(cmd.speed_mm_s), float(cmd.radius_mm)
+    half = 500.0 * wheel_base_m
+    if cmd.radius_mm == 0:
+        return speed, speed
+    if cmd.radius_mm == 1:
+        return -speed, speed
+    omega = speed / (radius + half) if radius > 0 else speed / (radius - half)
+    return omega * (radius - half), omega * (radius + half)
