@@ -263,9 +263,11 @@ async def _wakeup_floor(rate_hz: float, seconds: float) -> float:
     os.set_blocking(r, False)
     loop = asyncio.get_running_loop()
     ready = asyncio.Event()
+    received = 0
 
     def on_readable() -> None:
-        os.read(r, 4096)
+        nonlocal received
+        received += len(os.read(r, 4096))
         ready.set()
 
     def writer(count: int) -> None:
@@ -279,7 +281,8 @@ async def _wakeup_floor(rate_hz: float, seconds: float) -> float:
     count = int(rate_hz * seconds)
     thread = asyncio.create_task(asyncio.to_thread(writer, count), name="bench-writer")
     c0, t0 = time.process_time(), time.perf_counter()
-    for _ in range(count - 1):
+    # Count bytes, not wake-ups: under load two writes can arrive as one read.
+    while received < 100 * count:
         await ready.wait()
         ready.clear()
     share = (time.process_time() - c0) / (time.perf_counter() - t0)

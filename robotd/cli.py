@@ -8,14 +8,16 @@ importing numba), and defines ``configure_parser(parser)`` and ``main(args) -> i
 from __future__ import annotations
 
 import argparse
-import asyncio
 import importlib
 import os
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from robotd import __version__
-from robotd.config import EX_CONFIG, ConfigError, load_config
+
+if TYPE_CHECKING:
+    from robotd.config import ConfigError
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "config": ("", "check a config file: robotd config check FILE"),
@@ -24,6 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "merge": ("robotd.merge.offline", "merge ROS map_server maps about their centres"),
     "ctl": ("robotd.nav.ctl", "talk to a running daemon: status, center, goal, stop"),
     "replay": ("robotd.record.replay", "feed a recorded MCAP run back through SLAM/merging"),
+    "base": ("robotd.drivers.kobuki.stop", "stop the Kobuki without the daemon: robotd base stop"),
 }
 
 
@@ -55,6 +58,9 @@ def print_config_errors(err: ConfigError, source: str | None = None) -> None:
 
 
 def run_daemon(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from robotd.config import EX_CONFIG, ConfigError, load_config
     from robotd.daemon import Daemon
     from robotd.log import configure_logging
     from robotd.record.logs import forward_to_recorders
@@ -84,6 +90,7 @@ def configure_config_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def config_main(args: argparse.Namespace) -> int:
+    from robotd.config import EX_CONFIG, ConfigError, load_config
     from robotd.daemon import Daemon
 
     try:

@@ -59,6 +59,17 @@ class BaseConfig(Section):
     max_omega: float = Field(math.pi, gt=0.0)
     use_gyro_heading: bool = True
     reconnect_max_s: float = Field(5.0, gt=0.0)
+    limit_acceleration: bool = True
+    """Ramp velocity commands like kobuki_core's limiter; a full stop and the safety layer's
+    commands are never ramped."""
+    linear_accel: float = Field(0.5, gt=0.0)
+    """m/s² while |v| grows (kobuki_core's AccelerationLimiter defaults, here and below)."""
+    linear_decel: float = Field(0.6, gt=0.0)
+    """m/s² while |v| shrinks."""
+    angular_accel: float = Field(3.5, gt=0.0)
+    """rad/s² while |ω| grows."""
+    angular_decel: float = Field(4.2, gt=0.0)
+    """rad/s² while |ω| shrinks."""
 
 
 class DevicesConfig(Section):

@@ -1,11 +1,16 @@
-"""Shared helpers of the driver tests: running tasks, awaiting device events, line noise."""
+"""Shared helpers of the driver tests: running tasks, awaiting device events, the daemon in a
+subprocess."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import random
+import json
+import os
+import signal
+import sys
 from collections.abc import AsyncIterator, Coroutine
+from pathlib import Path
 from typing import Any
 
 from robotd.aio import cancel_and_wait
@@ -14,6 +19,7 @@ from robotd.messages import DeviceStatus
 
 WAIT_S = 10.0
 """Generous: the machine is shared; this only bounds a test that would otherwise hang."""
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @contextlib.asynccontextmanager
@@ -35,38 +41,61 @@ async def device_event(sub: Subscription[DeviceStatus], device: str, up: bool) -
                 return ev
 
 
-class LineNoise:
-    """Damages some of the chunks written through a pty, the ways a bad cable would.
+class DaemonProcess:
+    """The real ``robotd`` daemon in a subprocess, its pipeline only the given plugins, on
+    the devices at the given ports: for the faults that happen to a process (SIGSTOP,
+    SIGKILL, a restart). Its log lines (console format) are collected in ``lines``."""
 
-    Each call is one write (an emulator burst or packet); with probability ``rate`` one
-    fault is injected: random garbage inserted, the tail truncated, one bit flipped, or
-    the last byte (a checksum, for a Kobuki packet) altered.
-    """
+    def __init__(self, directory: Path, pipeline: list[str], devices: dict[str, Any]) -> None:
+        self.directory = directory
+        self.config = directory / "robot.yaml"
+        config = {
+            "name": "lyon",
+            "state_dir": str(directory / "state"),
+            "pipeline": pipeline,
+            "critical": [p for p in pipeline if p == "kobuki"],
+            "devices": devices,
+        }
+        self.config.write_text(json.dumps(config))  # JSON is YAML
+        self.proc: asyncio.subprocess.Process | None = None
+        self.lines: list[str] = []
+        self._reader: asyncio.Task[None] | None = None
 
-    KINDS = ("garbage", "truncate", "flip", "checksum")
+    async def start(self) -> None:
+        self.proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "robotd",
+            "--config",
+            str(self.config),
+            "--log-format",
+            "console",
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )
+        self._reader = asyncio.create_task(self._read(), name="daemon-log")
 
-    def __init__(self, seed: int, rate: float, kinds: tuple[str, ...] = KINDS) -> None:
-        self.rng = random.Random(seed)
-        self.rate = rate
-        self.kinds = kinds
-        self.enabled = True
-        self.faults = 0
-        self.by_kind: dict[str, int] = dict.fromkeys(kinds, 0)
+    async def _read(self) -> None:
+        assert self.proc is not None
+        assert self.proc.stderr is not None
+        async for raw in self.proc.stderr:
+            self.lines.append(raw.decode(errors="replace").rstrip())
 
-    def __call__(self, data: bytes) -> bytes:
-        if not self.enabled or not data or self.rng.random() >= self.rate:
-            return data
-        kind = self.rng.choice(self.kinds)
-        self.faults += 1
-        self.by_kind[kind] += 1
-        buf = bytearray(data)
-        at = self.rng.randrange(len(buf))
-        if kind == "garbage":
-            buf[at:at] = self.rng.randbytes(self.rng.randint(1, 16))
-        elif kind == "truncate":
-            del buf[max(1, at) :]
-        elif kind == "flip":
-            buf[at] ^= 1 << self.rng.randrange(8)
-        else:
-            buf[-1] ^= self.rng.randint(1, 255)
-        return bytes(buf)
+    def logged(self, text: str) -> int:
+        return sum(text in line for line in self.lines)
+
+    def send(self, sig: int) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(sig)
+
+    async def stop(self, sig: int = signal.SIGTERM) -> int:
+        """Send ``sig`` (if still running) and wait for the exit; returns its status."""
+        assert self.proc is not None
+        if self.proc.returncode is None:
+            self.proc.send_signal(sig)
+        async with asyncio.timeout(WAIT_S):
+            code = await self.proc.wait()
+            if self._reader is not None:
+                await self._reader
+        return code

@@ -32,15 +32,17 @@ from robotd.drivers.rplidar.protocol import (
     HEALTH_DESCRIPTOR,
     SCAN_DESCRIPTOR,
     Cmd,
+    DeviceInfo,
     Health,
     SampleDecoder,
     encode_motor_pwm,
     encode_request,
 )
 from robotd.drivers.serial import PortClosed, SerialPort
+from robotd.sim.emulators import Emulators
 from robotd.sim.kobuki_emu import KobukiEmulator
 from robotd.sim.pty import PtyPort
-from robotd.sim.rplidar_emu import RplidarEmulator
+from robotd.sim.rplidar_emu import RplidarEmulator, battery_drift
 from robotd.sim.scripted import RoomLidar, UnicycleBase
 from tests.drivers_support import WAIT_S, running
 
@@ -290,3 +292,119 @@ async def test_pty_port_unplug_and_replug(tmp_path: Path) -> None:
     assert first.startswith("/dev/pts/")
     host.close()
     port.close()
+
+
+# ------------------------------------------------------------------ what real devices add
+
+
+async def test_revolution_lengths_follow_the_motor_and_the_first_is_partial(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    room = RoomLidar(scan_rate_hz=20.0, invalid_every=0)
+    # 20 Hz nominal, slowing to 12 Hz after 0.3 s: 360 then 600 samples a turn.
+    emu = RplidarEmulator(room, motor=lambda t: 1.0 if t < 0.3 else 0.6, partial_first=True, seed=4)
+    async with running(emu.serve(port)):
+        host = Host(port.path)
+        await host.exchange(encode_request(Cmd.SCAN), 7)
+        data = await host.read_until(lambda b: len(b) >= 5 * 4800)
+        host.port.write(encode_request(Cmd.STOP))
+        host.port.close()
+    samples = SampleDecoder().feed(data)
+    starts = np.flatnonzero(samples.start).tolist()
+    lengths = [b - a for a, b in itertools.pairwise(starts)]
+    assert starts[0] == 0
+    assert 0 < lengths[0] < 360  # where the head happened to be
+    assert samples.angle_deg[0] > 0.0
+    assert 360 in lengths
+    assert 600 in lengths
+    # Every sample is one of the source's, unchanged: the geometry stays exact.
+    truth = room.ray_distance(room.yaw - np.deg2rad(samples.angle_deg)) * 1000.0
+    assert np.all(np.abs(samples.distance_mm - truth) <= 0.125)
+    port.close()
+
+
+def test_battery_drift_slows_the_motor() -> None:
+    speed = battery_drift(droop_per_min=0.1, wobble=0.0)
+    assert speed(0.0) == pytest.approx(1.0)
+    assert speed(60.0) == pytest.approx(0.9)
+    assert speed(3600.0) == pytest.approx(1.0 / 3.0)  # never stops
+
+
+async def test_an_old_a1_ignores_samplerate_and_express_scan(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=20.0), model="A1-fw1.15")
+    async with running(emu.serve(port)):
+        host = Host(port.path)
+        reply = await host.exchange(encode_request(Cmd.GET_INFO), 27)
+        assert DeviceInfo.decode(reply[7:27]).firmware == (1, 15)
+        host.port.write(encode_request(Cmd.GET_SAMPLERATE))
+        host.port.write(encode_request(Cmd.EXPRESS_SCAN, bytes(5)))
+        await emu.changes.wait_until(lambda: len(emu.commands) == 3)
+        await asyncio.sleep(0.1)
+        assert host.port.read_available() == b""  # no answer to either
+        assert await host.exchange(encode_request(Cmd.SCAN), 7) == SCAN_DESCRIPTOR.encode()
+        await host.read_until(lambda b: len(b) >= 5 * 100)  # standard SCAN works
+        host.port.write(encode_request(Cmd.STOP))
+        host.port.close()
+    port.close()
+
+
+async def test_an_unplugged_lidar_loses_its_power(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=20.0))
+    async with running(emu.serve(port)):
+        host = Host(port.path)
+        await host.exchange(encode_request(Cmd.SCAN), 7)
+        await emu.changes.wait_until(lambda: emu.revolutions_sent >= 1)
+        port.vanish()
+        host.port.close()
+        sent = emu.samples_sent
+        port.reappear()
+        host = Host(port.path)
+        await asyncio.sleep(0.2)  # a powered lidar would have sent 1,400 samples by now
+        assert emu.samples_sent <= sent + 400  # what was in flight at the unplug, no more
+        reply = await host.exchange(encode_request(Cmd.GET_HEALTH), 10)
+        assert reply[:7] == HEALTH_DESCRIPTOR.encode()
+        host.port.close()
+    port.close()
+
+
+async def test_kobuki_power_cycle_restarts_its_counters(tmp_path: Path) -> None:
+    clock = [100.0]
+    base = UnicycleBase(left_m=1.0, right_m=1.2, heading=0.5)
+    emu = KobukiEmulator(base, clock=lambda: clock[0])
+    fb = decode_feedback(emu.packet(clock[0])[3:-1])
+    assert fb.core is not None
+    assert fb.core.left_encoder != 0
+    emu.power_cycle(1.0)
+    assert not emu.powered
+    clock[0] = 101.5
+    fb = decode_feedback(emu.packet(clock[0])[3:-1])
+    assert fb.core is not None
+    assert fb.inertia is not None
+    assert (fb.core.timestamp_ms, fb.core.left_encoder, fb.core.right_encoder) == (0, 0, 0)
+    assert fb.inertia.angle_cdeg == 0
+    assert emu.base_control == BaseControl(0, 0)  # it came back stopped
+
+
+async def test_fault_hooks_undo_themselves(tmp_path: Path) -> None:
+    lidar_port, base_port = PtyPort(tmp_path / "rplidar"), PtyPort(tmp_path / "kobuki")
+    lidar, base = RplidarEmulator(RoomLidar()), KobukiEmulator(UnicycleBase())
+    emus = Emulators([lidar_port], [base_port], [lidar], [base])
+    emus.unplug(0, "base", 0.1)
+    assert not base_port.present
+    assert not (tmp_path / "kobuki").is_symlink()  # the device node went away
+    noise = emus.line_noise(0, "lidar", 0.1, rate=1.0)
+    assert lidar_port.corrupt_out is noise
+    assert lidar_port.corrupt_in is noise
+    emus.freeze(0, "lidar", 0.1)
+    emus.power_cycle_base(0, 0.1)
+    assert not base.powered
+    await asyncio.sleep(0.3)
+    assert base_port.present
+    assert lidar_port.corrupt_out is None
+    assert lidar_port.corrupt_in is None
+    assert lidar._frozen.is_set()
+    assert base.powered
+    emus.unplug(0, "lidar", 10.0)
+    await emus.stop()  # cancels what is pending
+    assert not lidar_port.present

@@ -4,7 +4,13 @@ the emulator over real ptys: odometry, bumpers, deadman, limits, link loss, corr
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import math
+import os
+import signal
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -13,14 +19,17 @@ from typing import Any
 import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
+from structlog.testing import capture_logs
 
 from robotd.config import RobotConfig
 from robotd.drivers.kobuki.motion import (
+    AccelerationLimiter,
+    BaseClock,
     DiffDriveOdometry,
+    Reading,
+    continuity_break,
 )
-from robotd.drivers.kobuki.plugin import (
-    KobukiPlugin,
-)
+from robotd.drivers.kobuki.plugin import STATE_NAME, KobukiPlugin, OdomSnapshot
 from robotd.drivers.kobuki.protocol import (
     STOP_FRAME,
     TICK_TO_RAD,
@@ -41,8 +50,10 @@ from robotd.drivers.kobuki.protocol import (
     encode_packet,
     encode_request_extra,
     encode_sound_sequence,
+    split_sub_payloads,
     velocity_to_base_control,
 )
+from robotd.frames import wrap_angle
 from robotd.messages import (
     BASE_CMD,
     BUMPER,
@@ -50,13 +61,15 @@ from robotd.messages import (
     ODOM,
     BumperBits,
     CliffBits,
+    Odometry,
     VelocityCommand,
 )
 from robotd.plugins import PluginContext
 from robotd.sim.kobuki_emu import KobukiEmulator
-from robotd.sim.pty import PtyPort
+from robotd.sim.pty import LineNoise, PtyPort
 from robotd.sim.scripted import UnicycleBase
-from tests.drivers_support import WAIT_S, LineNoise, device_event, running
+from robotd.state import StateStore
+from tests.drivers_support import ROOT, WAIT_S, DaemonProcess, device_event, running
 
 FEEDBACK = bytes.fromhex(
     "AA 55 1A 01 0F D2 04 02 00 00 FA FF 0A 00 00 00 00 00 A2 00 04 07 D8 DC 96 00 00 00 00 FC"
@@ -114,20 +127,52 @@ def fb_payload(fb: FeedbackPacket) -> bytes:
 def test_sub_payload_walk_skips_unknown_and_malformed() -> None:
     core = CoreSensors(1, 0, 0, 0, 5, 6).encode()
     payload = (
-        bytes((0x03, 3, 1, 2, 3))  # docking IR: unknown to us, skipped by SUBLEN
+        bytes((0x03, 3, 1, 2, 3))  # docking IR: not used, skipped by SUBLEN
+        + bytes((0x42, 2, 9, 9))  # an ID nobody knows: skipped by SUBLEN
         + core
         + bytes((0x04, 3, 0, 0, 0))  # inertia with the wrong SUBLEN
+        + bytes((0x0D, 8, 7, 3))
+        + bytes(6)  # raw gyro: 3 values need SUBLEN 8: fine
+        + bytes((0x0D, 6, 7, 3))
+        + bytes(4)  # raw gyro whose SUBLEN disagrees with its count
         + Version(1, 2, 0).encode(0x0B)
-        + bytes((0x0A, 2, 4, 0))  # old-firmware 2-byte hardware version
+        + bytes((0x0A, 2, 104, 0))  # old-firmware 2-byte hardware version: code 104
         + bytes((0x13, 12))  # UDID running past the end
     )
     fb = decode_feedback(payload)
     assert fb.core == CoreSensors(1, 0, 0, 0, 5, 6)
     assert fb.inertia is None
     assert fb.firmware == Version(1, 2, 0)
-    assert fb.hardware == Version(0, 0, 4)
+    assert fb.hardware == Version(1, 0, 4)
     assert fb.udid is None
-    assert fb.malformed == 2
+    assert fb.malformed == 3
+
+
+@pytest.mark.parametrize(
+    ("code", "version"),
+    [
+        (123, Version(1, 0, 0)),
+        (110, Version(1, 1, 0)),
+        (10101, Version(1, 1, 1)),
+        (7, Version(0, 0, 0)),
+    ],
+)
+def test_two_byte_firmware_versions_map_like_kobuki_core(code: int, version: Version) -> None:
+    fb = decode_feedback(
+        CoreSensors(0, 0, 0, 0, 0, 0).encode() + bytes((0x0B, 2)) + code.to_bytes(2, "little")
+    )
+    assert fb.firmware == version  # an unknown code is 0.0.0: an incompatible major
+
+
+def test_the_emulators_optional_sub_payloads_are_well_formed() -> None:
+    emu = KobukiEmulator(UnicycleBase())
+    payload = PacketFinder().feed(emu.packet(0.0))[0]
+    pieces, leftover = split_sub_payloads(payload)
+    assert [ident for ident, _ in pieces] == [0x01, 0x04, 0x03, 0x05, 0x06, 0x0D, 0x10]
+    assert leftover == 0
+    assert decode_feedback(payload).malformed == 0
+    bare = KobukiEmulator(UnicycleBase(), optional=False)
+    assert [i for i, _ in split_sub_payloads(PacketFinder().feed(bare.packet(0.0))[0])[0]] == [1, 4]
 
 
 packets = st.lists(st.binary(min_size=3, max_size=255), min_size=1, max_size=12)
@@ -256,16 +301,23 @@ def test_odometry_uses_the_gyro_heading_zeroed_at_first_reading() -> None:
     assert odo.omega == pytest.approx(math.radians(50.0))
     # The Euler step used the heading before it (0), so the move is along +x.
     assert odo.y == 0.0
-    odo.rebase()  # reconnect: pose kept, new baselines
+    odo.restart(epoch=7)  # a power-cycled base: pose kept, new baselines, a new frame
     odo.update(CoreSensors(500, 0, 0, 0, 7, 7), Inertia(3000, 0))
     assert odo.theta == pytest.approx(math.radians(10.0))
+    assert odo.epoch == 7
 
 
 # ------------------------------------------------------------------ driver vs emulator
 
 
 def _config(robot_config: Callable[..., RobotConfig], port: PtyPort, **base: Any) -> RobotConfig:
-    section: dict[str, Any] = {"port": port.path, "reopen_after_s": 0.3, "reconnect_max_s": 0.2}
+    # The limiter has its own test; the others see their commands applied as they are.
+    section: dict[str, Any] = {
+        "port": port.path,
+        "reopen_after_s": 0.3,
+        "reconnect_max_s": 0.2,
+        "limit_acceleration": False,
+    }
     section.update(base)
     return robot_config(devices={"base": section})
 
@@ -472,3 +524,408 @@ async def test_line_noise_both_ways_costs_only_damaged_packets(
     assert finder.bad_checksum + finder.bad_length + finder.bytes_skipped > 0
     assert stats.connects == 1
     rig.port.close()
+
+
+# ------------------------------------------------------------------ acceleration limiter
+
+
+def test_limiter_ramps_like_kobuki_core_and_stops_at_once() -> None:
+    lim = AccelerationLimiter()  # 0.5 / 0.6 m/s², 3.5 / 4.2 rad/s²
+    lim.reset(0.0)
+    vs = [lim.limit(0.3, 1.0, 0.02 * k)[0] for k in range(1, 40)]
+    assert vs[0] == pytest.approx(0.01)  # 0.5 m/s² × 20 ms
+    assert all(b - a <= 0.01 + 1e-12 for a, b in itertools.pairwise(vs))
+    assert vs[-1] == pytest.approx(0.3)  # reached and held
+    assert lim.omega == pytest.approx(1.0)
+    # Braking uses the deceleration limit, and never passes through zero in one step.
+    assert lim.limit(0.1, 1.0, 0.80)[0] == pytest.approx(0.3 - 0.012)
+    assert lim.limit(-0.3, 1.0, 0.82)[0] == pytest.approx(0.3 - 0.024)
+    # A full stop, and a command passed at once (the safety layer's), are not ramped.
+    assert lim.limit(0.0, 0.0, 0.84) == (0.0, 0.0)
+    assert lim.limit(-0.1, 0.0, 0.86, at_once=True) == (-0.1, 0.0)
+    assert lim.limit(-0.3, 0.0, 0.88)[0] == pytest.approx(-0.11)  # reversing speeds up: accel
+    # After a pause the step is capped (MAX_STEP_S), not accel × the whole pause.
+    lim.reset(1.0)
+    assert lim.limit(0.5, 0.0, 10.0)[0] == pytest.approx(0.5 * AccelerationLimiter.MAX_STEP_S)
+
+
+async def test_driver_ramps_commands_but_sends_a_stop_at_once(
+    tmp_path: Path, robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    rig = Rig(tmp_path, robot_config, make_ctx, limit_acceleration=True)
+    async with running(rig.emu.serve(rig.port), rig.plugin.run(rig.ctx)):
+        await device_event(rig.devices, "base", True)
+        seen = len(rig.base.commands)
+        while rig.emu.base_control != BaseControl(300, 0):  # a mux re-sending 0.3 m/s
+            rig.command(0.3, 0.0)
+            n = rig.emu.base_controls
+            await rig.until(lambda n=n: rig.emu.base_controls > n)  # type: ignore[misc]
+        ramp = [c[1] for c in rig.base.commands[seen:]]
+        rig.command(0.0, 0.0)
+        await rig.until(lambda: rig.emu.base_control == BaseControl(0, 0))
+        sent = [c[1] for c in rig.base.commands[seen:]]
+    # Up in steps of at most 0.5 m/s² × the limiter's longest step (0.1 s), over the 0.6 s
+    # the ramp takes at 50 Hz, never down; ...
+    steps = [b - a for a, b in itertools.pairwise(ramp)]
+    assert all(0.0 <= d <= 500.0 * AccelerationLimiter.MAX_STEP_S + 1.0 for d in steps)
+    assert sum(d > 0 for d in steps) >= 10
+    # ... and from full speed to zero in one frame.
+    first_stop = sent.index(0.0, len(ramp))
+    assert sent[first_stop - 1] == pytest.approx(300.0)
+    rig.port.close()
+
+
+# ------------------------------------------------------------------ firmware
+
+
+async def test_an_incompatible_firmware_is_refused_and_never_driven(
+    tmp_path: Path, robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    rig = Rig(tmp_path, robot_config, make_ctx)
+    rig.emu.firmware = Version(2, 0, 1)
+    async with running(rig.emu.serve(rig.port), rig.plugin.run(rig.ctx)):
+        ev = await device_event(rig.devices, "base", False)
+        assert "firmware 2.0.1 is incompatible" in ev.detail
+        start = rig.emu.base_controls
+        while rig.emu.base_controls < start + 20:  # commands keep coming: none obeyed
+            rig.command(0.2, 0.0)
+            n = rig.emu.base_controls
+            await rig.until(lambda n=n: rig.emu.base_controls > n)  # type: ignore[misc]
+    assert rig.base.commands
+    assert all(c[1:] == (0.0, 0.0) for c in rig.base.commands)
+    assert rig.plugin.refused
+    rig.port.close()
+
+
+# ------------------------------------------------------------------ odom frame continuity
+
+
+def test_continuity_break_rules() -> None:
+    last = Reading(60000, 100, 200)
+    # 2 s later, 1 m each wheel: continues.
+    ok = Reading((60000 + 2000) & 0xFFFF, (100 + 11724) & 0xFFFF, (200 + 11724) & 0xFFFF)
+    assert continuity_break(last, 10.0, ok, 12.0) is None
+    # A power-cycled base: its clock restarted.
+    why = continuity_break(last, 10.0, Reading(1500, 0, 0), 12.0)
+    assert why is not None
+    assert "clock" in why
+    # The clock matches by chance, but the encoders jumped beyond top speed.
+    jump = Reading((60000 + 2000) & 0xFFFF, 100 + 30000, 200)
+    why = continuity_break(last, 10.0, jump, 12.0)
+    assert why is not None
+    assert "encoders" in why
+    # Too old to tell a reboot from a whole clock wrap.
+    why = continuity_break(last, 10.0, Reading((60000 + 3000) & 0xFFFF, 100, 200), 73.0)
+    assert why is not None
+    assert "old" in why
+
+
+def test_base_clock_dates_a_backlog_by_the_packets_read_promptly() -> None:
+    clock = BaseClock()
+    for k in range(10):  # read on time: base time + a constant 5 ms of latency
+        clock.observe((65000 + 20 * k) & 0xFFFF, 100.005 + 0.02 * k)
+    # A backlog of 2 s read all at once, 3 s later: production times, not reading times.
+    for k in range(10, 110):
+        clock.observe((65000 + 20 * k) & 0xFFFF, 103.0)
+    assert clock.produced_at == pytest.approx(100.005 + 0.02 * 109, abs=1e-3)
+
+
+def test_odometry_integrates_a_long_step_as_an_arc() -> None:
+    # 1 m of a quarter circle (radius 2/π m) in one 2 s step, as after a gap: the arc, not
+    # an Euler step along the heading before it.
+    odo = DiffDriveOdometry()
+    odo.update(CoreSensors(0, 0, 0, 0, 0, 0), Inertia(0, 0))
+    r, b = 2.0 / math.pi, 0.230
+    ticks = [
+        round(d / (0.035 * TICK_TO_RAD))
+        for d in ((r - b / 2) * math.pi / 2, (r + b / 2) * math.pi / 2)
+    ]
+    odo.update(CoreSensors(2000, 0, 0, 0, ticks[0], ticks[1]), Inertia(9000, 0))
+    assert (odo.x, odo.y) == (pytest.approx(r, abs=0.002), pytest.approx(r, abs=0.002))
+    assert odo.theta == pytest.approx(math.pi / 2)
+
+
+class PushedBase(UnicycleBase):
+    """A base pushed along a circle at fixed wheel speeds whatever it is told (commands are
+    recorded, not obeyed): it moves while the daemon is frozen, dead or not listening."""
+
+    def __init__(self, left_m_s: float = 0.10, right_m_s: float = 0.14) -> None:
+        super().__init__()
+        self.left_m_s, self.right_m_s = left_m_s, right_m_s
+
+    def command(self, t: float, left_mm_s: float, right_mm_s: float) -> None:
+        self._advance(t)
+        self.commands.append((t, left_mm_s, right_mm_s))
+
+
+async def _odom_near_truth(sub: Any, base: UnicycleBase, tol: float = 0.01) -> Odometry:
+    """The next Odometry within ``tol`` of the base's true pose (it lags by a packet)."""
+    async with asyncio.timeout(WAIT_S):
+        while True:
+            o = await sub.get()
+            if math.hypot(o.pose.x - base.x, o.pose.y - base.y) < tol:
+                return o
+
+
+async def test_a_replugged_base_keeps_its_odom_frame(
+    tmp_path: Path, robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    rig = Rig(tmp_path, robot_config, make_ctx)
+    rig.base = rig.emu.source = PushedBase()
+    odom = rig.ctx.bus.subscribe(ODOM, mode="latest")
+    async with running(rig.emu.serve(rig.port), rig.plugin.run(rig.ctx)):
+        await device_event(rig.devices, "base", True)
+        before = await odom.get()
+        rig.port.vanish()  # the base drives on, unobserved
+        await device_event(rig.devices, "base", False)
+        moved = rig.emu.packets_sent
+        await asyncio.sleep(0.5)
+        rig.port.reappear()
+        await device_event(rig.devices, "base", True)
+        after = await _odom_near_truth(odom, rig.base)
+    assert rig.emu.packets_sent > moved  # the base kept talking (to nobody)
+    assert rig.plugin.stats.connects == 2
+    assert after.epoch == before.epoch  # the same odom frame, continued
+    assert after.pose.theta == pytest.approx(rig.base.heading, abs=0.01)
+    rig.port.close()
+
+
+async def test_a_power_cycled_base_starts_a_new_odom_frame(
+    tmp_path: Path, robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    rig = Rig(tmp_path, robot_config, make_ctx)
+    odom = rig.ctx.bus.subscribe(ODOM, mode="latest")
+    async with running(rig.emu.serve(rig.port), rig.plugin.run(rig.ctx)):
+        await device_event(rig.devices, "base", True)
+        before = await odom.get()
+        rig.emu.power_cycle(1.0)
+        await device_event(rig.devices, "base", False)
+        await device_event(rig.devices, "base", True)
+        async with asyncio.timeout(WAIT_S):
+            while (after := await odom.get()).epoch == before.epoch:
+                pass
+    assert after.pose.x == pytest.approx(before.pose.x, abs=1e-6)  # starts where it was
+    rig.port.close()
+
+
+async def test_the_link_loop_beats_while_reading_and_while_the_port_is_missing(
+    tmp_path: Path, robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    rig = Rig(tmp_path, robot_config, make_ctx, reconnect_max_s=2.0)
+    assert KobukiPlugin.heartbeat_s is not None
+    async with running(rig.emu.serve(rig.port), rig.plugin.run(rig.ctx)):
+        await device_event(rig.devices, "base", True)
+        rig.port.vanish()
+        await device_event(rig.devices, "base", False)
+        beats = set()
+        while len(beats) < 6:  # across the backoff's longer waits
+            await asyncio.sleep(0.3)
+            beats.add(rig.ctx.last_beat)
+        assert rig.plugin.stats.connects == 1  # still missing, still beating
+    rig.port.close()
+
+
+# ------------------------------------------------------------------ the daemon as a process
+
+
+class CirclingBase(PushedBase):
+    """A :class:`PushedBase` whose true heading is known at any time (its start is the
+    first time it is asked)."""
+
+    @property
+    def rate(self) -> float:
+        return (self.right_m_s - self.left_m_s) / self.wheel_base_m
+
+    def heading_at(self, t: float) -> float:
+        assert self._t0 is not None
+        return self.rate * (t - self._t0)
+
+    _t0: float | None = None
+
+    def feedback(self, t: float) -> Any:
+        if self._t0 is None:
+            self._t0 = t
+        return super().feedback(t)
+
+
+async def _snapshot(store: StateStore, newer_than: float = -math.inf) -> OdomSnapshot:
+    """The saved odom frame, once one produced after ``newer_than`` is there."""
+    async with asyncio.timeout(WAIT_S):
+        while True:
+            with contextlib.suppress(ValueError):  # StateError, or another run's leftovers
+                value = store.load_json(STATE_NAME)
+                if value is not None:
+                    snap = OdomSnapshot.from_json(value)
+                    if snap.produced_at > newer_than:
+                        return snap
+            await asyncio.sleep(0.05)
+
+
+def _turned(a: OdomSnapshot, b: OdomSnapshot) -> float:
+    return wrap_angle(b.pose.theta - a.pose.theta)
+
+
+def _base_section(port: PtyPort) -> dict[str, Any]:
+    return {"base": {"port": port.path, "link_timeout_s": 0.1, "reopen_after_s": 0.3}}
+
+
+async def test_a_frozen_daemon_reads_the_backlog_and_keeps_its_link(tmp_path: Path) -> None:
+    # SIGSTOP for longer than reopen_after_s: on SIGCONT the base's packets are waiting in
+    # the buffer; the link was never lost and odometry counts the motion it missed.
+    port = PtyPort(tmp_path / "kobuki")
+    base = CirclingBase()
+    emu = KobukiEmulator(base)
+    daemon = DaemonProcess(tmp_path, ["kobuki"], _base_section(port))
+    store = StateStore(tmp_path / "state" / "state")
+    async with running(emu.serve(port)):
+        await daemon.start()
+        before = await _snapshot(store)
+        daemon.send(signal.SIGSTOP)
+        await asyncio.sleep(1.0)
+        daemon.send(signal.SIGCONT)
+        resumed = time.monotonic()
+        after = await _snapshot(store, resumed)
+        assert await daemon.stop() == 0
+    assert daemon.logged("base link lost") == 0, "\n".join(daemon.lines)
+    assert after.epoch == before.epoch
+    truth = base.heading_at(after.produced_at) - base.heading_at(before.produced_at)
+    assert _turned(before, after) == pytest.approx(truth, abs=0.02)
+    port.close()
+
+
+async def test_a_restarted_daemon_continues_the_odom_frame(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "kobuki")
+    base = CirclingBase()
+    emu = KobukiEmulator(base)
+    store = StateStore(tmp_path / "state" / "state")
+    async with running(emu.serve(port)):
+        first = DaemonProcess(tmp_path, ["kobuki"], _base_section(port))
+        await first.start()
+        await _snapshot(store)
+        killed = await _snapshot(store, time.monotonic())  # what SIGKILL leaves behind
+        await first.stop(signal.SIGKILL)
+        await asyncio.sleep(1.0)  # the base moves on meanwhile
+        second = DaemonProcess(tmp_path, ["kobuki"], _base_section(port))
+        await second.start()
+        after = await _snapshot(store, time.monotonic())
+        assert await second.stop() == 0
+    assert second.logged("odometry continues") == 1
+    assert after.epoch == killed.epoch
+    truth = base.heading_at(after.produced_at) - base.heading_at(killed.produced_at)
+    assert _turned(killed, after) == pytest.approx(truth, abs=0.02)
+    port.close()
+
+
+@pytest.mark.parametrize(
+    ("spoil", "reason"),
+    [
+        (lambda v: {**v, "boot": "another"}, "another boot"),
+        (lambda v: {**v, "produced_at": v["produced_at"] - 120.0}, "old"),
+        (lambda v: {**v, "reading": "garbage"}, "unusable"),
+        (None, "power-cycled"),
+    ],
+)
+async def test_a_restart_after_a_change_starts_a_new_odom_frame(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    spoil: Callable[[dict[str, Any]], dict[str, Any]] | None,
+    reason: str,
+) -> None:
+    rig = Rig(tmp_path, robot_config, make_ctx)
+    store = rig.ctx.store
+    async with running(rig.emu.serve(rig.port)):
+        async with running(rig.plugin.run(rig.ctx)):
+            saved = await _snapshot(store, time.monotonic())
+        value = store.load_json(STATE_NAME)
+        assert value is not None
+        if spoil is None:
+            rig.emu.power_cycle(0.1)  # while no daemon listened
+        else:
+            store.save_json(STATE_NAME, spoil(value))
+        plugin = KobukiPlugin(rig.robot)
+        with capture_logs() as logs:
+            ctx = make_ctx(rig.robot)  # its logger bound inside the capture
+            async with running(plugin.run(ctx)):
+                after = await _snapshot(store, time.monotonic())
+    assert after.epoch != saved.epoch
+    new = [e for e in logs if e["event"] == "odometry starts a new frame"]
+    assert len(new) == 1
+    assert reason in new[0]["reason"]
+    rig.port.close()
+
+
+# ------------------------------------------------------------------ robotd base stop
+
+
+async def _base_stop(*args: str, env: dict[str, str] | None = None) -> tuple[int, str]:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "robotd",
+        "base",
+        "stop",
+        *args,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.STDOUT,
+        env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
+    )
+    async with asyncio.timeout(WAIT_S):
+        out, _ = await proc.communicate()
+    assert proc.returncode is not None
+    return proc.returncode, out.decode()
+
+
+async def test_base_stop_stops_a_base_without_the_daemon(tmp_path: Path) -> None:
+    port = PtyPort(tmp_path / "kobuki")
+    base = UnicycleBase()
+    emu = KobukiEmulator(base)
+    bare = tmp_path / "bare.yaml"
+    bare.write_text("name: lyon\n")  # no port written: the daemon's loader decides
+    written = tmp_path / "robot.yaml"
+    written.write_text(f"name: lyon\ndevices:\n  base:\n    port: {port.path}\n")
+    async with running(emu.serve(port)):
+        for args, env in (
+            (["--port", port.path], None),
+            (["--config", str(written)], None),
+            (["--config", str(bare)], {"ROBOTD_DEVICES__BASE__PORT": port.path}),
+        ):
+            emu.base_control, before = BaseControl(200, 0), emu.base_controls
+            base.command(0.0, 200.0, 200.0)  # the firmware holds a drive command
+            code, out = await _base_stop(*args, env=env)
+            assert code == 0, out
+            await emu.changes.wait_until(lambda b=before: emu.base_controls >= b + 5)  # type: ignore[misc]
+            assert emu.base_control == BaseControl(0, 0)
+            assert base.commands[-1][1:] == (0.0, 0.0)
+            assert "stop frames sent" in out
+    port.close()
+
+
+async def test_base_stop_fails_clearly_without_a_port(tmp_path: Path) -> None:
+    code, out = await _base_stop("--port", str(tmp_path / "nothing"))
+    assert code == os.EX_UNAVAILABLE
+    assert "cannot open the base's port" in out
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: [unclosed\n")
+    code, out = await _base_stop("--config", str(bad))
+    assert code == os.EX_CONFIG
+    assert str(bad) in out
+
+
+def test_base_stop_imports_nothing_heavy(tmp_path: Path) -> None:
+    cfg = tmp_path / "robot.yaml"
+    cfg.write_text(f"name: lyon\ndevices:\n  base:\n    port: {tmp_path / 'absent'}\n")
+    probe = (
+        "import sys, robotd.cli\n"
+        f"code = robotd.cli.run(['base', 'stop', '--config', {str(cfg)!r}])\n"
+        "heavy = {'asyncio', 'numpy', 'numba', 'pydantic', 'foxglove'}\n"
+        "print(code, sorted(heavy & {m.split('.')[0] for m in sys.modules}))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        check=True,
+    )
+    assert result.stdout.split("\n")[-2] == f"{os.EX_UNAVAILABLE} []"

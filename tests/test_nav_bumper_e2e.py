@@ -70,7 +70,7 @@ async def test_bumper_press_stops_reverses_and_stops_the_emulated_base(
     ]
     try:
         async with asyncio.timeout(WAIT_S):
-            while not (wire.commands and wire.commands[-1][1] > 0.0):
+            while not (wire.commands and wire.commands[-1][1] >= 100.0):  # ramped up
                 ctx.bus.publish(CMD_VEL, VelocityCommand(time.monotonic(), 0.1, 0.0))
                 await emu.changes.wait_until(lambda: bool(wire.commands))
                 await next_packet(emu)

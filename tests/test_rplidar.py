@@ -4,6 +4,7 @@ over real ptys: geometry, startup flow, motor control, timeouts, reconnection, c
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import random
 from collections.abc import Callable
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from structlog.testing import capture_logs
 
 from robotd.config import RobotConfig
 from robotd.drivers.rplidar.plugin import (
@@ -48,15 +50,16 @@ from robotd.drivers.rplidar.protocol import (
 from robotd.drivers.rplidar.revolutions import (
     Revolution,
     RevolutionAssembler,
+    concat,
     in_sequence,
     revolution_to_scan,
 )
 from robotd.messages import DEVICE, SCAN, Scan
 from robotd.plugins import PluginContext
-from robotd.sim.pty import PtyPort
+from robotd.sim.pty import LineNoise, PtyPort
 from robotd.sim.rplidar_emu import RplidarEmulator
 from robotd.sim.scripted import RoomLidar
-from tests.drivers_support import WAIT_S, LineNoise, device_event, running
+from tests.drivers_support import WAIT_S, device_event, running
 
 # ------------------------------------------------------------------ vectors (§1.2-1.8)
 
@@ -253,24 +256,78 @@ def _samples(n: int, start_at: tuple[int, ...]) -> Samples:
     )
 
 
+def _turns(*lengths: int, first_from_deg: float = 0.0, flags: bool = True) -> Samples:
+    """Consecutive turns of the given sample counts, as a lidar measures them: angles
+    0..360 in each, S=1 on the first sample of each (``flags``); the first turn starts at
+    ``first_from_deg`` (a partial turn)."""
+    parts = []
+    for k, n in enumerate(lengths):
+        lo = first_from_deg if k == 0 else 0.0
+        angles = lo + np.arange(n) * (360.0 - lo) / n
+        start = np.zeros(n, dtype=np.bool_)
+        start[0] = flags
+        parts.append(Samples(start, np.full(n, 10, np.uint8), angles, np.full(n, 1000.0)))
+    return concat(parts)
+
+
 def test_assembler_cuts_at_start_flags_and_drops_partials() -> None:
     asm = RevolutionAssembler(min_samples=16)
     # 30 samples before the first S flag (dropped), then revolutions of 100 and 50.
-    batch = _samples(200, (30, 130, 180))
+    batch = _turns(30, 100, 50, 20, first_from_deg=250.0)
+    batch.start[0] = False
     revs = asm.feed(batch[:100], 1.0) + asm.feed(batch[100:], 2.0)
     assert [len(r.samples) for r in revs] == [100, 50]
     assert revs[0].stamp == 1.0
     assert revs[0].scan_time == 1.0
     assert asm.dropped == 0
-    # Two revolutions merged by a lost S flag are dropped; a split one is kept.
-    asm3 = RevolutionAssembler()
-    got = asm3.feed(_samples(360 * 6, (0, 360, 720, 1440, 1800, 1980)), 0.0)
-    assert [len(r.samples) for r in got] == [360, 360, 360, 180]
-    assert asm3.dropped == 1
-    # A revolution without a start flag for too long (a lost S bit) is dropped.
+    # A revolution without a start flag for too long (a lost S bit, no turn) is dropped.
     asm2 = RevolutionAssembler(max_samples=150)
     assert asm2.feed(_samples(400, (0, 390)), 0.0) == []
     assert asm2.dropped == 1
+
+
+def test_assembler_splits_a_revolution_whose_start_flag_was_lost() -> None:
+    asm = RevolutionAssembler()
+    batch = _turns(360, 360, 360, 360, 360, 180, 180)
+    batch.start[3 * 360] = False  # lost: turns 3 and 4 come as one run of 720
+    got = asm.feed(batch, 0.0)
+    # All six finished turns, the spurious-looking half turns included (true data).
+    assert [len(r.samples) for r in got] == [360, 360, 360, 360, 360, 180]
+    assert asm.split == 1
+    assert asm.dropped == 0
+    assert got[3].samples.angle_deg[0] == 0.0  # cut where the angle crossed 0°
+
+
+def test_assembler_keeps_publishing_when_revolutions_change_length() -> None:
+    # A short partial first turn, then full turns whose length follows the motor speed:
+    # 10 Hz (200 samples at 2 kHz), slowing to 6 Hz (333); the old median rule dropped
+    # every revolution after the partial one, and every one after a slowdown, for good.
+    lengths = (60, 200, 200, 240, 280, 333, 333, 333, 200)
+    asm = RevolutionAssembler()
+    got = asm.feed(_turns(*lengths, 40, first_from_deg=250.0), 0.0)
+    assert [len(r.samples) for r in got] == list(lengths)
+    assert asm.dropped == 0
+    asm.reset()
+    assert asm.feed(_turns(360, 360, 360), 1.0)[0].stamp == 1.0
+
+
+def test_assembler_cuts_turns_when_start_flags_stop_coming() -> None:
+    asm = RevolutionAssembler(max_samples=1000)
+    batch = _turns(*(360,) * 8, flags=False)
+    batch.start[0] = True  # the first, then none
+    got = [r for i in range(0, len(batch), 100) for r in asm.feed(batch[i : i + 100], float(i))]
+    assert len(got) >= 4
+    assert all(len(r.samples) == 360 for r in got)
+    assert all(b.stamp > a.stamp for a, b in itertools.pairwise(got))
+    assert asm.dropped == 0
+
+
+def test_assembler_ignores_a_start_flag_on_a_bogus_sample() -> None:
+    batch = _turns(360, 360, 10)
+    batch.start[500] = True
+    batch.angle_deg[500] = 17.0  # a misaligned decode: random angle, S set
+    got = RevolutionAssembler().feed(batch, 0.0)
+    assert [len(r.samples) for r in got] == [360, 360]
 
 
 def test_scan_is_counter_clockwise_in_base_link_with_mount_yaw() -> None:
@@ -481,7 +538,9 @@ async def test_stalled_lidar_is_reopened(
         await device_event(devices, "lidar", True)
         emu.freeze()
         ev = await device_event(devices, "lidar", False)
-        assert "no answer" in ev.detail
+        assert ev.detail.startswith("no revolution for")  # silent: down at once
+        ev = await device_event(devices, "lidar", False)
+        assert "no answer" in ev.detail  # then the health check stalls: reopened
         emu.thaw()
         await device_event(devices, "lidar", True)
     assert plugin.stats.connects >= 2
@@ -738,4 +797,83 @@ async def test_noise_that_decodes_to_no_revolution_counts_as_a_stall(
         assert plugin.stats.sample_timeouts >= 1
         port.corrupt_out = None
         await device_event(devices, "lidar", True)
+    port.close()
+
+
+async def test_driver_keeps_publishing_as_the_motor_slows_after_a_partial_first_turn(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    # The old assembler published the short first revolution and dropped every later one,
+    # and after a slowdown from 10 to 6 Hz dropped every revolution for good.
+    port = PtyPort(tmp_path / "rplidar")
+    room = RoomLidar(scan_rate_hz=20.0, invalid_every=0)
+    emu = RplidarEmulator(room, motor=lambda t: 1.0 if t < 0.6 else 0.6, partial_first=True)
+    robot = _config(robot_config, port)
+    ctx = make_ctx(robot)
+    sub = ctx.bus.subscribe(SCAN, maxsize=256)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        scans = await _scans(sub, 14)
+    lengths = [len(s) for s in scans]
+    assert lengths[0] < 360  # the partial first turn, published: true data
+    assert 360 in lengths
+    assert lengths[-1] == 600  # slower motor, same sample rate: longer turns, all kept
+    assert plugin.stats.revolutions_dropped == 0
+    for scan in scans:
+        phi = scan.angles + room.yaw
+        assert np.all(np.abs(scan.ranges - room.ray_distance(phi)) < 0.0002)
+    port.close()
+
+
+async def test_a_silent_lidar_is_reported_down_and_up_again(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    emu = RplidarEmulator(RoomLidar(scan_rate_hz=10.0))
+    robot = _config(robot_config, port, sample_timeout_s=0.3)
+    ctx = make_ctx(robot)
+    devices = ctx.bus.subscribe(DEVICE)
+    sub = ctx.bus.subscribe(SCAN)
+    plugin = RplidarPlugin(robot)
+    async with running(emu.serve(port), plugin.run(ctx)):
+        await device_event(devices, "lidar", True)
+        emu.interrupt_scan()  # the port stays, the samples stop
+        ev = await device_event(devices, "lidar", False)
+        assert ev.detail.startswith("no revolution for")
+        await device_event(devices, "lidar", True)  # the restarted scan brings it back
+        while sub.get_nowait() is not None:
+            pass
+        await _scans(sub, 1)
+    assert plugin.stats.connects == 1
+    port.close()
+
+
+async def test_an_old_a1_set_to_express_scans_in_standard_mode(
+    tmp_path: Path,
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+) -> None:
+    port = PtyPort(tmp_path / "rplidar")
+    room = RoomLidar(scan_rate_hz=10.0)
+    emu = RplidarEmulator(room, model="A1-fw1.15")
+    robot = _config(robot_config, port, scan_mode="express")
+    plugin = RplidarPlugin(robot)
+    with capture_logs() as logs:
+        ctx = make_ctx(robot)  # its logger bound inside the capture
+        sub = ctx.bus.subscribe(SCAN)
+        async with running(emu.serve(port), plugin.run(ctx)):
+            scans = await _scans(sub, 2)
+    cmds = [r.cmd for r in emu.commands]
+    assert Cmd.EXPRESS_SCAN not in cmds  # firmware 1.15: not asked (it would never scan)
+    assert Cmd.GET_SAMPLERATE not in cmds
+    assert Cmd.SCAN in cmds
+    assert not plugin.express
+    assert all(len(s) == 360 for s in scans)
+    assert [e["event"] for e in logs].count(
+        "lidar firmware has no EXPRESS_SCAN (needs 1.17): standard scan instead"
+    ) == 1
     port.close()

@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import errno
 import os
+import select
 from collections.abc import Callable
 
 import serial
@@ -81,11 +82,19 @@ class FdStream:
             self._fail(PortClosed(f"read failed: {exc}"))
             return
         if not data:
-            self._fail(PortClosed("end of file"))
+            # A tty with VMIN = VTIME = 0 also reads 0 bytes when :meth:`read_available`
+            # took them first; only a hang-up is the end.
+            if self._hung_up():
+                self._fail(PortClosed("end of file"))
             return
         self.bytes_read += len(data)
         self._rx += data
         self._wake()
+
+    def _hung_up(self) -> bool:
+        poller = select.poll()
+        poller.register(self.fd, select.POLLIN)
+        return any(ev & (select.POLLHUP | select.POLLERR) for _, ev in poller.poll(0))
 
     async def read(self) -> bytes:
         """Every byte received since the last call (at least one); PortClosed when gone."""
@@ -97,6 +106,30 @@ class FdStream:
                 await self._waiter
             finally:
                 self._waiter = None
+        data = bytes(self._rx)
+        self._rx.clear()
+        return data
+
+    def read_available(self) -> bytes:
+        """Every byte received so far, taken from the fd now rather than when the loop next
+        polls it (possibly none): a loop that did not run for a while (frozen, starved)
+        finds the device's backlog here before it decides the device fell silent. A failure
+        is kept for the next :meth:`read`. An empty read ends the drain without meaning end
+        of file: a tty in raw mode with VMIN = VTIME = 0 (pyserial's ``timeout=0``) returns
+        0 bytes when it has none; a hang-up is the reader callback's to notice.
+        """
+        while self._error is None:
+            try:
+                data = os.read(self.fd, 65536)
+            except BlockingIOError:
+                break
+            except OSError as exc:
+                self._fail(PortClosed(f"read failed: {exc}"))
+                break
+            if not data:
+                break
+            self.bytes_read += len(data)
+            self._rx += data
         data = bytes(self._rx)
         self._rx.clear()
         return data
@@ -188,6 +221,9 @@ class SerialPort:
     async def read(self) -> bytes:
         return await self.stream.read()
 
+    def read_available(self) -> bytes:
+        return self.stream.read_available()
+
     def write(self, data: bytes) -> None:
         self.stream.write(data)
 
@@ -208,19 +244,35 @@ class SerialPort:
 
 
 class Backoff:
-    """Exponential delays between reconnection attempts; reset after a good session."""
+    """Exponential delays between reconnection attempts; reset after a good session.
 
-    def __init__(self, initial_s: float, maximum_s: float) -> None:
+    ``tick``, if given, is called at least every ``TICK_S`` while waiting: a driver whose
+    loop must show it is alive (``ctx.beat``) is alive while it waits to reopen.
+    """
+
+    TICK_S = 0.25
+
+    def __init__(
+        self, initial_s: float, maximum_s: float, tick: Callable[[], None] | None = None
+    ) -> None:
         self.initial_s = initial_s
         self.maximum_s = maximum_s
         self.delay_s = initial_s
+        self.tick = tick
 
     def reset(self) -> None:
         self.delay_s = self.initial_s
 
     async def wait(self) -> None:
-        await asyncio.sleep(self.delay_s)
+        loop = asyncio.get_running_loop()
+        until = loop.time() + self.delay_s
         self.delay_s = min(2.0 * self.delay_s, self.maximum_s)
+        while (left := until - loop.time()) > 0:
+            if self.tick is None:
+                await asyncio.sleep(left)
+                return
+            self.tick()
+            await asyncio.sleep(min(left, self.TICK_S))
 
 
 async def open_when_present(

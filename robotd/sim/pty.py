@@ -5,15 +5,21 @@ The emulator holds the master side; the driver opens the slave through a stable 
 closes the pair and removes the link (an unplugged adapter: the driver's reads fail with
 EIO and reopening fails until ``reappear()`` makes a fresh pair behind the same link).
 
+Unplugging is the USB device going away, as a real adapter does: the kernel hangs up the
+open tty (reads fail) and udev removes the device node and its symlink. (An adapter that
+stays enumerated while the device behind it stops answering is a different fault: the
+emulators' ``freeze``.)
+
 The pair keeps its own slave fd open so that a driver closing and reopening the port does
-not hang up the master. ``corrupt_out`` / ``corrupt_in`` let tests damage the bytes going
-to the driver and to the emulator, like a noisy cable.
+not hang up the master. ``corrupt_out`` / ``corrupt_in`` damage the bytes going to the
+driver and to the emulator, like a noisy cable (:class:`LineNoise` is one such corruptor).
 """
 
 from __future__ import annotations
 
 import asyncio
 import os
+import random
 import tty
 from collections.abc import Callable
 from pathlib import Path
@@ -114,3 +120,41 @@ class PtyPort:
     @property
     def bytes_dropped(self) -> int:
         return self._stream.bytes_dropped if self._stream is not None else 0
+
+
+class LineNoise:
+    """Damages some of the chunks written through a pty, the ways a bad cable would (a
+    ``corrupt_out`` / ``corrupt_in`` of :class:`PtyPort`).
+
+    Each call is one write (an emulator burst or packet); with probability ``rate`` one
+    fault is injected: random garbage inserted, the tail truncated, one bit flipped, or
+    the last byte (a checksum, for a Kobuki packet) altered.
+    """
+
+    KINDS = ("garbage", "truncate", "flip", "checksum")
+
+    def __init__(self, seed: int, rate: float, kinds: tuple[str, ...] = KINDS) -> None:
+        self.rng = random.Random(seed)
+        self.rate = rate
+        self.kinds = kinds
+        self.enabled = True
+        self.faults = 0
+        self.by_kind: dict[str, int] = dict.fromkeys(kinds, 0)
+
+    def __call__(self, data: bytes) -> bytes:
+        if not self.enabled or not data or self.rng.random() >= self.rate:
+            return data
+        kind = self.rng.choice(self.kinds)
+        self.faults += 1
+        self.by_kind[kind] += 1
+        buf = bytearray(data)
+        at = self.rng.randrange(len(buf))
+        if kind == "garbage":
+            buf[at:at] = self.rng.randbytes(self.rng.randint(1, 16))
+        elif kind == "truncate":
+            del buf[max(1, at) :]
+        elif kind == "flip":
+            buf[at] ^= 1 << self.rng.randrange(8)
+        else:
+            buf[-1] ^= self.rng.randint(1, 255)
+        return bytes(buf)

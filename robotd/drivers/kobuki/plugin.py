@@ -1,10 +1,19 @@
 """The ``kobuki`` plugin: odometry and bumpers from the base, BASE_CMD velocities to it.
 
-It mirrors kobuki_core's loop: every 50 Hz feedback packet updates odometry and the
-bumpers, and is answered with the current Base Control command; nothing is sent while the
-link is not alive. On top of that sits the deadman of kobuki_node (``cmd_vel_timeout``
-0.6 s): the base gets a stop when the velocity mux fell silent, because the firmware itself
-holds the last command forever (docs/protocols.md §2.9).
+It mirrors kobuki_core's loop (the link in :mod:`robotd.drivers.kobuki.client`): every 50 Hz
+feedback packet updates odometry and the bumpers, and is answered with the current Base
+Control command. On top of that:
+
+- the deadman of kobuki_node (``cmd_vel_timeout`` 0.6 s): the base gets a stop when the
+  velocity mux fell silent, because the firmware holds the last command forever (§2.9);
+- kobuki_core's acceleration limiter, except that a stop and the safety layer's commands
+  are never ramped (:class:`~robotd.drivers.kobuki.motion.AccelerationLimiter`);
+- the firmware check of kobuki_core: nothing but stops is sent until the base said its
+  firmware version, and a major version other than 1 is refused for good (reported down,
+  never driven) instead of being driven anyway;
+- the odom frame survives a reopened link and a restarted daemon (module doc of
+  :mod:`robotd.drivers.kobuki.motion`): the last raw counters, the pose and the epoch are
+  saved to the state piece ``kobuki_odometry`` a few times a second.
 """
 
 from __future__ import annotations
@@ -13,14 +22,24 @@ import asyncio
 import contextlib
 import math
 import os
+import random
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import serial
 
 from robotd.aio import cancel_and_wait
 from robotd.config import BaseConfig, RobotConfig
-from robotd.drivers.kobuki.motion import DiffDriveOdometry
+from robotd.drivers.kobuki.client import KobukiClient, KobukiStats
+from robotd.drivers.kobuki.motion import (
+    AccelerationLimiter,
+    BaseClock,
+    DiffDriveOdometry,
+    Reading,
+    continuity_break,
+)
 from robotd.drivers.kobuki.protocol import (
     COMPATIBLE_FIRMWARE_MAJOR,
     STOP_FRAME,
@@ -29,14 +48,13 @@ from robotd.drivers.kobuki.protocol import (
     Extra,
     FeedbackPacket,
     Inertia,
-    PacketFinder,
     Version,
-    decode_feedback,
     encode_base_control,
     encode_request_extra,
     velocity_to_base_control,
 )
-from robotd.drivers.serial import Backoff, LinkStalled, PortClosed, SerialPort, open_when_present
+from robotd.frames import Pose2D
+from robotd.log import Throttle
 from robotd.messages import (
     BASE_CMD,
     BUMPER,
@@ -46,23 +64,81 @@ from robotd.messages import (
     CliffBits,
     Odometry,
     VelocityCommand,
+    VelocitySource,
     WheelDropBits,
 )
 from robotd.plugins import Plugin, PluginContext
+from robotd.state import StateError
+
+BOOT_ID = Path("/proc/sys/kernel/random/boot_id")
+STATE_NAME = "kobuki_odometry"
 
 
-@dataclass
-class KobukiStats:
-    packets: int = 0
-    bad_checksum: int = 0
-    bad_length: int = 0
-    bytes_skipped: int = 0
-    malformed_sub_payloads: int = 0
-    commands_sent: int = 0
-    deadman_stops: int = 0
-    link_timeouts: int = 0
-    connects: int = 0
-    link_errors: int = 0
+def boot_id() -> str:
+    """This host's boot (Linux); "" if unknown. ``time.monotonic`` is comparable across
+    processes within one boot only."""
+    try:
+        return BOOT_ID.read_text().strip()
+    except OSError:
+        return ""
+
+
+@dataclass(frozen=True, slots=True)
+class OdomSnapshot:
+    """What a restarted daemon needs to continue the odom frame: the last packet's raw
+    counters and when it was produced (host monotonic time of this boot), the pose, the
+    gyro offset and the epoch."""
+
+    boot: str
+    produced_at: float
+    reading: Reading
+    pose: Pose2D
+    gyro_offset: float | None
+    epoch: int
+
+    def to_json(self) -> dict[str, Any]:
+        r, p = self.reading, self.pose
+        return {
+            "boot": self.boot,
+            "produced_at": self.produced_at,
+            "reading": [r.timestamp_ms, r.left, r.right],
+            "pose": [p.x, p.y, p.theta],
+            "gyro_offset": self.gyro_offset,
+            "epoch": self.epoch,
+        }
+
+    @classmethod
+    def from_json(cls, value: dict[str, Any]) -> OdomSnapshot:
+        """Raises ValueError (naming the field) for anything but what :meth:`to_json` wrote."""
+
+        def number(x: Any, name: str) -> float:
+            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+                raise ValueError(f"{name} is not a finite number")
+            return float(x)
+
+        def u16(x: Any, name: str) -> int:
+            if isinstance(x, bool) or not isinstance(x, int) or not 0 <= x <= 0xFFFF:
+                raise ValueError(f"{name} is not a 16-bit counter")
+            return x
+
+        reading, pose = value.get("reading"), value.get("pose")
+        if not (isinstance(reading, list) and len(reading) == 3):
+            raise ValueError("reading is not [timestamp_ms, left, right]")
+        if not (isinstance(pose, list) and len(pose) == 3):
+            raise ValueError("pose is not [x, y, theta]")
+        boot, epoch, offset = value.get("boot"), value.get("epoch"), value.get("gyro_offset")
+        if not isinstance(boot, str):
+            raise ValueError("boot is not a string")
+        if isinstance(epoch, bool) or not isinstance(epoch, int):
+            raise ValueError("epoch is not an integer")
+        return cls(
+            boot,
+            number(value.get("produced_at"), "produced_at"),
+            Reading(*(u16(x, f"reading[{i}]") for i, x in enumerate(reading))),
+            Pose2D(*(number(x, f"pose[{i}]") for i, x in enumerate(pose))),
+            None if offset is None else number(offset, "gyro_offset"),
+            epoch,
+        )
 
 
 class KobukiPlugin(Plugin):
@@ -71,46 +147,79 @@ class KobukiPlugin(Plugin):
     name = "kobuki"
     devices = ("base",)
     shutdown_stage = 1
+    heartbeat_s = 1.0
+    """The link loop beats while it reads or tries to reopen (at least every 0.25 s)."""
 
-    BACKOFF_MIN_S = 0.05
     EXTRA_EVERY = 10
     """Re-ask for versions/UDID every this many packets until they came (kobuki_core)."""
+    SAVE_EVERY_S = 0.25
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
         self.cfg: BaseConfig = robot.devices.base
         self.stats = KobukiStats()
         self.odometry = DiffDriveOdometry(use_gyro_heading=self.cfg.use_gyro_heading)
+        self.clock = BaseClock()
+        self.limiter = AccelerationLimiter(
+            self.cfg.linear_accel,
+            self.cfg.linear_decel,
+            self.cfg.angular_accel,
+            self.cfg.angular_decel,
+        )
         self.hardware: Version | None = None
         self.firmware: Version | None = None
         self.udid: tuple[int, int, int] | None = None
-        self.alive = False
+        self.refused = ""
+        """Why this base is never driven (an incompatible firmware); "" if it is not refused."""
+        self._ctx: PluginContext | None = None
+        self._client: KobukiClient | None = None
         self._command = VelocityCommand.stop(0.0)
         self._command_at = -math.inf
-        self._port: SerialPort | None = None
         self._deadman_tripped = True
+        self._reported: tuple[bool, str] | None = None
+        self._since_extra = self.EXTRA_EVERY
+        self._gap_from: tuple[Reading, float] | None = None
+        """The reading (and its production time) the next session's first packet must
+        continue from, or None."""
+        self._saved_at = -math.inf
+        self._save_failures = Throttle(60.0)
+        self._boot = boot_id()
+        self._rng = random.Random()
+
+    @property
+    def alive(self) -> bool:
+        return self._client is not None and self._client.alive
 
     # -- commands ---------------------------------------------------------------------
 
     def target(self, now: float) -> BaseControl:
-        """What the base should do now: the last command within the base's limits, or a
-        stop once it is older than deadman_s."""
+        """What the base should do now: the last command within the base's limits and
+        ramped, or a stop once it is older than deadman_s (or the firmware is not known
+        to be compatible)."""
         if now - self._command_at > self.cfg.deadman_s:
             if not self._deadman_tripped:
                 self._deadman_tripped = True
                 self.stats.deadman_stops += 1
+            self.limiter.reset(now)
             return BaseControl(0, 0)
         cmd = self._command
-        if not (math.isfinite(cmd.v) and math.isfinite(cmd.omega)):
-            return BaseControl(0, 0)  # min/max would pass a NaN through as full speed
+        if not self.drivable or not (math.isfinite(cmd.v) and math.isfinite(cmd.omega)):
+            self.limiter.reset(now)  # min/max would pass a NaN through as full speed
+            return BaseControl(0, 0)
         v = max(-self.cfg.max_v, min(self.cfg.max_v, cmd.v))
         omega = max(-self.cfg.max_omega, min(self.cfg.max_omega, cmd.omega))
+        if self.cfg.limit_acceleration:
+            v, omega = self.limiter.limit(v, omega, now, cmd.source == VelocitySource.SAFETY)
         return velocity_to_base_control(v, omega)
 
-    def _send_target(self, port: SerialPort) -> None:
+    @property
+    def drivable(self) -> bool:
+        """A base whose firmware said it is compatible."""
+        return self.firmware is not None and not self.refused
+
+    def _target_frame(self) -> bytes:
         target = self.target(time.monotonic())
-        port.write(encode_base_control(target.speed_mm_s, target.radius_mm))
-        self.stats.commands_sent += 1
+        return encode_base_control(target.speed_mm_s, target.radius_mm)
 
     async def _follow_commands(self, ctx: PluginContext) -> None:
         with ctx.bus.subscribe(BASE_CMD, mode="latest", name="kobuki") as sub:
@@ -120,15 +229,14 @@ class KobukiPlugin(Plugin):
                 self._command = cmd
                 self._command_at = time.monotonic()
                 self._deadman_tripped = False
-                port = self._port
-                if self.alive and port is not None and not port.stream.closed:
-                    # Do not wait up to 20 ms for the next feedback packet (a stop matters).
-                    with contextlib.suppress(PortClosed):
-                        self._send_target(port)
+                client = self._client
+                # Do not wait up to 20 ms for the next feedback packet (a stop matters).
+                if client is not None and client.alive and client.send(self._target_frame()):
+                    self.stats.commands_sent += 1
 
     def emergency_stop(self) -> None:
         """Write a stop frame now, on the open port or by opening the device afresh."""
-        port = self._port
+        port = self._client.port if self._client is not None else None
         if port is not None and not port.stream.closed:
             with contextlib.suppress(OSError):
                 os.write(port.fd, STOP_FRAME)  # a bare syscall: safe from any thread
@@ -140,100 +248,68 @@ class KobukiPlugin(Plugin):
             finally:
                 ser.close()
 
-    # -- link ---------------------------------------------------------------------------
+    # -- the plugin ---------------------------------------------------------------------
 
     async def run(self, ctx: PluginContext) -> None:
+        self._ctx = ctx
+        self._restore(ctx)
+        client = KobukiClient(self.cfg, self.stats, self, ctx.beat, ctx.log)
+        self._client = client
         commands = asyncio.create_task(self._follow_commands(ctx), name="kobuki-commands")
         try:
-            await self._connect_loop(ctx)
+            await client.run()
         finally:
             await cancel_and_wait(commands)
+            self._save(ctx)
 
-    async def _connect_loop(self, ctx: PluginContext) -> None:
-        backoff = Backoff(self.BACKOFF_MIN_S, self.cfg.reconnect_max_s)
-        announce: bool = True
+    def _report(self, up: bool, detail: str) -> None:
+        """Publish the base's state when it changed."""
+        if self._reported != (up, detail) and self._ctx is not None:
+            self._reported = (up, detail)
+            self._ctx.device("base", up, detail)
 
-        def missing(exc: OSError) -> None:
-            ctx.device("base", False, f"cannot open {self.cfg.port}: {exc}")
-            ctx.log.warning("base port unavailable", port=self.cfg.port, error=str(exc))
+    # -- the link's handler -------------------------------------------------------------
 
-        while True:
-            port = await open_when_present(
-                self.cfg.port, self.cfg.baud, backoff, missing if announce else None
-            )
-            self.stats.connects += 1
-            self._port = port
-            packets_before = self.stats.packets
-            try:
-                await self._session(ctx, port)
-            except (PortClosed, LinkStalled) as exc:
-                self.stats.link_errors += 1
-                ctx.log.warning("base link lost", error=str(exc), kind=type(exc).__name__)
-            finally:
-                if not port.stream.closed:
-                    with contextlib.suppress(PortClosed):
-                        port.write(STOP_FRAME)  # last word to the base: stop
-                self._port = None
-                port.close()
-                if self.alive:
-                    self.alive = False
-                    ctx.device("base", False, "link lost")
-            announce = False  # the loss was logged; the port's absence needs no second line
-            if self.stats.packets > packets_before:
-                backoff.reset()
-            await backoff.wait()
+    def link_opened(self) -> None:
+        # Ask again on every session: it may be another base, or a re-flashed one.
+        self.hardware = self.firmware = self.udid = None
+        self._since_extra = self.EXTRA_EVERY
+        self.limiter.reset()
+        last, produced = self.odometry.last_reading, self.clock.produced_at
+        if last is not None and produced is not None:
+            self._gap_from = (last, produced)
 
-    async def _session(self, ctx: PluginContext, port: SerialPort) -> None:
-        finder = PacketFinder()
-        self.odometry.rebase()
-        last_valid = time.monotonic()
-        since_extra = self.EXTRA_EVERY
-        while True:
-            limit = self.cfg.link_timeout_s if self.alive else self.cfg.reopen_after_s
-            wait = last_valid + limit - time.monotonic()
-            if wait <= 0:
-                if not self.alive:
-                    raise LinkStalled(f"no valid packet for {self.cfg.reopen_after_s} s")
-                # kobuki_core: not alive after link_timeout without a valid packet, and
-                # then nothing is sent until the base talks again. One stop first: the
-                # firmware holds the last command, and the other direction may still work.
-                self.alive = False
-                self.stats.link_timeouts += 1
-                ctx.device("base", False, "no feedback")
-                port.write(STOP_FRAME)
-                continue
-            try:
-                async with asyncio.timeout(wait):
-                    data = await port.read()
-            except TimeoutError:
-                continue
-            payloads = finder.feed(data)
-            self._count(finder)
-            for payload in payloads:
-                fb = decode_feedback(payload)
-                self.stats.malformed_sub_payloads += fb.malformed
-                self._extras(ctx, fb)
-                if fb.core is None:
-                    continue
-                now = time.monotonic()
-                last_valid = now
+    def link_alive(self, alive: bool, detail: str) -> None:
+        if not alive:
+            self.limiter.reset()
+            self._report(False, self.refused or detail)
+        elif self.drivable:
+            self._report(True, f"firmware {self.firmware}")
+
+    def port_missing(self, error: OSError) -> None:
+        self._report(False, f"cannot open {self.cfg.port}: {error}")
+
+    def feedback(self, now: float, packets: list[FeedbackPacket]) -> bytes:
+        ctx = self._ctx
+        assert ctx is not None
+        cores = 0
+        for fb in packets:
+            self._extras(ctx, fb)
+            if fb.core is not None:
+                cores += 1
                 self._publish(ctx, now, fb.core, fb.inertia)
-                if not self.alive:
-                    self.alive = True
-                    ctx.device("base", True, f"firmware {self.firmware}" if self.firmware else "")
-                self._send_target(port)
-                since_extra += 1
-                if self._missing_extras() and since_extra >= self.EXTRA_EVERY:
-                    port.write(encode_request_extra(self._missing_extras()))
-                    since_extra = 0
-
-    def _count(self, finder: PacketFinder) -> None:
-        s = self.stats
-        s.packets += finder.packets
-        s.bad_checksum += finder.bad_checksum
-        s.bad_length += finder.bad_length
-        s.bytes_skipped += finder.bytes_skipped
-        finder.packets = finder.bad_checksum = finder.bad_length = finder.bytes_skipped = 0
+        if not cores:
+            return b""
+        if now - self._saved_at >= self.SAVE_EVERY_S:
+            self._save(ctx)
+        frames = self._target_frame()
+        self.stats.commands_sent += 1
+        self._since_extra += cores
+        missing = self._missing_extras()
+        if missing and self._since_extra >= self.EXTRA_EVERY:
+            frames += encode_request_extra(missing)
+            self._since_extra = 0
+        return frames
 
     def _missing_extras(self) -> int:
         flags = 0
@@ -250,24 +326,39 @@ class KobukiPlugin(Plugin):
             self.hardware = fb.hardware
         if fb.udid is not None:
             self.udid = fb.udid
-        if fb.firmware is not None:
-            if self.firmware is None:
-                ctx.log.info(
-                    "kobuki firmware", version=str(fb.firmware), hardware=str(self.hardware)
-                )
-                if fb.firmware.major != COMPATIBLE_FIRMWARE_MAJOR:
-                    ctx.log.error(
-                        "kobuki firmware major version is not 1; kobuki_core would refuse it",
-                        version=str(fb.firmware),
-                    )
-            self.firmware = fb.firmware
+        if fb.firmware is None or fb.firmware == self.firmware:
+            return
+        self.firmware = fb.firmware
+        if fb.firmware.major != COMPATIBLE_FIRMWARE_MAJOR:
+            self.refused = (
+                f"firmware {fb.firmware} is incompatible (major must be "
+                f"{COMPATIBLE_FIRMWARE_MAJOR}): not driving this base"
+            )
+            ctx.log.error("kobuki firmware refused", version=str(fb.firmware), reason=self.refused)
+            self._report(False, self.refused)
+            return
+        self.refused = ""
+        ctx.log.info("kobuki firmware", version=str(fb.firmware), hardware=str(self.hardware))
+        if self.alive:
+            self._report(True, f"firmware {self.firmware}")
 
     def _publish(
         self, ctx: PluginContext, now: float, core: CoreSensors, inertia: Inertia | None
     ) -> None:
+        if self._gap_from is not None:
+            last, last_at = self._gap_from
+            self._gap_from = None
+            why = continuity_break(last, last_at, Reading.of(core), now)
+            if why is None:
+                ctx.log.info(
+                    "odometry continues", gap_s=round(now - last_at, 2), epoch=self.odometry.epoch
+                )
+            else:
+                self._new_frame(ctx, why)
+        self.clock.observe(core.timestamp_ms, now)
         if self.odometry.update(core, inertia):
             o = self.odometry
-            ctx.bus.publish(ODOM, Odometry(now, o.pose, o.v, o.omega))
+            ctx.bus.publish(ODOM, Odometry(now, o.pose, o.v, o.omega, o.epoch))
         # Every packet: the safety layer must see a press within one 20 ms packet.
         ctx.bus.publish(
             BUMPER,
@@ -278,3 +369,48 @@ class KobukiPlugin(Plugin):
                 WheelDropBits(core.wheel_drop & 0x03),
             ),
         )
+
+    # -- the odom frame across restarts -------------------------------------------------
+
+    def _new_frame(self, ctx: PluginContext, why: str) -> None:
+        epoch = self.odometry.epoch
+        while epoch in (0, self.odometry.epoch):
+            epoch = self._rng.getrandbits(31)
+        ctx.log.info("odometry starts a new frame", reason=why, epoch=epoch)
+        self.odometry.restart(epoch)
+        self.clock.reset()
+
+    def _restore(self, ctx: PluginContext) -> None:
+        """Take up the odom frame a previous run saved, if it can be trusted."""
+        store = ctx.store
+        try:
+            saved = store.load_json(STATE_NAME)
+            snapshot = None if saved is None else OdomSnapshot.from_json(saved)
+        except (StateError, ValueError) as exc:
+            self._new_frame(ctx, f"saved odometry unusable: {exc}")
+            return
+        if snapshot is None:
+            self._new_frame(ctx, "no saved odometry")
+            return
+        if not snapshot.boot or snapshot.boot != self._boot:
+            self._new_frame(ctx, "saved odometry is from another boot")
+            return
+        self.odometry.restore(snapshot.pose, snapshot.epoch, snapshot.reading, snapshot.gyro_offset)
+        self.clock.anchor(snapshot.reading.timestamp_ms, snapshot.produced_at)
+        self._gap_from = (snapshot.reading, snapshot.produced_at)
+
+    def _save(self, ctx: PluginContext) -> None:
+        last, produced = self.odometry.last_reading, self.clock.produced_at
+        if last is None or produced is None:
+            return
+        o = self.odometry
+        snapshot = OdomSnapshot(self._boot, produced, last, o.pose, o.gyro_offset, o.epoch)
+        self._saved_at = time.monotonic()
+        try:
+            # Not synced to disk: it only has to outlive the process (after a power cut
+            # the boot differs and the base restarted anyway).
+            ctx.store.save_json(STATE_NAME, snapshot.to_json(), durable=False)
+        except OSError as exc:
+            suppressed = self._save_failures.allow()
+            if suppressed is not None:
+                ctx.log.warning("cannot save odometry", error=str(exc), suppressed=suppressed)

@@ -17,19 +17,44 @@ STX = b"\xaa\x55"
 MIN_LEN = 3
 """Smallest payload: one sub-payload with one data byte (§2.2)."""
 
+BAUD = 115200
+"""The base's only line rate, 8N1 (§2.1)."""
+FEEDBACK_HZ = 50.0
 WHEEL_BASE_M = 0.230
 WHEEL_RADIUS_M = 0.035
 TICK_TO_RAD: float = struct.unpack("<f", struct.pack("<f", 0.002436916871363930187454))[0]
 """kobuki_core writes it as a float literal, so it is float32 (§2.7)."""
+MAX_SPEED_M_S = 0.7
+"""The base's top speed (§2.7); no wheel runs faster."""
 COMPATIBLE_FIRMWARE_MAJOR = 1
+"""kobuki_core refuses any other firmware major version (§2.3)."""
 
 
 class Feedback(enum.IntEnum):
     CORE_SENSORS = 0x01
+    DOCK_IR = 0x03
     INERTIA = 0x04
+    CLIFF = 0x05
+    CURRENT = 0x06
     HARDWARE_VERSION = 0x0A
     FIRMWARE_VERSION = 0x0B
+    RAW_GYRO = 0x0D
+    GP_INPUT = 0x10
     UDID = 0x13
+
+
+SUBLEN: dict[int, int] = {
+    Feedback.CORE_SENSORS: 15,
+    Feedback.DOCK_IR: 3,
+    Feedback.INERTIA: 7,
+    Feedback.CLIFF: 6,
+    Feedback.CURRENT: 2,
+    Feedback.GP_INPUT: 16,
+    Feedback.UDID: 12,
+}
+"""The fixed SUBLEN of each known sub-payload (§2.3); versions take 2 or 4, raw gyro 2 + 6N.
+A base sends dock IR, cliff, current, raw gyro and GP input in every packet; the driver
+uses none of them but checks their lengths like the others'."""
 
 
 class Command(enum.IntEnum):
@@ -233,19 +258,106 @@ class Version:
         return sub_payload(ident, bytes((self.patch, self.minor, self.major, 0)))
 
     @classmethod
-    def decode(cls, data: bytes) -> Version:
-        # Old firmware sends 2 bytes (patch, minor) and no major (§2.3).
-        patch, minor = data[0], data[1]
-        major = data[2] if len(data) >= 3 else 0
-        return cls(major, minor, patch)
+    def decode(cls, ident: int, data: bytes) -> Version:
+        """4 bytes, or the 2-byte u16 code of the first firmwares, which kobuki_core maps
+        by a table; a code it does not know is 0.0.0 (an incompatible major)."""
+        if len(data) == 2:
+            code = struct.unpack("<H", data)[0]
+            table = OLD_FIRMWARE if ident == Feedback.FIRMWARE_VERSION else OLD_HARDWARE
+            return table.get(code, cls(0, 0, 0))
+        return cls(data[2], data[1], data[0])
 
     def __str__(self) -> str:
         return f"{self.major}.{self.minor}.{self.patch}"
 
 
+OLD_FIRMWARE = {
+    123: Version(1, 0, 0),
+    10100: Version(1, 1, 0),
+    110: Version(1, 1, 0),
+    10101: Version(1, 1, 1),
+    111: Version(1, 1, 1),
+}
+OLD_HARDWARE = {104: Version(1, 0, 4)}
+
+
+@dataclass(frozen=True, slots=True)
+class DockIR:
+    """Docking IR, ID 0x03: right, central, left signal bits (§2.3)."""
+
+    right: int = 0
+    central: int = 0
+    left: int = 0
+
+    def encode(self) -> bytes:
+        return sub_payload(Feedback.DOCK_IR, bytes((self.right, self.central, self.left)))
+
+
+@dataclass(frozen=True, slots=True)
+class CliffADC:
+    """Cliff PSD ADC, ID 0x05: right, central, left, 0..4095 (§2.3)."""
+
+    right: int = 0
+    central: int = 0
+    left: int = 0
+
+    def encode(self) -> bytes:
+        return sub_payload(Feedback.CLIFF, struct.pack("<HHH", self.right, self.central, self.left))
+
+
+@dataclass(frozen=True, slots=True)
+class MotorCurrent:
+    """Current, ID 0x06: left, right motor in 10 mA (one byte each, as kobuki_core reads it)."""
+
+    left: int = 0
+    right: int = 0
+
+    def encode(self) -> bytes:
+        return sub_payload(Feedback.CURRENT, bytes((self.left, self.right)))
+
+
+@dataclass(frozen=True, slots=True)
+class RawGyro:
+    """Raw 3-axis gyro, ID 0x0D: a frame id and N (x, y, z) u16 readings, SUBLEN 2 + 6N."""
+
+    frame_id: int
+    readings: tuple[tuple[int, int, int], ...]
+
+    def encode(self) -> bytes:
+        values = [v & 0xFFFF for xyz in self.readings for v in xyz]
+        body = bytes((self.frame_id & 0xFF, len(values))) + struct.pack(f"<{len(values)}H", *values)
+        return sub_payload(Feedback.RAW_GYRO, body)
+
+
+@dataclass(frozen=True, slots=True)
+class GpInput:
+    """General purpose input, ID 0x10: u16 digital in, 4 u16 analog in, 3 u16 unused."""
+
+    digital: int = 0
+    analog: tuple[int, int, int, int] = (0, 0, 0, 0)
+
+    def encode(self) -> bytes:
+        return sub_payload(
+            Feedback.GP_INPUT, struct.pack("<5H", self.digital, *self.analog) + bytes(6)
+        )
+
+
+def sub_payload_ok(ident: int, data: bytes) -> bool:
+    """Whether a known sub-payload has the length kobuki_core accepts for it."""
+    n = len(data)
+    if ident == Feedback.RAW_GYRO:
+        return n >= 2 and data[1] % 3 == 0 and n == 2 + 2 * data[1]
+    if ident in (Feedback.HARDWARE_VERSION, Feedback.FIRMWARE_VERSION):
+        return n in (2, 4)
+    return n == SUBLEN.get(ident, -1)
+
+
+OptionalSubPayload = DockIR | CliffADC | MotorCurrent | RawGyro | GpInput
+
+
 @dataclass(frozen=True, slots=True)
 class FeedbackPacket:
-    """What one feedback packet carried; absent sub-payloads are None."""
+    """What one feedback packet carried that the driver uses; absent ones are None."""
 
     core: CoreSensors | None = None
     inertia: Inertia | None = None
@@ -254,14 +366,17 @@ class FeedbackPacket:
     udid: tuple[int, int, int] | None = None
     malformed: int = 0
     """Sub-payloads skipped: a known ID with the wrong SUBLEN, or a truncated tail."""
+    optional: tuple[OptionalSubPayload, ...] = ()
+    """Sent after core and inertia, in this order (what the emulator adds; never decoded)."""
 
     def encode(self) -> bytes:
-        """The payload (no framing) in the order the base sends it."""
+        """The payload (no framing) in the order the base sends it: by ID."""
         parts = []
         if self.core is not None:
             parts.append(self.core.encode())
         if self.inertia is not None:
             parts.append(self.inertia.encode())
+        parts += [extra.encode() for extra in self.optional]
         if self.hardware is not None:
             parts.append(self.hardware.encode(Feedback.HARDWARE_VERSION))
         if self.firmware is not None:
@@ -272,25 +387,27 @@ class FeedbackPacket:
 
 
 def decode_feedback(payload: bytes) -> FeedbackPacket:
-    """Parse the sub-payloads we use; unknown IDs are skipped by their SUBLEN (§2.2)."""
+    """Parse the sub-payloads we use and check the length of every known one; unknown IDs
+    are skipped by their SUBLEN (§2.2)."""
     core = inertia = hardware = firmware = udid = None
     pieces, leftover = split_sub_payloads(payload)
     malformed = 1 if leftover else 0
     for ident, data in pieces:
-        n = len(data)
-        if ident == Feedback.CORE_SENSORS and n == 15:
+        if ident not in Feedback._value2member_map_:
+            continue
+        if not sub_payload_ok(ident, data):
+            malformed += 1
+        elif ident == Feedback.CORE_SENSORS:
             core = CoreSensors.decode(data)
-        elif ident == Feedback.INERTIA and n == 7:
+        elif ident == Feedback.INERTIA:
             inertia = Inertia.decode(data)
-        elif ident == Feedback.HARDWARE_VERSION and n in (2, 4):
-            hardware = Version.decode(data)
-        elif ident == Feedback.FIRMWARE_VERSION and n in (2, 4):
-            firmware = Version.decode(data)
-        elif ident == Feedback.UDID and n == 12:
+        elif ident == Feedback.HARDWARE_VERSION:
+            hardware = Version.decode(ident, data)
+        elif ident == Feedback.FIRMWARE_VERSION:
+            firmware = Version.decode(ident, data)
+        elif ident == Feedback.UDID:
             a, b, c = struct.unpack("<III", data)
             udid = (a, b, c)
-        elif ident in Feedback._value2member_map_:
-            malformed += 1
     return FeedbackPacket(core, inertia, hardware, firmware, udid, malformed)
 
 

@@ -1,6 +1,12 @@
 """The ``rplidar`` plugin: the host flow of docs/protocols.md §1.10 (health, RESET on
 protection stop, motor, SCAN, health re-check when samples stop, reconnect with backoff),
 publishing one ``Scan`` per revolution in base_link on SCAN.
+
+The lidar is reported up (DeviceStatus) while it publishes revolutions: no sample for
+``sample_timeout_s``, or samples that make no revolution for twice that, report it down
+with the reason, and it is up again with the next revolution. EXPRESS_SCAN needs firmware
+1.17 (docs/protocols.md §1.3): an older lidar configured for it scans in standard mode,
+with one warning, rather than never scanning.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from robotd.drivers.rplidar.protocol import (
 )
 from robotd.drivers.rplidar.revolutions import RevolutionAssembler, in_sequence, revolution_to_scan
 from robotd.drivers.serial import Backoff, LinkStalled, PortClosed, SerialPort, open_when_present
+from robotd.log import Throttle
 from robotd.messages import SCAN
 from robotd.plugins import Plugin, PluginContext
 
@@ -40,14 +47,18 @@ class RplidarPlugin(Plugin):
         self.info: DeviceInfo | None = None
         self.health: Health | None = None
         self.sample_rate: SampleRate | None = None
-        self._streaming = False
+        self.express = False
+        """EXPRESS_SCAN in use: configured, and the firmware has it."""
+        self._reported: tuple[bool, str] | None = None
+        self._streamed = False
+        self._timeouts = Throttle(60.0)
 
     async def run(self, ctx: PluginContext) -> None:
         backoff = Backoff(self.BACKOFF_MIN_S, self.cfg.reconnect_max_s)
         announce = True
 
         def missing(exc: OSError) -> None:
-            ctx.device("lidar", False, f"cannot open {self.cfg.port}: {exc}")
+            self._report(ctx, False, f"cannot open {self.cfg.port}: {exc}")
             ctx.log.warning("lidar port unavailable", port=self.cfg.port, error=str(exc))
 
         while True:
@@ -55,20 +66,26 @@ class RplidarPlugin(Plugin):
                 self.cfg.port, self.cfg.baud, backoff, missing if announce else None
             )
             self.stats.connects += 1
-            self._streaming = False
+            self._streamed = False
             try:
                 await self._session(ctx, port)
             except (PortClosed, LinkStalled, LidarError) as exc:
                 self.stats.link_errors += 1
                 ctx.log.warning("lidar link lost", error=str(exc), kind=type(exc).__name__)
-                ctx.device("lidar", False, str(exc))
+                self._report(ctx, False, str(exc))
                 announce = False
             finally:
                 port.close()
-            if self._streaming:
+            if self._streamed:
                 backoff.reset()
                 announce = False
             await backoff.wait()
+
+    def _report(self, ctx: PluginContext, up: bool, detail: str) -> None:
+        """Publish the lidar's state when it changed."""
+        if self._reported != (up, detail):
+            self._reported = (up, detail)
+            ctx.device("lidar", up, detail)
 
     async def _start(self, client: RplidarClient, motor: Motor | None) -> Motor:
         """Health (with RESET on protection stop), info, motor, SCAN (§1.10 steps 1-2)."""
@@ -90,31 +107,36 @@ class RplidarPlugin(Plugin):
                     pwm_capable = False
             if info.firmware >= (1, 17):
                 self.sample_rate = await client.get_samplerate()
+            self.express = self.cfg.scan_mode == "express" and info.firmware >= (1, 17)
             motor = Motor(client.port, pwm_capable, self.cfg.motor_pwm)
         motor.start()
-        await client.start_scan(express=self.cfg.scan_mode == "express")
+        await client.start_scan(express=self.express)
         return motor
 
     async def _session(self, ctx: PluginContext, port: SerialPort) -> None:
         """Start the lidar and publish its revolutions until the link fails."""
         client = RplidarClient(port, self.stats, self.cfg.request_timeout_s)
-        decoder: SampleDecoder | CapsuleDecoder = (
-            CapsuleDecoder() if self.cfg.scan_mode == "express" else SampleDecoder()
-        )
         assembler = RevolutionAssembler()
         motor: Motor | None = None
         try:
             motor = await self._start(client, None)
             info = self.info
             assert info is not None
+            decoder = CapsuleDecoder() if self.express else SampleDecoder()
             ctx.log.info(
                 "lidar scanning",
                 model=info.model_name,
                 firmware=info.firmware,
+                mode="express" if self.express else "standard",
                 pwm=motor.pwm_capable,
                 dtr=motor.dtr_supported,  # False on a pty: no modem lines
                 health=self.health,
             )
+            if self.cfg.scan_mode == "express" and not self.express:
+                ctx.log.warning(
+                    "lidar firmware has no EXPRESS_SCAN (needs 1.17): standard scan instead",
+                    firmware=info.firmware,
+                )
             if info.major != int(self.cfg.model[1]):
                 ctx.log.warning("lidar model differs from config", found=info.model_name)
             if self.health is not None and self.health.status == HealthStatus.WARNING:
@@ -138,7 +160,16 @@ class RplidarPlugin(Plugin):
                     # §1.10 step 4: samples stopped; ask for health (it ends the scan),
                     # restart. No answer at all raises LinkStalled: reconnect.
                     self.stats.sample_timeouts += 1
-                    ctx.log.warning("lidar samples timed out; checking health")
+                    silent = round(time.monotonic() - progress, 1)
+                    suppressed = self._timeouts.allow()
+                    if suppressed is not None:
+                        ctx.log.warning(
+                            "lidar samples timed out; checking health",
+                            silent_s=silent,
+                            suppressed=suppressed,
+                        )
+                    if self._reported is None or self._reported[0]:  # once per outage
+                        self._report(ctx, False, f"no revolution for {silent} s")
                     decoder.reset()
                     assembler.reset()
                     motor = await self._start(client, motor)
@@ -165,9 +196,8 @@ class RplidarPlugin(Plugin):
                         plausible,
                     )
                     ctx.bus.publish(SCAN, scan)
-                    if not self._streaming:
-                        self._streaming = True
-                        ctx.device("lidar", True, info.model_name)
+                    self._streamed = True
+                    self._report(ctx, True, info.model_name)
         finally:
             if not port.stream.closed:
                 # §1.10 step 5: STOP, wait ≥1 ms, motor off. Best effort: the port may

@@ -6,9 +6,8 @@ negated and the mounting yaw added (docs/protocols.md §1.8).
 
 from __future__ import annotations
 
-import collections
+import itertools
 import math
-import statistics
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,74 +18,137 @@ from robotd.messages import Scan
 
 @dataclass(frozen=True, eq=False)
 class Revolution:
-    """Samples from one S=1 sample up to (not including) the next; ``stamp`` is when the
-    first one arrived, ``scan_time`` the time to the next revolution's first sample."""
+    """Samples of one turn: from an S=1 sample up to (not including) the next, or to where
+    the angle crossed 0° again; ``stamp`` is when the first one arrived, ``scan_time`` the
+    time to the next revolution's first sample (interpolated by sample index for a turn
+    split out of a longer run)."""
 
     stamp: float
     scan_time: float
     samples: Samples
 
 
+def concat(parts: list[Samples]) -> Samples:
+    if len(parts) == 1:
+        return parts[0]
+    return Samples(
+        np.concatenate([p.start for p in parts]),
+        np.concatenate([p.quality for p in parts]),
+        np.concatenate([p.angle_deg for p in parts]),
+        np.concatenate([p.distance_mm for p in parts]),
+    )
+
+
+def turn_starts(angle_deg: F64Array, min_turn_deg: float = 180.0) -> list[int]:
+    """Where the angle crosses 0° going forward after at least ``min_turn_deg`` of sweep
+    since the start (or the last crossing): the starts of further turns in samples that
+    should hold one. Only samples in sequence with a neighbour count (:func:`in_sequence`),
+    so bogus angles after line noise do not fake a crossing."""
+    idx = np.flatnonzero(in_sequence(angle_deg))
+    if idx.shape[0] < 2:
+        return []
+    a = angle_deg[idx]
+    raw = np.diff(a)
+    step = (raw + 180.0) % 360.0 - 180.0
+    swept = np.concatenate(([0.0], np.cumsum(step)))
+    out: list[int] = []
+    base = 0.0
+    for c in (np.flatnonzero((raw < 0.0) & (step > 0.0)) + 1).tolist():
+        if swept[c] - base >= min_turn_deg:
+            out.append(int(idx[c]))
+            base = float(swept[c])
+    return out
+
+
+def plausible_starts(samples: Samples) -> list[int]:
+    """Indices of S=1 samples whose angle follows on from a neighbour's: an S flag on a
+    bogus sample (a misaligned decode after line noise) is no revolution start. A flag at
+    either end of the batch has one neighbour here, and is trusted."""
+    cuts = np.flatnonzero(samples.start)
+    if not cuts.shape[0]:
+        return []
+    ok = in_sequence(samples.angle_deg)
+    last = len(samples) - 1
+    return [c for c in cuts.tolist() if c in (0, last) or ok[c]]
+
+
 @dataclass
 class RevolutionAssembler:
-    """Cuts the sample stream into revolutions at S=1 (§1.8), as the SDK's grab does.
+    """Cuts the sample stream into revolutions at S=1 (§1.8), as the SDK's grab does,
+    without judging a revolution by its length: an A1's motor speed drifts with its battery
+    (a slower motor makes longer revolutions at the same sample rate), the first revolution
+    after a start is partial, and a spurious S flag splits a revolution into two shorter
+    ones, which are all true data and published.
 
-    Samples before the first S=1 are dropped (a partial revolution). Dropped and counted:
-    a revolution with fewer than ``min_samples`` or more than ``max_samples``, and one more
-    than ``MERGED`` times as long as the median of the last few (an S flag lost to
-    corruption merges two revolutions; publishing 720° as one scan would smear it).
-    A spurious S flag splits a revolution into two shorter ones, which are still true data.
+    Samples before the first S=1 are dropped (a partial revolution without its start). A
+    revolution that holds more than one turn (an S flag lost to line noise) is split where
+    its angle crosses 0° again (:func:`turn_starts`), so both turns are published; so is a
+    stream whose S flags stop coming, every ``max_samples``. Dropped and counted: a turn
+    with fewer than ``min_samples`` or more than ``max_samples``, and one whose angles are
+    mostly out of sequence (line noise decoded as samples, not a turn).
     """
 
-    MERGED = 1.5
+    MIN_IN_SEQUENCE = 0.5
     min_samples: int = 16
-    max_samples: int = 4096
+    max_samples: int = 8192
     revolutions: int = 0
     dropped: int = 0
-    _recent: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=5))
+    split: int = 0
+    """Turns recovered from revolutions that held more than one (a lost S flag)."""
     _parts: list[Samples] = field(default_factory=list)
     _count: int = 0
     _stamp: float | None = None
 
     def feed(self, samples: Samples, t: float) -> list[Revolution]:
         out: list[Revolution] = []
-        cuts = np.flatnonzero(samples.start)
         prev = 0
-        for cut in (*cuts.tolist(), len(samples)):
+        for cut in (*plausible_starts(samples), len(samples)):
             piece = samples[prev:cut]
             if self._stamp is not None and len(piece):
                 self._parts.append(piece)
                 self._count += len(piece)
             if cut < len(samples):
-                if self._stamp is not None:
-                    rev = self._finish(t)
-                    if rev is not None:
-                        out.append(rev)
+                if self._stamp is not None and self._parts:
+                    out += self._finish(concat(self._parts), self._stamp, t)
                 self._stamp = t
                 self._parts, self._count = [], 0
             prev = cut
-        if self._count > self.max_samples:
-            self.dropped += 1
-            self._stamp, self._parts, self._count = None, [], 0
+        if self._stamp is not None and self._count > self.max_samples:
+            out += self._overflow(t)
         return out
 
-    def _finish(self, t: float) -> Revolution | None:
+    def _overflow(self, t: float) -> list[Revolution]:
+        """No S flag for ``max_samples``: publish the turns found, keep the last one open."""
         assert self._stamp is not None
-        n = self._count
-        merged_revolution = bool(self._recent) and n > self.MERGED * statistics.median(self._recent)
-        if not self.min_samples <= n <= self.max_samples or merged_revolution:
+        merged = concat(self._parts)
+        starts = turn_starts(merged.angle_deg)
+        if not starts:
             self.dropped += 1
-            return None
-        self._recent.append(n)
-        parts = self._parts
-        merged = Samples(
-            np.concatenate([p.start for p in parts]),
-            np.concatenate([p.quality for p in parts]),
-            np.concatenate([p.angle_deg for p in parts]),
-            np.concatenate([p.distance_mm for p in parts]),
-        )
-        self.revolutions += 1
-        return Revolution(self._stamp, t - self._stamp, merged)
+            self._stamp, self._parts, self._count = None, [], 0
+            return []
+        keep, n = starts[-1], len(merged)
+        at = self._stamp + (t - self._stamp) * keep / n
+        out = self._finish(merged[:keep], self._stamp, at)
+        self._stamp, self._parts, self._count = at, [merged[keep:]], n - keep
+        return out
+
+    def _finish(self, samples: Samples, stamp: float, end: float) -> list[Revolution]:
+        """The turns in ``samples``, stamped from ``stamp`` to ``end`` by sample index."""
+        n = len(samples)
+        bounds = [0, *turn_starts(samples.angle_deg), n]
+        self.split += len(bounds) - 2
+        out = []
+        for a, b in itertools.pairwise(bounds):
+            turn = samples[a:b]
+            if not self.min_samples <= b - a <= self.max_samples or (
+                np.count_nonzero(in_sequence(turn.angle_deg)) < self.MIN_IN_SEQUENCE * (b - a)
+            ):
+                self.dropped += 1
+                continue
+            self.revolutions += 1
+            span = end - stamp
+            out.append(Revolution(stamp + span * a / n, span * (b - a) / n, turn))
+        return out
 
     def reset(self) -> None:
         self._stamp, self._parts, self._count = None, [], 0
