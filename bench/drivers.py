@@ -1,6 +1,7 @@
-"""Driver benchmarks: decode throughput against the wire rates, and CPU share at wire rate.
+"""Driver benchmarks: decode throughput against the wire rates, CPU share at wire rate, the
+odom frame across an unplugged base and a restarted driver, and ``robotd base stop``.
 
-    /work/venv/bin/python bench/drivers.py [--seconds 4] [--repeats 3]
+    .venv/bin/python bench/drivers.py [--seconds 4] [--repeats 3]
 
 Prints figures, asserts nothing. The machine is shared (2 cores, several engineers):
 throughput is the median of repeats, and each CPU share is measured side by side in one
@@ -13,10 +14,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import concurrent.futures
+import math
 import multiprocessing
 import os
 import random
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -34,6 +38,7 @@ from robotd.drivers.kobuki.plugin import (
     KobukiPlugin,
 )
 from robotd.drivers.kobuki.protocol import (
+    BaseControl,
     CoreSensors,
     FeedbackPacket,
     Inertia,
@@ -55,12 +60,14 @@ from robotd.drivers.rplidar.revolutions import (
     RevolutionAssembler,
     revolution_to_scan,
 )
-from robotd.messages import BUMPER, ODOM, SCAN
+from robotd.frames import wrap_angle
+from robotd.messages import BUMPER, DEVICE, ODOM, SCAN, DeviceStatus, Odometry
 from robotd.plugins import PluginContext, get_logger
 from robotd.sim.kobuki_emu import KobukiEmulator
 from robotd.sim.pty import PtyPort
 from robotd.sim.rplidar_emu import RplidarEmulator
 from robotd.sim.scripted import RoomLidar, UnicycleBase
+from robotd.sim.sources import BaseFeedback
 
 LIDAR_WIRE_SAMPLES_S = 360 * 5.5  # A1 standard SCAN, protocols.md §1.8
 KOBUKI_WIRE_PACKETS_S = 50.0
@@ -143,25 +150,31 @@ def kobuki_stream(packets: int) -> bytes:
     return b"".join(out)
 
 
+def kobuki_emulator_stream(packets: int) -> bytes:
+    """What the emulator sends: with the optional sub-payloads of a real base."""
+    emu = KobukiEmulator(UnicycleBase(left_m_s=0.2, right_m_s=0.25))
+    return b"".join(emu.packet(0.02 * i) for i in range(packets))
+
+
 def bench_kobuki_decode(repeats: int) -> None:
     n = 5000
-    data = kobuki_stream(n)
-
-    def run() -> int:
-        finder, odo = PacketFinder(), DiffDriveOdometry()
-        for i in range(0, len(data), 30):
-            for payload in finder.feed(data[i : i + 30]):
-                fb = decode_feedback(payload)
-                if fb.core is not None:
-                    odo.update(fb.core, fb.inertia)
-        return finder.packets
-
-    rate = _median_rate(run, repeats)
     print(f"Kobuki feedback (packets/s; wire rate {KOBUKI_WIRE_PACKETS_S:.0f} packets/s)")
-    print(
-        f"  {'frame + sub-payloads + odometry, 30-byte reads':50s} {rate:12,.0f}  "
-        f"({rate / KOBUKI_WIRE_PACKETS_S:8,.0f}x wire)"
-    )
+    for label, data in (
+        ("frame + sub-payloads + odometry, 30-byte reads", kobuki_stream(n)),
+        ("the same, packets with 0x03/05/06/0D/10 as well", kobuki_emulator_stream(n)),
+    ):
+
+        def run(data: bytes = data) -> int:
+            finder, odo = PacketFinder(), DiffDriveOdometry()
+            for i in range(0, len(data), 30):
+                for payload in finder.feed(data[i : i + 30]):
+                    fb = decode_feedback(payload)
+                    if fb.core is not None:
+                        odo.update(fb.core, fb.inertia)
+            return finder.packets
+
+        rate = _median_rate(run, repeats)
+        print(f"  {label:50s} {rate:12,.0f}  ({rate / KOBUKI_WIRE_PACKETS_S:8,.0f}x wire)")
     print(f"  ({n} packets per run, median of {repeats})")
 
 
@@ -319,6 +332,157 @@ async def bench_cpu(seconds: float, repeats: int) -> None:
             )
 
 
+# --------------------------------------------------------------------------- odom frame
+
+
+class ArcBase(UnicycleBase):
+    """A base pushed along a circle at fixed wheel speeds whatever it is told, whose true
+    pose is known at any time: it drives on while unobserved (unplugged, no driver)."""
+
+    def __init__(self, left_m_s: float = 0.10, right_m_s: float = 0.14) -> None:
+        super().__init__(left_m_s=left_m_s, right_m_s=right_m_s)
+        self.t0: float | None = None
+
+    def command(self, t: float, left_mm_s: float, right_mm_s: float) -> None:
+        self._advance(t)
+
+    def feedback(self, t: float) -> BaseFeedback:
+        if self.t0 is None:
+            self.t0 = t
+        return super().feedback(t)
+
+    def pose_at(self, t: float) -> tuple[float, float, float]:
+        assert self.t0 is not None
+        v, w = 0.5 * (self.left_m_s + self.right_m_s), self.rate
+        th = w * (t - self.t0)
+        return v / w * math.sin(th), v / w * (1.0 - math.cos(th)), th
+
+
+async def _odom_error_after(gap: str, seconds: float, tmp: str) -> tuple[float, float, bool]:
+    """(position error m, heading error rad, same epoch) of the odometry against the truth
+    once the driver is back after ``gap``: "unplug" (the base's USB out for ``seconds``) or
+    "restart" (the driver stopped and a new one started on its saved state)."""
+    port = PtyPort(Path(tmp) / f"kobuki-{gap}")
+    base = ArcBase()
+    emu = KobukiEmulator(base)
+    state = Path(tmp) / f"state-{gap}"
+    robot = parse_config(
+        {"name": "bench", "state_dir": str(state), "devices": {"base": {"port": port.path}}},
+        environ={},
+    )
+    bus = Bus()
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    ctx = PluginContext("bench", bus, robot, get_logger("bench"), pool, lambda: pool)
+    odom = bus.subscribe(ODOM, mode="latest")
+    devices = bus.subscribe(DEVICE)
+
+    async def device(up: bool) -> DeviceStatus:
+        while (ev := await devices.get()).up != up:
+            pass
+        return ev
+
+    serve = asyncio.create_task(emu.serve(port), name="bench-kobuki-emu")
+    driver = asyncio.create_task(KobukiPlugin(robot).run(ctx), name="bench-kobuki")
+    try:
+        await device(True)
+        before: Odometry = await odom.get()
+        if gap == "unplug":
+            port.vanish()
+            await asyncio.sleep(seconds)
+            port.reappear()
+        else:
+            driver.cancel()
+            await asyncio.gather(driver, return_exceptions=True)
+            await asyncio.sleep(seconds)
+            driver = asyncio.create_task(KobukiPlugin(robot).run(ctx), name="bench-kobuki")
+        await device(True)
+        for _ in range(10):
+            after: Odometry = await odom.get()
+    finally:
+        for task in (driver, serve):
+            task.cancel()
+        await asyncio.gather(driver, serve, return_exceptions=True)
+        port.close()
+        pool.shutdown()
+    x, y, th = base.pose_at(after.stamp)
+    return (
+        math.hypot(after.pose.x - x, after.pose.y - y),
+        abs(wrap_angle(after.pose.theta - th)),
+        after.epoch == before.epoch,
+    )
+
+
+async def bench_odom_frame(repeats: int) -> None:
+    print(
+        "Odometry against the truth once the base is back (base on an arc at 0.12 m/s, "
+        f"0.17 rad/s, gone for 1 s; median of {repeats})"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for gap, label in (
+            ("unplug", "base unplugged, replugged"),
+            ("restart", "driver restarted"),
+        ):
+            runs = [await _odom_error_after(gap, 1.0, tmp) for _ in range(repeats)]
+            pos = statistics.median(r[0] for r in runs)
+            head = statistics.median(r[1] for r in runs)
+            kept = sum(r[2] for r in runs)
+            print(
+                f"  {label:30s} position {1000 * pos:6.1f} mm, heading "
+                f"{math.degrees(head):5.2f}°, same odom frame {kept}/{repeats}"
+            )
+
+
+# --------------------------------------------------------------------------- base stop
+
+
+async def _base_stop_once(link: str, emu: KobukiEmulator) -> tuple[float, float]:
+    """(seconds until the first stop frame reached the base, seconds until the command
+    exited) for one ``robotd base stop --port``, from the moment it is spawned."""
+    emu.base_control = BaseControl(200, 0)
+    before = emu.base_controls
+    t0 = time.perf_counter()
+    proc = await asyncio.create_subprocess_exec(
+        str(Path(sys.executable).with_name("robotd")),
+        "base",
+        "stop",
+        "--port",
+        link,
+        stdout=asyncio.subprocess.DEVNULL,
+    )
+    await emu.changes.wait_until(lambda: emu.base_controls > before)
+    first = time.perf_counter() - t0
+    await proc.wait()
+    return first, time.perf_counter() - t0
+
+
+def _python_s(code: str) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], check=True)
+    return time.perf_counter() - t0
+
+
+async def bench_base_stop(repeats: int) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        port = PtyPort(Path(tmp) / "kobuki")
+        emu = KobukiEmulator(UnicycleBase())
+        serve = asyncio.create_task(emu.serve(port), name="bench-stop-emu")
+        runs = [await _base_stop_once(port.path, emu) for _ in range(max(repeats, 5))]
+        serve.cancel()
+        await asyncio.gather(serve, return_exceptions=True)
+        port.close()
+    n = max(repeats, 5)
+    bare = statistics.median(_python_s("pass") for _ in range(n))
+    light = "import robotd.cli, robotd.drivers.kobuki.stop, serial, yaml"
+    imports = statistics.median(_python_s(light) for _ in range(n)) - bare
+    first = statistics.median(r[0] for r in runs)
+    done = statistics.median(r[1] for r in runs)
+    print(f"robotd base stop --port (median of {len(runs)}; it sends stops for 0.3 s)")
+    print(f"  {'first stop frame at the base':40s} {1000 * first:6.0f} ms")
+    print(f"  {'exited':40s} {1000 * done:6.0f} ms")
+    print(f"  {'its imports (cli, stop, pyserial, PyYAML)':40s} {1000 * imports:6.0f} ms")
+    print(f"  {'python startup alone':40s} {1000 * bare:6.0f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=4.0)
@@ -329,6 +493,8 @@ def main() -> None:
     bench_kobuki_decode(args.repeats)
     bench_resync_cost()
     asyncio.run(bench_cpu(args.seconds, args.repeats))
+    asyncio.run(bench_odom_frame(args.repeats))
+    asyncio.run(bench_base_stop(args.repeats))
 
 
 if __name__ == "__main__":

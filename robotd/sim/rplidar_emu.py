@@ -86,7 +86,7 @@ MODELS = {
 
 
 def battery_drift(
-    droop_per_min: float = 0.03, wobble: float = 0.03, period_s: float = 7.0
+    droop_per_min: float = 0.01, wobble: float = 0.02, period_s: float = 7.0
 ) -> Callable[[float], float]:
     """An A1's motor speed (a fraction of nominal) ``t`` seconds after power-up: it falls
     by ``droop_per_min`` a minute as the battery drains (never under a third) and wobbles
