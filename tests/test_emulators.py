@@ -1,6 +1,7 @@
 """The emulators checked from the outside: the independent PyPI client ``rplidar``
 (rplidar-roboticia 0.9.5) against the lidar emulator, raw frames against the Kobuki one,
-and the pty pair's unplug / replug."""
+the pty pair's unplug / replug, what real devices add (motor drift, a partial first turn, an
+old A1, a power-cycled base) and the fault hooks the simulator's injector calls."""
 
 from __future__ import annotations
 

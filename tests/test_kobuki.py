@@ -1,5 +1,7 @@
 """Kobuki codec (protocols.md §2 vectors, property tests), odometry, and the driver against
-the emulator over real ptys: odometry, bumpers, deadman, limits, link loss, corruption."""
+the emulator over real ptys: odometry, bumpers, deadman, limits, link loss, corruption, the
+acceleration limiter, firmware refusal, the odom frame across a replug, a frozen daemon and a
+restart (the daemon in a subprocess), and ``robotd base stop`` through the real CLI."""
 
 from __future__ import annotations
 

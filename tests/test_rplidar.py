@@ -1,5 +1,6 @@
 """RPLidar codec (protocols.md §1 vectors, property tests) and the driver against the emulator
-over real ptys: geometry, startup flow, motor control, timeouts, reconnection, corruption."""
+over real ptys: geometry, startup flow, motor control, timeouts, reconnection, corruption,
+revolutions of changing length, a silent lidar reported down, express on an old firmware."""
 
 from __future__ import annotations
 
