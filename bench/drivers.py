@@ -60,7 +60,7 @@ from robotd.drivers.rplidar.revolutions import (
     RevolutionAssembler,
     revolution_to_scan,
 )
-from robotd.frames import wrap_angle
+from robotd.frames import Pose2D, wrap_angle
 from robotd.messages import BUMPER, DEVICE, ODOM, SCAN, DeviceStatus, Odometry
 from robotd.plugins import PluginContext, get_logger
 from robotd.sim.kobuki_emu import KobukiEmulator
@@ -404,10 +404,13 @@ async def _odom_error_after(gap: str, seconds: float, tmp: str) -> tuple[float, 
         await asyncio.gather(driver, serve, return_exceptions=True)
         port.close()
         pool.shutdown()
-    x, y, th = base.pose_at(after.stamp)
+    # The odom frame starts wherever the base was at the driver's first packet: compare
+    # the motion between the two readings, odometry against truth.
+    moved = before.pose.inverse() @ after.pose
+    truth = Pose2D(*base.pose_at(before.stamp)).inverse() @ Pose2D(*base.pose_at(after.stamp))
     return (
-        math.hypot(after.pose.x - x, after.pose.y - y),
-        abs(wrap_angle(after.pose.theta - th)),
+        math.hypot(moved.x - truth.x, moved.y - truth.y),
+        abs(wrap_angle(moved.theta - truth.theta)),
         after.epoch == before.epoch,
     )
 
