@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 
 from robotd import __version__
-from robotd.config import EX_CONFIG, ConfigError, load_config
+from robotd.config import EX_CONFIG, ConfigError, ensure_state_dir, load_config
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "config": ("", "check a config file: robotd config check FILE"),
@@ -64,6 +64,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         return EX_CONFIG
     try:
         robot = load_config(args.config)
+        ensure_state_dir(robot)
         configure_logging(
             args.log_level or robot.log.level,
             args.log_format or robot.log.format,

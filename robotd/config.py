@@ -18,11 +18,16 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from robotd.limits import config_problems
+
 EX_CONFIG = 78
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    """A config section: unknown keys are errors and every float is finite (NaN or ±inf
+    from YAML's ``.nan``/``.inf`` or an environment override never reaches a plugin)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class LidarConfig(Section):
@@ -69,7 +74,9 @@ class DevicesConfig(Section):
 class SlamConfig(Section):
     """gmapping with slam_gmapping's parameter names and defaults (ROS wiki)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, allow_inf_nan=False, populate_by_name=True
+    )
 
     particles: int = Field(30, ge=1, le=1000)
     delta: float = Field(0.05, gt=0.0)
@@ -205,22 +212,25 @@ class NetConfig(Section):
     listen_port: int = Field(47100, gt=0, lt=65536)
     peers: list[PeerAddress] = Field(default_factory=list)
     key_file: Path | None = None
-    """Fleet key for HMAC-SHA256 (at least 16 bytes); kept out of the YAML itself.
-    Relative to state_dir unless absolute. Required as soon as ``peers`` is not empty."""
+    """Fleet key for HMAC-SHA256 (at least 16 bytes); kept out of the YAML itself, in a
+    file only its owner may read. Relative to state_dir unless absolute. Required as soon
+    as ``peers`` is not empty, unless systemd hands the key over (``key_credential``)."""
+    key_credential: str = Field("fleet.key", min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    """Name of the systemd credential holding the fleet key (``LoadCredential=NAME:PATH``);
+    when ``$CREDENTIALS_DIRECTORY`` holds it, it is used instead of ``key_file``."""
     period_s: float = Field(2.0, gt=0.0)
     """How often state (and the map, if it changed) goes to each peer."""
     max_frame_bytes: int = Field(4 * 1024 * 1024, gt=1024)
     """Largest frame accepted or sent; checked on the length prefix, before buffering."""
-    max_map_cells: int = Field(2000 * 2000, gt=0)
-    """Largest grid (width × height) accepted; checked before decompressing."""
     max_entries: int = Field(64, gt=0)
     """Largest array or map inside a message (merge rotations, scores...)."""
     zlib_level: int = Field(6, ge=0, le=9)
     reconnect_min_s: float = Field(0.5, gt=0.0)
     reconnect_max_s: float = Field(10.0, gt=0.0)
     connect_timeout_s: float = Field(5.0, gt=0.0)
-    handshake_timeout_s: float = Field(5.0, gt=0.0)
-    """Time a new connection has to complete the challenge/hello exchange."""
+    handshake_timeout_s: float = Field(1.0, gt=0.0)
+    """Time a new connection has to complete the challenge/hello exchange (a peer answers
+    the challenge within a round trip; a client that does not is dropped)."""
     frame_timeout_s: float = Field(10.0, gt=0.0)
     """Once a frame's first byte arrived, the whole frame must follow within this time
     (slow-loris guard)."""
@@ -228,8 +238,16 @@ class NetConfig(Section):
     """An inbound link with no frame for this long is closed (the peer redials)."""
     write_timeout_s: float = Field(5.0, gt=0.0)
     """A peer that does not take our bytes within this time is dropped and redialled."""
-    max_inbound: int = Field(16, gt=0)
-    """Concurrent inbound connections, authenticated or not."""
+    max_pending: int = Field(32, gt=0)
+    """Inbound connections that have not authenticated yet, from all sources together.
+    Authenticated links do not count: there is one per configured peer."""
+    max_pending_per_source: int = Field(4, gt=0)
+    """...and from one source address. A source at its limit loses its oldest pending
+    connection to its newest; when all are taken, a newcomer takes the oldest one of the
+    source holding the most (see robotd/net/admission.py)."""
+    listen_backlog: int = Field(1024, gt=0)
+    """The kernel's queue of connections not accepted yet: a flood must not fill it before
+    a peer's connection is looked at."""
 
     @model_validator(mode="after")
     def _backoff_order(self) -> NetConfig:
@@ -318,6 +336,30 @@ class LiveConfig(Section):
     """Messages waiting for the server thread; beyond this the oldest are dropped."""
 
 
+class LimitsConfig(Section):
+    """What is physically possible (robotd/limits.py): every number that enters the robot,
+    from the control socket, a peer, this file or the environment, is checked against these."""
+
+    max_coord_m: float = Field(100.0, gt=0.0)
+    """No position (a centre, a pose, a map's corner) lies farther than this from its frame's
+    origin on either axis: a robot circling a scene stays near where its map started."""
+    center_margin_m: float = Field(2.0, ge=0.0)
+    """A scene centre may lie this far outside the map of the robot that set it; a goal's
+    circle and a peer's pose reach this far beyond it."""
+    min_resolution_m: float = Field(0.02, gt=0.0)
+    """Finest map resolution accepted (ours and the peers')."""
+    max_resolution_m: float = Field(0.5, gt=0.0)
+    """Coarsest map resolution accepted."""
+    max_map_cells: int = Field(2000 * 2000, gt=0)
+    """Largest grid (width × height) accepted; a peer's is checked before decompressing."""
+    merge_reach_m: float = Field(20.0, gt=0.0)
+    """The merge sees each map within this of its centre (a square of this half side), so
+    that its rasters, memory and time are bounded whatever a peer sends (at most
+    ``limits.merge_raster_cells`` cells per map)."""
+    max_goal_d_m: float = Field(25.0, gt=0.0)
+    """Largest circle radius a goal may ask for (it must also reach into the map)."""
+
+
 class LogConfig(Section):
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["auto", "console", "json"] = "auto"
@@ -351,6 +393,7 @@ class RobotConfig(Section):
     record: RecordConfig = RecordConfig()
     live: LiveConfig = LiveConfig()
     log: LogConfig = LogConfig()
+    limits: LimitsConfig = LimitsConfig()
     plugins: dict[str, dict[str, Any]] = Field(default_factory=dict)
     """Config sections of third-party plugins, validated by each plugin's own model."""
 
@@ -406,7 +449,7 @@ def env_overrides(environ: Mapping[str, str]) -> list[tuple[list[str], Any]]:
             continue
         try:
             value = yaml.safe_load(raw)
-        except yaml.YAMLError:
+        except (yaml.YAMLError, RecursionError):
             value = raw
         out.append((path, value))
     return out
@@ -433,7 +476,7 @@ def parse_config(
     for path, value in env_overrides(os.environ if environ is None else environ):
         _set_path(data, path, value)
     try:
-        return RobotConfig.model_validate(data)
+        robot = RobotConfig.model_validate(data)
     except ValidationError as exc:
         lines = []
         for err in exc.errors():
@@ -442,6 +485,25 @@ def parse_config(
                 msg = "unknown key"
             lines.append(f"{source}: {_format_loc(tuple(err['loc']))}: {msg}")
         raise ConfigError(lines) from None
+    problems = config_problems(robot)
+    if problems:
+        raise ConfigError([f"{source}: {path}: {msg}" for path, msg in problems])
+    return robot
+
+
+def ensure_state_dir(robot: RobotConfig) -> None:
+    """Create ``state_dir`` if needed and check that this user may write there: a state_dir
+    that is a file or read-only is a config error (exit 78), not a pipeline of plugins
+    crash-looping on every write."""
+    path = robot.state_dir
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ConfigError([f"state_dir: {path} exists and is not a directory"]) from None
+    except OSError as exc:
+        raise ConfigError([f"state_dir: cannot create {path}: {exc.strerror or exc}"]) from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError([f"state_dir: {path} is not writable by this user"])
 
 
 def load_config(path: str | Path, environ: Mapping[str, str] | None = None) -> RobotConfig:
@@ -457,6 +519,8 @@ def load_config(path: str | Path, environ: Mapping[str, str] | None = None) -> R
         raise ConfigError([f"{path}: cannot read: {exc}"]) from None
     try:
         data = yaml.safe_load(text)
+    except RecursionError:
+        raise ConfigError([f"{path}: YAML nested too deeply"]) from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "?"

@@ -338,6 +338,18 @@ class PlanProgress:
         return self.total > 0 and self.reached >= self.total
 
 
+@dataclass(frozen=True, slots=True)
+class Rejections:
+    """Inputs a plugin refused since it started, counted by origin and reason (``robotd ctl
+    status`` shows them): the origin is a peer's name, or ``unauthenticated`` for
+    connections that never said who they are. Published when the counts change."""
+
+    stamp: float
+    counts: dict[str, dict[str, int]]
+
+
 NAV_STOP: Topic[NavStop] = Topic("nav_stop", NavStop)
 SLAM_STATUS: Topic[SlamStatus] = Topic("slam_status", SlamStatus)
 PLAN: Topic[PlanProgress] = Topic("plan", PlanProgress)
+PEERS_REJECTED: Topic[Rejections] = Topic("peers_rejected", Rejections)
+MERGE_REJECTED: Topic[Rejections] = Topic("merge_rejected", Rejections)

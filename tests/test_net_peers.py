@@ -8,6 +8,7 @@ import math
 import os
 import socket
 import struct
+import sys
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -39,6 +40,7 @@ from robotd.net import wire
 from robotd.net.peers import OFFLOAD_BYTES, PeersPlugin, backoff_delay, local_state
 from robotd.plugins import PluginContext
 
+ROOT = Path(__file__).resolve().parents[1]
 KEY = b"fleet key for the loopback tests, 40 bytes"
 NAMES = ("lyon", "nevers", "auckland")
 GHOST = "ghost"
@@ -55,6 +57,7 @@ def free_port() -> int:
 def key_file(tmp_path: Path) -> Path:
     path = tmp_path / "fleet.key"
     path.write_bytes(KEY + b"\n")
+    path.chmod(0o600)
     return path
 
 
@@ -73,12 +76,12 @@ def world(i: int, version: int = 1) -> tuple[OccupancyGrid, SceneCenter, Frames,
     data[speckle] = rng.integers(0, 101, int(speckle.sum()), dtype=np.int8)
     now = time.monotonic()
     grid = OccupancyGrid(now, 0.05, Pose2D(-2.5, -3.0, 0.1 * i), data, version)
-    center = SceneCenter(now, 0.5 + i, -0.25 * i)
+    center = SceneCenter(now, 0.5 + 0.2 * i, -0.25 * i)  # inside the map, as it must be
     tree = (
         FrameTree()
         .with_edge("map", "center", Pose2D(center.x, center.y, 0.0))
         .with_edge("center", "depart", Pose2D(1.5, 0.0, math.pi))
-        .with_edge("map", "base_link", Pose2D(2.0 + i, 1.0, 0.3 * i))
+        .with_edge("map", "base_link", Pose2D(1.0 + 0.2 * i, 1.0, 0.3 * i))
     )
     merge = MergeResult(now, i % 2 == 0, {"x": 0.1 * i}, {"x": 0.5}, "similarity", "a+b", 3.0)
     return grid, center, Frames(now, tree), merge
@@ -157,10 +160,12 @@ class Fleet:
         }
         return self.robot_config(name=name, net=net)
 
-    def start(self, name: str, i: int) -> Robot:
+    def start(self, name: str, i: int, log: Any = None) -> Robot:
         bus = Bus()
         plugin = PeersPlugin(self.config(name))
         ctx = self.make_ctx(plugin.robot, "peers", shared_bus=bus)
+        if log is not None:
+            ctx.log = log
         states = bus.subscribe(PEER_STATE, "queue", maxsize=256)
         robot = Robot(name, bus, plugin, asyncio.create_task(plugin.run(ctx), name=name), states)
         robot.publish(i)
@@ -229,6 +234,7 @@ def test_peers_without_a_key_is_a_config_error(
         PeersPlugin(robot_config(net={"peers": peers}))
     short = tmp_path / "short.key"
     short.write_bytes(b"tiny")
+    short.chmod(0o600)
     with pytest.raises(ConfigError, match="key_file"):
         PeersPlugin(robot_config(net={"peers": peers, "key_file": str(short)}))
 
@@ -250,6 +256,9 @@ async def test_a_key_not_provisioned_yet_is_waited_for(
         await asyncio.sleep(0.05)
         assert not plugin.listening.is_set()
         await asyncio.to_thread(key.write_text, "k" * 32)
+        await asyncio.sleep(0.05)
+        assert not plugin.listening.is_set(), "readable by others: not used"
+        await asyncio.to_thread(key.chmod, 0o600)
         async with asyncio.timeout(5):
             await plugin.listening.wait()
         assert plugin.key == b"k" * 32
@@ -496,7 +505,7 @@ async def test_connection_flood_is_capped(
     ports: dict[str, int],
     key_file: Path,
 ) -> None:
-    f = Fleet(robot_config, make_ctx, ports, key_file, max_inbound=3, handshake_timeout_s=5.0)
+    f = Fleet(robot_config, make_ctx, ports, key_file, max_pending=3, handshake_timeout_s=5.0)
     lyon = f.start("lyon", 0)
     try:
         async with asyncio.timeout(30):
@@ -505,7 +514,7 @@ async def test_connection_flood_is_capped(
         reader, writer = await asyncio.open_connection("127.0.0.1", ports["lyon"])
         extra = Client(reader, writer)
         await extra.closed_by_server()
-        assert lyon.plugin.rejected["too_many_connections"] == 1
+        assert lyon.plugin.rejected["pending_full"] == 1
         for client in clients:
             client.writer.close()
             await client.closed_by_server()
@@ -593,6 +602,7 @@ async def test_a_robot_with_another_key_is_refused_both_ways(
     lyon and auckland go on talking."""
     other = tmp_path / "other.key"
     other.write_bytes(b"a different fleet key of enough bytes")
+    other.chmod(0o600)
     f = Fleet(robot_config, make_ctx, ports, key_file)
     lyon = f.start("lyon", 0)
     g = Fleet(robot_config, make_ctx, ports, other)
@@ -654,3 +664,83 @@ async def test_a_peer_that_stops_reading_is_dropped_on_write_timeout(
             writer.close()
         hole.close()
         await hole.wait_closed()
+
+
+# --- pending slots under a flood -------------------------------------------------------------
+
+
+class LogLines:
+    """A plugin logger that keeps what it was asked to write (level, event, fields)."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str, dict[str, Any]]] = []
+
+    def bind(self, **_: Any) -> LogLines:
+        return self
+
+    def _at(self, level: str) -> Callable[..., None]:
+        def log(event: str, **fields: Any) -> None:
+            self.lines.append((level, event, fields))
+
+        return log
+
+    def __getattr__(self, level: str) -> Callable[..., None]:
+        if level not in ("debug", "info", "warning", "error", "exception"):
+            raise AttributeError(level)
+        return self._at(level)
+
+    def count(self, *levels: str) -> int:
+        return sum(1 for level, _, _ in self.lines if level in levels)
+
+
+@pytest.mark.parametrize("sources", [1, 100], ids=["one_source", "a_source_each"])
+async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+    sources: int,
+) -> None:
+    """Issue 14: 24 clients reconnecting at once held all 16 inbound slots and a real peer
+    could not get back in for 28 s, while every refusal wrote a warning. Now strangers
+    share a few pending slots per address and the peers' addresses are spared. The flood
+    runs in a process of its own (tests/net_flood.py), as it would on another machine."""
+    f = Fleet(robot_config, make_ctx, ports, key_file)
+    log = LogLines()
+    lyon = f.start("lyon", 0, log)
+    refusals = lyon.bus.subscribe(peers_module.PEERS_REJECTED, "latest", name="test")
+    flood: asyncio.subprocess.Process | None = None
+    try:
+        async with asyncio.timeout(30):
+            await lyon.plugin.listening.wait()
+        flood = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "tests.net_flood", str(ports["lyon"]), "--clients", "100",
+            "--sources", str(sources), cwd=ROOT, stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.DEVNULL,
+        )  # fmt: skip
+        async with asyncio.timeout(60):  # the flood is on: slots taken, connections refused
+            async for counts in refusals:
+                if sum(counts.counts.get("unauthenticated", {}).values()) >= 300:
+                    break
+        start = time.monotonic()
+        f.start("nevers", 1)
+        back = await lyon.state_of("nevers", lambda s: s.connected)
+        took = time.monotonic() - start
+        refused = sum(lyon.plugin.unauthenticated.values())
+        print(f"\nnevers reconnected to lyon in {took:.3f} s (asyncio debug mode) under a flood "
+              f"from {sources} address(es): {dict(lyon.plugin.unauthenticated)}")  # fmt: skip
+        assert back.connected
+        assert lyon.plugin.links["nevers"].accepts_in >= 1
+        assert len(lyon.plugin.pending) <= lyon.plugin.net.max_pending
+        # Hundreds of refusals, a handful of lines: one per reason and address at most.
+        warnings = [fields for level, _, fields in log.lines if level == "warning"]
+        keys = {(w.get("reason"), w.get("origin")) for w in warnings}
+        assert refused >= 300
+        assert len(warnings) == len(keys) <= 2 * min(sources, 64) + 2
+    finally:
+        if flood is not None:
+            assert flood.stdin is not None
+            flood.stdin.close()
+            await flood.wait()
+        refusals.close()
+        await f.stop()

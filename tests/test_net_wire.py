@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from robotd.config import LimitsConfig, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, OccupancyGrid
 from robotd.net import wire
@@ -37,7 +38,9 @@ from robotd.net.wire import (
 )
 
 KEY = b"0123456789abcdef0123456789abcdef"
-LIMITS = Limits(max_frame_bytes=256 * 1024, max_map_cells=300 * 300, max_entries=8)
+LIMITS = Limits(
+    max_frame_bytes=256 * 1024, max_entries=8, bounds=LimitsConfig(max_map_cells=300 * 300)
+)
 NONCE = bytes(range(16))
 SESSION = bytes(range(16, 32))
 
@@ -217,6 +220,8 @@ def test_other_protocol_version() -> None:
         [1, None, None, None],
         {"seq": 1},
         [1, None, [1e9, 0.0, 0.0], None, None],
+        [1, [9999.0, 0.0], None, None, None],  # a centre 10 km away: not physically possible
+        [1, None, None, [0.0, -101.0, 0.0], None],
     ],
 )
 def test_state_of_the_wrong_shape(body: Any) -> None:
@@ -254,6 +259,9 @@ def _map_body(**over: Any) -> list[Any]:
         {"width": 0},
         {"resolution": 0.0},
         {"resolution": float("nan")},
+        {"resolution": 0.001},  # finer than limits.min_resolution_m: rasters would explode
+        {"resolution": 5.0},  # coarser than limits.max_resolution_m
+        {"origin": [99.0, 0.0, 0.0]},  # its far corner beyond limits.max_coord_m
         {"codec": "lz4"},
         {"origin": [0.0, 0.0]},
         {"zdata": "text"},
@@ -288,7 +296,7 @@ def test_sender_refuses_what_the_receiver_would() -> None:
         outbound.seal(MergeResult(0.0, True, {"x": math.inf}, {}, "m", "o", 1.0))
     rng = np.random.default_rng(1)
     noisy = OccupancyGrid(0.0, 0.05, Pose2D(), rng.integers(-1, 101, (250, 250), dtype=np.int8))
-    small = Limits(max_frame_bytes=16 * 1024, max_map_cells=LIMITS.max_map_cells)
+    small = Limits(max_frame_bytes=16 * 1024, bounds=LIMITS.bounds)
     inbound = InboundSession(KEY, "lyon", frozenset({"nevers"}), NONCE, small)
     sender = OutboundSession(KEY, "nevers", "lyon", SESSION, small)
     sender.feed(inbound.challenge())
@@ -304,6 +312,7 @@ def test_compressed_map_is_small_for_a_map_like_grid() -> None:
 def test_load_key(tmp_path: Path) -> None:
     path = tmp_path / "fleet.key"
     path.write_bytes(b"  " + KEY + b"\n")
+    path.chmod(0o600)
     assert wire.load_key(path) == KEY
     path.write_bytes(b"short\n")
     with pytest.raises(KeyFileError):
@@ -314,7 +323,7 @@ def test_load_key(tmp_path: Path) -> None:
 
 # --- properties ------------------------------------------------------------------------------
 
-finite = st.floats(-1e4, 1e4, allow_nan=False)
+finite = st.floats(-LIMITS.bounds.max_coord_m, LIMITS.bounds.max_coord_m, allow_nan=False)
 poses = st.builds(Pose2D, finite, finite, st.floats(-3.14, 3.14))
 states = st.builds(
     State,
@@ -424,3 +433,40 @@ def test_a_bare_length_prefix_counts_as_a_partial_frame() -> None:
     decoder = FrameDecoder(LIMITS)
     assert decoder.feed(struct.pack(">I", 100)) == []
     assert decoder.partial == 4
+
+
+def test_values_beyond_the_limits_are_counted_as_such() -> None:
+    inbound, _, hello = pair()
+    inbound.feed(hello)
+    with pytest.raises(wire.BeyondLimits) as info:
+        inbound.feed(signed([1, int(wire.MsgType.STATE), "nevers", "lyon", 1,
+                             [1, [9999.0, 0.0], None, None, None]]))  # fmt: skip
+    assert info.value.reason == "out_of_bounds"
+    assert "100 m" in str(info.value)
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604])
+def test_a_key_others_may_read_is_refused_naming_its_mode(tmp_path: Path, mode: int) -> None:
+    path = tmp_path / "fleet.key"
+    path.write_bytes(KEY)
+    path.chmod(mode)
+    with pytest.raises(KeyFileError, match=f"{path} has mode {mode:04o}"):
+        wire.load_key(path)
+    assert wire.load_key(path, owner_only=False) == KEY
+
+
+def test_a_systemd_credential_replaces_the_key_file(tmp_path: Path) -> None:
+    robot = parse_config(
+        {"name": "lyon", "state_dir": str(tmp_path), "net": {"key_file": "fleet.key"}},
+        environ={},
+    )
+    assert wire.fleet_key_path(robot, {}) == (tmp_path / "fleet.key", True)
+    creds = tmp_path / "credentials"
+    creds.mkdir()
+    env = {"CREDENTIALS_DIRECTORY": str(creds)}
+    assert wire.fleet_key_path(robot, env) == (tmp_path / "fleet.key", True), "not handed over"
+    (creds / "fleet.key").write_bytes(KEY)
+    (creds / "fleet.key").chmod(0o440)  # what an ACL's mask looks like
+    path, owner_only = wire.fleet_key_path(robot, env)
+    assert (path, owner_only) == (creds / "fleet.key", False)
+    assert wire.load_key(path, owner_only=owner_only) == KEY

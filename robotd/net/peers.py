@@ -13,15 +13,21 @@ not by which port it arrived on (the report used one receiving port per peer ins
   was published) and STATE (centre in our map frame, pose and depart in our centre frame).
   Writes have a timeout; at most one cycle is ever pending, so nothing queues up behind a
   peer that stopped reading. Failures redial with jittered exponential backoff.
-* Inbound (one task per connection): challenge, hello, then frames. Read timeouts guard
+* Inbound (one task per connection): challenge, hello, then frames. Until its hello a
+  connection holds one of a few pending slots, bounded in total and per source address
+  (:mod:`robotd.net.admission`), for the short handshake budget; authenticated links do
+  not count, so the configured peers keep theirs whatever strangers do. Read timeouts guard
   against silence (``silence_timeout_s``), a slow handshake and a frame that trickles in
   (``frame_timeout_s``, the slow-loris guard). Any bad frame closes the connection and is
-  counted in :attr:`PeersPlugin.rejected` under its reason; the peer redials.
+  counted in :attr:`PeersPlugin.rejected` under its reason; the peer redials. Refusals are
+  logged once per :data:`REFUSAL_LOG_S` and source with the count held back ("N refused
+  from X"), and their counts published on ``peers_rejected`` for ``robotd ctl status``.
 * Each STATE from a peer publishes its :class:`~robotd.messages.PeerState` on PEER_STATE
-  (with its latest map and merge result). When its link drops the last state is published
-  again with ``connected=False``; consumers read its age from ``received``. When a peer
-  comes back with a new session id (it restarted, so its map frame is new) its old map and
-  merge result are forgotten.
+  (with its latest map and merge result), unless its centre or poses lie outside that
+  peer's own map and margin (robotd/limits.py): such a state is dropped and counted.
+  When its link drops the last state is published again with ``connected=False``;
+  consumers read its age from ``received``. When a peer comes back with a new session id
+  (it restarted, so its map frame is new) its old map and merge result are forgotten.
 """
 
 from __future__ import annotations
@@ -32,25 +38,30 @@ import contextlib
 import dataclasses
 import os
 import random
+import socket
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from robotd import frames as fr
 from robotd.config import ConfigError, PeerAddress, RobotConfig
+from robotd.limits import OutOfBounds, check_center, check_near_map, map_box
+from robotd.log import Throttle
 from robotd.messages import (
     CENTER,
     FRAMES,
     MAP,
     MERGE,
     PEER_STATE,
+    PEERS_REJECTED,
     Frames,
     MergeResult,
     OccupancyGrid,
     PeerState,
+    Rejections,
     SceneCenter,
 )
+from robotd.net.admission import PendingSlots, source_of
 from robotd.net.wire import (
     NONCE_BYTES,
     SESSION_BYTES,
@@ -62,15 +73,26 @@ from robotd.net.wire import (
     State,
     WireError,
     compress_map,
+    fleet_key_path,
     load_key,
 )
 from robotd.plugins import Plugin, PluginContext
 
 READ_CHUNK = 64 * 1024
 OFFLOAD_BYTES = 64 * 1024
+"""Frames larger than this are authenticated and decoded in a worker thread."""
 KEY_RETRY_S = 5.0
 """How often a robot without its fleet key file looks for it again."""
-"""Frames larger than this are authenticated and decoded in a worker thread."""
+REFUSAL_LOG_S = 60.0
+"""A refusal of one reason from one source is logged once per this, with the count."""
+STATUS_S = 1.0
+"""How often changed rejection counts are published (and held-back refusals logged)."""
+UNAUTHENTICATED = "unauthenticated"
+OTHER_SOURCES = "other sources"
+"""Where refusals from sources beyond the log throttle's 64 keys are logged together."""
+PENDING_MIN_AGE = 0.25
+"""A source at its pending limit replaces its oldest connection by a new one only once that
+one has had this share of the handshake budget (else the new one is refused, cheaply)."""
 
 
 def backoff_delay(attempt: int, lo: float, hi: float, u: float) -> float:
@@ -145,13 +167,12 @@ class PeersPlugin(Plugin):
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
         self.net = robot.net
-        self.limits = Limits.from_config(self.net)
+        self.limits = Limits.from_config(robot)
         self.key: bytes | None = None
-        self.key_path: Path | None = None
-        if self.net.key_file is not None:
-            self.key_path = robot.resolve(self.net.key_file)
+        self.key_path, self.key_owner_only = fleet_key_path(robot, os.environ)
+        if self.key_path is not None:
             try:
-                self.key = load_key(self.key_path)
+                self.key = load_key(self.key_path, owner_only=self.key_owner_only)
             except KeyFileError as exc:
                 # A key not provisioned yet is waited for (the robot works alone meanwhile);
                 # a key that is there but unusable is a configuration error.
@@ -163,7 +184,15 @@ class PeersPlugin(Plugin):
         self.peer_names = frozenset(p.name for p in self.net.peers)
         self.links: dict[str, LinkStats] = {p.name: LinkStats() for p in self.net.peers}
         self.rejected: collections.Counter[str] = collections.Counter()
-        """Every inbound connection closed for bad input, by reason (authenticated or not)."""
+        """Every inbound connection closed (or refused, or state dropped) for bad input, by
+        reason, authenticated or not."""
+        self.unauthenticated: collections.Counter[str] = collections.Counter()
+        """The part of ``rejected`` from connections that never authenticated."""
+        self.pending: PendingSlots[asyncio.StreamWriter] = PendingSlots(
+            self.net.max_pending,
+            self.net.max_pending_per_source,
+            PENDING_MIN_AGE * self.net.handshake_timeout_s,
+        )
         self.unauthenticated_bytes_in = 0
         self.send_skipped: collections.Counter[str] = collections.Counter()
         """Own messages not sent because the peer would refuse them (too large, NaN...)."""
@@ -175,7 +204,9 @@ class PeersPlugin(Plugin):
         self._map_lock = asyncio.Lock()
         self._map_src: OccupancyGrid | None = None
         self._map_wire: CompressedMap | None = None
-        self._key_missing_logged = False
+        self._key_error = ""
+        self._refusals = Throttle(REFUSAL_LOG_S, max_keys=64)
+        self._published: dict[str, dict[str, int]] = {}
 
     def snapshot(self) -> dict[str, Any]:
         """Counters for status reports (plain data)."""
@@ -186,6 +217,13 @@ class PeersPlugin(Plugin):
             "send_skipped": dict(self.send_skipped),
         }
 
+    def rejection_counts(self) -> dict[str, dict[str, int]]:
+        """Rejections by origin (a peer, or ``unauthenticated``) and reason."""
+        out = {name: dict(s.rejected) for name, s in self.links.items() if s.rejected}
+        if self.unauthenticated:
+            out[UNAUTHENTICATED] = dict(self.unauthenticated)
+        return out
+
     async def run(self, ctx: PluginContext) -> None:
         if not self.net.peers:
             ctx.log.info("peers.idle", reason="no peers configured")
@@ -193,17 +231,20 @@ class PeersPlugin(Plugin):
             return
         while self.key is None:
             await self._wait_for_key(ctx)
+        self.pending.protected = await self._peer_addresses()
         server = await asyncio.start_server(
             lambda r, w: self._spawn(ctx, r, w),
             self.net.listen_host,
             self.net.listen_port,
             limit=READ_CHUNK,
+            backlog=self.net.listen_backlog,
         )
         self.port = int(server.sockets[0].getsockname()[1])
         self.listening.set()
         ctx.log.info("peers.listening", host=self.net.listen_host, port=self.port)
         try:
             async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._report(ctx), name="peers.report")
                 for peer in self.net.peers:
                     tg.create_task(self._dial_loop(ctx, peer), name=f"peers.dial.{peer.name}")
         finally:
@@ -218,34 +259,82 @@ class PeersPlugin(Plugin):
         """No fleet key file yet: say so, work alone, and look again every few seconds."""
         assert self.key_path is not None
         try:
-            self.key = await ctx.in_thread(load_key, self.key_path)
+            self.key = await ctx.in_thread(load_key, self.key_path, self.key_owner_only)
         except KeyFileError as exc:
-            if not self._key_missing_logged:
+            if str(exc) != self._key_error:  # once per problem, not every retry
                 ctx.log.error(
                     "peers.no_key",
                     error=str(exc),
-                    hint="create it on every robot: head -c 32 /dev/urandom | base64 > FILE",
+                    hint="create it on every robot: head -c 32 /dev/urandom | base64 > FILE; "
+                    "chmod 600 FILE",
                     retry_s=KEY_RETRY_S,
                 )
-                self._key_missing_logged = True
+                self._key_error = str(exc)
             await asyncio.sleep(KEY_RETRY_S)
         else:
             ctx.log.info("peers.key_loaded", path=str(self.key_path))
+
+    async def _peer_addresses(self) -> frozenset[str]:
+        """The configured peers' addresses (spared by the pending slots' evictions); a name
+        that does not resolve now is simply not spared."""
+        loop = asyncio.get_running_loop()
+        out: set[str] = set()
+        for peer in self.net.peers:
+            try:
+                infos = await loop.getaddrinfo(peer.host, peer.port, type=socket.SOCK_STREAM)
+            except OSError:
+                continue
+            out.update(source_of(info[4]) for info in infos)
+        return frozenset(out)
+
+    async def _report(self, ctx: PluginContext) -> None:
+        """Publish changed rejection counts for ``robotd ctl status``, and log the refusals
+        held back whose period has run out ("N refused from X")."""
+        while True:
+            counts = self.rejection_counts()
+            if counts != self._published:
+                self._published = counts
+                ctx.bus.publish(PEERS_REJECTED, Rejections(time.monotonic(), counts))
+            for key, count in self._refusals.due():
+                event, reason, origin = cast(tuple[str, str, str], key)
+                ctx.log.warning(
+                    event, reason=reason, origin=origin, count=count, period_s=REFUSAL_LOG_S
+                )
+            await asyncio.sleep(STATUS_S)
+
+    def _warn_throttled(
+        self, ctx: PluginContext, event: str, reason: str, origin: str, **fields: Any
+    ) -> None:
+        """A warning that can repeat at connection or cycle rate: once per REFUSAL_LOG_S for
+        each (event, reason, origin), the rest counted and reported by :meth:`_report`."""
+        overflow = (event, reason, OTHER_SOURCES)
+        key = self._refusals.fold((event, reason, origin), overflow)
+        if key == overflow:
+            origin = OTHER_SOURCES
+        held = self._refusals.allow(key)
+        if held is not None:
+            ctx.log.warning(event, reason=reason, origin=origin, suppressed=held, **fields)
 
     # --- receiving ---------------------------------------------------------------------------
 
     def _spawn(
         self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
-        """A new inbound connection: its handler is a task of ours (referenced, named and
-        cancelled at shutdown), not one the stream protocol owns."""
-        remote = str(writer.get_extra_info("peername"))
-        if len(self._inbound) >= self.net.max_inbound:
-            self._reject(ctx, "too_many_connections", None, remote, "")
+        """A new inbound connection: it takes a pending slot (or is refused, or another
+        connection is evicted for it), and its handler is a task of ours (referenced, named
+        and cancelled at shutdown), not one the stream protocol owns."""
+        peername = writer.get_extra_info("peername")
+        remote, source = str(peername), source_of(peername)
+        admission = self.pending.admit(source, writer, time.monotonic())
+        if admission.evicted is not None:
+            self._reject(ctx, "evicted", None, source, "a newer connection took its slot")
+            admission.evicted.close()
+        if not admission.admitted:
+            self._reject(ctx, "pending_full", None, source, "no pending slot free")
             writer.close()
             return
         task = asyncio.get_running_loop().create_task(
-            self._receive(ctx, reader, writer, remote), name=f"peers.inbound.{remote}"
+            self._receive(ctx, reader, writer, remote, source), name=f"peers.inbound.{remote}"
         )
         self._inbound.add(task)
         task.add_done_callback(self._inbound.discard)
@@ -258,6 +347,7 @@ class PeersPlugin(Plugin):
         reader: asyncio.StreamReader,
         writer: asyncio.StreamWriter,
         remote: str,
+        source: str,
     ) -> None:
         assert self.key is not None
         net = self.net
@@ -283,11 +373,11 @@ class PeersPlugin(Plugin):
                     async with asyncio.timeout_at(deadline):
                         data = await reader.read(READ_CHUNK)
                 except TimeoutError:
-                    self._reject(ctx, why, peer, remote, "read timed out")
+                    self._reject(ctx, why, peer, source, "read timed out")
                     return
                 if not data:
                     if sess.decoder.partial:
-                        self._reject(ctx, "truncated", peer, remote, "closed inside a frame")
+                        self._reject(ctx, "truncated", peer, source, "closed inside a frame")
                     return
                 was_partial = sess.decoder.partial > 0
                 sess.decoder.push(data)
@@ -300,6 +390,7 @@ class PeersPlugin(Plugin):
                         env = sess.open(frame)
                     if peer is None:
                         peer = env.sender
+                        self.pending.release(writer)
                         self._claim(ctx, peer, writer, sess.session, remote)
                     else:
                         self._deliver(ctx, peer, env.body)
@@ -313,22 +404,28 @@ class PeersPlugin(Plugin):
                 elif completed or not was_partial:
                     frame_started = loop.time()
         except WireError as exc:
-            self._reject(ctx, exc.reason, peer, remote, str(exc))
+            self._reject(ctx, exc.reason, peer, source, str(exc))
         except OSError as exc:
-            ctx.log.info("peers.inbound_error", peer=peer, remote=remote, error=repr(exc))
+            ctx.log.debug("peers.inbound_error", peer=peer, remote=remote, error=repr(exc))
         finally:
+            self.pending.release(writer)
             writer.close()
             if peer is not None and self._remotes[peer].writer is writer:
                 self._remotes[peer].writer = None
                 self._disconnected(ctx, peer)
 
     def _reject(
-        self, ctx: PluginContext, reason: str, peer: str | None, remote: str, detail: str
+        self, ctx: PluginContext, reason: str, peer: str | None, source: str, detail: str
     ) -> None:
+        """Count a refusal of input from ``peer`` (None: not authenticated) at ``source``;
+        log it once per REFUSAL_LOG_S for each reason and origin."""
         self.rejected[reason] += 1
         if peer is not None:
             self.links[peer].rejected[reason] += 1
-        ctx.log.warning("peers.rejected", reason=reason, peer=peer, remote=remote, detail=detail)
+        else:
+            self.unauthenticated[reason] += 1
+        origin = source if peer is None else peer
+        self._warn_throttled(ctx, "peers.rejected", reason, origin, source=source, detail=detail)
 
     def _claim(
         self,
@@ -359,6 +456,11 @@ class PeersPlugin(Plugin):
         elif isinstance(body, MergeResult):
             rec.merge = dataclasses.replace(body, stamp=now)
         elif isinstance(body, State):
+            try:
+                self._check_state(body, rec.map)
+            except OutOfBounds as exc:
+                self._reject(ctx, exc.reason, peer, "", str(exc))
+                return
             link = self.links[peer]
             rec.state = PeerState(
                 name=peer,
@@ -374,6 +476,17 @@ class PeersPlugin(Plugin):
                 bytes_out=link.bytes_out,
             )
             ctx.bus.publish(PEER_STATE, rec.state)
+
+    def _check_state(self, state: State, grid: OccupancyGrid | None) -> None:
+        """The centre and poses of a peer against that peer's own map (robotd/limits.py);
+        the wire already bounded them to ``limits.max_coord_m``."""
+        if grid is None or state.center is None:
+            return
+        bounds, box = self.limits.bounds, map_box(grid)
+        check_center(bounds, "its centre", *state.center, box)
+        for what, pose in (("its pose", state.pose), ("its depart point", state.depart)):
+            if pose is not None:
+                check_near_map(bounds, what, pose, state.center, box)
 
     def _disconnected(self, ctx: PluginContext, peer: str) -> None:
         rec = self._remotes[peer]
@@ -401,7 +514,9 @@ class PeersPlugin(Plugin):
                 reason = "closed"
             except WireError as exc:
                 reason = exc.reason
-                ctx.log.warning("peers.outbound_rejected", peer=peer.name, error=str(exc))
+                self._warn_throttled(
+                    ctx, "peers.outbound_rejected", reason, peer.name, error=str(exc)
+                )
             except TimeoutError:
                 reason = "timeout"
             except OSError as exc:
@@ -514,8 +629,9 @@ class PeersPlugin(Plugin):
             out.append(sess.seal(body))
         except WireError as exc:
             self.send_skipped[exc.reason] += 1
-            ctx.log.warning(
-                "peers.not_sent", peer=sess.peer, type=type(body).__name__, error=str(exc)
+            what = type(body).__name__
+            self._warn_throttled(
+                ctx, "peers.not_sent", f"{what}:{exc.reason}", sess.peer, error=str(exc)
             )
             return False
         return True

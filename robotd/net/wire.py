@@ -26,8 +26,10 @@ Why this shape:
 * Before the hello authenticates a connection, frames may not exceed
   :data:`HANDSHAKE_FRAME_BYTES`: a client without the key makes us buffer 512 bytes.
 * Every field is validated (types, finite floats, ranges, names, dtype and cell values)
-  into the robot's own message types; anything else raises a :class:`WireError` subclass,
-  whose ``reason`` names the counter the plugin increments.
+  into the robot's own message types, and every position, resolution and map size against
+  what is physically possible (:mod:`robotd.limits`, the config's ``limits``); anything else
+  raises a :class:`WireError` subclass, whose ``reason`` names the counter the plugin
+  increments.
 
 A change of any body layout bumps :data:`PROTOCOL_VERSION`; frames of another version are
 rejected with :class:`UnsupportedVersion` rather than misread.
@@ -42,18 +44,22 @@ import enum
 import hashlib
 import hmac
 import math
+import os
 import re
+import stat
 import struct
 import zlib
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
 
-from robotd.config import NetConfig
+from robotd.config import LimitsConfig, RobotConfig
 from robotd.frames import Pose2D, wrap_angle
+from robotd.limits import OutOfBounds, check_map_header, check_pose, check_position
 from robotd.messages import Int8Array, MergeResult, OccupancyGrid
 
 PROTOCOL_VERSION = 1
@@ -62,9 +68,9 @@ TAG_BYTES = 32
 NONCE_BYTES = 16
 SESSION_BYTES = 16
 MIN_KEY_BYTES = 16
-MAX_COORD = 1.0e5
-"""Largest |x|, |y| accepted, metres: far beyond any scene, small enough to stay finite."""
-MAX_RESOLUTION = 10.0
+MAX_ANGLE = 1.0e3
+"""Largest |angle| accepted before wrapping, radians (anything larger is garbage)."""
+MAX_SCORE = 1.0e9
 MAX_TEXT = 256
 HANDSHAKE_FRAME_BYTES = 512
 """Largest frame before authentication (a hello or challenge takes ~100 bytes): a client
@@ -110,6 +116,12 @@ class InvalidMessage(WireError):
     reason = "invalid"
 
 
+class BeyondLimits(InvalidMessage):
+    """A well-formed value that is not physically possible (robotd/limits.py)."""
+
+    reason = "out_of_bounds"
+
+
 class ReplayError(WireError):
     reason = "replay"
 
@@ -122,31 +134,61 @@ class KeyFileError(Exception):
     """The fleet key file is missing, unreadable or too short."""
 
 
-def load_key(path: Path) -> bytes:
+def load_key(path: Path, owner_only: bool = True) -> bytes:
     """The fleet key: the file's bytes without surrounding whitespace (at least 16 bytes).
 
     Generate one with ``head -c 32 /dev/urandom | base64 > fleet.key; chmod 600 fleet.key``.
+    Whoever reads it can join the fleet and steer its robots, so a file that its group or
+    others may read is refused (``owner_only``). A systemd credential is exempt: systemd
+    makes it readable by the service's user alone, with an ACL whose mask shows as group
+    bits (``stat`` reads 0440 although no group can read it).
     """
     try:
-        key = path.read_bytes().strip()
+        with open(path, "rb") as f:
+            mode = stat.S_IMODE(os.fstat(f.fileno()).st_mode)
+            key = f.read(64 * 1024).strip()
     except OSError as exc:
         raise KeyFileError(f"cannot read fleet key {path}: {exc.strerror or exc}") from None
+    if owner_only and mode & 0o077:
+        raise KeyFileError(
+            f"fleet key {path} has mode {mode:04o}: others could join the fleet; "
+            f"make it owner-only (chmod 600 {path}) or hand it over with systemd's "
+            "LoadCredential="
+        )
     if len(key) < MIN_KEY_BYTES:
         raise KeyFileError(f"fleet key {path} holds {len(key)} bytes, need {MIN_KEY_BYTES}")
     return key
 
 
+def fleet_key_path(robot: RobotConfig, environ: Mapping[str, str]) -> tuple[Path | None, bool]:
+    """Where the fleet key is and whether it must be owner-only: the systemd credential
+    ``net.key_credential`` when ``$CREDENTIALS_DIRECTORY`` holds it, else ``net.key_file``."""
+    creds = environ.get("CREDENTIALS_DIRECTORY")
+    if creds:
+        path = Path(creds) / robot.net.key_credential
+        if path.is_file():
+            return path, False
+    if robot.net.key_file is None:
+        return None, True
+    return robot.resolve(robot.net.key_file), True
+
+
 @dataclass(frozen=True, slots=True)
 class Limits:
-    """Hard bounds on what a peer may make us allocate."""
+    """Hard bounds on what a peer may make us allocate (``max_*``) and tell us (``bounds``:
+    positions, resolutions and map sizes, the config's ``limits``)."""
 
     max_frame_bytes: int = 4 * 1024 * 1024
-    max_map_cells: int = 2000 * 2000
     max_entries: int = 64
+    bounds: LimitsConfig = field(default_factory=LimitsConfig)
+
+    @property
+    def max_map_cells(self) -> int:
+        return self.bounds.max_map_cells
 
     @classmethod
-    def from_config(cls, net: NetConfig) -> Limits:
-        return cls(net.max_frame_bytes, net.max_map_cells, net.max_entries)
+    def from_config(cls, robot: RobotConfig) -> Limits:
+        return cls(robot.net.max_frame_bytes, robot.net.max_entries, robot.limits)
 
 
 # --- bodies -------------------------------------------------------------------------------
@@ -295,7 +337,7 @@ def encode_frame(
     """
     wire = _body_wire(body)
     if isinstance(body, State):
-        _state_of(wire)
+        _state_of(wire, limits)
     elif isinstance(body, MergeResult):
         _merge_of(wire, limits)
     elif isinstance(body, CompressedMap):
@@ -385,13 +427,24 @@ def _int(v: Any, what: str, lo: int = 0, hi: int = 2**64 - 1) -> int:
     return v
 
 
-def _float(v: Any, what: str, bound: float = MAX_COORD) -> float:
+def _float(v: Any, what: str, bound: float) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise InvalidMessage(f"{what}: expected a number")
-    f = float(v)
+    try:
+        f = float(v)
+    except OverflowError:
+        raise InvalidMessage(f"{what}: integer too large") from None
     if not math.isfinite(f) or abs(f) > bound:
         raise InvalidMessage(f"{what}: {f!r} is not finite or exceeds {bound:g}")
     return f
+
+
+def _within(limits: Limits, check: Any, *args: Any) -> None:
+    """A robotd.limits check, its refusal as a wire error."""
+    try:
+        check(limits.bounds, *args)
+    except OutOfBounds as exc:
+        raise BeyondLimits(str(exc)) from None
 
 
 def _name(v: Any, what: str) -> str:
@@ -418,29 +471,32 @@ def _list(v: Any, what: str, size: int) -> list[Any]:
     return v
 
 
-def _pose_of(v: Any, what: str) -> Pose2D:
+def _pose_of(v: Any, what: str, limits: Limits) -> Pose2D:
     x, y, th = _list(v, what, 3)
-    theta = _float(th, f"{what}.theta", 1.0e3)
-    return Pose2D(_float(x, f"{what}.x"), _float(y, f"{what}.y"), wrap_angle(theta))
+    theta = _float(th, f"{what}.theta", MAX_ANGLE)
+    pose = Pose2D(_float(x, f"{what}.x", math.inf), _float(y, f"{what}.y", math.inf), theta)
+    _within(limits, check_pose, what, pose)
+    return Pose2D(pose.x, pose.y, wrap_angle(theta))
 
 
-def _angles(v: Any, what: str, limits: Limits, bound: float = 1.0e3) -> dict[str, float]:
+def _angles(v: Any, what: str, limits: Limits, bound: float = MAX_ANGLE) -> dict[str, float]:
     if not isinstance(v, dict) or len(v) > limits.max_entries:
         raise InvalidMessage(f"{what}: expected a map of at most {limits.max_entries} entries")
     return {_name(k, f"{what} key"): _float(a, f"{what}[{k}]", bound) for k, a in v.items()}
 
 
-def _state_of(v: Any) -> State:
+def _state_of(v: Any, limits: Limits) -> State:
     seq, center, pose, depart, map_version = _list(v, "state", 5)
     c = None
     if center is not None:
         cx, cy = _list(center, "state.center", 2)
-        c = (_float(cx, "state.center.x"), _float(cy, "state.center.y"))
+        c = (_float(cx, "state.center.x", math.inf), _float(cy, "state.center.y", math.inf))
+        _within(limits, check_position, "state.center", *c)
     return State(
         seq=_int(seq, "state.seq"),
         center=c,
-        pose=None if pose is None else _pose_of(pose, "state.pose"),
-        depart=None if depart is None else _pose_of(depart, "state.depart"),
+        pose=None if pose is None else _pose_of(pose, "state.pose", limits),
+        depart=None if depart is None else _pose_of(depart, "state.depart", limits),
         map_version=None if map_version is None else _int(map_version, "state.map_version"),
     )
 
@@ -459,18 +515,14 @@ def _map_header(v: Any, limits: Limits) -> _MapHeader:
     version, resolution, origin, width, height, codec, zdata = _list(v, "map", 7)
     w = _int(width, "map.width", 1, limits.max_map_cells)
     h = _int(height, "map.height", 1, limits.max_map_cells)
-    if w * h > limits.max_map_cells:
-        raise InvalidMessage(f"map of {w}×{h} cells exceeds limit {limits.max_map_cells}")
-    res = _float(resolution, "map.resolution", MAX_RESOLUTION)
-    if res <= 0.0:
-        raise InvalidMessage("map.resolution must be positive")
+    res = _float(resolution, "map.resolution", math.inf)
+    pose = _pose_of(origin, "map.origin", limits)
+    _within(limits, check_map_header, "map", res, pose, w, h)
     if codec != "zlib":
         raise InvalidMessage("map.codec: only zlib is known")
     if not isinstance(zdata, bytes):
         raise InvalidMessage("map.data: expected bytes")
-    return _MapHeader(
-        _int(version, "map.version"), res, _pose_of(origin, "map.origin"), w, h, zdata
-    )
+    return _MapHeader(_int(version, "map.version"), res, pose, w, h, zdata)
 
 
 def _map_of(v: Any, limits: Limits) -> OccupancyGrid:
@@ -496,14 +548,14 @@ def _merge_of(v: Any, limits: Limits) -> MergeResult:
     accepted, rotations, scores, method, order, compute_ms, current, owner = _list(v, "merge", 8)
     if not isinstance(accepted, bool):
         raise InvalidMessage("merge.accepted: expected a boolean")
-    ms = _float(compute_ms, "merge.compute_ms", 1.0e9)
+    ms = _float(compute_ms, "merge.compute_ms", MAX_SCORE)
     if ms < 0.0:
         raise InvalidMessage("merge.compute_ms must not be negative")
     return MergeResult(
         stamp=0.0,
         accepted=accepted,
         rotations=_angles(rotations, "merge.rotations", limits),
-        scores=_angles(scores, "merge.scores", limits, 1.0e9),
+        scores=_angles(scores, "merge.scores", limits, MAX_SCORE),
         method=_text(method, "merge.method"),
         order=_text(order, "merge.order"),
         compute_ms=ms,
@@ -557,7 +609,7 @@ def open_frame(key: bytes, frame: bytes, limits: Limits) -> Envelope:
         hello = Hello(_bin(session, "session", SESSION_BYTES), _bin(nonce, "nonce", NONCE_BYTES))
         return Envelope(sender, recipient, counter, hello)
     if mtype == MsgType.STATE:
-        return Envelope(sender, recipient, counter, _state_of(body))
+        return Envelope(sender, recipient, counter, _state_of(body, limits))
     if mtype == MsgType.MAP:
         return Envelope(sender, recipient, counter, _map_of(body, limits))
     if mtype == MsgType.MERGE:
