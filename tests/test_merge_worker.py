@@ -18,6 +18,7 @@ from robotd.messages import (
     CENTER,
     MAP,
     MERGE,
+    MERGE_REJECTED,
     PEER_STATE,
     MergeResult,
     OccupancyGrid,
@@ -124,16 +125,17 @@ async def test_worker_skips_an_unusable_peer_map(
     good = robot_map(room(True), 0.0, 30.0, 2.0, 10.0, "lyon")
     bad = OccupancyGrid(0.0, 0.0, Pose2D(), np.zeros((5, 5), np.int8), 1)
     results = ctx.bus.subscribe(MERGE, mode="queue")
+    refused = ctx.bus.subscribe(MERGE_REJECTED, mode="queue")
     task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
     await asyncio.sleep(0)  # let the plugin subscribe: the bad map must reach it
     try:
         ctx.bus.publish(CENTER, SceneCenter(0.0, *good.center))
         ctx.bus.publish(MAP, grid_of(good, 1))
         ctx.bus.publish(PEER_STATE, PeerState("nevers", 0.0, 1, (0.0, 0.0), None, None, bad))
-        res = await next_merge(results, plugin, plugin._revision)
-        assert not res.accepted
-        assert res.order == "unusable map"
-        assert res.current is None
+        async with asyncio.timeout(30):  # refused at the intake, counted: no cycle for it
+            counts = await refused.get()
+        assert counts.counts == {"nevers": {"resolution": 1}}
+        assert results.get_nowait() is None
         peer_ok = robot_map(room(True), 120.0, 30.0, 2.0, -75.0, "nevers")
         ctx.bus.publish(PEER_STATE, peer("nevers", peer_ok, 2))
         res = await next_merge(results, plugin, plugin._revision)

@@ -5,6 +5,12 @@ cycle only replace each other, so the next cycle starts from the newest maps. A 
 hypothesis never unsets the merge in use (the report: "several rejections between two
 correctly validated alignments have no consequences"), and what would change it must be
 accepted ``confirmations`` times in a row first (:class:`MergeTracker`).
+
+Every map and centre entering the merge, ours and the peers', is checked against what is
+physically possible (robotd/limits.py) and cut to the merge's window about its centre
+(:func:`merge_window`), which bounds the memory and time of a cycle whatever a peer sends.
+A refused input leaves the merge without that map (its pairs), counted by robot and
+reason on ``merge_rejected``; the other maps go on merging.
 """
 
 from __future__ import annotations
@@ -15,11 +21,23 @@ import math
 import time
 from dataclasses import dataclass
 
-from robotd.config import MergeConfig, RobotConfig
-from robotd.frames import wrap_angle
+from robotd.config import LimitsConfig, MergeConfig, RobotConfig
+from robotd.frames import Pose2D, wrap_angle
+from robotd.limits import OutOfBounds, check_center, check_map, map_box
+from robotd.log import Throttle
 from robotd.merge.grid import GridMap
 from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from
-from robotd.messages import CENTER, MAP, MERGE, PEER_STATE, MergeResult, OccupancyGrid, PeerState
+from robotd.messages import (
+    CENTER,
+    MAP,
+    MERGE,
+    MERGE_REJECTED,
+    PEER_STATE,
+    MergeResult,
+    OccupancyGrid,
+    PeerState,
+    Rejections,
+)
 from robotd.plugins import Plugin, PluginContext
 
 AGREE_TOL = math.radians(2.0)
@@ -30,6 +48,41 @@ FLIP_TOL = math.radians(20.0)
 
 MapInput = tuple[str, OccupancyGrid, tuple[float, float]]
 """A robot's name, map and centre (map frame)."""
+WARN_PERIOD_S = 60.0
+"""A warning that can repeat every cycle is written once per this."""
+
+
+def merge_window(grid: OccupancyGrid, center: tuple[float, float], reach: float) -> OccupancyGrid:
+    """The part of ``grid`` within ``reach`` of ``center`` along its axes (a view).
+
+    The merge sizes its rasters by a map's extent from its centre, so this is what bounds
+    them (robotd/limits.py ``merge_raster_cells``). A centre that far outside the grid
+    leaves nothing: OutOfBounds.
+    """
+    res, o = grid.resolution, grid.origin
+    c, s = math.cos(o.theta), math.sin(o.theta)
+    dx, dy = center[0] - o.x, center[1] - o.y
+    col, row = (c * dx + s * dy) / res, (-s * dx + c * dy) / res
+    half = reach / res
+    c0, c1 = max(0, math.floor(col - half)), min(grid.width, math.ceil(col + half))
+    r0, r1 = max(0, math.floor(row - half)), min(grid.height, math.ceil(row + half))
+    if c0 >= c1 or r0 >= r1:
+        raise OutOfBounds("center_outside_map", f"no cell of the map within {reach:g} m")
+    if (c0, r0, c1, r1) == (0, 0, grid.width, grid.height):
+        return grid
+    u, v = c0 * res, r0 * res
+    origin = Pose2D(o.x + c * u - s * v, o.y + s * u + c * v, o.theta)
+    return OccupancyGrid(grid.stamp, res, origin, grid.data[r0:r1, c0:c1], grid.version)
+
+
+def intake(
+    limits: LimitsConfig, name: str, grid: OccupancyGrid, center: tuple[float, float]
+) -> OccupancyGrid:
+    """A robot's map and centre as they enter the merge: within the limits (a resolution,
+    a size, a centre on the map and its margin), cut to the merge's window."""
+    check_map(limits, f"{name}'s map", grid)
+    check_center(limits, f"{name}'s centre", *center, map_box(grid))
+    return merge_window(grid, center, limits.merge_reach_m)
 
 
 def compute_merge(own: MapInput, peers: list[MapInput], params: MergeParams) -> MergeOutcome:
@@ -41,6 +94,14 @@ def compute_merge(own: MapInput, peers: list[MapInput], params: MergeParams) -> 
 
 def agree(a: dict[str, float], b: dict[str, float], tol: float = AGREE_TOL) -> bool:
     return all(abs(wrap_angle(a[k] - b[k])) <= tol for k in a.keys() & b.keys())
+
+
+def changed_merge(before: dict[str, float] | None, after: dict[str, float] | None) -> bool:
+    """Whether the merge in use changed in a way worth a line: first taken, a peer added
+    or dropped, or a rotation moved beyond AGREE_TOL (a refinement within it is not)."""
+    if after is None:
+        return False
+    return before is None or before.keys() != after.keys() or not agree(before, after)
 
 
 def flips(a: dict[str, float], b: dict[str, float], tol: float = FLIP_TOL) -> bool:
@@ -95,11 +156,20 @@ class MergePlugin(Plugin):
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
         self.cfg: MergeConfig = robot.merge
+        self.limits = robot.limits
         self.params = params_from(self.cfg)
         self.tracker = MergeTracker(self.cfg.confirmations, self.cfg.flip_switch)
         self._own: OccupancyGrid | None = None
         self._center: tuple[float, float] | None = None
         self._peers: dict[str, PeerState] = {}
+        """The latest input seen from each peer, used or refused."""
+        self._usable: dict[str, MapInput] = {}
+        """The peers' inputs that passed :func:`intake`, windowed."""
+        self.rejected: dict[str, collections.Counter[str]] = {}
+        """Inputs refused at the intake, by robot (ours too) and reason."""
+        self._refusing: dict[str, str] = {}
+        """Robots whose latest input was refused, and why (logged once per change)."""
+        self._warnings = Throttle(WARN_PERIOD_S)
         self._dirty = asyncio.Event()
         self._revision = 0
         self.cycles: collections.deque[int] = collections.deque(maxlen=64)
@@ -132,20 +202,48 @@ class MergePlugin(Plugin):
                 old = self._peers.get(st.name)
                 if st.map is None or st.center is None:
                     continue
-                if old is None or old.map is not st.map or old.center != st.center:
-                    self._peers[st.name] = st
-                    self._changed()
+                if old is not None and old.map is st.map and old.center == st.center:
+                    continue
+                self._peers[st.name] = st
+                try:
+                    window = intake(self.limits, st.name, st.map, st.center)
+                except OutOfBounds as exc:
+                    self._refuse(ctx, st.name, exc)
+                    if self._usable.pop(st.name, None) is not None:
+                        self._changed()
+                    continue
+                self._accept(ctx, st.name)
+                self._usable[st.name] = (st.name, window, st.center)
+                self._changed()
 
-    def inputs(self) -> tuple[MapInput, list[MapInput]] | None:
-        """Our map and the peers' maps, or None while something is missing."""
-        if self._own is None or self._center is None or not self._peers:
+    def _refuse(self, ctx: PluginContext, name: str, exc: OutOfBounds) -> None:
+        """Count a refused input; say so when a robot's inputs start being refused, or for
+        another reason (not at every refusal)."""
+        self.rejected.setdefault(name, collections.Counter())[exc.reason] += 1
+        if self._refusing.get(name) != exc.reason:
+            self._refusing[name] = exc.reason
+            ctx.log.warning("merge.input_refused", robot=name, reason=exc.reason, detail=str(exc))
+        ctx.bus.publish(
+            MERGE_REJECTED,
+            Rejections(time.monotonic(), {k: dict(v) for k, v in self.rejected.items()}),
+        )
+
+    def _accept(self, ctx: PluginContext, name: str) -> None:
+        if self._refusing.pop(name, None) is not None:
+            ctx.log.info("merge.input_accepted", robot=name, refused=self.rejected[name].total())
+
+    def inputs(self, ctx: PluginContext) -> tuple[MapInput, list[MapInput]] | None:
+        """Our map and the usable peers' maps, windowed, or None while something is missing
+        (or our own input is refused)."""
+        if self._own is None or self._center is None or not self._usable:
             return None
-        peers = [
-            (name, st.map, st.center)
-            for name, st in sorted(self._peers.items())
-            if st.map is not None and st.center is not None
-        ]
-        return (self.robot.name, self._own, self._center), peers
+        try:
+            own = intake(self.limits, self.robot.name, self._own, self._center)
+        except OutOfBounds as exc:
+            self._refuse(ctx, self.robot.name, exc)
+            return None
+        self._accept(ctx, self.robot.name)
+        return (self.robot.name, own, self._center), [v for _, v in sorted(self._usable.items())]
 
     def result(self, out: MergeOutcome) -> MergeResult:
         """The message for one cycle; the lead of the common depart point is the first
@@ -169,7 +267,7 @@ class MergePlugin(Plugin):
         while True:
             await self._dirty.wait()
             self._dirty.clear()
-            got = self.inputs()
+            got = self.inputs(ctx)
             if got is None:
                 continue
             own, peers = got
@@ -177,13 +275,22 @@ class MergePlugin(Plugin):
             try:
                 out = await ctx.in_process(compute_merge, own, peers, self.params)
             except ValueError as exc:  # an unusable map: a rejection, the merge in use stays
-                ctx.log.warning("merge impossible", error=str(exc))
+                held = self._warnings.allow("impossible")
+                if held is not None:
+                    ctx.log.warning("merge impossible", error=str(exc), suppressed=held)
                 out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
+            before = self.tracker.current
             res = self.result(out)
-            ctx.log.info(
+            ctx.log.debug(
                 "merge", accepted=out.accepted, order=out.order, reason=out.reason,
                 ms=round(out.compute_ms, 1), current=res.current is not None,
             )  # fmt: skip
+            if changed_merge(before, res.current):
+                assert res.current is not None
+                ctx.log.info(
+                    "merge in use", order=out.order, ms=round(out.compute_ms, 1),
+                    rotations_deg={k: round(math.degrees(v), 2) for k, v in res.current.items()},
+                )  # fmt: skip
             self.history.append((self.cycles[-1], res))
             ctx.bus.publish(MERGE, res)
 
