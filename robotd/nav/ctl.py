@@ -119,6 +119,10 @@ def _format(reply: dict[str, Any]) -> str:
     if event:
         state = "active" if event["active"] else "cleared"
         lines.append(f"safety  {event['kind']} {state}: {event['detail']}")
+    for where, origins in (reply.get("rejected") or {}).items():
+        for origin, reasons in sorted(origins.items()):
+            counts = ", ".join(f"{n} {reason}" for reason, n in sorted(reasons.items()))
+            lines.append(f"refused {where}: {counts} from {origin}")
     return "\n".join(lines)
 
 

@@ -10,7 +10,9 @@ The report's operator clicked the scene centre and goals in RViz; here a local u
 
 Replies are ``{"ok": true, ...}`` or ``{"ok": false, "error": "..."}``. A garbled, hostile
 or oversized line gets an error reply (an oversized one also closes the connection); it
-never takes the plugin down.
+never takes the plugin down. Numbers are checked against what is physically possible
+(robotd/limits.py): a centre on the robot's own map and its margin, a goal the robot can
+drive to.
 """
 
 from __future__ import annotations
@@ -28,13 +30,17 @@ from typing import Any
 
 from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, MAP, FrameError
+from robotd.limits import OutOfBounds, check_center, check_goal, own_box
+from robotd.log import Throttle
 from robotd.messages import (
     CENTER,
     FRAMES,
     MERGE,
+    MERGE_REJECTED,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    PEERS_REJECTED,
     PLAN,
     SAFETY,
     SLAM_STATUS,
@@ -49,8 +55,8 @@ from robotd.plugins import Plugin, PluginContext
 MAX_LINE = 4096
 MAX_CLIENTS = 8
 IDLE_TIMEOUT_S = 60.0
-MAX_COORD = 1.0e4
-"""Centre coordinates beyond this (metres) are refused as garbage."""
+ERROR_LOG_S = 60.0
+"""A failure serving requests is logged once per this (with the count held back)."""
 CTL_GOAL_ID_BASE = 1 << 30
 """Goal ids of operator goals, far from the planner's (which count up from 1)."""
 
@@ -67,7 +73,10 @@ def _number(req: dict[str, Any], key: str, *, optional: bool = False) -> float |
     value = req[key]
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise RequestError(f"{key!r} must be a number")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # a 400-digit integer is valid JSON
+        raise RequestError(f"{key!r} is out of range") from None
     if not math.isfinite(value):
         raise RequestError(f"{key!r} must be finite")
     return value
@@ -83,7 +92,7 @@ def parse_request(line: bytes) -> dict[str, Any]:
     """One request line as a dict with a string ``cmd``, or RequestError."""
     try:
         req = json.loads(line)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, bad UTF-8, int digits
         raise RequestError(f"not JSON: {exc}") from None
     if not isinstance(req, dict):
         raise RequestError("a request is a JSON object")
@@ -100,6 +109,7 @@ class ControlSocketPlugin(Plugin):
         self.path = socket_path(robot)
         self._next_goal = CTL_GOAL_ID_BASE
         self._writers: set[asyncio.StreamWriter] = set()
+        self._errors = Throttle(ERROR_LOG_S)
 
     async def run(self, ctx: PluginContext) -> None:
         sock = _bind_owner_only(self.path)
@@ -138,28 +148,41 @@ class ControlSocketPlugin(Plugin):
                     return
                 if not line.strip():
                     continue
-                try:
-                    reply = self.handle(ctx, parse_request(line))
-                except RequestError as exc:
-                    reply = {"ok": False, "error": str(exc)}
-                await _reply(writer, reply)
+                await _reply(writer, self.serve(ctx, line))
         except ConnectionError:
             return
         finally:
             self._writers.discard(writer)
             writer.close()
 
+    def serve(self, ctx: PluginContext, line: bytes) -> dict[str, Any]:
+        """The reply to one request line. A bug met while serving it costs that request
+        (an error reply, one log line per ERROR_LOG_S), not the connection."""
+        try:
+            return self.handle(ctx, parse_request(line))
+        except RequestError as exc:
+            return {"ok": False, "error": str(exc)}
+        except Exception as exc:
+            held = self._errors.allow(type(exc).__name__)
+            if held is not None:
+                ctx.log.error("request failed", error=repr(exc), suppressed=held, exc_info=True)
+            return {"ok": False, "error": f"internal error: {type(exc).__name__}"}
+
     def handle(self, ctx: PluginContext, req: dict[str, Any]) -> dict[str, Any]:
         """Serve one parsed request."""
         cmd = req["cmd"]
         now = time.monotonic()
         bus = ctx.bus
+        limits = self.robot.limits
         if cmd == "status":
             return {"ok": True, **status_snapshot(ctx, now)}
         if cmd == "center":
             x, y = _required(req, "x"), _required(req, "y")
-            if abs(x) > MAX_COORD or abs(y) > MAX_COORD:
-                raise RequestError(f"centre beyond {MAX_COORD:.0f} m")
+            own = own_box(self.robot, bus.latest(MAP_TOPIC))
+            try:
+                check_center(limits, "the centre", x, y, own)
+            except OutOfBounds as exc:
+                raise RequestError(str(exc)) from None
             bus.publish(CENTER, SceneCenter(now, x, y))
             ctx.log.info("operator centre", x=x, y=y)
             return {"ok": True, "center": [x, y]}
@@ -167,12 +190,21 @@ class ControlSocketPlugin(Plugin):
             d, theta_deg = _required(req, "d"), _required(req, "theta_deg")
             speed = _number(req, "speed", optional=True)
             direction = req.get("direction", 0)
-            if isinstance(direction, bool) or direction not in (-1, 0, 1):
+            if isinstance(direction, bool) or not isinstance(direction, int):
                 raise RequestError("'direction' must be -1, 0 or 1")
-            if not 0.0 < d <= 50.0:
-                raise RequestError("'d' must be in (0, 50] m")
-            if speed is not None and not 0.0 < speed <= self.robot.devices.base.max_v:
-                raise RequestError(f"'speed' must be in (0, {self.robot.devices.base.max_v}] m/s")
+            center = bus.latest(CENTER)
+            reach = None
+            if center is not None:
+                own = own_box(self.robot, bus.latest(MAP_TOPIC))
+                reach = own.grown(limits.center_margin_m).reach(center.x, center.y)
+            try:
+                check_goal(
+                    limits, d, math.radians(theta_deg), speed, direction,
+                    min_d=self.robot.nav.guards.robot_radius,
+                    max_speed=self.robot.devices.base.max_v, reach=reach,
+                )  # fmt: skip
+            except OutOfBounds as exc:
+                raise RequestError(str(exc)) from None
             self._next_goal += 1
             theta = math.radians(theta_deg)
             bus.publish(
@@ -251,6 +283,11 @@ def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
         "current": None
         if merge is None or merge.current is None
         else {k: math.degrees(v) for k, v in merge.current.items()},
+    }
+    peers, intake = bus.latest(PEERS_REJECTED), bus.latest(MERGE_REJECTED)
+    out["rejected"] = {
+        "peers": {} if peers is None else peers.counts,
+        "merge": {} if intake is None else intake.counts,
     }
     return out
 
