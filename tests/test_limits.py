@@ -182,6 +182,16 @@ def test_a_merge_allocates_what_the_config_bounds_whatever_a_peer_sends(
     assert bound < 16 * 2**20
 
 
+class Recorder:
+    """A plugin logger keeping (level, event)."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+
+    def __getattr__(self, level: str) -> Callable[..., None]:
+        return lambda event, **_: self.lines.append((level, event))
+
+
 async def next_result(sub: object) -> MergeResult:
     async with asyncio.timeout(60):
         res: MergeResult = await sub.get()  # type: ignore[attr-defined]
@@ -196,6 +206,8 @@ async def test_a_bad_peer_costs_only_its_own_pairs(
     its input is physically possible again."""
     robot = robot_config()
     ctx = make_ctx(robot, "merge")
+    log = Recorder()
+    ctx.log = log
     plugin = MergePlugin(robot)
     lyon = robot_map(room(True), 0.0, 30.0, 2.0, 10.0, "lyon")
     nevers = robot_map(room(True), 120.0, 30.0, 2.0, -75.0, "nevers")
@@ -223,6 +235,12 @@ async def test_a_bad_peer_costs_only_its_own_pairs(
             pass
         assert plugin.rejected == {"auckland": {"beyond_coord": 1}}
         assert not task.done()
+        # Issue 14: the worker logged every cycle at info. Now: one line per change.
+        info = [event for level, event in log.lines if level == "info"]
+        assert len(plugin.cycles) >= 2
+        assert set(info) <= {"merge in use", "merge.input_accepted"}
+        assert info.count("merge in use") <= 2  # nevers taken, then auckland with it
+        assert [e for level, e in log.lines if level == "warning"] == ["merge.input_refused"]
     finally:
         await cancel_and_wait(task)
         results.close()

@@ -744,3 +744,31 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
             await flood.wait()
         refusals.close()
         await f.stop()
+
+
+async def test_a_state_off_the_peers_own_map_is_dropped_and_counted(fleet: Fleet) -> None:
+    """A centre or pose far from the map its robot sent is not physically possible: that
+    state is dropped (the link stays), counted for that peer and published for ctl status."""
+    lyon = fleet.robots["lyon"]
+    port = fleet.ports["lyon"]
+    await lyon.state_of("nevers")
+    rejected = lyon.bus.subscribe(peers_module.PEERS_REJECTED, "latest", name="test")
+    grid = OccupancyGrid(0.0, 0.05, Pose2D(-2.0, -2.0, 0.0), np.zeros((80, 80), np.int8), 1)
+    client = await Client.connect(port)
+    try:
+        map_body = wire._body_wire(wire.compress_map(grid))
+        off_map = [2, [1.0, 1.0], [40.0, 0.0, 0.0], None, 1]  # 39 m beyond a 4 m map
+        on_map = [3, [1.0, 1.0], [0.5, 0.0, 0.0], None, 1]
+        await client.send(client.hello() + client.frame(1, map_body, wire.MsgType.MAP)
+                          + client.frame(2, off_map) + client.frame(3, on_map))  # fmt: skip
+        state = await lyon.state_of(GHOST)
+        assert state.seq == 3, "the state off the map never came out"
+        assert lyon.plugin.links[GHOST].rejected == {"pose_outside_map": 1}
+        async with asyncio.timeout(30):
+            async for counts in rejected:
+                if GHOST in counts.counts:
+                    break
+        assert counts.counts[GHOST] == {"pose_outside_map": 1}
+    finally:
+        client.writer.close()
+        rejected.close()
