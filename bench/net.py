@@ -1,28 +1,39 @@
-"""Peer wire benchmark: encode + decode of a state with a 400×400 map, and bytes per cycle.
+"""Peer wire benchmark: encode + decode of a state with a 400×400 map, bytes per cycle,
+and how fast a peer reconnects while 100 hostile clients hammer the port.
 
-Run: ``/work/venv/bin/python bench/net.py [--repeats N]``
+Run: ``.venv/bin/python bench/net.py [--repeats N] [--flood-repeats N]`` (0: skip the flood)
 
 Prints medians over repeats (the machine is shared and noisy: read ratios and orders of
-magnitude, not the last digit). Target (issue 6): encode + decode under 5 ms.
+magnitude, not the last digit). Targets: encode + decode under 5 ms (issue 6); a configured
+peer reconnects within 2 s while 100 hostile clients hammer its port (issue 14).
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import concurrent.futures
 import math
 import os
+import resource
+import socket
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from robotd.bus import Bus
+from robotd.config import parse_config
 from robotd.frames import Pose2D
-from robotd.messages import Int8Array, MergeResult, OccupancyGrid
+from robotd.messages import PEER_STATE, Int8Array, MergeResult, OccupancyGrid
+from robotd.net.peers import PeersPlugin
 from robotd.net.wire import (
     CompressedMap,
     InboundSession,
@@ -31,8 +42,12 @@ from robotd.net.wire import (
     State,
     compress_map,
 )
+from robotd.plugins import PluginContext
 
+ROOT = Path(__file__).resolve().parents[1]
 KEY = os.urandom(32)
+WINDOW_S = 3.0
+GIVE_UP_S = 60.0
 PERIOD_S = 2.0
 MSS_B = 1448
 HEADER_B = 52  # IPv4 20 + TCP 20 + timestamps 12
@@ -102,10 +117,147 @@ def round_trips(
     return statistics.median(enc[1:]) * 1e3, statistics.median(dec[1:]) * 1e3, size
 
 
+# --- reconnecting under a flood ----------------------------------------------------------------
+
+
+class Lines:
+    """A plugin logger that counts what it is asked to write, by level."""
+
+    def __init__(self) -> None:
+        self.count: dict[str, int] = {}
+
+    def __getattr__(self, level: str) -> Callable[..., None]:
+        def log(event: str, **_: Any) -> None:
+            self.count[level] = self.count.get(level, 0) + 1
+
+        return log
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Pair:
+    """lyon listening, nevers dialling it, both with the shipped net defaults."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.key = workdir / "fleet.key"
+        self.key.write_bytes(KEY)
+        self.key.chmod(0o600)
+        self.ports = {"lyon": free_port(), "nevers": free_port()}
+        self.workdir = workdir
+        self.threads = concurrent.futures.ThreadPoolExecutor(2)
+
+    def start(self, name: str, log: Any) -> tuple[Bus, PeersPlugin, asyncio.Task[None]]:
+        other = "nevers" if name == "lyon" else "lyon"
+        robot = parse_config(
+            {
+                "name": name,
+                "state_dir": str(self.workdir / name),
+                "net": {
+                    "listen_host": "127.0.0.1",
+                    "listen_port": self.ports[name],
+                    "key_file": str(self.key),
+                    "peers": [{"name": other, "host": "127.0.0.1", "port": self.ports[other]}],
+                },
+            },
+            environ={},
+        )
+        bus, plugin = Bus(), PeersPlugin(robot)
+        ctx = PluginContext(name, bus, robot, log, self.threads, lambda: self.threads)
+        return bus, plugin, asyncio.create_task(plugin.run(ctx), name=f"bench.{name}")
+
+
+async def connected(bus: Bus, peer: str, state: bool) -> None:
+    with bus.subscribe(PEER_STATE, "queue", 64, replay_latest=True) as sub:
+        async for st in sub:
+            if st.name == peer and st.connected == state:
+                return
+
+
+async def flood_shape(
+    pair: Pair, clients: int, sources: int, first: int, repeats: int
+) -> dict[str, Any]:
+    """Reconnect times of nevers to lyon (s) while ``clients`` hostile clients from
+    ``sources`` addresses (127.0.0.FIRST and up) hammer lyon's port from another process;
+    lyon's CPU share and refusals per second over WINDOW_S of flood before that."""
+    lines = Lines()
+    bus, lyon, lyon_task = pair.start("lyon", lines)
+    await lyon.listening.wait()
+    flood = None
+    if clients:
+        flood = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "tests.net_flood", str(pair.ports["lyon"]),
+            "--clients", str(clients), "--sources", str(sources), "--first", str(first),
+            cwd=ROOT, stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.DEVNULL,
+        )  # fmt: skip
+        await asyncio.sleep(1.0)  # the flood is on
+    usage0, refused0 = resource.getrusage(resource.RUSAGE_SELF), lyon.rejected.total()
+    t0 = time.monotonic()
+    await asyncio.sleep(WINDOW_S)
+    usage1, refused1 = resource.getrusage(resource.RUSAGE_SELF), lyon.rejected.total()
+    wall = time.monotonic() - t0
+    cpu = usage1.ru_utime + usage1.ru_stime - usage0.ru_utime - usage0.ru_stime
+    times: list[float] = []
+    for _ in range(repeats):
+        start = time.monotonic()
+        _, _, nevers_task = pair.start("nevers", Lines())
+        try:
+            async with asyncio.timeout(GIVE_UP_S):
+                await connected(bus, "nevers", True)
+            times.append(time.monotonic() - start)
+        except TimeoutError:
+            times.append(math.inf)
+        nevers_task.cancel()
+        await asyncio.gather(nevers_task, return_exceptions=True)
+        if math.isfinite(times[-1]):
+            await connected(bus, "nevers", False)
+    if flood is not None:
+        assert flood.stdin is not None
+        flood.stdin.close()
+        await flood.wait()
+    lyon_task.cancel()
+    await asyncio.gather(lyon_task, return_exceptions=True)
+    return {
+        "times": times,
+        "refused_per_s": (refused1 - refused0) / wall,
+        "cpu": cpu / wall,
+        "warnings": lines.count.get("warning", 0),
+    }
+
+
+def reconnect_under_flood(repeats: int) -> None:
+    print(f"\nreconnect under a flood: nevers dials lyon {repeats} times; 100 hostile clients")
+    print("(tests/net_flood.py, own process) connect, say nothing, reconnect when closed;")
+    print("lyon and nevers share one process and loop (a real peer runs on its own machine);")
+    print(f"lyon's CPU and refusals over {WINDOW_S:g} s of flood; inf: not back in {GIVE_UP_S:g} s")
+    print("  flood                             median s    max s  refused/s  lyon CPU  warnings")
+    shapes = [
+        ("none", 0, 1, 2, repeats),
+        ("100 clients, 1 address", 100, 1, 2, repeats),
+        ("100 clients, 100 addresses", 100, 100, 2, repeats),
+        ("100 clients, the peer's address", 100, 1, 1, min(repeats, 3)),
+    ]
+    with tempfile.TemporaryDirectory(prefix="bench-net-") as tmp:
+        pair = Pair(Path(tmp))
+        for label, clients, sources, first, n in shapes:
+            got = asyncio.run(flood_shape(pair, clients, sources, first, n))
+            times = got["times"]
+            print(
+                f"  {label:33s} {statistics.median(times):8.3f} {max(times):8.3f} "
+                f"{got['refused_per_s']:10.0f} {got['cpu']:9.0%} {got['warnings']:9d}"
+            )
+    print("warnings: one per reason and source address (64 at most, then 'other sources')")
+    print("the peer's own address: strangers there cannot be told from it before its hello")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--size", type=int, default=400)
+    parser.add_argument("--flood-repeats", type=int, default=10)
     args = parser.parse_args()
     limits = Limits()
     grid = OccupancyGrid(0.0, 0.05, Pose2D(-10.0, -10.0, 0.0), realistic_grid(args.size), 7)
@@ -168,6 +320,8 @@ def main() -> int:
         f"worst case, 3 robots × 2 peers, the map changing every cycle: {fleet:.2f} Mbit/s "
         "on the shared WiFi (802.11 framing not included)"
     )
+    if args.flood_repeats:
+        reconnect_under_flood(args.flood_repeats)
     return 0
 
 

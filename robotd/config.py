@@ -238,13 +238,16 @@ class NetConfig(Section):
     """An inbound link with no frame for this long is closed (the peer redials)."""
     write_timeout_s: float = Field(5.0, gt=0.0)
     """A peer that does not take our bytes within this time is dropped and redialled."""
-    max_pending: int = Field(32, gt=0)
-    """Inbound connections that have not authenticated yet, from all sources together.
-    Authenticated links do not count: there is one per configured peer."""
-    max_pending_per_source: int = Field(4, gt=0)
-    """...and from one source address. A source at its limit loses its oldest pending
-    connection to its newest; when all are taken, a newcomer takes the oldest one of the
-    source holding the most (see robotd/net/admission.py)."""
+    max_pending: int = Field(256, gt=0)
+    """Inbound connections that have not authenticated yet, from all sources together
+    (each costs a socket and a few kB while it has ``handshake_timeout_s``). Authenticated
+    links do not count: there is one per configured peer."""
+    max_pending_per_source: int = Field(128, gt=0)
+    """...and from one source address. Strangers on a peer's own address (the sim's
+    loopback fleet) cannot be told from it before its hello: slots enough for them all
+    are what keeps it from being starved. A source at its limit replaces its oldest
+    pending connection by its newest; when all are taken, a newcomer takes the oldest one
+    of the source holding the most (see robotd/net/admission.py)."""
     listen_backlog: int = Field(1024, gt=0)
     """The kernel's queue of connections not accepted yet: a flood must not fill it before
     a peer's connection is looked at."""

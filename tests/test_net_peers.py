@@ -693,17 +693,23 @@ class LogLines:
         return sum(1 for level, _, _ in self.lines if level in levels)
 
 
-@pytest.mark.parametrize("sources", [1, 100], ids=["one_source", "a_source_each"])
+@pytest.mark.parametrize(
+    ("sources", "first"),
+    [(1, 2), (100, 2), (1, 1)],
+    ids=["one_address", "an_address_each", "the_peers_own_address"],
+)
 async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
     robot_config: Callable[..., RobotConfig],
     make_ctx: Callable[..., PluginContext],
     ports: dict[str, int],
     key_file: Path,
     sources: int,
+    first: int,
 ) -> None:
     """Issue 14: 24 clients reconnecting at once held all 16 inbound slots and a real peer
     could not get back in for 28 s, while every refusal wrote a warning. Now strangers
-    share a few pending slots per address and the peers' addresses are spared. The flood
+    have bounded pending slots per address, enough that a flood of 100 on the peer's own
+    address (loopback here) leaves it room, and the peers' addresses are spared. The flood
     runs in a process of its own (tests/net_flood.py), as it would on another machine."""
     f = Fleet(robot_config, make_ctx, ports, key_file)
     log = LogLines()
@@ -715,12 +721,13 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
             await lyon.plugin.listening.wait()
         flood = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "tests.net_flood", str(ports["lyon"]), "--clients", "100",
-            "--sources", str(sources), cwd=ROOT, stdin=asyncio.subprocess.PIPE,
+            "--sources", str(sources), "--first", str(first), cwd=ROOT,
+            stdin=asyncio.subprocess.PIPE,
             stdout=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
         async with asyncio.timeout(60):  # the flood is on: slots taken, connections refused
             async for counts in refusals:
-                if sum(counts.counts.get("unauthenticated", {}).values()) >= 300:
+                if sum(counts.counts.get("unauthenticated", {}).values()) >= 200:
                     break
         start = time.monotonic()
         f.start("nevers", 1)
@@ -728,14 +735,15 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
         took = time.monotonic() - start
         refused = sum(lyon.plugin.unauthenticated.values())
         print(f"\nnevers reconnected to lyon in {took:.3f} s (asyncio debug mode) under a flood "
-              f"from {sources} address(es): {dict(lyon.plugin.unauthenticated)}")  # fmt: skip
+              f"from {sources} address(es) from 127.0.0.{first}: "
+              f"{dict(lyon.plugin.unauthenticated)}")  # fmt: skip
         assert back.connected
         assert lyon.plugin.links["nevers"].accepts_in >= 1
         assert len(lyon.plugin.pending) <= lyon.plugin.net.max_pending
         # Hundreds of refusals, a handful of lines: one per reason and address at most.
         warnings = [fields for level, _, fields in log.lines if level == "warning"]
         keys = {(w.get("reason"), w.get("origin")) for w in warnings}
-        assert refused >= 300
+        assert refused >= 200
         assert len(warnings) == len(keys) <= 2 * min(sources, 64) + 2
     finally:
         if flood is not None:

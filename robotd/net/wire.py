@@ -49,7 +49,7 @@ import re
 import stat
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -439,7 +439,7 @@ def _float(v: Any, what: str, bound: float) -> float:
     return f
 
 
-def _within(limits: Limits, check: Any, *args: Any) -> None:
+def _within(limits: Limits, check: Callable[..., None], *args: Any) -> None:
     """A robotd.limits check, its refusal as a wire error."""
     try:
         check(limits.bounds, *args)
