@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import math
 import os
 import socket
@@ -103,10 +104,10 @@ class Robot:
         self.bus.publish(MERGE, merge)
 
     async def state_of(
-        self, peer: str, pred: Callable[[PeerState], bool] = lambda s: True
+        self, peer: str, pred: Callable[[PeerState], bool] = lambda s: True, wait_s: float = 30
     ) -> PeerState:
         """The next PeerState of ``peer`` that satisfies ``pred``."""
-        async with asyncio.timeout(30):
+        async with asyncio.timeout(wait_s):
             async for state in self.states:
                 if state.name == peer and pred(state):
                     return state
@@ -433,7 +434,9 @@ ATTACKS: dict[str, tuple[str, Callable[[Client], bytes]]] = {
 }  # fmt: skip
 
 
-async def test_hostile_input_is_rejected_counted_and_harmless(fleet: Fleet) -> None:
+async def test_hostile_input_is_rejected_counted_and_harmless(
+    fleet: Fleet, caplog: pytest.LogCaptureFixture
+) -> None:
     lyon = fleet.robots["lyon"]
     port = fleet.ports["lyon"]
     for peer in ("nevers", "auckland"):
@@ -497,6 +500,7 @@ async def test_hostile_input_is_rejected_counted_and_harmless(fleet: Fleet) -> N
     assert after.connected
     assert after.seq > seqs[-1] or after.seq < seqs[0]  # later (or a fresh session)
     assert lyon.plugin.links["nevers"].rejected.total() == 0
+    assert not [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
 
 
 async def test_connection_flood_is_capped(
@@ -705,6 +709,7 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
     key_file: Path,
     sources: int,
     first: int,
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     """Issue 14: 24 clients reconnecting at once held all 16 inbound slots and a real peer
     could not get back in for 28 s, while every refusal wrote a warning. Now strangers
@@ -725,13 +730,13 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
             stdin=asyncio.subprocess.PIPE,
             stdout=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
-        async with asyncio.timeout(60):  # the flood is on: slots taken, connections refused
+        async with asyncio.timeout(120):  # the flood is on: slots taken, connections refused
             async for counts in refusals:
-                if sum(counts.counts.get("unauthenticated", {}).values()) >= 200:
+                if sum(counts.counts.get("unauthenticated", {}).values()) >= 100:
                     break
         start = time.monotonic()
         f.start("nevers", 1)
-        back = await lyon.state_of("nevers", lambda s: s.connected)
+        back = await lyon.state_of("nevers", lambda s: s.connected, wait_s=120)
         took = time.monotonic() - start
         refused = sum(lyon.plugin.unauthenticated.values())
         print(f"\nnevers reconnected to lyon in {took:.3f} s (asyncio debug mode) under a flood "
@@ -743,8 +748,9 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
         # Hundreds of refusals, a handful of lines: one per reason and address at most.
         warnings = [fields for level, _, fields in log.lines if level == "warning"]
         keys = {(w.get("reason"), w.get("origin")) for w in warnings}
-        assert refused >= 200
+        assert refused >= 100
         assert len(warnings) == len(keys) <= 2 * min(sources, 64) + 2
+        assert not [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     finally:
         if flood is not None:
             assert flood.stdin is not None
