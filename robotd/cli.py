@@ -60,7 +60,7 @@ def print_config_errors(err: ConfigError, source: str | None = None) -> None:
 def run_daemon(args: argparse.Namespace) -> int:
     import asyncio
 
-    from robotd.config import EX_CONFIG, ConfigError, load_config
+    from robotd.config import EX_CONFIG, ConfigError, ensure_state_dir, load_config
     from robotd.daemon import Daemon
     from robotd.log import configure_logging
     from robotd.record.logs import forward_to_recorders
@@ -70,6 +70,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         return EX_CONFIG
     try:
         robot = load_config(args.config)
+        ensure_state_dir(robot)
         configure_logging(
             args.log_level or robot.log.level,
             args.log_format or robot.log.format,
