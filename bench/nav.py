@@ -47,7 +47,16 @@ from numba import njit
 from robotd.aio import cancel_and_wait
 from robotd.bus import Bus, Subscription
 from robotd.config import RobotConfig, parse_config
-from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
+from robotd.frames import (
+    BASE_LINK,
+    CENTER,
+    DEPART,
+    MAP,
+    FrameTree,
+    Pose2D,
+    depart_pose,
+    wrap_angle,
+)
 from robotd.messages import (
     BASE_CMD,
     BUMPER,
@@ -56,6 +65,7 @@ from robotd.messages import (
     NAV_GOAL,
     NAV_STATUS,
     ODOM,
+    POSE,
     SCAN,
     Bumper,
     BumperBits,
@@ -64,6 +74,7 @@ from robotd.messages import (
     NavState,
     NavStatus,
     Odometry,
+    PoseStamped,
     Scan,
     VelocityCommand,
     VelocitySource,
@@ -78,6 +89,7 @@ from robotd.sim.sources import BaseFeedback
 RADIUS = 1.5
 CENTER_IN_MAP = Pose2D(0.8, -0.4, 0.0)
 PACKET_S = 0.02
+SCAN_S = 0.1
 
 
 @dataclass
@@ -229,6 +241,7 @@ def frames_for(base_in_map: Pose2D, depart: Pose2D, stamp: float) -> Frames:
 
 
 def clear_scan(stamp: float) -> Scan:
+    """One clear revolution that began at ``stamp`` and took SCAN_S."""
     n = 360
     return Scan(
         stamp,
@@ -238,21 +251,36 @@ def clear_scan(stamp: float) -> Scan:
         np.full(n, 40, np.uint8),
         0.15,
         12.0,
-        0.1,
+        SCAN_S,
     )
 
 
-async def pose_source(bus: Bus, world: Unicycle, depart: Pose2D) -> None:
-    """SLAM + centre broadcaster stand-in: noisy FRAMES and a clear SCAN at 10 Hz."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time()
-    while True:
-        now = time.monotonic()
-        world.advance(now)
-        bus.publish(FRAMES, frames_for(world.observed_pose(), depart, now))
-        bus.publish(SCAN, clear_scan(now))
-        deadline += 0.1
-        await asyncio.sleep(max(0.0, deadline - loop.time()))
+@dataclass
+class Senses:
+    """SLAM + centre broadcaster + lidar stand-in: noisy POSE and FRAMES, and a clear SCAN
+    (stamped at the revolution's start, as the driver does) at 10 Hz; ``blind`` stops all
+    three, as an unplugged lidar does (SLAM's pose comes with the scans)."""
+
+    bus: Bus
+    world: Unicycle
+    depart: Pose2D
+    blind: bool = False
+    last_scan_end: float = 0.0
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time()
+        while True:
+            now = time.monotonic()
+            self.world.advance(now)
+            if not self.blind:
+                pose = self.world.observed_pose()
+                self.bus.publish(SCAN, clear_scan(now - SCAN_S))
+                self.bus.publish(POSE, PoseStamped(now - SCAN_S, pose))
+                self.bus.publish(FRAMES, frames_for(pose, self.depart, now))
+                self.last_scan_end = now
+            deadline += SCAN_S
+            await asyncio.sleep(max(0.0, deadline - loop.time()))
 
 
 @njit(cache=True, nogil=True)
@@ -359,6 +387,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     else:
         link = KinematicBase(world)
     rec = link.rec
+    senses = Senses(bus, world, depart)
     commands = bus.subscribe(CMD_VEL, "queue", maxsize=100_000, name="bench.cmd_vel")
     statuses = bus.subscribe(NAV_STATUS, "queue", maxsize=100_000, name="bench.status")
     load = Load()
@@ -367,7 +396,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
         asyncio.create_task(SafetyPlugin(robot).run(ctx("safety")), name="bench.safety"),
         asyncio.create_task(NavPlugin(robot).run(ctx("nav")), name="bench.nav"),
         asyncio.create_task(link.run(ctx("base")), name="bench.base"),
-        asyncio.create_task(pose_source(bus, world, depart), name="bench.pose"),
+        asyncio.create_task(senses.run(), name="bench.senses"),
     ]
     loop = asyncio.get_running_loop()
     try:
@@ -444,6 +473,8 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             )
         print(f"θ goals on the bus: max |error| {max(errors):.2f}° over {len(errors)} goals")
 
+        goal_id = await bench_blind(bus, senses, rec, statuses, goal_id, args.blind)
+
         # Bumper presses while driving along the circle, with the load running.
         load.stop.clear()
         load_future = loop.run_in_executor(threads, load.run)
@@ -473,6 +504,59 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         threads.shutdown(wait=True)
+
+
+async def bench_blind(
+    bus: Bus,
+    senses: Senses,
+    rec: Recorder,
+    statuses: Subscription[NavStatus],
+    goal_id: int,
+    trials: int,
+) -> int:
+    """The lidar goes silent while the robot drives (SLAM's pose stops with it) and comes
+    back: time from the last revolution's end until the base is still, what it travelled
+    and turned meanwhile, and time from the first revolution back until it moves again."""
+    still_s, dist_m, turn_deg, again_s = [], [], [], []
+    for _ in range(trials):
+        goal_id += 1
+        far = NavGoal(time.monotonic(), RADIUS, math.radians(-170), None, 1, goal_id)
+        bus.publish(NAV_GOAL, far)
+        async with asyncio.timeout(30):
+            await wait_status(statuses, goal_id, lambda s: s.state is NavState.MOVING)
+        await asyncio.sleep(1.5)
+        senses.blind = True
+        await asyncio.sleep(SCAN_S)  # the revolution under way when it went silent
+        silent = senses.last_scan_end
+        await asyncio.sleep(3.0)
+        window = [(t, p) for t, p in rec.samples if t >= silent]
+        start = next(p for t, p in rec.samples if t >= silent)
+        end = window[-1][1]
+        still_at = window[-1][0]
+        for (t, a), (_, b) in zip(reversed(window[:-1]), reversed(window[1:]), strict=True):
+            if not a.is_close(b, 1e-9):
+                break
+            still_at = t
+        still_s.append(still_at - silent)
+        dist_m.append(math.hypot(end.x - start.x, end.y - start.y))
+        turn_deg.append(abs(math.degrees(wrap_angle(end.theta - start.theta))))
+        while statuses.get_nowait() is not None:  # what came before the lidar is back
+            pass
+        senses.blind = False
+        back = time.monotonic()
+        async with asyncio.timeout(30):
+            await wait_status(statuses, goal_id, lambda s: s.state is NavState.MOVING)
+        await asyncio.sleep(0.5)
+        moved = next(t for t, p in rec.samples if t >= back and not p.is_close(end, 1e-6))
+        again_s.append(moved - back)
+    print(f"== blind lidar, {trials} times while driving (kinematic base: no ramp) ==")
+    print(
+        f"still after the last revolution: {stats_ms(still_s)}; travelled median "
+        f"{np.median(dist_m) * 100:.1f} cm max {max(dist_m) * 100:.1f} cm; turned median "
+        f"{np.median(turn_deg):.2f}° max {max(turn_deg):.2f}°"
+    )
+    print(f"moving again after the first revolution back: {stats_ms(again_s)}")
+    return goal_id
 
 
 def bench_sim_goals(robot: RobotConfig, n: int) -> None:
@@ -516,6 +600,7 @@ def main() -> None:
         help="CARMEN log the real-SLAM load phase loops over (phase skipped if absent)",
     )
     parser.add_argument("--presses", type=int, default=20)
+    parser.add_argument("--blind", type=int, default=10, help="lidar silences to measure")
     parser.add_argument("--sim-goals", type=int, default=20)
     parser.add_argument(
         "--base",

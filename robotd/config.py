@@ -134,9 +134,15 @@ class ControllerConfig(Section):
     """A radius change ends within this of d_target, metres."""
     theta_tol_deg: float = Field(0.25, gt=0.0)
     """A move along the circle ends within this of θ_target."""
+    passed_tol_deg: float = Field(20.0, ge=0.0, lt=180.0)
+    """A goal this far behind the robot along its imposed direction has been passed (it is
+    reached), not a lap ahead: a goal re-sent just after the robot went by, a robot that
+    came back a little off where it stopped."""
     max_omega: float = Field(1.5, gt=0.0)
-    pose_timeout_s: float = Field(1.0, gt=0.0)
-    """Stop when the robot is moving and no new pose (FRAMES) arrived for this long."""
+    pose_timeout_s: float = Field(0.75, gt=0.0)
+    """No motion at all (turning included) while SLAM's latest pose is older than this."""
+    odom_timeout_s: float = Field(0.5, gt=0.0)
+    """No motion at all while the base's latest odometry is older than this."""
 
 
 class GuardsConfig(Section):
@@ -160,13 +166,17 @@ class GuardsConfig(Section):
     flank_range: float = Field(0.30, gt=0.0)
     """Returns this close (from the lidar) anywhere in the flank sector block motion too:
     a robot parked beside the path touches the base's side, outside the narrow sector."""
-    scan_timeout_s: float = Field(1.0, gt=0.0)
-    """No scan for this long: the lidar guard blocks motion (it cannot see)."""
+    scan_timeout_s: float = Field(0.3, gt=0.0)
+    """Blind: no revolution ended for this long (beyond the last one's end), the robot
+    holds still, turning included, and waits for the lidar (not an obstacle: no detour)."""
 
 
 class SafetyConfig(Section):
     backoff_distance: float = Field(0.10, ge=0.0)
     backoff_speed: float = Field(0.1, gt=0.0)
+    odom_timeout_s: float = Field(0.5, gt=0.0)
+    """A back-off measures its distance on odometry no older than this; otherwise it
+    reverses only for the nominal time (distance / speed)."""
     mux_rate_hz: float = Field(20.0, gt=0.0)
     """The mux re-sends its winner at this rate (feeds the base's deadman)."""
     safety_timeout_s: float = Field(0.5, gt=0.0)
@@ -174,20 +184,42 @@ class SafetyConfig(Section):
     controller_timeout_s: float = Field(0.5, gt=0.0)
 
 
+class TrafficConfig(Section):
+    """Robots that share the circles (robotd/nav/traffic.py): spacing and waiting."""
+
+    spacing: float = Field(0.8, gt=0.0)
+    """Arc (centre to centre, metres) kept behind a robot ahead on the same circle, and
+    kept clear around the point where a radius change joins a circle; at most 3/4 of the
+    circumference shared out among the robots on it, so a ring of waits cannot close."""
+    follow_gain: float = Field(0.5, gt=0.0)
+    """|v| at most this times the room left before the spacing (1/s): a smooth follower."""
+    peer_timeout_s: float = Field(6.0, gt=0.0)
+    """A peer whose last position is older than this is unknown (the guards still see it)."""
+    parked_s: float = Field(20.0, gt=0.0)
+    """A peer that has not moved for this long is an obstacle like any other: the robot
+    stops waiting for it and the planner detours around it."""
+    still_m: float = Field(0.05, gt=0.0)
+    """Moving less than this between reports is standing still (SLAM jitter is below it)."""
+
+
 class NavConfig(Section):
     controller: ControllerConfig = ControllerConfig()
     guards: GuardsConfig = GuardsConfig()
     safety: SafetyConfig = SafetyConfig()
+    traffic: TrafficConfig = TrafficConfig()
     center: tuple[float, float] | None = None
     """Scene centre in the map frame, if known at start (else set by ``robotd ctl center``)."""
     goals: list[tuple[float, float]] = Field(default_factory=list)
     """(d metres, θ degrees) goals to visit in order once the centre is known."""
     circle_steps: int = Field(0, ge=0)
     """If > 0 and no goals are given, one full circle in this many steps."""
-    circumvent_offset: float = Field(0.4, gt=0.0)
-    """Radius change of a detour around an obstacle, metres."""
-    circumvent_pass: float = Field(0.8, gt=0.0)
-    """Arc length a detour travels on the offset circle before coming back, metres."""
+    circumvent_offset: float = Field(0.55, gt=0.0)
+    """Radius change of a detour around an obstacle, metres: wider than two robots pass
+    side by side without the lidar guard's flank check objecting (flank_range plus a
+    robot radius plus the margin, 0.53 m), so a detour can pass a parked robot."""
+    circumvent_pass: float = Field(1.2, gt=0.0)
+    """How far a detour goes round before coming back, metres of the goal's circle: from
+    where the lidar guard stopped it (0.5 m short) past an object of 0.5 m and the robot."""
     control_socket: str = "robotd.sock"
     """Unix socket for ``robotd ctl``, relative to state_dir unless absolute."""
 
@@ -286,6 +318,7 @@ class RecordConfig(Section):
             "peer_state",
             "merge",
             "nav_status",
+            "mission",
             "safety",
         ]
     )
@@ -311,6 +344,7 @@ class LiveConfig(Section):
             "peer_state",
             "merge",
             "nav_status",
+            "mission",
             "safety",
         ]
     )

@@ -226,6 +226,11 @@ class NavGoal:
     """A target position on the circles (§3.2.1): distance to the centre and angle θ from
     the depart point (radians, the report's sign rule). ``speed`` sets |v| along the circle;
     ``direction`` +1 goes counter-clockwise (θ increasing), -1 clockwise, 0 the shorter way.
+
+    ``depart_bearing`` pins the depart point θ is measured from (its bearing about the
+    centre, in the centre frame) when the sender knows it; None means the depart in use
+    when navigation takes the goal. Either way the goal is a fixed place from then on: a
+    depart point adopted later (§3.2.4) does not move it.
     """
 
     stamp: float
@@ -234,18 +239,26 @@ class NavGoal:
     speed: float | None = None
     direction: int = 0
     goal_id: int = 0
+    depart_bearing: float | None = None
 
 
 class NavState(enum.Enum):
     IDLE = "idle"
     MOVING = "moving"
+    WAITING = "waiting"
+    """Holding still, goal kept, for something that passes by itself: a blind lidar, a stale
+    pose or odometry, a robot ahead. Not an obstacle: the planner does not detour."""
     REACHED = "reached"
     BLOCKED = "blocked"
+    """An obstacle (or a refused goal): the goal is dropped, the planner decides."""
     STOPPED = "stopped"
 
 
 @dataclass(frozen=True, slots=True)
 class NavStatus:
+    """Navigation's state every control period; ``reason`` is "kind: detail" (the kind, as
+    "blind" or "robot", names the condition in logs)."""
+
     stamp: float
     state: NavState
     d: float = math.nan
@@ -325,19 +338,29 @@ class SlamStatus:
 
 
 @dataclass(frozen=True, slots=True)
-class PlanProgress:
-    """Where the planner is in its sequence of goals (for ``robotd ctl status``)."""
+class MissionStatus:
+    """The planner's mission (``robotd ctl status``, recordings): plan goals reached of
+    total, detours begun, and how it ended: ``completed``, or ``gave_up`` with why ("" while
+    it has not). ``started`` and ``finished`` are this robot's monotonic clock (the mission
+    survives a daemon restart, so they may predate this process); None until then."""
 
     stamp: float
-    reached: int
-    total: int
+    goals_reached: int
+    goals_total: int
+    detours: int = 0
+    completed: bool = False
     gave_up: str = ""
+    started: float | None = None
+    finished: float | None = None
 
-    @property
-    def done(self) -> bool:
-        return self.total > 0 and self.reached >= self.total
+    def time_s(self, now: float) -> float | None:
+        """Seconds from the start to the end of the mission (or to ``now`` while it runs)."""
+        if self.started is None:
+            return None
+        end = self.finished if self.finished is not None else now
+        return max(0.0, end - self.started)
 
 
 NAV_STOP: Topic[NavStop] = Topic("nav_stop", NavStop)
 SLAM_STATUS: Topic[SlamStatus] = Topic("slam_status", SlamStatus)
-PLAN: Topic[PlanProgress] = Topic("plan", PlanProgress)
+MISSION: Topic[MissionStatus] = Topic("mission", MissionStatus)

@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from robotd.config import ControllerConfig
-from robotd.frames import Pose2D, depart_pose
+from robotd.frames import Pose2D, depart_pose, wrap_angle
 from robotd.nav import controller as C
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 
@@ -165,7 +165,8 @@ def truth_of(world: Unicycle) -> float:
 
 
 def test_anti_windup_bounds_the_integral_term() -> None:
-    state = C.ControllerState(C.Phase.CIRCLE, C.Target(1.5, math.pi, direction=1), 0.0, False, 1)
+    target = C.Target(1.5, math.pi, direction=1)
+    state = C.ControllerState(C.Phase.CIRCLE, target, 0.0, False, 1, rest=math.pi)
     far = C.Observation(1.5 + 2.5 * CFG.d_tol, 0.0, 0.0, 1.5)  # held off the circle
     for _ in range(10_000):
         cmd = C.step(CFG, state, far, DT)
@@ -206,3 +207,45 @@ def test_remaining_angle(theta: float, target: float) -> None:
     assert -2 * math.pi < cw <= 0.0
     for rest in (short, ccw, cw):
         assert math.cos(theta + rest - target) == pytest.approx(1.0, abs=1e-9)
+
+
+def bearing(world: Unicycle) -> float:
+    """Where the robot truly is about the centre, in the centre frame (not depart-relative)."""
+    p = CENTER.inverse() @ world.pose
+    return math.atan2(p.y, p.x)
+
+
+def test_a_goal_just_behind_the_robot_counts_as_passed_not_a_lap_ahead() -> None:
+    """make demo: lyon's goal at θ = −17.6° came when it stood a little past it, and it
+    drove ≈ 235° further round. A goal the robot has just passed is reached."""
+    start = Pose2D(1.5 * math.cos(0.55), 1.5 * math.sin(0.55), 0.55 + math.pi / 2)
+    world, state, trace = run_loop(start, C.Target(1.5, 0.5, direction=1), seed=6)
+    assert state.phase is C.Phase.REACHED
+    assert len(trace) < 100  # it orients where it stands
+    assert abs(math.degrees(wrap_angle(bearing(world) - 0.55))) < 2.0
+
+
+def test_a_goal_keeps_its_place_when_the_depart_point_moves_under_it() -> None:
+    """The common depart point adopted mid-goal (§3.2.4) shifts every θ; the goal under way
+    is the place it named when it started, and the robot stops there, not a lap on."""
+    world = Unicycle(CENTER @ Pose2D(1.5, 0.0, math.pi / 2), UnicycleNoise(), seed=7)
+    departs = [DEPART, depart_pose(Pose2D(1.5 * math.cos(0.6), 1.5 * math.sin(0.6), 0.0))]
+
+    def obs(depart: Pose2D) -> C.Observation:
+        return C.observe(CENTER.inverse() @ world.observed_pose(), depart)
+
+    state = C.start(CFG, C.Target(1.5, math.radians(40), direction=1), obs(departs[0]))
+    travelled = 0.0
+    last = bearing(world)
+    for k in range(3000):
+        depart = departs[0] if k < 60 else departs[1]  # adopted: θ drops by 0.6 rad at once
+        cmd = C.step(CFG, state, obs(depart), DT)
+        state = cmd.state
+        world.drive(cmd.v, cmd.omega)
+        world.advance(world.t + DT)
+        travelled += wrap_angle(bearing(world) - last)
+        last = bearing(world)
+        if state.phase is C.Phase.REACHED:
+            break
+    assert state.phase is C.Phase.REACHED
+    assert math.degrees(travelled) == pytest.approx(40.0, abs=1.0)

@@ -9,6 +9,7 @@ import json
 import math
 import socket
 import stat
+import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
@@ -20,14 +21,14 @@ from robotd.config import RobotConfig
 from robotd.messages import (
     CENTER,
     MERGE,
+    MISSION,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
-    PLAN,
     MergeResult,
+    MissionStatus,
     NavState,
     NavStatus,
-    PlanProgress,
 )
 from robotd.nav import ctl, ctl_server
 from robotd.nav.ctl_server import ControlSocketPlugin
@@ -122,15 +123,23 @@ async def test_socket_is_owner_only_and_round_trips(
         assert status["nav"]["state"] == "moving"
         assert status["nav"]["theta_deg"] == pytest.approx(math.degrees(0.1))
         assert status["center"] == [1.25, -0.5]
-        assert status["planner"] is None
+        assert status["mission"] is None
         assert status["merge"] == {"hypotheses": 0, "last_accepted": None, "current": None}
-        ctx.bus.publish(PLAN, PlanProgress(0.0, 8, 8))
+        started = time.monotonic() - 100.0
+        ctx.bus.publish(MISSION, MissionStatus(0.0, 8, 8, 1, True, "", started, started + 90.0))
         ctx.bus.publish(
             MERGE,
             MergeResult(0.0, True, {"nevers": 0.5}, {}, "similarity", "", 2.0, {"nevers": 0.5}),
         )
         status = await c.request({"cmd": "status"})
-        assert status["planner"]["done"]
+        assert status["mission"] == {
+            "completed": True,
+            "goals_reached": 8,
+            "goals_total": 8,
+            "detours": 1,
+            "gave_up": "",
+            "time_s": 90.0,
+        }
         assert status["merge"]["current"] == {"nevers": pytest.approx(math.degrees(0.5))}
         assert await c.request({"cmd": "stop"}) == {"ok": True}
         assert stops.get_nowait() is not None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -213,7 +214,7 @@ async def test_bumper_press_overrides_at_once_backs_off_and_reports(
     base = ctx.bus.subscribe(BASE_CMD, "queue", maxsize=1000)
     events = ctx.bus.subscribe(SAFETY, "queue")
     async with running(SafetyPlugin(safety_robot), ctx):
-        ctx.bus.publish(ODOM, Odometry(0.0, Pose2D(0.0, 0.0, 0.0), 0.2, 0.0))
+        ctx.bus.publish(ODOM, Odometry(time.monotonic(), Pose2D(0.0, 0.0, 0.0), 0.2, 0.0))
         ctx.bus.publish(CMD_VEL, cmd(0.2, S.CONTROLLER))
         await until(base, lambda c: c.v > 0.0)
         ctx.bus.publish(BUMPER, press(0.0))
@@ -228,7 +229,7 @@ async def test_bumper_press_overrides_at_once_backs_off_and_reports(
         reverse = await until(base, lambda c: c.v < 0.0)
         assert all(c.source is S.SAFETY for c in reverse)
         ctx.bus.publish(BUMPER, Bumper(0.1))  # released
-        ctx.bus.publish(ODOM, Odometry(0.2, Pose2D(-0.06, 0.0, 0.0), -0.1, 0.0))
+        ctx.bus.publish(ODOM, Odometry(time.monotonic(), Pose2D(-0.06, 0.0, 0.0), -0.1, 0.0))
         end: SafetyEvent = await asyncio.wait_for(events.get(), 3.0)
         assert (end.kind, end.active) == ("bumper", False)
         # The forward command from before the press may not come back: stop.
@@ -264,3 +265,14 @@ async def test_shutdown_publishes_a_stop(
     # Cancelled: its last word is a stop.
     last = drain(base)[-1]
     assert (last.v, last.omega) == (0.0, 0.0)
+
+
+def test_a_back_off_measures_only_on_fresh_odometry(safety_robot: Any) -> None:
+    """Odometry that stopped coming (the base link is down) would never show the distance:
+    the back-off then reverses for its nominal time, not three times it."""
+    plugin = SafetyPlugin(safety_robot)
+    now = time.monotonic()
+    plugin._odom = Odometry(now - 0.1, Pose2D(1.0, 0.0, 0.0), 0.0, 0.0)
+    assert plugin._fresh_odom(now) == Pose2D(1.0, 0.0, 0.0)
+    plugin._odom = Odometry(now - safety_robot.nav.safety.odom_timeout_s - 0.1, Pose2D(), 0.0, 0.0)
+    assert plugin._fresh_odom(now) is None

@@ -19,6 +19,15 @@ one sign; with ROS axes the distance part has to enter with the opposite sign,
 
 giving ë + P_or·ė + |v|·P_dist·e = const, stable for any positive gains (and with the
 integral, stable while P_or·P_dist > I_dist, Routh-Hurwitz). The closed-loop tests check it.
+
+Where a goal is. θ is measured from the depart point, which may move while a goal is under
+way (the common depart adopted after a merge, §3.2.4). So :func:`start` turns the goal into
+a place, its bearing about the centre in the centre frame (which only the operator's
+re-click moves), and from then on the controller counts the angle still to travel by
+subtracting each period's change of the robot's own bearing: a goal is reached when that
+count reaches zero or goes past it, whatever θ does meanwhile. A goal that lies up to
+``passed_tol_deg`` behind the robot along the imposed direction counts as passed at once,
+rather than a lap ahead.
 """
 
 from __future__ import annotations
@@ -53,13 +62,20 @@ class Observation:
     """Where the robot is with respect to the centre, from the frame tree (§3.2, Fig. 3.5).
 
     ``xc``, ``yc`` are the centre's coordinates in base_link (x_c_rob, y_c_rob); ``d`` and
-    ``theta`` the circle coordinates of base_link.
+    ``theta`` the circle coordinates of base_link; ``phi`` its bearing about the centre in
+    the centre frame (θ plus the depart point's bearing).
     """
 
     d: float
     theta: float
     xc: float
     yc: float
+    phi: float = 0.0
+
+    @property
+    def depart_bearing(self) -> float:
+        """Bearing of the depart point (θ = 0) about the centre, in the centre frame."""
+        return wrap_angle(self.phi - self.theta)
 
     @property
     def alpha(self) -> float:
@@ -77,18 +93,20 @@ def observe(center_base: Pose2D, center_depart: Pose2D) -> Observation:
     """The observation from T_center_base_link and T_center_depart."""
     xc, yc = (float(v) for v in center_base.inverse().apply((0.0, 0.0)))
     d, theta = circle_coordinates(center_base, center_depart)
-    return Observation(d, theta, xc, yc)
+    return Observation(d, theta, xc, yc, math.atan2(center_base.y, center_base.x))
 
 
 @dataclass(frozen=True, slots=True)
 class Target:
     """A goal (d_target, θ_target); ``direction`` +1 counter-clockwise, −1 clockwise, 0 the
-    shorter way; ``speed`` |v| along the circle (None: the configured speed)."""
+    shorter way; ``speed`` |v| along the circle (None: the configured speed);
+    ``depart_bearing`` the depart point θ is measured from (None: the one in use at start)."""
 
     d: float
     theta: float
     speed: float | None = None
     direction: int = 0
+    depart_bearing: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,6 +121,11 @@ class ControllerState:
     """During a motion along the circle: sign of v (+1 counter-clockwise)."""
     arrived: int = 0
     """Consecutive periods that found θ_target reached."""
+    rest: float = 0.0
+    """Angle still to travel to the goal's place, signed along ``direction`` (radians);
+    zero or past zero (opposite sign) once there."""
+    phi: float = 0.0
+    """The robot's bearing about the centre when ``rest`` was last counted."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,8 +162,16 @@ def remaining_angle(theta: float, target: float, direction: int) -> float:
 
 def start(cfg: ControllerConfig, target: Target, obs: Observation) -> ControllerState:
     """The state that begins moving to ``target`` from ``obs``: radius change first if the
-    distance is off by more than the tolerance, then along the circle (§3.2.1, last paragraph)."""
-    state = ControllerState(Phase.CIRCLE, target)
+    distance is off by more than the tolerance, then along the circle (§3.2.1, last paragraph).
+
+    The goal becomes a place (module docstring): the angle to travel is counted from here
+    on, and one up to ``passed_tol_deg`` behind the robot is passed, not a lap ahead."""
+    depart = obs.depart_bearing if target.depart_bearing is None else target.depart_bearing
+    rest = remaining_angle(obs.phi, depart + target.theta, target.direction)
+    if target.direction and abs(rest) > TWO_PI - math.radians(cfg.passed_tol_deg):
+        rest -= target.direction * TWO_PI
+    direction = target.direction or (1 if rest >= 0.0 else -1)
+    state = ControllerState(Phase.CIRCLE, target, direction=direction, rest=rest, phi=obs.phi)
     return _enter_radius_or_circle(cfg, state, obs)
 
 
@@ -168,66 +199,90 @@ def _enter_circle(
 ) -> ControllerState:
     target = state.target
     assert target is not None
-    rest = remaining_angle(obs.theta, target.theta, target.direction)
-    if abs(rest) <= math.radians(cfg.theta_tol_deg) and target.direction == 0:
+    if state.rest * state.direction <= math.radians(cfg.theta_tol_deg):
         return replace(state, phase=Phase.ORIENT)
-    direction = target.direction or (1 if rest >= 0.0 else -1)
     # Bumpless start: preload the integral with the steady state I_dist·Σε = −|v|/d, the
     # turn rate the circle itself needs, so that the loop does not have to wind it up.
     integral = 0.0
     if cfg.i_dist > 0.0:
         need = -_circle_speed(cfg, target) / max(target.d, 1e-3)
         integral = _clip(need, cfg.i_limit) / cfg.i_dist
-    return replace(state, phase=Phase.CIRCLE, direction=direction, integral=integral)
+    return replace(state, phase=Phase.CIRCLE, integral=integral)
 
 
-def step(cfg: ControllerConfig, state: ControllerState, obs: Observation, dt: float) -> Command:
-    """One control period: velocities for the phase, and the next state."""
+def step(
+    cfg: ControllerConfig,
+    state: ControllerState,
+    obs: Observation,
+    dt: float,
+    v_limit: float = math.inf,
+) -> Command:
+    """One control period: velocities for the phase, and the next state. ``v_limit`` caps
+    |v| (traffic: a robot ahead), without changing how the robot steers."""
     target = state.target
     if target is None or state.phase in (Phase.IDLE, Phase.REACHED):
         return Command(0.0, 0.0, state)
+    state = replace(
+        state, rest=state.rest - wrap_angle(obs.phi - state.phi), phi=obs.phi
+    )  # the angle travelled since the last period (module docstring)
     if state.phase is Phase.RADIUS:
-        return _step_radius(cfg, state, target, obs)
+        return _step_radius(cfg, state, target, obs, v_limit)
     if state.phase is Phase.CIRCLE:
-        return _step_circle(cfg, state, target, obs, dt)
+        return _step_circle(cfg, state, target, obs, dt, v_limit)
     return _step_orient(cfg, state, obs)
 
 
 def _step_radius(
-    cfg: ControllerConfig, state: ControllerState, target: Target, obs: Observation
+    cfg: ControllerConfig,
+    state: ControllerState,
+    target: Target,
+    obs: Observation,
+    v_limit: float,
 ) -> Command:
     """Eqs. 3.6-3.8: turn with ω = P_radius·β at v = 0 until aligned, then drive forward."""
-    rest = target.d - obs.d
+    radial = target.d - obs.d
     # Done once within tolerance, or once past the target (the sign of the error flipped).
-    if abs(rest) <= cfg.d_tol / 2.0 or (rest < 0.0) != state.inwards:
-        return step(cfg, _enter_circle(cfg, state, obs), obs, 0.0)
+    if abs(radial) <= cfg.d_tol / 2.0 or (radial < 0.0) != state.inwards:
+        return _step_after_radius(cfg, _enter_circle(cfg, state, obs), target, obs, v_limit)
     beta = obs.beta(state.inwards)
     omega = _clip(cfg.p_radius * beta, cfg.max_omega)
     v = 0.0
     if abs(beta) < math.radians(cfg.align_tol_deg):
-        v = min(cfg.radius_speed, max(cfg.min_speed, cfg.approach_gain * abs(rest)))
+        v = min(cfg.radius_speed, max(cfg.min_speed, cfg.approach_gain * abs(radial)), v_limit)
     return Command(v, omega, state)
 
 
+def _step_after_radius(
+    cfg: ControllerConfig, state: ControllerState, target: Target, obs: Observation, v_limit: float
+) -> Command:
+    if state.phase is Phase.CIRCLE:
+        return _step_circle(cfg, state, target, obs, 0.0, v_limit)
+    return _step_orient(cfg, state, obs)
+
+
 def _step_circle(
-    cfg: ControllerConfig, state: ControllerState, target: Target, obs: Observation, dt: float
+    cfg: ControllerConfig,
+    state: ControllerState,
+    target: Target,
+    obs: Observation,
+    dt: float,
+    v_limit: float,
 ) -> Command:
     """Eqs. 3.1-3.5 (distance term with the stable sign, see the module docstring)."""
     error = target.d - obs.d
     if abs(error) > 3.0 * cfg.d_tol:
         # Pushed far off the circle: change radius again before going on.
-        return step(cfg, replace(state, phase=Phase.RADIUS, inwards=error < 0.0), obs, dt)
-    rest = remaining_angle(obs.theta, target.theta, state.direction)
-    tol = math.radians(cfg.theta_tol_deg)
-    overshot = target.direction == 0 and rest * state.direction < 0.0
-    if abs(rest) <= tol or overshot or abs(rest) >= TWO_PI - tol:
+        state = replace(state, phase=Phase.RADIUS, inwards=error < 0.0)
+        return _step_radius(cfg, state, target, obs, v_limit)
+    rest = state.rest * state.direction  # still to go; negative once past
+    if rest <= math.radians(cfg.theta_tol_deg):
         # One noisy pose must not end the move: stop, and confirm with the next one.
         if state.arrived + 1 >= ARRIVE_CONFIRMATIONS:
-            return step(cfg, replace(state, phase=Phase.ORIENT, arrived=0), obs, dt)
+            return _step_orient(cfg, replace(state, phase=Phase.ORIENT, arrived=0), obs)
         return Command(0.0, 0.0, replace(state, arrived=state.arrived + 1))
     state = replace(state, arrived=0)
     speed = _circle_speed(cfg, target)
-    v_abs = min(speed, max(cfg.min_speed, cfg.approach_gain * obs.d * abs(rest)))
+    v_abs = min(speed, max(cfg.min_speed, cfg.approach_gain * obs.d * rest), v_limit)
     # Not yet tangential (just after a radius change): turn first, drive once |α| is small,
     # or the robot would leave the circle while it turns.
     v_abs *= _alignment_factor(cfg, obs.alpha)

@@ -32,10 +32,10 @@ from robotd.messages import (
     CENTER,
     FRAMES,
     MERGE,
+    MISSION,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
-    PLAN,
     SAFETY,
     SLAM_STATUS,
     NavGoal,
@@ -196,7 +196,8 @@ class ControlSocketPlugin(Plugin):
 
 
 def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
-    """What ``robotd ctl status`` shows: navigation state, centre, pose, last safety event."""
+    """What ``robotd ctl status`` shows: navigation state, centre, pose, last safety event,
+    the mission (``time_s`` from its start to its end, or to now while it runs)."""
     bus = ctx.bus
     out: dict[str, Any] = {"robot": ctx.robot.name}
     nav = bus.latest(NAV_STATUS)
@@ -227,15 +228,18 @@ def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
         if event is None
         else {"kind": event.kind, "detail": event.detail, "active": event.active}
     )
-    plan = bus.latest(PLAN)
-    out["planner"] = (
+    mission = bus.latest(MISSION)
+    time_s = None if mission is None else mission.time_s(now)
+    out["mission"] = (
         None
-        if plan is None
+        if mission is None
         else {
-            "reached": plan.reached,
-            "total": plan.total,
-            "done": plan.done,
-            "gave_up": plan.gave_up,
+            "completed": mission.completed,
+            "goals_reached": mission.goals_reached,
+            "goals_total": mission.goals_total,
+            "detours": mission.detours,
+            "gave_up": mission.gave_up,
+            "time_s": None if time_s is None else round(time_s, 3),
         }
     )
     slam = bus.latest(SLAM_STATUS)

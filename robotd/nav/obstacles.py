@@ -168,11 +168,16 @@ def map_blocked(
     return False
 
 
-def sector_count(scan: Scan, heading: float, sector: float, max_range: float) -> int:
+def sector_mask(scan: Scan, heading: float, sector: float, max_range: float) -> BoolArray:
     """Valid returns closer than ``max_range`` within ±sector/2 of ``heading`` (base_link)."""
     off = np.abs((scan.angles - heading + math.pi) % (2.0 * math.pi) - math.pi)
-    close = scan.valid & (scan.ranges < max_range) & (off <= sector / 2.0)
-    return int(np.count_nonzero(close))
+    close: BoolArray = scan.valid & (scan.ranges < max_range) & (off <= sector / 2.0)
+    return close
+
+
+def sector_count(scan: Scan, heading: float, sector: float, max_range: float) -> int:
+    """How many returns :func:`sector_mask` keeps."""
+    return int(np.count_nonzero(sector_mask(scan, heading, sector, max_range)))
 
 
 def lidar_blocked(scan: Scan, direction: float, cfg: GuardsConfig) -> int:
@@ -187,3 +192,15 @@ def lidar_blocked(scan: Scan, direction: float, cfg: GuardsConfig) -> int:
     flank = sector_count(scan, heading, math.radians(cfg.flank_deg), cfg.flank_range)
     n = max(ahead, flank)
     return n if n >= cfg.sector_min_points else 0
+
+
+def blocking_points(scan: Scan, direction: float, cfg: GuardsConfig) -> npt.NDArray[np.float64]:
+    """The returns either sector of :func:`lidar_blocked` counts, as (N, 2) base_link points:
+    what the guard saw, for telling a known robot from an obstacle."""
+    if direction == 0.0:
+        return np.zeros((0, 2))
+    heading = 0.0 if direction > 0.0 else math.pi
+    mask = sector_mask(scan, heading, math.radians(cfg.sector_deg), cfg.sector_range)
+    mask |= sector_mask(scan, heading, math.radians(cfg.flank_deg), cfg.flank_range)
+    a, r = scan.angles[mask], scan.ranges[mask]
+    return np.column_stack((r * np.cos(a), r * np.sin(a)))

@@ -1,63 +1,97 @@
-"""Goal sequencing and simple circumvention (the report's send_goal node, §3.2.2 and §3.2.4).
+"""The mission: goal sequencing and simple circumvention (the report's send_goal node,
+§3.2.2 and §3.2.4).
 
 The plan is ``nav.goals`` ((d, θ°) in order) or, failing that, one full circle in
 ``nav.circle_steps`` steps at the radius where the robot stands when the centre becomes
-known. A goal from anyone else (``robotd ctl goal``) replaces the plan.
+known. A goal from anyone else (``robotd ctl goal``) replaces the plan; ``robotd ctl stop``
+ends it.
 
-When navigation reports BLOCKED on the current goal, the planner detours (§3.2.2, last
-paragraph: "decreasing or increasing the distance towards the center and then continuing
-the movement along the circle"): change radius by ``circumvent_offset`` (inwards first when
-there is room) from where the robot was blocked, travel ``circumvent_pass`` metres of arc
-the goal's way round, come back to the goal's radius, then resume the goal. If a detour is
-blocked too, the other side is tried; if both are, the planner gives up on that goal and
-waits for the operator.
+Places. Every waypoint is kept as a place: its distance and its bearing about the centre in
+the centre frame (θ plus the depart point's bearing when the plan was made), and each goal
+goes out with the depart bearing its θ is measured from (``NavGoal.depart_bearing``). So a
+depart point adopted later (§3.2.4) moves neither the waypoints nor the goal under way, and
+nothing has to be re-sent when it moves.
 
-:class:`Planner` is pure; :class:`PlannerPlugin` wires it to the bus.
+The mission's state (goals reached of total, detours, completed or given up and why, its
+start and end) goes out on MISSION at every change and is saved in the state store under
+"mission", so a restarted daemon resumes its plan where it was, if the centre is the same.
+
+Detours. When navigation reports BLOCKED on the current goal, the planner detours (§3.2.2,
+last paragraph: "decreasing or increasing the distance towards the center and then
+continuing the movement along the circle"): change radius by ``circumvent_offset`` from
+where the robot was blocked, outwards first (on an inner circle the lidar guard's forward
+sector looks outwards, across the obstacle's circle: an inner detour is stopped by the very
+obstacle it goes round), travel ``circumvent_pass`` metres (of the goal's circle) the goal's
+way round, come back to the goal's radius. Blocked coming back, the obstacle reaches
+further: pass on as far again, up to ``MAX_EXTENSIONS`` times. Blocked going out or passing,
+the other side is tried; if both are, the planner gives up and waits for the operator.
+Waypoints the detour went past count as reached. A WAITING robot (blind, or a robot ahead)
+is not blocked: no detour.
+
+:class:`Planner` is pure; :class:`PlannerPlugin` wires it to the bus and the store.
 """
 
 from __future__ import annotations
 
-import asyncio
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
-from robotd.bus import Subscription
+from robotd.bus import Subscription, select
 from robotd.config import RobotConfig
-from robotd.frames import CENTER, DEPART, FrameError, FrameTree, wrap_angle
+from robotd.frames import CENTER, DEPART, MAP, FrameError, FrameTree, wrap_angle
+from robotd.log import Throttle
 from robotd.messages import (
     FRAMES,
+    MISSION,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
-    PLAN,
     Frames,
+    MissionStatus,
     NavGoal,
     NavState,
     NavStatus,
     NavStop,
-    PlanProgress,
 )
-from robotd.nav.controller import remaining_angle
+from robotd.nav.controller import TWO_PI, remaining_angle
 from robotd.nav.plugin import observe_tree
 from robotd.plugins import Plugin, PluginContext
+from robotd.state import StateError
+
+STORE_NAME = "mission"
+RESUME_CENTER_TOL = 0.3
+"""A saved mission resumes only if the centre is within this of the one it was made for (m)."""
+GAVE_UP_LOG_S = 60.0
+"""The same give-up reason is logged at most once per this period."""
+OPERATOR_STOP = "stopped by the operator"
+MAX_EXTENSIONS = 2
+"""Times a detour passes on further when coming back is blocked, before the other side."""
 
 
 @dataclass(frozen=True, slots=True)
 class Waypoint:
+    """A place on the circles: distance to the centre, bearing about it in the centre frame,
+    and the way round to it (+1 counter-clockwise, −1 clockwise, 0 the shorter way)."""
+
     d: float
-    theta: float
+    phi: float
     direction: int = 0
 
 
 @dataclass
 class Planner:
-    """The plan and the detour around an obstacle, driven by NavStatus messages."""
+    """The mission and the detour around an obstacle, driven by NavStatus messages."""
 
     offset: float
     pass_arc: float
     min_d: float
+    passed_tol: float = math.radians(20.0)
+    """A goal this far behind the robot along its direction has been passed (as the
+    controller's ``passed_tol_deg``)..."""
+    on_circle: float = 0.09
+    """... if the robot is this close to the goal's radius (the controller's 3·d_tol)."""
     plan: list[Waypoint] = field(default_factory=list)
     index: int = 0
     detour: list[Waypoint] = field(default_factory=list)
@@ -66,32 +100,61 @@ class Planner:
     tried: set[int] = field(default_factory=set)
     base_d: float = 0.0
     """Radius where the robot was first blocked on the current goal."""
+    swept: float = 0.0
+    """Angle the detour in progress passes (its pass and extensions), radians."""
+    extensions: int = 0
+    detours: int = 0
+    gave_up: str = ""
+    started: float | None = None
+    finished: float | None = None
     current_id: int = 0
     issued: set[int] = field(default_factory=set)
     next_id: int = 1
-    gave_up: str = ""
+    depart_bearing: float | None = None
+    """Where θ = 0 lies about the centre now (centre frame), from the frame tree."""
+    here: tuple[float, float] | None = None
+    """The robot's (d, bearing) about the centre now."""
+
+    @property
+    def completed(self) -> bool:
+        return bool(self.plan) and self.index >= len(self.plan) and not self.gave_up
+
+    def locate(self, d: float, phi: float, depart_bearing: float) -> None:
+        self.here = (d, phi)
+        self.depart_bearing = depart_bearing
+
+    def place(self, d: float, theta: float, direction: int) -> Waypoint:
+        """The waypoint at (d, θ) from the depart point in use now."""
+        return Waypoint(d, wrap_angle(theta + (self.depart_bearing or 0.0)), direction)
 
     def set_plan(self, plan: list[Waypoint], now: float) -> NavGoal | None:
+        """A new mission: start it."""
         self.plan, self.index = list(plan), 0
         self._reset_detour()
-        self.gave_up = ""
+        self.detours, self.gave_up = 0, ""
+        self.started, self.finished = now, None
         return self._issue(now)
 
-    def adopt(self, goal: NavGoal) -> None:
-        """A goal someone else sent: it becomes the whole plan (already on its way)."""
-        self.plan = [Waypoint(goal.d, goal.theta, goal.direction)]
+    def adopt(self, goal: NavGoal, now: float) -> None:
+        """A goal someone else sent: it becomes the whole mission (already on its way)."""
+        bearing = goal.depart_bearing if goal.depart_bearing is not None else self.depart_bearing
+        self.plan = [Waypoint(goal.d, wrap_angle(goal.theta + (bearing or 0.0)), goal.direction)]
         self.index = 0
         self._reset_detour()
-        self.gave_up = ""
+        self.detours, self.gave_up = 0, ""
+        self.started, self.finished = now, None
         self.current_id = goal.goal_id
 
-    def clear(self) -> None:
-        self.plan, self.index = [], 0
+    def stop(self, now: float) -> None:
+        """The operator's stop: the mission ends here, whatever was left of it."""
         self._reset_detour()
         self.current_id = 0
+        if self.plan and not self.completed and not self.gave_up:
+            self.gave_up, self.finished = OPERATOR_STOP, now
 
     def _reset_detour(self) -> None:
         self.detour, self.side, self.tried = [], 0, set()
+        self.swept, self.extensions = 0.0, 0
 
     def _target(self) -> Waypoint | None:
         if self.detour:
@@ -102,72 +165,212 @@ class Planner:
         target = self._target()
         if target is None:
             self.current_id = 0
+            if self.completed and self.finished is None:
+                self.finished = now
             return None
         goal_id = self.next_id
         self.next_id += 1
         self.issued.add(goal_id)
         self.current_id = goal_id
-        return NavGoal(now, target.d, target.theta, None, target.direction, goal_id)
+        bearing = self.depart_bearing or 0.0
+        theta = wrap_angle(target.phi - bearing)
+        return NavGoal(now, target.d, theta, None, target.direction, goal_id, bearing)
+
+    def resume(self, now: float) -> NavGoal | None:
+        """Send the goal the mission is at (after a restart), if it has one."""
+        if self.gave_up or self.completed:
+            return None
+        return self._issue(now)
 
     def on_status(self, status: NavStatus) -> NavGoal | None:
         """The next goal to send, if this status ends the current one."""
         if self.current_id == 0 or status.goal_id != self.current_id:
             return None
         if status.state is NavState.REACHED:
-            if self.detour:
-                self.detour.pop(0)
-                if not self.detour:
-                    self.side, self.tried = 0, set()
-            else:
-                self.index += 1
+            self._reached()
             return self._issue(status.stamp)
         if status.state is NavState.BLOCKED:
             return self._circumvent(status)
         return None
 
+    def _reached(self) -> None:
+        if not self.detour:
+            self.index += 1
+            self._reset_detour()
+            return
+        self.detour.pop(0)
+        if self.detour:
+            return
+        # Back on the goal's circle past the obstacle: what it went past is reached.
+        swept = self.swept
+        self._reset_detour()
+        if self.here is None or self.index >= len(self.plan):
+            return
+        direction = self._direction(self.plan[self.index])
+        while self.index < len(self.plan):
+            behind = -direction * remaining_angle(
+                self.here[1], self.plan[self.index].phi, -direction
+            )
+            if behind > swept + self.passed_tol:
+                return
+            self.index += 1
+
+    def _direction(self, goal: Waypoint) -> int:
+        """The way round to ``goal`` from here (its own, or the shorter one)."""
+        if goal.direction or self.here is None:
+            return goal.direction or 1
+        return 1 if remaining_angle(self.here[1], goal.phi, 0) >= 0.0 else -1
+
     def _circumvent(self, status: NavStatus) -> NavGoal | None:
         goal = self.plan[self.index] if self.index < len(self.plan) else None
-        if goal is None or status.reason.startswith("invalid goal") or math.isnan(status.d):
-            self._give_up(status.reason)
+        if goal is None or status.reason.startswith("invalid goal") or self.here is None:
+            self._give_up(status.reason, status.stamp)
             return None
+        d_here, phi_here = self.here
+        direction = self._direction(goal)
+        rest = remaining_angle(phi_here, goal.phi, direction)
+        if direction * rest > TWO_PI - self.passed_tol:
+            rest -= direction * TWO_PI
+        on_circle = abs(d_here - goal.d) <= self.on_circle
+        if direction * rest <= 0.0 and not self.detour and on_circle:
+            # Blocked on the goal's very place, or past it: the goal is reached.
+            self._reached()
+            return self._issue(status.stamp)
+        pass_angle = self.pass_arc / max(self.base_d if self.detour else d_here, self.min_d)
+        if len(self.detour) == 1 and self.extensions < MAX_EXTENSIONS:
+            # Blocked coming back: the obstacle reaches further. Pass on, then try again.
+            self.extensions += 1
+            self.swept += pass_angle
+            d_off = self.base_d + self.side * self.offset
+            phi_pass = wrap_angle(phi_here + direction * pass_angle)
+            self.detour = [Waypoint(d_off, phi_pass, direction), Waypoint(goal.d, phi_pass, 0)]
+            return self._issue(status.stamp)
         if self.side:
             self.tried.add(self.side)
         else:
-            self.base_d = status.d  # both sides step off from where the robot was blocked
-        sides = [-1, 1] if self.base_d - self.offset > self.min_d else [1]
+            self.base_d = d_here  # both sides step off from where the robot was blocked
+        sides = [1, -1] if self.base_d - self.offset > self.min_d else [1]
         untried = [s for s in sides if s not in self.tried]
         if not untried:
-            self._give_up(status.reason)
+            self._give_up(status.reason, status.stamp)
             return None
         side = untried[0]
         # The detour starts from where the robot is now, but always returns to the goal's radius.
-        short = remaining_angle(status.theta, goal.theta, 0)
-        direction = goal.direction or (1 if short >= 0.0 else -1)
-        rest = remaining_angle(status.theta, goal.theta, direction)
         d_off = self.base_d + side * self.offset
-        arc = min(abs(rest), self.pass_arc / d_off)
-        theta_pass = wrap_angle(status.theta + direction * arc)
-        self.side = side
+        phi_pass = wrap_angle(phi_here + direction * pass_angle)
+        self.side, self.swept, self.extensions = side, pass_angle, 0
+        self.detours += 1
         self.detour = [
-            Waypoint(d_off, status.theta, 0),
-            Waypoint(d_off, theta_pass, direction),
-            Waypoint(goal.d, theta_pass, 0),
+            Waypoint(d_off, phi_here, 0),
+            Waypoint(d_off, phi_pass, direction),
+            Waypoint(goal.d, phi_pass, 0),
         ]
         return self._issue(status.stamp)
 
-    def rebase(self, delta: float, now: float) -> NavGoal | None:
-        """The depart point moved by ``delta`` about the centre (the common depart adopted
-        after a merge, §3.2.4): re-express every waypoint so it keeps its place, and
-        re-issue the goal under way."""
-        self.plan = [Waypoint(w.d, wrap_angle(w.theta - delta), w.direction) for w in self.plan]
-        self.detour = [Waypoint(w.d, wrap_angle(w.theta - delta), w.direction) for w in self.detour]
-        return self._issue(now) if self.current_id else None
-
-    def _give_up(self, reason: str) -> None:
-        self.gave_up = reason
+    def _give_up(self, reason: str, now: float) -> None:
+        self.gave_up = reason or "blocked"
+        self.finished = now
         self._reset_detour()
         self.current_id = 0
-        return
+
+    def mission(self, now: float) -> MissionStatus:
+        return MissionStatus(
+            now,
+            self.index,
+            len(self.plan),
+            self.detours,
+            self.completed,
+            self.gave_up,
+            self.started,
+            self.finished,
+        )
+
+    # -- persistence ---------------------------------------------------------------------
+    def progress_key(self) -> tuple[Any, ...]:
+        """Changes whenever what :meth:`to_state` saves does (times aside)."""
+        return (
+            self.index,
+            tuple(self.plan),
+            tuple(self.detour),
+            self.side,
+            self.extensions,
+            self.detours,
+            self.gave_up,
+            self.started is None,
+            self.finished is None,
+        )
+
+    def to_state(self, mono: float, wall: float) -> dict[str, Any]:
+        """The mission as JSON; its times on the wall clock (``mono`` and ``wall`` are now
+        on both clocks), which outlives the process."""
+
+        def wall_of(t: float | None) -> float | None:
+            return None if t is None else wall - (mono - t)
+
+        return {
+            "plan": [[w.d, w.phi, w.direction] for w in self.plan],
+            "index": self.index,
+            "detour": [[w.d, w.phi, w.direction] for w in self.detour],
+            "side": self.side,
+            "tried": sorted(self.tried),
+            "base_d": self.base_d,
+            "swept": self.swept,
+            "extensions": self.extensions,
+            "detours": self.detours,
+            "gave_up": self.gave_up,
+            "started": wall_of(self.started),
+            "finished": wall_of(self.finished),
+        }
+
+    def load_state(self, saved: dict[str, Any], mono: float, wall: float) -> None:
+        """Take a mission saved by :meth:`to_state`; ValueError (naming the field) if it is
+        not one, leaving this planner as it was."""
+
+        def waypoints(key: str) -> list[Waypoint]:
+            rows = saved.get(key)
+            if not isinstance(rows, list):
+                raise ValueError(f"{key}: not a list")
+            out = []
+            for row in rows:
+                if not (isinstance(row, list) and len(row) == 3):
+                    raise ValueError(f"{key}: not [d, phi, direction] rows")
+                d, phi, direction = (_number(v, key) for v in row)
+                if not (d > 0.0 and direction in (-1, 0, 1)):
+                    raise ValueError(f"{key}: bad waypoint {row}")
+                out.append(Waypoint(d, phi, int(direction)))
+            return out
+
+        def mono_of(key: str) -> float | None:
+            value = saved.get(key)
+            return None if value is None else mono - (wall - _number(value, key))
+
+        plan, detour = waypoints("plan"), waypoints("detour")
+        index = int(_number(saved.get("index"), "index"))
+        if not 0 <= index <= len(plan):
+            raise ValueError(f"index: {index} outside the plan of {len(plan)}")
+        tried = saved.get("tried")
+        if not (isinstance(tried, list) and set(tried) <= {-1, 1}):
+            raise ValueError("tried: not a list of sides")
+        side = int(_number(saved.get("side"), "side"))
+        gave_up = saved.get("gave_up")
+        if side not in (-1, 0, 1) or not isinstance(gave_up, str):
+            raise ValueError("side or gave_up: malformed")
+        started, finished = mono_of("started"), mono_of("finished")
+        base_d = _number(saved.get("base_d"), "base_d")
+        swept = _number(saved.get("swept"), "swept")
+        extensions = int(_number(saved.get("extensions"), "extensions"))
+        detours = int(_number(saved.get("detours"), "detours"))
+        self.plan, self.index, self.detour = plan, index, detour
+        self.side, self.tried, self.base_d = side, set(tried), base_d
+        self.swept, self.extensions = swept, extensions
+        self.detours, self.gave_up = detours, gave_up
+        self.started, self.finished = started, finished
+
+
+def _number(value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{key}: not a finite number")
+    return float(value)
 
 
 def depart_bearing_of(tree: FrameTree) -> float | None:
@@ -179,13 +382,19 @@ def depart_bearing_of(tree: FrameTree) -> float | None:
     return math.atan2(depart.y, depart.x)
 
 
-def plan_from_config(robot: RobotConfig, d0: float, theta0: float) -> list[Waypoint]:
-    """``nav.goals`` in order, else one full counter-clockwise circle in ``circle_steps``."""
+def plan_from_config(
+    robot: RobotConfig, d0: float, phi0: float, depart_bearing: float
+) -> list[Waypoint]:
+    """``nav.goals`` in order (θ from the depart point in use now), else one full
+    counter-clockwise circle in ``circle_steps`` from where the robot stands."""
     nav = robot.nav
     if nav.goals:
-        return [Waypoint(d, math.radians(theta_deg), 0) for d, theta_deg in nav.goals]
+        return [
+            Waypoint(d, wrap_angle(math.radians(theta_deg) + depart_bearing), 0)
+            for d, theta_deg in nav.goals
+        ]
     n = nav.circle_steps
-    return [Waypoint(d0, wrap_angle(theta0 + 2.0 * math.pi * k / n), 1) for k in range(1, n + 1)]
+    return [Waypoint(d0, wrap_angle(phi0 + TWO_PI * k / n), 1) for k in range(1, n + 1)]
 
 
 class PlannerPlugin(Plugin):
@@ -195,80 +404,164 @@ class PlannerPlugin(Plugin):
         super().__init__(robot)
         nav = robot.nav
         self.planner = Planner(
-            nav.circumvent_offset, nav.circumvent_pass, 2.0 * nav.guards.robot_radius
+            nav.circumvent_offset,
+            nav.circumvent_pass,
+            2.0 * nav.guards.robot_radius,
+            math.radians(nav.controller.passed_tol_deg),
+            3.0 * nav.controller.d_tol,
         )
         self.started = False
-        self._progress: tuple[int, int, str] = (0, 0, "")
+        """A mission began (configured, resumed, the operator's) or was stopped."""
+        self._saved: dict[str, Any] | None = None
+        self._published: MissionStatus | None = None
+        self._saved_key: tuple[Any, ...] | None = None
+        self._center: tuple[float, float] | None = None
+        self._gave_up_log = Throttle(GAVE_UP_LOG_S)
 
     async def run(self, ctx: PluginContext) -> None:
         bus = ctx.bus
+        if not self.started:
+            self._saved = self._load(ctx)
         status = bus.subscribe(NAV_STATUS, "queue", maxsize=64, name="planner.status")
         goals = bus.subscribe(NAV_GOAL, "queue", maxsize=16, name="planner.goal")
         stops = bus.subscribe(NAV_STOP, "queue", maxsize=16, name="planner.stop")
         frames = bus.subscribe(FRAMES, "latest", name="planner.frames", replay_latest=True)
-        subs: tuple[Subscription[Any], ...] = (status, goals, stops, frames)
+        subs: tuple[Subscription[Any], ...] = (frames, goals, stops, status)
         try:
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._start_loop(ctx, frames), name="planner.start")
-                tg.create_task(self._status_loop(ctx, status), name="planner.status")
-                tg.create_task(self._goal_loop(ctx, goals), name="planner.goal")
-                tg.create_task(self._stop_loop(ctx, stops), name="planner.stop")
+            async for sub, msg in select(*subs):
+                if sub is frames:
+                    self._on_frames(ctx, msg)
+                elif sub is goals:
+                    self._on_goal(ctx, msg)
+                elif sub is stops:
+                    self._on_stop(ctx, msg)
+                else:
+                    self._send(ctx, self.planner.on_status(msg))
         finally:
             for sub in subs:
                 sub.close()
 
+    def _load(self, ctx: PluginContext) -> dict[str, Any] | None:
+        try:
+            saved = ctx.store.load_json(STORE_NAME)
+        except StateError as exc:
+            ctx.log.warning("saved mission unusable: starting afresh", error=str(exc))
+            return None
+        return saved
+
+    def _on_frames(self, ctx: PluginContext, msg: Frames) -> None:
+        """Follow the robot; start (or resume) the mission once the centre is known."""
+        obs = observe_tree(msg.tree)
+        if obs is None:
+            return
+        self.planner.locate(obs.d, obs.phi, obs.depart_bearing)
+        try:
+            center = msg.tree.lookup(MAP, CENTER)
+        except FrameError:  # pragma: no cover - observe_tree found it
+            return
+        self._center = (center.x, center.y)
+        if self.started:
+            return
+        self.started = True
+        now = time.monotonic()
+        if self._saved is not None and self._resume(ctx, self._saved, now):
+            return
+        nav = self.robot.nav
+        if nav.goals or nav.circle_steps:
+            plan = plan_from_config(self.robot, obs.d, obs.phi, obs.depart_bearing)
+            ctx.log.info("mission", goals=len(plan))
+            self._send(ctx, self.planner.set_plan(plan, now))
+
+    def _resume(self, ctx: PluginContext, saved: dict[str, Any], now: float) -> bool:
+        """Resume the saved mission if it was made for this centre."""
+        center = saved.get("center")
+        here = self._center
+        if not (isinstance(center, list) and len(center) == 2 and here is not None):
+            ctx.log.warning("saved mission has no centre: starting afresh")
+            return False
+        try:
+            cx, cy = (_number(v, "center") for v in center)
+            if math.hypot(cx - here[0], cy - here[1]) > RESUME_CENTER_TOL:
+                ctx.log.info("saved mission is for another centre: starting afresh")
+                return False
+            self.planner.load_state(saved, now, time.time())
+        except ValueError as exc:
+            ctx.log.warning("saved mission unusable: starting afresh", error=str(exc))
+            return False
+        p = self.planner
+        ctx.log.info(
+            "mission resumed",
+            reached=p.index,
+            total=len(p.plan),
+            detours=p.detours,
+            completed=p.completed,
+            gave_up=p.gave_up or None,
+        )
+        self._send(ctx, p.resume(now))
+        return True
+
+    def _on_goal(self, ctx: PluginContext, goal: NavGoal) -> None:
+        if goal.goal_id in self.planner.issued:
+            return
+        ctx.log.info("operator goal replaces the mission", goal_id=goal.goal_id)
+        self.started = True
+        self.planner.adopt(goal, time.monotonic())
+        self._send(ctx, None)
+
+    def _on_stop(self, ctx: PluginContext, _stop: NavStop) -> None:
+        self.started = True
+        self.planner.stop(time.monotonic())
+        self._send(ctx, None)
+
     def _send(self, ctx: PluginContext, goal: NavGoal | None) -> None:
+        """Publish the next goal, and the mission if it changed (saved, and logged)."""
         planner = self.planner
-        progress = (planner.index, len(planner.plan), planner.gave_up)
-        if progress != self._progress:
-            self._progress = progress
-            ctx.bus.publish(PLAN, PlanProgress(time.monotonic(), *progress))
         if goal is not None:
-            ctx.log.info(
+            ctx.log.debug(
                 "next goal",
                 goal_id=goal.goal_id,
                 d=round(goal.d, 3),
                 theta_deg=round(math.degrees(goal.theta), 1),
-                detour=self.planner.side,
+                detour=planner.side,
             )
             ctx.bus.publish(NAV_GOAL, goal)
-        elif self.planner.gave_up:
-            ctx.log.warning("cannot get around the obstacle", reason=self.planner.gave_up)
+        now = time.monotonic()
+        mission = planner.mission(now)
+        before = self._published
+        if before is None or replace(before, stamp=now) != mission:
+            self._published = mission
+            ctx.bus.publish(MISSION, mission)
+            self._log_change(ctx, before, mission, now)
+        key = planner.progress_key()
+        if key == self._saved_key:
+            return
+        self._saved_key = key
+        state = planner.to_state(now, time.time())
+        state["center"] = list(self._center) if self._center is not None else None
+        try:
+            ctx.store.save_json(STORE_NAME, state)
+        except OSError as exc:
+            ctx.log.warning("cannot save the mission", error=str(exc))
 
-    async def _start_loop(self, ctx: PluginContext, frames: Subscription[Frames]) -> None:
-        """Start the configured plan once the centre is known, then keep the plan's places
-        when the depart point changes."""
-        robot = self.robot
-        depart_bearing: float | None = None
-        async for msg in frames:
-            obs = observe_tree(msg.tree)
-            if obs is None:
-                continue
-            bearing = depart_bearing_of(msg.tree)
-            if depart_bearing is not None and bearing is not None:
-                delta = wrap_angle(bearing - depart_bearing)
-                if abs(delta) > 1e-9:
-                    ctx.log.info("depart point moved", delta_deg=round(math.degrees(delta), 2))
-                    self._send(ctx, self.planner.rebase(delta, time.monotonic()))
-            depart_bearing = bearing
-            if not self.started and (robot.nav.goals or robot.nav.circle_steps):
-                self.started = True
-                plan = plan_from_config(robot, obs.d, obs.theta)
-                ctx.log.info("plan", goals=len(plan))
-                self._send(ctx, self.planner.set_plan(plan, time.monotonic()))
-
-    async def _status_loop(self, ctx: PluginContext, sub: Subscription[NavStatus]) -> None:
-        async for status in sub:
-            self._send(ctx, self.planner.on_status(status))
-
-    async def _goal_loop(self, ctx: PluginContext, sub: Subscription[NavGoal]) -> None:
-        async for goal in sub:
-            if goal.goal_id not in self.planner.issued:
-                ctx.log.info("operator goal replaces the plan", goal_id=goal.goal_id)
-                self.started = True
-                self.planner.adopt(goal)
-
-    async def _stop_loop(self, ctx: PluginContext, sub: Subscription[NavStop]) -> None:
-        async for _stop in sub:
-            self.started = True
-            self.planner.clear()
+    def _log_change(
+        self, ctx: PluginContext, before: MissionStatus | None, now_: MissionStatus, now: float
+    ) -> None:
+        """One line per change that matters: a goal reached, a detour, the end."""
+        if before is None:
+            return
+        if now_.goals_reached > before.goals_reached and before.goals_total == now_.goals_total:
+            ctx.log.info("goal reached", reached=now_.goals_reached, total=now_.goals_total)
+        if now_.detours > before.detours:
+            ctx.log.info("detour", side=self.planner.side, detours=now_.detours)
+        if now_.completed and not before.completed:
+            time_s = now_.time_s(now)
+            ctx.log.info("mission completed", time_s=None if time_s is None else round(time_s, 1))
+        if now_.gave_up and now_.gave_up != before.gave_up:
+            if now_.gave_up == OPERATOR_STOP:
+                ctx.log.info("mission stopped", reached=now_.goals_reached)
+            else:
+                held = self._gave_up_log.allow(now_.gave_up)
+                if held is not None:
+                    ctx.log.warning(
+                        "cannot get around the obstacle", reason=now_.gave_up, suppressed=held
+                    )

@@ -6,6 +6,16 @@ towards the current NAV_GOAL, vetoes motion the guards object to, and publishes 
 pretreatment runs in a thread whenever the map's version changes, and the tick uses the
 last finished one.
 
+Every velocity it sends, turning in place included, depends on the pose, the scan and the
+odometry, so none is sent while any of them is older than its timeout: the robot holds
+still and WAITS, goal kept, and goes on once they are fresh again. Blindness is not an
+obstacle (issue 13: a robot whose lidar was unplugged spun 441° turning towards the centre
+on a frozen pose, and the planner began a detour).
+
+It WAITS, too, for merged peers on its way (robotd/nav/traffic.py): it follows the robot
+ahead at a spacing, joins a circle only where it is clear, and a lidar guard tripped by a
+known robot is a wait, not an obstacle to detour around.
+
 When a guard or the safety layer stops the robot, the goal is dropped (the planner decides
 what to do), and the robot turns tangential with the camera on the centre (§3.2.2).
 """
@@ -15,17 +25,23 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 from robotd.bus import Subscription
-from robotd.config import RobotConfig
+from robotd.config import ControllerConfig, GuardsConfig, RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameError, FrameTree
+from robotd.log import Throttle
 from robotd.messages import (
     CMD_VEL,
     FRAMES,
+    MERGE,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    ODOM,
+    PEER_STATE,
+    POSE,
     SAFETY,
     SCAN,
     Frames,
@@ -34,6 +50,7 @@ from robotd.messages import (
     NavStatus,
     NavStop,
     OccupancyGrid,
+    PeerState,
     SafetyEvent,
     Scan,
     VelocityCommand,
@@ -42,12 +59,31 @@ from robotd.messages import (
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav import controller
 from robotd.nav.controller import ControllerState, Observation, Phase, Target
-from robotd.nav.obstacles import InflatedMap, lidar_blocked, map_blocked, pretreat
+from robotd.nav.obstacles import (
+    InflatedMap,
+    blocking_points,
+    lidar_blocked,
+    map_blocked,
+    pretreat,
+)
+from robotd.nav.traffic import (
+    FREE,
+    Motion,
+    PeerFix,
+    PeerTrack,
+    TrafficParams,
+    counted,
+    explains,
+    gives_way,
+    yield_to,
+)
 from robotd.plugins import Plugin, PluginContext
 
 MAX_GOAL_D = 50.0
 """Farther goals are refused as garbage."""
 STOPPING_EVENTS = frozenset({"bumper", "cliff", "wheel_drop"})
+LOG_PERIOD_S = 60.0
+"""A wait or a block of one kind is logged at most once per this period (with the count)."""
 
 
 def goal_problem(goal: NavGoal, min_d: float, max_speed: float) -> str:
@@ -63,6 +99,50 @@ def goal_problem(goal: NavGoal, min_d: float, max_speed: float) -> str:
     return ""
 
 
+def stale_input(
+    now: float,
+    scan: Scan | None,
+    pose_age: float,
+    odom_age: float,
+    cfg: ControllerConfig,
+    guards: GuardsConfig,
+) -> str:
+    """Why no velocity may be sent now, as "kind: detail", or "" when every input it
+    depends on is fresh: the scan (time since its revolution ended), the pose (SLAM's pose
+    and the frame tree built on it), the odometry."""
+    if scan is None:
+        return "blind: no scan yet"
+    silent = now - (scan.stamp + scan.scan_time)
+    if silent > guards.scan_timeout_s:
+        return f"blind: no scan for {silent:.1f} s"
+    if pose_age > cfg.pose_timeout_s:
+        return f"pose: none for {pose_age:.1f} s"
+    if odom_age > cfg.odom_timeout_s:
+        return f"odometry: none for {odom_age:.1f} s"
+    return ""
+
+
+def reason_kind(reason: str) -> str:
+    """The condition a status reason names ("blind", "robot", "lidar" ...)."""
+    return reason.partition(":")[0]
+
+
+def motion_of(
+    state: ControllerState, obs: Observation, center_base_xy: tuple[float, float]
+) -> Motion | None:
+    """What the controller is about to do, for the traffic rules (None: it does not
+    translate, it only turns)."""
+    target = state.target
+    x, y = center_base_xy
+    if target is None:
+        return None
+    if state.phase is Phase.CIRCLE:
+        return Motion(x, y, False, state.direction, obs.d * abs(state.rest))
+    if state.phase is Phase.RADIUS:
+        return Motion(x, y, True, -1 if state.inwards else 1, abs(target.d - obs.d))
+    return None
+
+
 def observe_tree(tree: FrameTree) -> Observation | None:
     """The controller's observation from the frame tree, or None while the centre is unknown."""
     try:
@@ -76,11 +156,14 @@ def observe_tree(tree: FrameTree) -> Observation | None:
 
 class NavPlugin(Plugin):
     name = "nav"
+    heartbeat_s = 1.0
+    """Ten control periods at the default rate: a stuck controller makes the daemon unhealthy."""
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
         self.cfg = robot.nav.controller
         self.guards = robot.nav.guards
+        self.traffic = TrafficParams.from_config(robot.nav)
         self.state: ControllerState = controller.stop()
         self.goal_id = 0
         self.pending: NavGoal | None = None
@@ -90,8 +173,15 @@ class NavPlugin(Plugin):
         self.inflated: InflatedMap | None = None
         self.frames: Frames | None = None
         self.frames_rx = -math.inf
-        self.moving_since: float | None = None
-        self.pose_wait = False
+        self.scan: Scan | None = None
+        self.pose_stamp = -math.inf
+        self.odom_stamp = -math.inf
+        self.tracks: dict[str, PeerTrack] = {}
+        """Every peer's reports (positions in its own centre frame)."""
+        self.merged: dict[str, float] = {}
+        """The merge in use: each merged peer's rotation into our centre frame."""
+        self._condition = ""
+        self._throttle = Throttle(LOG_PERIOD_S)
 
     async def run(self, ctx: PluginContext) -> None:
         bus = ctx.bus
@@ -100,11 +190,14 @@ class NavPlugin(Plugin):
         stops = bus.subscribe(NAV_STOP, "queue", maxsize=16, name="nav.stop")
         safety = bus.subscribe(SAFETY, "queue", maxsize=64, name="nav.safety")
         maps = bus.subscribe(MAP_TOPIC, "latest", name="nav.map", replay_latest=True)
-        subs: tuple[Subscription[Any], ...] = (frames, goals, stops, safety, maps)
+        peers = bus.subscribe(PEER_STATE, "queue", maxsize=64, name="nav.peers")
+        subs: tuple[Subscription[Any], ...] = (frames, goals, stops, safety, maps, peers)
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._map_loop(ctx, maps), name="nav.map")
-                tg.create_task(self._tick_loop(ctx, frames, goals, stops, safety), name="nav.tick")
+                tg.create_task(
+                    self._tick_loop(ctx, frames, goals, stops, safety, peers), name="nav.tick"
+                )
         finally:
             for sub in subs:
                 sub.close()
@@ -129,28 +222,37 @@ class NavPlugin(Plugin):
         goals: Subscription[NavGoal],
         stops: Subscription[NavStop],
         safety: Subscription[SafetyEvent],
+        peers: Subscription[PeerState],
     ) -> None:
         loop = asyncio.get_running_loop()
+        bus = ctx.bus
         period = 1.0 / self.cfg.rate_hz
         deadline = loop.time()
         last = time.monotonic() - period
         while True:
+            ctx.beat()
             now = time.monotonic()
             while (f := frames.get_nowait()) is not None:
                 self.frames, self.frames_rx = f, now
-                self.pose_wait = False
+            while (peer := peers.get_nowait()) is not None:
+                self.on_peer(peer)
             while (stop := stops.get_nowait()) is not None:
                 self._on_stop(ctx, stop)
             while (event := safety.get_nowait()) is not None:
                 self._on_safety(ctx, event)
             while (goal := goals.get_nowait()) is not None:
                 self._on_goal(ctx, goal)
-            cmd, status = self.tick(
-                now, min(max(now - last, 0.0), 5.0 * period), ctx.bus.latest(SCAN)
-            )
+            self.scan = bus.latest(SCAN)
+            pose, odom, merge = bus.latest(POSE), bus.latest(ODOM), bus.latest(MERGE)
+            self.pose_stamp = pose.stamp if pose is not None else -math.inf
+            self.odom_stamp = odom.stamp if odom is not None else -math.inf
+            if merge is not None and merge.current is not None:
+                self.merged = merge.current
+            cmd, status = self.tick(now, min(max(now - last, 0.0), 5.0 * period))
             last = now
-            ctx.bus.publish(CMD_VEL, cmd)
-            ctx.bus.publish(NAV_STATUS, status)
+            bus.publish(CMD_VEL, cmd)
+            bus.publish(NAV_STATUS, status)
+            self._log_condition(ctx, status)
             deadline += period
             delay = deadline - loop.time()
             if delay < 0.0:  # the loop was starved: skip the missed ticks, do not burst
@@ -158,7 +260,42 @@ class NavPlugin(Plugin):
                 delay = 0.0
             await asyncio.sleep(delay)
 
+    def _log_condition(self, ctx: PluginContext, status: NavStatus) -> None:
+        """One line when the robot starts waiting or is blocked, per kind at most one per
+        LOG_PERIOD_S with the count held back; the end of a wait at debug."""
+        waiting = status.state in (NavState.WAITING, NavState.BLOCKED)
+        condition = f"{status.state.value}:{reason_kind(status.reason)}" if waiting else ""
+        if condition == self._condition:
+            return
+        if self._condition:
+            ctx.log.debug("going on", after=self._condition)
+        self._condition = condition
+        if not condition:
+            return
+        held = self._throttle.allow(condition)
+        if held is not None:
+            log = ctx.log.warning if condition.endswith(":blind") else ctx.log.info
+            log(status.state.value, reason=status.reason, goal_id=status.goal_id, suppressed=held)
+
     # -- inputs ------------------------------------------------------------------------
+    def on_peer(self, peer: PeerState) -> None:
+        """A peer's report: its position in its own centre frame, for the traffic rules."""
+        if peer.pose is None:
+            return
+        track = self.tracks.get(peer.name)
+        if track is None:
+            self.tracks[peer.name] = PeerTrack.first(peer.received, peer.pose.x, peer.pose.y)
+        else:
+            track.report(peer.received, peer.pose.x, peer.pose.y, self.traffic.still_m)
+
+    def peer_fixes(self, now: float) -> list[PeerFix]:
+        """The merged peers where they were last seen, in our centre frame."""
+        return [
+            track.fix(name, now, self.merged[name])
+            for name, track in sorted(self.tracks.items())
+            if name in self.merged
+        ]
+
     def _on_goal(self, ctx: PluginContext, goal: NavGoal) -> None:
         problem = goal_problem(goal, self.guards.robot_radius, self.robot.devices.base.max_v)
         self.goal_id = goal.goal_id
@@ -169,7 +306,7 @@ class NavPlugin(Plugin):
             self.state = controller.stop()
             self.blocked = f"invalid goal: {problem}"
             return
-        ctx.log.info(
+        ctx.log.debug(
             "goal",
             goal_id=goal.goal_id,
             d=round(goal.d, 3),
@@ -196,7 +333,7 @@ class NavPlugin(Plugin):
         self.state = controller.stop()
 
     # -- one control period --------------------------------------------------------------
-    def tick(self, now: float, dt: float, scan: Scan | None) -> tuple[VelocityCommand, NavStatus]:
+    def tick(self, now: float, dt: float) -> tuple[VelocityCommand, NavStatus]:
         """Velocities and status for this period (pure but for the plugin's own state)."""
         obs = observe_tree(self.frames.tree) if self.frames is not None else None
         d = obs.d if obs is not None else math.nan
@@ -205,58 +342,83 @@ class NavPlugin(Plugin):
         def out(
             v: float, omega: float, state: NavState, reason: str = ""
         ) -> tuple[VelocityCommand, NavStatus]:
-            if v == 0.0:
-                self.moving_since = None
-            elif self.moving_since is None:
-                self.moving_since = now
             return (
                 VelocityCommand(now, v, omega, VelocitySource.CONTROLLER),
                 NavStatus(now, state, d, theta, self.goal_id, reason),
             )
 
-        if obs is None:
+        if obs is None or self.frames is None:
             waiting = self.pending is not None or self.state.target is not None
-            state = NavState.MOVING if waiting else NavState.IDLE
+            state = NavState.WAITING if waiting else NavState.IDLE
             return out(0.0, 0.0, NavState.STOPPED if self.stopped else state, "no centre/pose yet")
         if self.pending is not None:
             goal, self.pending = self.pending, None
             self.state = controller.start(
-                self.cfg, Target(goal.d, goal.theta, goal.speed, goal.direction), obs
+                self.cfg,
+                Target(goal.d, goal.theta, goal.speed, goal.direction, goal.depart_bearing),
+                obs,
             )
+        if self.state.target is None and not self.blocked:
+            return out(0.0, 0.0, NavState.STOPPED if self.stopped else NavState.IDLE)
+        pose_age = now - min(self.pose_stamp, self.frames_rx)
+        stale = stale_input(now, self.scan, pose_age, now - self.odom_stamp, self.cfg, self.guards)
         if self.blocked:
+            if stale:
+                return out(0.0, 0.0, NavState.BLOCKED, self.blocked)
             omega, _ = controller.turn_to_center(self.cfg, obs)
             return out(0.0, omega, NavState.BLOCKED, self.blocked)
-        if self.state.target is None:
-            return out(0.0, 0.0, NavState.STOPPED if self.stopped else NavState.IDLE)
-        if self.pose_wait:
-            return out(0.0, 0.0, NavState.MOVING, "waiting for a fresh pose")
-        if self.moving_since is not None:
-            age = now - max(self.frames_rx, self.moving_since)
-            if age > self.cfg.pose_timeout_s:
-                self.pose_wait = True
-                return out(0.0, 0.0, NavState.MOVING, f"no pose for {age:.1f} s: waiting")
-        cmd = controller.step(self.cfg, self.state, obs, dt)
-        self.state = cmd.state
+        if stale:
+            return out(0.0, 0.0, NavState.WAITING, stale)
+        try:
+            center_base = self.frames.tree.lookup(CENTER, BASE_LINK)
+        except FrameError:  # pragma: no cover - observe_tree found it
+            return out(0.0, 0.0, NavState.WAITING, "no centre/pose yet")
+        peers = counted(self.peer_fixes(now), self.traffic)
+        motion = motion_of(self.state, obs, (center_base.x, center_base.y))
+        way = yield_to(motion, peers, self.traffic, self.robot.name) if motion else FREE
+        if way.give_way:
+            return self._blocked_out(out, obs, f"robot: giving way to {way.peer} (head-on)")
+        if way.limit < self.cfg.min_speed:
+            return out(0.0, 0.0, NavState.WAITING, f"robot: waiting for {way.peer}")
+        cmd = controller.step(self.cfg, self.state, obs, dt, way.limit)
         if cmd.phase is Phase.REACHED:
+            self.state = cmd.state
             return out(0.0, 0.0, NavState.REACHED)
-        reason = self._guard(cmd.v, scan, now)
+        reason = self._guard(cmd.v)
+        if reason_kind(reason) == "lidar" and motion is not None and self.scan is not None:
+            # What the guard saw, if it is all known robots, is traffic: wait, do not detour.
+            seen = blocking_points(self.scan, math.copysign(1.0, cmd.v), self.guards)
+            name = explains(center_base.apply(seen), peers, self.traffic)
+            if name:
+                peer = next(p for p in peers if p.name == name)
+                if gives_way(motion, peer, self.robot.name):
+                    return self._blocked_out(out, obs, f"robot: giving way to {name}")
+                return out(0.0, 0.0, NavState.WAITING, f"robot: {name} ahead ({reason})")
         if reason:
-            self._block(reason)
-            omega, _ = controller.turn_to_center(self.cfg, obs)
-            return out(0.0, omega, NavState.BLOCKED, reason)
+            return self._blocked_out(out, obs, reason)
+        self.state = cmd.state
         return out(cmd.v, cmd.omega, NavState.MOVING, cmd.phase.value)
 
-    def _guard(self, v: float, scan: Scan | None, now: float) -> str:
-        """Why the motion must not go on, or "" (§3.2.2)."""
+    def _blocked_out(
+        self,
+        out: Callable[[float, float, NavState, str], tuple[VelocityCommand, NavStatus]],
+        obs: Observation,
+        reason: str,
+    ) -> tuple[VelocityCommand, NavStatus]:
+        self._block(reason)
+        omega, _ = controller.turn_to_center(self.cfg, obs)
+        return out(0.0, omega, NavState.BLOCKED, reason)
+
+    def _guard(self, v: float) -> str:
+        """Why the motion must not go on, or "" (§3.2.2). The scan is fresh (checked first)."""
         if v == 0.0:
             return ""
         direction = 1.0 if v > 0.0 else -1.0
         g = self.guards
-        if scan is None or now - scan.stamp > g.scan_timeout_s:
-            return "lidar: no recent scan"
-        n = lidar_blocked(scan, direction, g)
-        if n:
-            return f"lidar: {n} returns within {g.sector_range:.2f} m ahead"
+        if self.scan is not None:
+            n = lidar_blocked(self.scan, direction, g)
+            if n:
+                return f"lidar: {n} returns within {g.sector_range:.2f} m ahead"
         if self.inflated is not None and self.frames is not None:
             try:
                 base_in_map = self.frames.tree.lookup(MAP, BASE_LINK)

@@ -172,6 +172,8 @@ class SafetyPlugin(Plugin):
     BASE_CMD and SAFETY. Critical: if it dies, the daemon stops the base."""
 
     name = "safety"
+    heartbeat_s = 1.0
+    """Twenty mux periods at the default rate: a stuck mux makes the daemon unhealthy."""
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
@@ -191,7 +193,7 @@ class SafetyPlugin(Plugin):
                 tg.create_task(self._bumper_loop(ctx, bumpers), name="safety.bumper")
                 tg.create_task(self._command_loop(commands), name="safety.cmd_vel")
                 tg.create_task(self._odom_loop(odom), name="safety.odom")
-                tg.create_task(self._tick_loop(), name="safety.tick")
+                tg.create_task(self._tick_loop(ctx), name="safety.tick")
         finally:
             for sub in (bumpers, commands, odom):
                 sub.close()
@@ -201,9 +203,17 @@ class SafetyPlugin(Plugin):
         if self._bus is not None:
             self._bus.publish(BASE_CMD, cmd)
 
+    def _fresh_odom(self, now: float) -> Pose2D | None:
+        """The odometry pose, if recent enough to measure a back-off on (else None: the
+        back-off then reverses for its nominal time only, not blindly up to three times it)."""
+        odom = self._odom
+        if odom is None or now - odom.stamp > self.cfg.odom_timeout_s:
+            return None
+        return odom.pose
+
     def _output(self, now: float) -> None:
         """Publish what the base should do now."""
-        odom = self._odom.pose if self._odom is not None else None
+        odom = self._fresh_odom(now)
         before = self.latch.state
         override, events = self.latch.command(now, odom)
         if self.latch.state is not before:
@@ -226,7 +236,7 @@ class SafetyPlugin(Plugin):
     async def _bumper_loop(self, ctx: PluginContext, sub: Subscription[Bumper]) -> None:
         async for msg in sub:
             now = time.monotonic()
-            odom = self._odom.pose if self._odom is not None else None
+            odom = self._fresh_odom(now)
             before = self.latch.state
             events = self.latch.on_bumper(msg, now, odom)
             if self.latch.state is not before:
@@ -248,11 +258,12 @@ class SafetyPlugin(Plugin):
         async for msg in sub:
             self._odom = msg
 
-    async def _tick_loop(self) -> None:
+    async def _tick_loop(self, ctx: PluginContext) -> None:
         loop = asyncio.get_running_loop()
         period = 1.0 / self.cfg.mux_rate_hz
         deadline = loop.time()
         while True:
+            ctx.beat()
             self._output(time.monotonic())
             deadline += period
             delay = deadline - loop.time()

@@ -417,8 +417,8 @@ async def monitor(
 
 
 def circle_done(run: RobotRun) -> bool:
-    planner = run.status.get("planner") or {}
-    return bool(planner.get("done"))
+    mission = run.status.get("mission") or {}
+    return bool(mission.get("completed"))
 
 
 async def stop_daemons(runs: list[RobotRun], progress: Progress) -> None:
