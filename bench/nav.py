@@ -1,6 +1,7 @@
 """Navigation bench: the real nav and safety plugins in a closed loop, noise on.
 
-    /work/venv/bin/python bench/nav.py [--circle-s 20] [--presses 20] [--sim-goals 20]
+    .venv/bin/python bench/nav.py [--circle-s 20] [--presses 20] [--blind 10] [--sim-goals 20]
+    .venv/bin/python bench/nav.py --sim RUN_DIR...    # score `robotd sim` runs from their truth
 
 What runs where (say so next to the figures):
 
@@ -70,6 +71,7 @@ from robotd.messages import (
     Bumper,
     BumperBits,
     Frames,
+    MissionStatus,
     NavGoal,
     NavState,
     NavStatus,
@@ -84,7 +86,9 @@ from robotd.nav.plugin import NavPlugin
 from robotd.nav.safety import SafetyPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext, get_logger
+from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.sources import BaseFeedback
+from robotd.sim.world import read_truth
 
 RADIUS = 1.5
 CENTER_IN_MAP = Pose2D(0.8, -0.4, 0.0)
@@ -589,6 +593,55 @@ def bench_sim_goals(robot: RobotConfig, n: int) -> None:
     )
 
 
+def mission_of(state_dir: Path) -> MissionStatus | None:
+    """A robot's last recorded mission state, None if it recorded none."""
+    last = None
+    paths = sorted((state_dir / "recordings").glob("*.mcap"))
+    with contextlib.suppress(RecordingError):
+        for item in read_messages(paths, {"mission"}):
+            if isinstance(item.msg, MissionStatus):
+                last = item.msg
+    return last
+
+
+def report_sim(runs: list[Path]) -> None:
+    """Score `robotd sim` runs from their ground truth (truth.jsonl) and recordings: per
+    robot the angle it truly went round the scene centre (net, and the most it was ever
+    past its start), collisions, and the mission it recorded."""
+    print("run | robot | went round | most past start | collisions | mission")
+    totals = {"robots": 0, "completed": 0, "collisions": 0}
+    for run in runs:
+        truth = read_truth(run / "truth.jsonl")
+        cx, cy = truth.header["center"]  # type: ignore[misc]
+        names = [r["name"] for r in truth.header["robots"]]  # type: ignore[attr-defined]
+        for i, name in enumerate(names):
+            bearing = np.unwrap(np.arctan2(truth.poses[:, i, 1] - cy, truth.poses[:, i, 0] - cx))
+            went = np.degrees(bearing - bearing[0])
+            hits = sum(1 for c in truth.collisions if c["robot"] == name)
+            mission = mission_of(run / name / "state")
+            if mission is None:
+                said = "none recorded"
+            else:
+                t = mission.time_s(mission.stamp)
+                said = (
+                    f"{mission.goals_reached}/{mission.goals_total} goals, "
+                    f"{mission.detours} detours, "
+                    + ("completed" if mission.completed else f"not completed {mission.gave_up!r}")
+                    + (f" in {t:.0f} s" if t is not None and mission.completed else "")
+                )
+            totals["robots"] += 1
+            totals["completed"] += bool(mission and mission.completed)
+            totals["collisions"] += hits
+            print(
+                f"{run.name} | {name} | {went[-1]:+.1f}° | {max(0.0, went.max() - 360.0):.1f}° "
+                f"| {hits} | {said}"
+            )
+    print(
+        f"{totals['completed']}/{totals['robots']} missions completed, "
+        f"{totals['collisions']} collisions, over {len(runs)} runs"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--circle-s", type=float, default=20.0, help="seconds per load phase")
@@ -608,7 +661,16 @@ def main() -> None:
         default="kinematic",
         help="emulated: the Kobuki emulator on a pty + the driver (needs the drivers branch)",
     )
+    parser.add_argument(
+        "--sim",
+        type=Path,
+        nargs="+",
+        help="only score these `robotd sim` output folders (truth and recordings)",
+    )
     args = parser.parse_args()
+    if args.sim:
+        report_sim(args.sim)
+        return
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     robot = parse_config({"name": "bench", "state_dir": "/tmp/robotd-bench"}, "<bench>", {})
     bench_sim_goals(robot, args.sim_goals)

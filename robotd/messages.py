@@ -257,7 +257,9 @@ class NavState(enum.Enum):
 @dataclass(frozen=True, slots=True)
 class NavStatus:
     """Navigation's state every control period; ``reason`` is "kind: detail" (the kind, as
-    "blind" or "robot", names the condition in logs)."""
+    "blind" or "robot", names the condition in logs). ``obstacle_side``, while BLOCKED by
+    what the lidar saw: +1 it lies outwards of the robot, −1 towards the centre, 0 straight
+    ahead or unknown (the planner detours on the other side first)."""
 
     stamp: float
     state: NavState
@@ -265,6 +267,7 @@ class NavStatus:
     theta: float = math.nan
     goal_id: int = 0
     reason: str = ""
+    obstacle_side: int = 0
 
 
 @dataclass(frozen=True, slots=True)

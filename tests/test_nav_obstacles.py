@@ -184,3 +184,13 @@ def test_lidar_guard_fires_on_something_brushing_the_flank() -> None:
     assert O.sector_count(scan, 0.0, math.radians(G.sector_deg), G.sector_range) == 0
     assert O.lidar_blocked(scan, 1.0, G) == 3
     assert O.lidar_blocked(scan, -1.0, G) == 0  # backing away from it is fine
+
+
+def test_the_side_of_an_obstacle_is_measured_across_the_circle_not_along_it() -> None:
+    # A robot at (1.5, 0) on its circle; returns 0.5 m ahead on the tangent, then off it.
+    ahead = np.array([[1.5, 0.5], [1.52, 0.45]])
+    shift = np.array([0.25, 0.0])
+    assert O.obstacle_side(ahead, 1.5, 0.0) == 0
+    assert O.obstacle_side(ahead + shift, 1.5, 0.0) == 1  # outwards
+    assert O.obstacle_side(ahead - shift, 1.5, 0.0) == -1  # towards the centre
+    assert O.obstacle_side(np.zeros((0, 2)), 1.5, 0.0) == 0

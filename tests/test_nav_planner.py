@@ -151,6 +151,16 @@ def test_no_room_inside_detours_outwards_and_a_pass_beyond_goals_reaches_them() 
     assert p.mission(0.0).goals_reached == 2
 
 
+def test_an_obstacle_seen_outwards_is_passed_on_the_inside_first() -> None:
+    p = planner(here=(2.0, 0.0))
+    goal = p.set_plan([Waypoint(2.0, 1.0, 1)], 0.0)
+    assert goal is not None
+    blocked = NavStatus(0.0, NavState.BLOCKED, 2.0, 0.0, goal.goal_id, "lidar: 5", 1)
+    inwards = p.on_status(blocked)
+    assert inwards is not None
+    assert inwards.d == pytest.approx(1.6)
+
+
 def test_blocked_on_a_goal_it_has_just_passed_counts_it_reached() -> None:
     p = planner(here=(1.5, 0.51))
     goal = p.set_plan([Waypoint(1.5, 0.5, 1), Waypoint(1.5, 1.0, 1)], 0.0)

@@ -142,6 +142,16 @@ def test_head_on_the_later_name_gives_way_and_the_other_waits() -> None:
     assert (a.give_way, b.give_way) == (False, True)
 
 
+def test_a_robot_joining_next_to_one_coming_along_the_lane_waits_and_does_not_give_way() -> None:
+    """`--robots 6` on a 1.1 m circle: a robot coming back from a detour took the robot
+    approaching along the lane behind its entry point for a head-on one and gave way."""
+    joining = Motion(*at(1.7, 0.0), True, -1, 0.6)  # coming back in to 1.1 m
+    behind = peer("lyon", 1.1, -0.5, heading=along(1.1, -0.5).unit())  # ccw, 30° behind
+    way = yield_to(joining, [behind], PARAMS, "robot6")
+    assert way.limit == 0.0
+    assert not way.give_way  # lyon does not wait for it: it is outside lyon's lane
+
+
 def test_the_lidar_guard_sees_a_known_robot_only_if_all_it_saw_is_robots() -> None:
     nevers = peer("nevers", 1.5, 0.0)
     on_it = np.array([[1.5 + 0.15, 0.0], [1.5, 0.15]])

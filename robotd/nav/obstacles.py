@@ -204,3 +204,22 @@ def blocking_points(scan: Scan, direction: float, cfg: GuardsConfig) -> npt.NDAr
     mask |= sector_mask(scan, heading, math.radians(cfg.flank_deg), cfg.flank_range)
     a, r = scan.angles[mask], scan.ranges[mask]
     return np.column_stack((r * np.cos(a), r * np.sin(a)))
+
+
+SIDE_MIN = 0.1
+"""Metres the returns must lie off the robot's own circle, on average, to name a side."""
+
+
+def obstacle_side(points: npt.NDArray[np.float64], x: float, y: float) -> int:
+    """Which side of the robot at (x, y) the returns ``points`` lie on, all in the centre
+    frame: +1 outwards, −1 towards the centre, 0 about on its circle (straight ahead).
+    Measured along the radius through the robot, so a return straight ahead on the tangent
+    counts as on the circle."""
+    d = math.hypot(x, y)
+    if len(points) == 0 or d < 1e-9:
+        return 0
+    radial = ((points[:, 0] - x) * x + (points[:, 1] - y) * y) / d
+    offset = float(np.mean(radial))
+    if abs(offset) < SIDE_MIN:
+        return 0
+    return 1 if offset > 0.0 else -1

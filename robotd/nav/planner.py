@@ -19,14 +19,14 @@ start and end) goes out on MISSION at every change and is saved in the state sto
 Detours. When navigation reports BLOCKED on the current goal, the planner detours (§3.2.2,
 last paragraph: "decreasing or increasing the distance towards the center and then
 continuing the movement along the circle"): change radius by ``circumvent_offset`` from
-where the robot was blocked, outwards first (on an inner circle the lidar guard's forward
-sector looks outwards, across the obstacle's circle: an inner detour is stopped by the very
-obstacle it goes round), travel ``circumvent_pass`` metres (of the goal's circle) the goal's
-way round, come back to the goal's radius. Blocked coming back, the obstacle reaches
-further: pass on as far again, up to ``MAX_EXTENSIONS`` times. Blocked going out or passing,
-the other side is tried; if both are, the planner gives up and waits for the operator.
-Waypoints the detour went past count as reached. A WAITING robot (blind, or a robot ahead)
-is not blocked: no detour.
+where the robot was blocked, away from the side the lidar saw the obstacle on, or else
+outwards (on an inner circle the lidar guard's forward sector looks outwards, across the
+obstacle's circle: an inner detour is stopped by the very obstacle it goes round); travel
+``circumvent_pass`` metres (of the goal's circle) the goal's way round; come back to the
+goal's radius. Blocked coming back, the obstacle reaches further: pass on as far again, up
+to ``MAX_EXTENSIONS`` times. Blocked going out or passing, the other side is tried; if both
+are, the planner gives up and waits for the operator. Waypoints the detour went past count
+as reached. A WAITING robot (blind, or a robot ahead) is not blocked: no detour.
 
 :class:`Planner` is pure; :class:`PlannerPlugin` wires it to the bus and the store.
 """
@@ -199,19 +199,20 @@ class Planner:
             self._reset_detour()
             return
         self.detour.pop(0)
-        if self.detour:
+        if not self.detour:  # back on the goal's circle past the obstacle
+            self._skip_passed()
+            self._reset_detour()
+
+    def _skip_passed(self) -> None:
+        """Count as reached the waypoints the detour in progress went past (those behind the
+        robot by no more than the detour swept)."""
+        if self.here is None:
             return
-        # Back on the goal's circle past the obstacle: what it went past is reached.
-        swept = self.swept
-        self._reset_detour()
-        if self.here is None or self.index >= len(self.plan):
-            return
-        direction = self._direction(self.plan[self.index])
         while self.index < len(self.plan):
-            behind = -direction * remaining_angle(
-                self.here[1], self.plan[self.index].phi, -direction
-            )
-            if behind > swept + self.passed_tol:
+            goal = self.plan[self.index]
+            direction = self._direction(goal)
+            behind = -direction * remaining_angle(self.here[1], goal.phi, -direction)
+            if behind > self.swept + self.passed_tol:
                 return
             self.index += 1
 
@@ -222,6 +223,11 @@ class Planner:
         return 1 if remaining_angle(self.here[1], goal.phi, 0) >= 0.0 else -1
 
     def _circumvent(self, status: NavStatus) -> NavGoal | None:
+        if self.detour:
+            self._skip_passed()
+            if self.index >= len(self.plan):  # the detour went past the last goal
+                self._reset_detour()
+                return self._issue(status.stamp)
         goal = self.plan[self.index] if self.index < len(self.plan) else None
         if goal is None or status.reason.startswith("invalid goal") or self.here is None:
             self._give_up(status.reason, status.stamp)
@@ -249,7 +255,9 @@ class Planner:
             self.tried.add(self.side)
         else:
             self.base_d = d_here  # both sides step off from where the robot was blocked
-        sides = [1, -1] if self.base_d - self.offset > self.min_d else [1]
+        # Away from what the lidar saw, else outwards first (module docstring).
+        first = -status.obstacle_side if self.side == 0 and status.obstacle_side else 1
+        sides = [first, -first] if self.base_d - self.offset > self.min_d else [1]
         untried = [s for s in sides if s not in self.tried]
         if not untried:
             self._give_up(status.reason, status.stamp)

@@ -64,6 +64,7 @@ from robotd.nav.obstacles import (
     blocking_points,
     lidar_blocked,
     map_blocked,
+    obstacle_side,
     pretreat,
 )
 from robotd.nav.traffic import (
@@ -116,9 +117,13 @@ def stale_input(
     if silent > guards.scan_timeout_s:
         return f"blind: no scan for {silent:.1f} s"
     if pose_age > cfg.pose_timeout_s:
-        return f"pose: none for {pose_age:.1f} s"
+        return f"pose: none for {pose_age:.1f} s" if math.isfinite(pose_age) else "pose: none yet"
     if odom_age > cfg.odom_timeout_s:
-        return f"odometry: none for {odom_age:.1f} s"
+        return (
+            f"odometry: none for {odom_age:.1f} s"
+            if math.isfinite(odom_age)
+            else "odometry: none yet"
+        )
     return ""
 
 
@@ -169,6 +174,8 @@ class NavPlugin(Plugin):
         self.pending: NavGoal | None = None
         self.blocked = ""
         """Why the robot stopped (guard, safety, refused goal); "" while it may move."""
+        self.obstacle_side = 0
+        """Where what blocked it lies (NavStatus.obstacle_side)."""
         self.stopped = False
         self.inflated: InflatedMap | None = None
         self.frames: Frames | None = None
@@ -327,8 +334,8 @@ class NavPlugin(Plugin):
         if event.active and event.kind in STOPPING_EVENTS and self.state.target is not None:
             self._block(f"safety: {event.kind} ({event.detail})")
 
-    def _block(self, reason: str) -> None:
-        self.blocked = reason
+    def _block(self, reason: str, side: int = 0) -> None:
+        self.blocked, self.obstacle_side = reason, side
         self.pending = None
         self.state = controller.stop()
 
@@ -342,9 +349,10 @@ class NavPlugin(Plugin):
         def out(
             v: float, omega: float, state: NavState, reason: str = ""
         ) -> tuple[VelocityCommand, NavStatus]:
+            side = self.obstacle_side if state is NavState.BLOCKED else 0
             return (
                 VelocityCommand(now, v, omega, VelocitySource.CONTROLLER),
-                NavStatus(now, state, d, theta, self.goal_id, reason),
+                NavStatus(now, state, d, theta, self.goal_id, reason, side),
             )
 
         if obs is None or self.frames is None:
@@ -377,7 +385,7 @@ class NavPlugin(Plugin):
         motion = motion_of(self.state, obs, (center_base.x, center_base.y))
         way = yield_to(motion, peers, self.traffic, self.robot.name) if motion else FREE
         if way.give_way:
-            return self._blocked_out(out, obs, f"robot: giving way to {way.peer} (head-on)")
+            return self._blocked_out(out, obs, f"robot: giving way to {way.peer}")
         if way.limit < self.cfg.min_speed:
             return out(0.0, 0.0, NavState.WAITING, f"robot: waiting for {way.peer}")
         cmd = controller.step(self.cfg, self.state, obs, dt, way.limit)
@@ -385,17 +393,20 @@ class NavPlugin(Plugin):
             self.state = cmd.state
             return out(0.0, 0.0, NavState.REACHED)
         reason = self._guard(cmd.v)
+        side = 0
         if reason_kind(reason) == "lidar" and motion is not None and self.scan is not None:
             # What the guard saw, if it is all known robots, is traffic: wait, do not detour.
             seen = blocking_points(self.scan, math.copysign(1.0, cmd.v), self.guards)
-            name = explains(center_base.apply(seen), peers, self.traffic)
+            seen_in_center = center_base.apply(seen)
+            name = explains(seen_in_center, peers, self.traffic)
             if name:
                 peer = next(p for p in peers if p.name == name)
-                if gives_way(motion, peer, self.robot.name):
+                if gives_way(motion, peer, self.traffic, self.robot.name):
                     return self._blocked_out(out, obs, f"robot: giving way to {name}")
                 return out(0.0, 0.0, NavState.WAITING, f"robot: {name} ahead ({reason})")
+            side = obstacle_side(seen_in_center, center_base.x, center_base.y)
         if reason:
-            return self._blocked_out(out, obs, reason)
+            return self._blocked_out(out, obs, reason, side)
         self.state = cmd.state
         return out(cmd.v, cmd.omega, NavState.MOVING, cmd.phase.value)
 
@@ -404,8 +415,9 @@ class NavPlugin(Plugin):
         out: Callable[[float, float, NavState, str], tuple[VelocityCommand, NavStatus]],
         obs: Observation,
         reason: str,
+        side: int = 0,
     ) -> tuple[VelocityCommand, NavStatus]:
-        self._block(reason)
+        self._block(reason, side)
         omega, _ = controller.turn_to_center(self.cfg, obs)
         return out(0.0, omega, NavState.BLOCKED, reason)
 

@@ -25,17 +25,20 @@ itself, with these rules (all distances between robot centres):
    up, or waits for something that does not move) stops counting: it is an obstacle like a
    chair, the guards stop the robot and the planner detours around it. Unmerged peers and
    peers silent for ``peer_timeout_s`` are unknown obstacles: only the guards see them.
-6. **Head-on.** Two robots coming at each other on a lane (a goal the shorter way round)
-   would wait for each other forever: the one whose name sorts later gives way (BLOCKED, so
-   its planner detours to another lane), the other waits.
+6. **Mutual waits.** Two robots coming at each other (on a lane, a goal the shorter way
+   round; or two radius changes) would wait for each other forever. A robot checks whether
+   the peer it waits for, moving the way it last moved, would wait for it by these rules;
+   if so, the one whose name sorts later gives way (BLOCKED: its planner detours, or passes
+   on further along a detour), the other waits.
 
-Why this cannot deadlock. A wait points from a robot to one ahead of it on its own lane (2),
-or from a robot joining a lane to one on it (3), and a joining robot stays outside the lane,
-so nobody on a lane waits for it. A ring of waits on one lane of N robots needs every gap
-below the spacing, i.e. N·spacing ≥ 2πd; the spacing used is at most 3/4 of 2πd/N. A chain
-of waits ends at a robot that moves, or at one parked for ``parked_s``, which then stops
-counting (5); a head-on pair is broken by name (6). Collisions are not this module's job:
-the guards and the bumper still stop the robot whatever the traffic says.
+Why this cannot deadlock. A wait points from a robot to one ahead of it on its own lane
+(2), or from a robot joining a lane to one on it (3), and a joining robot stays
+``JOIN_MARGIN`` outside the lane, so nobody on a lane waits for it. A ring of waits on one
+lane of N robots needs every gap below the spacing, i.e. N·spacing ≥ 2πd; the spacing used
+is at most 3/4 of 2πd/N. A chain of waits ends at a robot that moves, or at one parked for
+``parked_s``, which then stops counting (5); a pair waiting for each other is broken by
+name (6). Collisions are not this module's job: the guards and the bumper still stop the
+robot whatever the traffic says.
 
 Pure: times and positions come in as arguments; :class:`robotd.nav.plugin.NavPlugin` feeds
 it from PEER_STATE and MERGE.
@@ -59,8 +62,9 @@ SHARE_OF_CIRCLE = 0.75
 """The spacing on a lane of N robots is at most this share of 2πd/N (no ring of waits)."""
 VELOCITY_GAP_S = 10.0
 """Two reports farther apart than this say nothing about a velocity."""
-OPPOSED = -0.5
-"""Cosine below which a peer's last motion counts as coming the other way (head-on)."""
+JOIN_MARGIN = 0.1
+"""A robot joining a lane stops this much further out than the lane's half-width, so that
+position errors cannot put it inside the lane of the robot it waits for (rule 3)."""
 EXPLAIN_SLACK = 0.1
 """Metres beyond a peer's body within which its returns are its own (SLAM, merge error)."""
 
@@ -218,7 +222,7 @@ def yield_to(me: Motion, peers: Iterable[PeerFix], params: TrafficParams, own: s
             ahead = (d_p - d_me) * me.direction
             if ahead <= 0.0 or d_p * abs(dphi) >= spacing + widen:
                 continue
-            room = ahead - params.lane - widen
+            room = ahead - params.lane - JOIN_MARGIN - widen
         else:
             if abs(d_p - d_me) >= params.lane + widen:
                 continue
@@ -230,17 +234,35 @@ def yield_to(me: Motion, peers: Iterable[PeerFix], params: TrafficParams, own: s
             continue  # the goal comes first
         limit = max(0.0, params.follow_gain * room)
         if limit < best.limit:
-            best = Yield(limit, peer.name, limit == 0.0 and gives_way(me, peer, own))
+            way = limit == 0.0 and gives_way(me, peer, params, own)
+            best = Yield(limit, peer.name, way)
     return best
 
 
-def gives_way(me: Motion, peer: PeerFix, own: str) -> bool:
-    """Rule 6: the peer last moved against our direction of travel, and our name sorts
-    after its name, so we are the one to leave."""
-    if peer.heading is None or own <= peer.name:
+def motion_from_heading(peer: PeerFix) -> Motion | None:
+    """What a peer is doing, guessed from the direction it last moved in: along its circle
+    or a radius change, whichever that direction is closer to (None if it never moved)."""
+    if peer.heading is None:
+        return None
+    hx, hy = peer.heading
+    phi = math.atan2(peer.y, peer.x)
+    radial = hx * math.cos(phi) + hy * math.sin(phi)
+    along = -hx * math.sin(phi) + hy * math.cos(phi)
+    if abs(radial) >= abs(along):
+        return Motion(peer.x, peer.y, True, 1 if radial > 0.0 else -1, math.inf)
+    return Motion(peer.x, peer.y, False, 1 if along > 0.0 else -1, math.inf)
+
+
+def gives_way(me: Motion, peer: PeerFix, params: TrafficParams, own: str) -> bool:
+    """Rule 6: the peer waits for us as we wait for it (by these rules, from where it is
+    and the way it last moved), and our name sorts after its name: we leave."""
+    if own <= peer.name:
         return False
-    ux, uy = me.unit()
-    return peer.heading[0] * ux + peer.heading[1] * uy < OPPOSED
+    theirs = motion_from_heading(peer)
+    if theirs is None:
+        return False
+    us = PeerFix(own, me.x, me.y, heading=me.unit())
+    return yield_to(theirs, [us], params, peer.name).limit == 0.0
 
 
 def explains(points: FloatArray, peers: Iterable[PeerFix], params: TrafficParams) -> str:
