@@ -104,7 +104,7 @@ def test_blocked_goal_detours_outwards_passes_and_comes_back() -> None:
     assert p.mission(0.0).goals_reached == 0
 
 
-def test_blocked_coming_back_it_passes_on_then_tries_the_other_side_then_gives_up() -> None:
+def test_blocked_coming_back_it_passes_on_passing_it_widens_then_the_other_side() -> None:
     p = planner()
     goal = p.set_plan([Waypoint(1.5, -2.0, 0)], 0.0)
     assert goal is not None
@@ -124,7 +124,16 @@ def test_blocked_coming_back_it_passes_on_then_tries_the_other_side_then_gives_u
     assert further is not None
     assert (further.d, further.theta) == pytest.approx((1.9, passing.theta - 0.8 / 1.5))
     p.locate(1.9, further.theta, 0.0)
-    inwards = p.on_status(status(further, NavState.BLOCKED, "lidar"))  # passing: blocked
+    wider = further
+    for d_off in (2.1, 2.3):  # passing is blocked: the obstacle is wider, step out
+        wider = p.on_status(status(wider, NavState.BLOCKED, "lidar"))
+        assert wider is not None
+        assert (wider.d, wider.theta) == pytest.approx((d_off, further.theta))
+        passing = p.on_status(status(wider, NavState.REACHED))
+        assert passing is not None
+        assert passing.theta == pytest.approx(further.theta - 0.8 / 1.5)
+        wider = passing
+    inwards = p.on_status(status(wider, NavState.BLOCKED, "lidar"))
     assert inwards is not None
     assert inwards.d == pytest.approx(1.1)  # the other side, from where it was first blocked
     assert p.on_status(status(inwards, NavState.BLOCKED, "lidar")) is None

@@ -31,7 +31,7 @@ from robotd.nav.traffic import (
     yield_to,
 )
 from robotd.plugins import PluginContext
-from robotd.sim.scene import Box, Scene, start_poses
+from robotd.sim.scene import Box, Chair, Scene, load_scene, start_poses
 from robotd.sim.world import World
 from tests.sim_helpers import QUIET, box_room
 
@@ -336,3 +336,16 @@ def test_a_fleet_detours_round_a_box_on_its_circle(
     world, members = fly(box_room(3.5, 3.0, box), poses, robot_config, make_ctx)
     assert_every_circle_done(world, members)
     assert all(m.planner.detours >= 1 for m in members)
+
+
+def test_a_fleet_on_a_wide_circle_gets_round_a_chair_on_it_beside_the_pillars(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    """A 2 m circle runs 0.24 m from the room's pillars (outward detours hit them and the
+    walls) with a chair standing on it: detours take the free side, widen past the chair."""
+    chair = Chair(type="chair", label="chair", center=at(2.0, math.radians(110.0)), angle_deg=10)
+    room = load_scene("room")
+    scene = Scene("wide", "", None, (0.0, 0.0), 2.0, -90.0, (*room.primitives, chair))
+    poses = start_poses((0.0, 0.0), 4, 2.0, -90.0)
+    world, members = fly(scene, poses, robot_config, make_ctx)
+    assert_every_circle_done(world, members)

@@ -23,10 +23,12 @@ where the robot was blocked, away from the side the lidar saw the obstacle on, o
 outwards (on an inner circle the lidar guard's forward sector looks outwards, across the
 obstacle's circle: an inner detour is stopped by the very obstacle it goes round); travel
 ``circumvent_pass`` metres (of the goal's circle) the goal's way round; come back to the
-goal's radius. Blocked coming back, the obstacle reaches further: pass on as far again, up
-to ``MAX_EXTENSIONS`` times. Blocked going out or passing, the other side is tried; if both
-are, the planner gives up and waits for the operator. Waypoints the detour went past count
-as reached. A WAITING robot (blind, or a robot ahead) is not blocked: no detour.
+goal's radius. Blocked coming back, the obstacle reaches further along: pass on as far
+again, up to ``MAX_EXTENSIONS`` times; blocked passing, it is wider than the offset: step
+out by half the offset more, up to ``MAX_WIDENINGS`` times. Otherwise the other side is
+tried; if both fail, the planner gives up and waits for the operator. Waypoints the detour
+went past count as reached. A WAITING robot (blind, or a robot ahead) is not blocked: no
+detour.
 
 :class:`Planner` is pure; :class:`PlannerPlugin` wires it to the bus and the store.
 """
@@ -68,6 +70,8 @@ GAVE_UP_LOG_S = 60.0
 OPERATOR_STOP = "stopped by the operator"
 MAX_EXTENSIONS = 2
 """Times a detour passes on further when coming back is blocked, before the other side."""
+MAX_WIDENINGS = 2
+"""Times a detour steps out by half the offset more when passing is blocked."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,9 +104,14 @@ class Planner:
     tried: set[int] = field(default_factory=set)
     base_d: float = 0.0
     """Radius where the robot was first blocked on the current goal."""
+    block_phi: float = 0.0
+    """Bearing where the robot was first blocked on the current goal."""
+    d_off: float = 0.0
+    """Radius of the detour in progress."""
     swept: float = 0.0
-    """Angle the detour in progress passes (its pass and extensions), radians."""
+    """Angle from where it was blocked to where the detour comes back, radians."""
     extensions: int = 0
+    widenings: int = 0
     detours: int = 0
     gave_up: str = ""
     started: float | None = None
@@ -154,7 +163,7 @@ class Planner:
 
     def _reset_detour(self) -> None:
         self.detour, self.side, self.tried = [], 0, set()
-        self.swept, self.extensions = 0.0, 0
+        self.swept, self.extensions, self.widenings = 0.0, 0, 0
 
     def _target(self) -> Waypoint | None:
         if self.detour:
@@ -243,18 +252,32 @@ class Planner:
             self._reached()
             return self._issue(status.stamp)
         pass_angle = self.pass_arc / max(self.base_d if self.detour else d_here, self.min_d)
-        if len(self.detour) == 1 and self.extensions < MAX_EXTENSIONS:
-            # Blocked coming back: the obstacle reaches further. Pass on, then try again.
+        leg = len(self.detour)  # 3: going out, 2: passing, 1: coming back
+        if leg == 1 and self.extensions < MAX_EXTENSIONS:
+            # Blocked coming back: the obstacle reaches further along. Pass on, try again.
             self.extensions += 1
-            self.swept += pass_angle
-            d_off = self.base_d + self.side * self.offset
             phi_pass = wrap_angle(phi_here + direction * pass_angle)
-            self.detour = [Waypoint(d_off, phi_pass, direction), Waypoint(goal.d, phi_pass, 0)]
-            return self._issue(status.stamp)
+            self.detour = [
+                Waypoint(self.d_off, phi_pass, direction),
+                Waypoint(goal.d, phi_pass, 0),
+            ]
+            return self._detour_set(phi_pass, direction, status.stamp)
+        wider = self.d_off + self.side * self.offset / 2.0
+        if leg == 2 and self.widenings < MAX_WIDENINGS and wider > self.min_d:
+            # Blocked passing: the obstacle is wider than the offset. Step further out.
+            self.widenings += 1
+            self.d_off = wider
+            phi_pass = wrap_angle(phi_here + direction * pass_angle)
+            self.detour = [
+                Waypoint(wider, phi_here, 0),
+                Waypoint(wider, phi_pass, direction),
+                Waypoint(goal.d, phi_pass, 0),
+            ]
+            return self._detour_set(phi_pass, direction, status.stamp)
         if self.side:
             self.tried.add(self.side)
         else:
-            self.base_d = d_here  # both sides step off from where the robot was blocked
+            self.base_d, self.block_phi = d_here, phi_here  # where it was first blocked
         # Away from what the lidar saw, else outwards first (module docstring).
         first = -status.obstacle_side if self.side == 0 and status.obstacle_side else 1
         sides = [first, -first] if self.base_d - self.offset > self.min_d else [1]
@@ -264,16 +287,21 @@ class Planner:
             return None
         side = untried[0]
         # The detour starts from where the robot is now, but always returns to the goal's radius.
-        d_off = self.base_d + side * self.offset
+        self.side, self.extensions, self.widenings = side, 0, 0
+        self.d_off = self.base_d + side * self.offset
         phi_pass = wrap_angle(phi_here + direction * pass_angle)
-        self.side, self.swept, self.extensions = side, pass_angle, 0
         self.detours += 1
         self.detour = [
-            Waypoint(d_off, phi_here, 0),
-            Waypoint(d_off, phi_pass, direction),
+            Waypoint(self.d_off, phi_here, 0),
+            Waypoint(self.d_off, phi_pass, direction),
             Waypoint(goal.d, phi_pass, 0),
         ]
-        return self._issue(status.stamp)
+        return self._detour_set(phi_pass, direction, status.stamp)
+
+    def _detour_set(self, phi_pass: float, direction: int, now: float) -> NavGoal | None:
+        """The detour's legs are set: note how far round it goes, send its first leg."""
+        self.swept = direction * remaining_angle(self.block_phi, phi_pass, direction)
+        return self._issue(now)
 
     def _give_up(self, reason: str, now: float) -> None:
         self.gave_up = reason or "blocked"
@@ -301,7 +329,9 @@ class Planner:
             tuple(self.plan),
             tuple(self.detour),
             self.side,
+            self.d_off,
             self.extensions,
+            self.widenings,
             self.detours,
             self.gave_up,
             self.started is None,
@@ -322,8 +352,11 @@ class Planner:
             "side": self.side,
             "tried": sorted(self.tried),
             "base_d": self.base_d,
+            "block_phi": self.block_phi,
+            "d_off": self.d_off,
             "swept": self.swept,
             "extensions": self.extensions,
+            "widenings": self.widenings,
             "detours": self.detours,
             "gave_up": self.gave_up,
             "started": wall_of(self.started),
@@ -365,12 +398,16 @@ class Planner:
             raise ValueError("side or gave_up: malformed")
         started, finished = mono_of("started"), mono_of("finished")
         base_d = _number(saved.get("base_d"), "base_d")
+        block_phi = _number(saved.get("block_phi"), "block_phi")
+        d_off = _number(saved.get("d_off"), "d_off")
         swept = _number(saved.get("swept"), "swept")
         extensions = int(_number(saved.get("extensions"), "extensions"))
+        widenings = int(_number(saved.get("widenings"), "widenings"))
         detours = int(_number(saved.get("detours"), "detours"))
         self.plan, self.index, self.detour = plan, index, detour
         self.side, self.tried, self.base_d = side, set(tried), base_d
-        self.swept, self.extensions = swept, extensions
+        self.block_phi, self.d_off, self.swept = block_phi, d_off, swept
+        self.extensions, self.widenings = extensions, widenings
         self.detours, self.gave_up = detours, gave_up
         self.started, self.finished = started, finished
 
