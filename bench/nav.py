@@ -375,6 +375,13 @@ def circle_obs(pose: Pose2D, depart: Pose2D) -> C.Observation:
     return C.observe(CENTER_IN_MAP.inverse() @ pose, depart)
 
 
+def far_goal(world: Unicycle, depart: Pose2D, d: float, goal_id: int) -> NavGoal:
+    """A goal 170° on counter-clockwise from where the robot truly is: not reached within
+    a measurement (≈ 4.5 m of arc), and never behind it."""
+    theta = wrap_angle(circle_obs(world.pose, depart).theta + math.radians(170.0))
+    return NavGoal(time.monotonic(), d, theta, None, 1, goal_id)
+
+
 async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     bus = Bus()
     threads = concurrent.futures.ThreadPoolExecutor(max_workers=3)
@@ -406,8 +413,6 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     try:
         await statuses.get()
         goal_id = 1
-        # Far along the circle, counter-clockwise: never reached during the measurement.
-        bus.publish(NAV_GOAL, NavGoal(time.monotonic(), RADIUS, math.radians(-5), None, 1, goal_id))
         results: dict[str, tuple[list[float], list[float]]] = {}
         phases: list[tuple[str, Any]] = [
             ("no load", None),
@@ -424,6 +429,8 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
                 if slam_load is not None:
                     slam_load.stop.clear()
                 load_future = loop.run_in_executor(threads, work)
+            goal_id += 1
+            bus.publish(NAV_GOAL, far_goal(world, depart, RADIUS, goal_id))
             while commands.get_nowait() is not None:
                 pass
             t0 = time.monotonic()
@@ -485,9 +492,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
         rng = np.random.default_rng(7)
         for _ in range(args.presses):
             goal_id += 1
-            bus.publish(
-                NAV_GOAL, NavGoal(time.monotonic(), 1.8, math.radians(-170), None, 1, goal_id)
-            )
+            bus.publish(NAV_GOAL, far_goal(world, depart, 1.8, goal_id))
             await asyncio.sleep(0.3 + 0.3 * float(rng.random()))
             link.press(BumperBits.CENTRE)
             async with asyncio.timeout(10):
@@ -518,48 +523,55 @@ async def bench_blind(
     goal_id: int,
     trials: int,
 ) -> int:
-    """The lidar goes silent while the robot drives (SLAM's pose stops with it) and comes
-    back: time from the last revolution's end until the base is still, what it travelled
-    and turned meanwhile, and time from the first revolution back until it moves again."""
-    still_s, dist_m, turn_deg, again_s = [], [], [], []
-    for _ in range(trials):
-        goal_id += 1
-        far = NavGoal(time.monotonic(), RADIUS, math.radians(-170), None, 1, goal_id)
-        bus.publish(NAV_GOAL, far)
-        async with asyncio.timeout(30):
-            await wait_status(statuses, goal_id, lambda s: s.state is NavState.MOVING)
-        await asyncio.sleep(1.5)
-        senses.blind = True
-        await asyncio.sleep(SCAN_S)  # the revolution under way when it went silent
-        silent = senses.last_scan_end
-        await asyncio.sleep(3.0)
-        window = [(t, p) for t, p in rec.samples if t >= silent]
-        start = next(p for t, p in rec.samples if t >= silent)
-        end = window[-1][1]
-        still_at = window[-1][0]
-        for (t, a), (_, b) in zip(reversed(window[:-1]), reversed(window[1:]), strict=True):
-            if not a.is_close(b, 1e-9):
-                break
-            still_at = t
-        still_s.append(still_at - silent)
-        dist_m.append(math.hypot(end.x - start.x, end.y - start.y))
-        turn_deg.append(abs(math.degrees(wrap_angle(end.theta - start.theta))))
-        while statuses.get_nowait() is not None:  # what came before the lidar is back
-            pass
-        senses.blind = False
-        back = time.monotonic()
-        async with asyncio.timeout(30):
-            await wait_status(statuses, goal_id, lambda s: s.state is NavState.MOVING)
-        await asyncio.sleep(0.5)
-        moved = next(t for t, p in rec.samples if t >= back and not p.is_close(end, 1e-6))
-        again_s.append(moved - back)
-    print(f"== blind lidar, {trials} times while driving (kinematic base: no ramp) ==")
-    print(
-        f"still after the last revolution: {stats_ms(still_s)}; travelled median "
-        f"{np.median(dist_m) * 100:.1f} cm max {max(dist_m) * 100:.1f} cm; turned median "
-        f"{np.median(turn_deg):.2f}° max {max(turn_deg):.2f}°"
-    )
-    print(f"moving again after the first revolution back: {stats_ms(again_s)}")
+    """The lidar goes silent (SLAM's pose stops with it) and comes back, while the robot
+    drives along its circle and while it turns in place (the start of a radius change):
+    time from the last revolution's end until the base is still, what it travelled and
+    turned meanwhile, and time from the first revolution back until it moves again."""
+    for doing in ("along the circle", "turning in place"):
+        still_s, dist_m, turn_deg, again_s = [], [], [], []
+        for k in range(trials):
+            goal_id += 1
+            if doing == "along the circle":
+                bus.publish(NAV_GOAL, far_goal(senses.world, senses.depart, RADIUS, goal_id))
+                async with asyncio.timeout(30):
+                    await wait_status(statuses, goal_id, lambda s: s.reason == "circle")
+                await asyncio.sleep(1.0)
+            else:  # a radius change begins with a quarter turn at the controller's rate
+                d = RADIUS - 0.3 if k % 2 else RADIUS + 0.3
+                bus.publish(NAV_GOAL, far_goal(senses.world, senses.depart, d, goal_id))
+                async with asyncio.timeout(30):
+                    await wait_status(statuses, goal_id, lambda s: s.reason == "radius")
+                await asyncio.sleep(0.15)
+            senses.blind = True
+            await asyncio.sleep(SCAN_S)  # the revolution under way when it went silent
+            silent = senses.last_scan_end
+            await asyncio.sleep(3.0)
+            window = [(t, p) for t, p in rec.samples if t >= silent]
+            start, end = window[0][1], window[-1][1]
+            still_at = window[-1][0]
+            for (t, a), (_, b) in zip(reversed(window[:-1]), reversed(window[1:]), strict=True):
+                if not a.is_close(b, 1e-9):
+                    break
+                still_at = t
+            still_s.append(still_at - silent)
+            dist_m.append(math.hypot(end.x - start.x, end.y - start.y))
+            turn_deg.append(abs(math.degrees(wrap_angle(end.theta - start.theta))))
+            while statuses.get_nowait() is not None:  # what came before the lidar is back
+                pass
+            senses.blind = False
+            back = time.monotonic()
+            async with asyncio.timeout(30):
+                await wait_status(statuses, goal_id, lambda s: s.state is NavState.MOVING)
+            await asyncio.sleep(0.5)
+            moved = next(t for t, p in rec.samples if t >= back and not p.is_close(end, 1e-6))
+            again_s.append(moved - back)
+        print(f"== blind lidar {trials} times, {doing} (kinematic base: no ramp) ==")
+        print(
+            f"still after the last revolution: {stats_ms(still_s)}; travelled median "
+            f"{np.median(dist_m) * 100:.1f} cm max {max(dist_m) * 100:.1f} cm; turned median "
+            f"{np.median(turn_deg):.2f}° max {max(turn_deg):.2f}°"
+        )
+        print(f"moving again after the first revolution back: {stats_ms(again_s)}")
     return goal_id
 
 
