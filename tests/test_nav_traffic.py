@@ -106,15 +106,18 @@ def test_a_stale_report_widens_only_for_a_peer_that_was_coming_closer() -> None:
 
 
 def test_joining_a_lane_stops_outside_it_next_to_a_robot_on_it() -> None:
-    # A robot at d = 1.0 going out to 1.5; a robot on the 1.5 m lane 0.5 m of arc away.
-    joining = Motion(*at(1.0, 0.0), True, 1, 0.5)
+    # A robot at d = 0.9 going out to 1.5; a robot on the 1.5 m lane 0.5 m of arc away.
+    joining = Motion(*at(0.9, 0.0), True, 1, 0.6)
     on_lane = [peer("nevers", 1.5, 0.5 / 1.5)]
     way = yield_to(joining, on_lane, PARAMS, "lyon")
-    assert way.limit == 0.0  # 0.5 m from its lane: within `lane` of it already
+    assert way.limit == 0.0  # it stops lane + JOIN_MARGIN = 0.63 m short of that lane
     further = Motion(*at(0.6, 0.0), True, 1, 0.9)
     assert 0.0 < yield_to(further, on_lane, PARAMS, "lyon").limit < math.inf
     clear = [peer("nevers", 1.5, 1.0 / 1.5)]  # beyond the spacing along the lane
     assert yield_to(joining, clear, PARAMS, "lyon") == FREE
+    # Already in the lane (nevers came along after it joined): it carries on.
+    inside = Motion(*at(1.1, 0.0), True, 1, 0.4)
+    assert yield_to(inside, on_lane, PARAMS, "lyon") == FREE
     # The robot on the lane never waits for the one joining: it is not on its lane yet.
     keeper = along(1.5, 0.5 / 1.5, direction=-1)
     assert yield_to(keeper, [peer("lyon", 0.6, 0.0)], PARAMS, "nevers") == FREE

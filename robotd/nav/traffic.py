@@ -15,7 +15,8 @@ itself, with these rules (all distances between robot centres):
 3. **Joining a lane** (a radius change: a detour leaving or coming back, a goal on another
    circle): a robot stops ``lane`` short of the radius of any peer within ``spacing`` of arc
    of its radial path, i.e. before it is in that peer's lane, so the robots on a lane have
-   the right of way and never wait for one that joins.
+   the right of way and never wait for one that joins. Once in a peer's lane (the peer came
+   along after it joined), it carries on: rule 2 makes the peer wait if it is in its way.
 4. **Stale positions.** A report is ``age`` seconds old. A peer that was coming towards us
    may be ``age`` × its approach speed closer than it said, so each clearance grows by that
    (the approach speed is its velocity between its last two reports, projected on the line
@@ -222,6 +223,8 @@ def yield_to(me: Motion, peers: Iterable[PeerFix], params: TrafficParams, own: s
             ahead = (d_p - d_me) * me.direction
             if ahead <= 0.0 or d_p * abs(dphi) >= spacing + widen:
                 continue
+            if ahead < params.lane:
+                continue  # already in its lane: it waits for us if we are in its way (2)
             room = ahead - params.lane - JOIN_MARGIN - widen
         else:
             if abs(d_p - d_me) >= params.lane + widen:
