@@ -141,6 +141,23 @@ def test_blocked_coming_back_it_passes_on_passing_it_widens_then_the_other_side(
     assert (mission.gave_up, mission.completed, mission.detours) == ("lidar", False, 2)
 
 
+def test_having_given_up_it_tries_again_later_a_few_times() -> None:
+    """What blocked both sides may have been robots that have moved on since."""
+    p = planner()
+    goal = p.set_plan([Waypoint(1.5, 1.0, 1)], 0.0)
+    for _ in range(p.max_retries + 1):
+        assert goal is not None
+        t = goal.stamp
+        for _ in range(3):  # out blocked, the other side blocked: gives up
+            nxt = p.on_status(NavStatus(t, NavState.BLOCKED, 1.5, 0.0, goal.goal_id, "lidar"))
+            goal = nxt if nxt is not None else goal
+        assert p.gave_up == "lidar"
+        assert p.on_status(NavStatus(t + 1.0, NavState.BLOCKED, 1.5, 0.0, 0)) is None
+        goal = p.on_status(NavStatus(t + p.retry_s, NavState.BLOCKED, 1.5, 0.0, 0))
+    assert goal is None  # out of retries: waits for the operator
+    assert p.mission(0.0).gave_up == "lidar"
+
+
 def test_no_room_inside_detours_outwards_and_a_pass_beyond_goals_reaches_them() -> None:
     p = planner(here=(0.6, 0.0))
     goal = p.set_plan([Waypoint(0.6, 0.1, 1), Waypoint(0.6, 0.2, 1), Waypoint(0.6, 3.0, 1)], 0.0)
@@ -158,6 +175,32 @@ def test_no_room_inside_detours_outwards_and_a_pass_beyond_goals_reaches_them() 
     assert nxt is not None
     assert nxt.theta == pytest.approx(3.0)
     assert p.mission(0.0).goals_reached == 2
+
+
+def test_blocked_stepping_out_past_half_way_it_passes_where_it_is() -> None:
+    """A chair inside the circle, a pillar outside it: the outward detour meets the pillar
+    part-way out; the gap there is enough to pass."""
+    p = planner(here=(1.5, 0.0))
+    goal = p.set_plan([Waypoint(1.5, 1.5, 1)], 0.0)
+    assert goal is not None
+    out = p.on_status(status(goal, NavState.BLOCKED, "lidar"))
+    assert out is not None
+    assert out.d == pytest.approx(1.9)
+    p.locate(1.72, 0.0, 0.0)  # 0.22 m out of 0.4: blocked by something outwards
+    passing = p.on_status(status(out, NavState.BLOCKED, "lidar"))
+    assert passing is not None
+    assert (passing.d, passing.theta, passing.direction) == pytest.approx((1.72, 0.8 / 1.5, 1))
+    assert p.mission(0.0).detours == 1
+    p.locate(1.55, 0.0, 0.0)
+    again = planner(here=(1.5, 0.0))
+    goal = again.set_plan([Waypoint(1.5, 1.5, 1)], 0.0)
+    assert goal is not None
+    out = again.on_status(status(goal, NavState.BLOCKED, "lidar"))
+    assert out is not None
+    again.locate(1.55, 0.0, 0.0)  # hardly out: the other side
+    inwards = again.on_status(status(out, NavState.BLOCKED, "lidar"))
+    assert inwards is not None
+    assert inwards.d == pytest.approx(1.1)
 
 
 def test_an_obstacle_seen_outwards_is_passed_on_the_inside_first() -> None:

@@ -25,8 +25,11 @@ obstacle's circle: an inner detour is stopped by the very obstacle it goes round
 ``circumvent_pass`` metres (of the goal's circle) the goal's way round; come back to the
 goal's radius. Blocked coming back, the obstacle reaches further along: pass on as far
 again, up to ``MAX_EXTENSIONS`` times; blocked passing, it is wider than the offset: step
-out by half the offset more, up to ``MAX_WIDENINGS`` times. Otherwise the other side is
-tried; if both fail, the planner gives up and waits for the operator. Waypoints the detour
+out by half the offset more, up to ``MAX_WIDENINGS`` times; blocked stepping out half-way
+or further (something else stands out there), pass where it is. Otherwise the other side
+is tried; if both fail, the planner gives up, and tries the goal again ``retry_s`` later (up
+to ``max_retries`` times: what blocked both sides may have been robots), else waits for the
+operator. Waypoints the detour
 went past count as reached. A WAITING robot (blind, or a robot ahead) is not blocked: no
 detour.
 
@@ -119,6 +122,11 @@ class Planner:
     current_id: int = 0
     issued: set[int] = field(default_factory=set)
     next_id: int = 1
+    retry_s: float = 30.0
+    """After giving up, try the goal again this much later..."""
+    max_retries: int = 4
+    """... this many times (a robot that blocked every way round may have moved on)."""
+    retries: int = 0
     depart_bearing: float | None = None
     """Where θ = 0 lies about the centre now (centre frame), from the frame tree."""
     here: tuple[float, float] | None = None
@@ -140,7 +148,7 @@ class Planner:
         """A new mission: start it."""
         self.plan, self.index = list(plan), 0
         self._reset_detour()
-        self.detours, self.gave_up = 0, ""
+        self.detours, self.gave_up, self.retries = 0, "", 0
         self.started, self.finished = now, None
         return self._issue(now)
 
@@ -150,7 +158,7 @@ class Planner:
         self.plan = [Waypoint(goal.d, wrap_angle(goal.theta + (bearing or 0.0)), goal.direction)]
         self.index = 0
         self._reset_detour()
-        self.detours, self.gave_up = 0, ""
+        self.detours, self.gave_up, self.retries = 0, "", 0
         self.started, self.finished = now, None
         self.current_id = goal.goal_id
 
@@ -192,7 +200,12 @@ class Planner:
         return self._issue(now)
 
     def on_status(self, status: NavStatus) -> NavGoal | None:
-        """The next goal to send, if this status ends the current one."""
+        """The next goal to send, if this status ends the current one (or it is time to
+        try again after giving up: what blocked every way round may have been a robot)."""
+        if self.retry_due(status.stamp):
+            self.retries += 1
+            self.gave_up, self.finished = "", None
+            return self._issue(status.stamp)
         if self.current_id == 0 or status.goal_id != self.current_id:
             return None
         if status.state is NavState.REACHED:
@@ -262,6 +275,13 @@ class Planner:
                 Waypoint(goal.d, phi_pass, 0),
             ]
             return self._detour_set(phi_pass, direction, status.stamp)
+        out_by = (d_here - self.base_d) * self.side
+        if leg == 3 and out_by >= self.offset / 2.0:
+            # Blocked stepping out, half-way or further: pass at this offset, not the whole.
+            self.d_off = d_here
+            phi_pass = wrap_angle(phi_here + direction * pass_angle)
+            self.detour = [Waypoint(d_here, phi_pass, direction), Waypoint(goal.d, phi_pass, 0)]
+            return self._detour_set(phi_pass, direction, status.stamp)
         wider = self.d_off + self.side * self.offset / 2.0
         if leg == 2 and self.widenings < MAX_WIDENINGS and wider > self.min_d:
             # Blocked passing: the obstacle is wider than the offset. Step further out.
@@ -303,6 +323,18 @@ class Planner:
         self.swept = direction * remaining_angle(self.block_phi, phi_pass, direction)
         return self._issue(now)
 
+    def retry_due(self, now: float) -> bool:
+        """Given up on an obstacle ``retry_s`` ago, with retries left."""
+        return (
+            bool(self.gave_up)
+            and self.gave_up != OPERATOR_STOP
+            and not self.gave_up.startswith("invalid goal")
+            and self.retries < self.max_retries
+            and self.finished is not None
+            and now - self.finished >= self.retry_s
+            and self.index < len(self.plan)
+        )
+
     def _give_up(self, reason: str, now: float) -> None:
         self.gave_up = reason or "blocked"
         self.finished = now
@@ -332,6 +364,7 @@ class Planner:
             self.d_off,
             self.extensions,
             self.widenings,
+            self.retries,
             self.detours,
             self.gave_up,
             self.started is None,
@@ -357,6 +390,7 @@ class Planner:
             "swept": self.swept,
             "extensions": self.extensions,
             "widenings": self.widenings,
+            "retries": self.retries,
             "detours": self.detours,
             "gave_up": self.gave_up,
             "started": wall_of(self.started),
@@ -403,11 +437,12 @@ class Planner:
         swept = _number(saved.get("swept"), "swept")
         extensions = int(_number(saved.get("extensions"), "extensions"))
         widenings = int(_number(saved.get("widenings"), "widenings"))
+        retries = int(_number(saved.get("retries"), "retries"))
         detours = int(_number(saved.get("detours"), "detours"))
         self.plan, self.index, self.detour = plan, index, detour
         self.side, self.tried, self.base_d = side, set(tried), base_d
         self.block_phi, self.d_off, self.swept = block_phi, d_off, swept
-        self.extensions, self.widenings = extensions, widenings
+        self.extensions, self.widenings, self.retries = extensions, widenings, retries
         self.detours, self.gave_up = detours, gave_up
         self.started, self.finished = started, finished
 
@@ -601,6 +636,8 @@ class PlannerPlugin(Plugin):
         if now_.completed and not before.completed:
             time_s = now_.time_s(now)
             ctx.log.info("mission completed", time_s=None if time_s is None else round(time_s, 1))
+        if before.gave_up and not now_.gave_up and now_.goals_total == before.goals_total:
+            ctx.log.info("trying again", after=before.gave_up, retry=self.planner.retries)
         if now_.gave_up and now_.gave_up != before.gave_up:
             if now_.gave_up == OPERATOR_STOP:
                 ctx.log.info("mission stopped", reached=now_.goals_reached)
