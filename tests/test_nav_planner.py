@@ -156,6 +156,14 @@ def test_having_given_up_it_tries_again_later_a_few_times() -> None:
         goal = p.on_status(NavStatus(t + p.retry_s, NavState.BLOCKED, 1.5, 0.0, 0))
     assert goal is None  # out of retries: waits for the operator
     assert p.mission(0.0).gave_up == "lidar"
+    again = planner()
+    goal = again.set_plan([Waypoint(1.5, 1.0, 1)], 0.0)
+    for _ in range(3):
+        assert goal is not None
+        goal = again.on_status(status(goal, NavState.BLOCKED, "lidar")) or goal
+    again.stop(1.0)  # the operator's stop ends the tries too
+    assert again.on_status(NavStatus(100.0, NavState.IDLE, 1.5, 0.0, 0)) is None
+    assert again.mission(100.0).gave_up == OPERATOR_STOP
 
 
 def test_no_room_inside_detours_outwards_and_a_pass_beyond_goals_reaches_them() -> None:
@@ -462,4 +470,4 @@ async def test_giving_up_is_one_line_and_a_stop_ends_it(
     assert gave_up[0]["log_level"] == "warning"
     last: MissionStatus | None = ctx.bus.latest(MISSION)
     assert last is not None
-    assert (last.detours, last.gave_up, last.completed) == (2, "lidar: 4", False)
+    assert (last.detours, last.gave_up, last.completed) == (2, OPERATOR_STOP, False)

@@ -140,10 +140,6 @@ class Planner:
         self.here = (d, phi)
         self.depart_bearing = depart_bearing
 
-    def place(self, d: float, theta: float, direction: int) -> Waypoint:
-        """The waypoint at (d, θ) from the depart point in use now."""
-        return Waypoint(d, wrap_angle(theta + (self.depart_bearing or 0.0)), direction)
-
     def set_plan(self, plan: list[Waypoint], now: float) -> NavGoal | None:
         """A new mission: start it."""
         self.plan, self.index = list(plan), 0
@@ -163,11 +159,13 @@ class Planner:
         self.current_id = goal.goal_id
 
     def stop(self, now: float) -> None:
-        """The operator's stop: the mission ends here, whatever was left of it."""
+        """The operator's stop: the mission ends here, whatever was left of it (and no
+        more tries after a give-up)."""
         self._reset_detour()
         self.current_id = 0
-        if self.plan and not self.completed and not self.gave_up:
-            self.gave_up, self.finished = OPERATOR_STOP, now
+        if self.plan and not self.completed:
+            self.gave_up = OPERATOR_STOP
+            self.finished = now if self.finished is None else self.finished
 
     def _reset_detour(self) -> None:
         self.detour, self.side, self.tried = [], 0, set()
