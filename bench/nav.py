@@ -1,6 +1,7 @@
 """Navigation bench: the real nav and safety plugins in a closed loop, noise on.
 
-    /work/venv/bin/python bench/nav.py [--circle-s 20] [--presses 20] [--sim-goals 20]
+    .venv/bin/python bench/nav.py [--circle-s 20] [--presses 20] [--blind 10] [--sim-goals 20]
+    .venv/bin/python bench/nav.py --sim RUN_DIR...    # score `robotd sim` runs from their truth
 
 What runs where (say so next to the figures):
 
@@ -47,7 +48,16 @@ from numba import njit
 from robotd.aio import cancel_and_wait
 from robotd.bus import Bus, Subscription
 from robotd.config import RobotConfig, parse_config
-from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
+from robotd.frames import (
+    BASE_LINK,
+    CENTER,
+    DEPART,
+    MAP,
+    FrameTree,
+    Pose2D,
+    depart_pose,
+    wrap_angle,
+)
 from robotd.messages import (
     BASE_CMD,
     BUMPER,
@@ -56,14 +66,17 @@ from robotd.messages import (
     NAV_GOAL,
     NAV_STATUS,
     ODOM,
+    POSE,
     SCAN,
     Bumper,
     BumperBits,
     Frames,
+    MissionStatus,
     NavGoal,
     NavState,
     NavStatus,
     Odometry,
+    PoseStamped,
     Scan,
     VelocityCommand,
     VelocitySource,
@@ -73,11 +86,14 @@ from robotd.nav.plugin import NavPlugin
 from robotd.nav.safety import SafetyPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext, get_logger
+from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.sources import BaseFeedback
+from robotd.sim.world import read_truth
 
 RADIUS = 1.5
 CENTER_IN_MAP = Pose2D(0.8, -0.4, 0.0)
 PACKET_S = 0.02
+SCAN_S = 0.1
 
 
 @dataclass
@@ -229,6 +245,7 @@ def frames_for(base_in_map: Pose2D, depart: Pose2D, stamp: float) -> Frames:
 
 
 def clear_scan(stamp: float) -> Scan:
+    """One clear revolution that began at ``stamp`` and took SCAN_S."""
     n = 360
     return Scan(
         stamp,
@@ -238,21 +255,36 @@ def clear_scan(stamp: float) -> Scan:
         np.full(n, 40, np.uint8),
         0.15,
         12.0,
-        0.1,
+        SCAN_S,
     )
 
 
-async def pose_source(bus: Bus, world: Unicycle, depart: Pose2D) -> None:
-    """SLAM + centre broadcaster stand-in: noisy FRAMES and a clear SCAN at 10 Hz."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time()
-    while True:
-        now = time.monotonic()
-        world.advance(now)
-        bus.publish(FRAMES, frames_for(world.observed_pose(), depart, now))
-        bus.publish(SCAN, clear_scan(now))
-        deadline += 0.1
-        await asyncio.sleep(max(0.0, deadline - loop.time()))
+@dataclass
+class Senses:
+    """SLAM + centre broadcaster + lidar stand-in: noisy POSE and FRAMES, and a clear SCAN
+    (stamped at the revolution's start, as the driver does) at 10 Hz; ``blind`` stops all
+    three, as an unplugged lidar does (SLAM's pose comes with the scans)."""
+
+    bus: Bus
+    world: Unicycle
+    depart: Pose2D
+    blind: bool = False
+    last_scan_end: float = 0.0
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time()
+        while True:
+            now = time.monotonic()
+            self.world.advance(now)
+            if not self.blind:
+                pose = self.world.observed_pose()
+                self.bus.publish(SCAN, clear_scan(now - SCAN_S))
+                self.bus.publish(POSE, PoseStamped(now - SCAN_S, pose))
+                self.bus.publish(FRAMES, frames_for(pose, self.depart, now))
+                self.last_scan_end = now
+            deadline += SCAN_S
+            await asyncio.sleep(max(0.0, deadline - loop.time()))
 
 
 @njit(cache=True, nogil=True)
@@ -343,6 +375,13 @@ def circle_obs(pose: Pose2D, depart: Pose2D) -> C.Observation:
     return C.observe(CENTER_IN_MAP.inverse() @ pose, depart)
 
 
+def far_goal(world: Unicycle, depart: Pose2D, d: float, goal_id: int) -> NavGoal:
+    """A goal 170° on counter-clockwise from where the robot truly is: not reached within
+    a measurement (≈ 4.5 m of arc), and never behind it."""
+    theta = wrap_angle(circle_obs(world.pose, depart).theta + math.radians(170.0))
+    return NavGoal(time.monotonic(), d, theta, None, 1, goal_id)
+
+
 async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     bus = Bus()
     threads = concurrent.futures.ThreadPoolExecutor(max_workers=3)
@@ -359,6 +398,7 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
     else:
         link = KinematicBase(world)
     rec = link.rec
+    senses = Senses(bus, world, depart)
     commands = bus.subscribe(CMD_VEL, "queue", maxsize=100_000, name="bench.cmd_vel")
     statuses = bus.subscribe(NAV_STATUS, "queue", maxsize=100_000, name="bench.status")
     load = Load()
@@ -367,14 +407,12 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
         asyncio.create_task(SafetyPlugin(robot).run(ctx("safety")), name="bench.safety"),
         asyncio.create_task(NavPlugin(robot).run(ctx("nav")), name="bench.nav"),
         asyncio.create_task(link.run(ctx("base")), name="bench.base"),
-        asyncio.create_task(pose_source(bus, world, depart), name="bench.pose"),
+        asyncio.create_task(senses.run(), name="bench.senses"),
     ]
     loop = asyncio.get_running_loop()
     try:
         await statuses.get()
         goal_id = 1
-        # Far along the circle, counter-clockwise: never reached during the measurement.
-        bus.publish(NAV_GOAL, NavGoal(time.monotonic(), RADIUS, math.radians(-5), None, 1, goal_id))
         results: dict[str, tuple[list[float], list[float]]] = {}
         phases: list[tuple[str, Any]] = [
             ("no load", None),
@@ -391,6 +429,8 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
                 if slam_load is not None:
                     slam_load.stop.clear()
                 load_future = loop.run_in_executor(threads, work)
+            goal_id += 1
+            bus.publish(NAV_GOAL, far_goal(world, depart, RADIUS, goal_id))
             while commands.get_nowait() is not None:
                 pass
             t0 = time.monotonic()
@@ -444,15 +484,15 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             )
         print(f"θ goals on the bus: max |error| {max(errors):.2f}° over {len(errors)} goals")
 
+        goal_id = await bench_blind(bus, senses, rec, statuses, goal_id, args.blind)
+
         # Bumper presses while driving along the circle, with the load running.
         load.stop.clear()
         load_future = loop.run_in_executor(threads, load.run)
         rng = np.random.default_rng(7)
         for _ in range(args.presses):
             goal_id += 1
-            bus.publish(
-                NAV_GOAL, NavGoal(time.monotonic(), 1.8, math.radians(-170), None, 1, goal_id)
-            )
+            bus.publish(NAV_GOAL, far_goal(world, depart, 1.8, goal_id))
             await asyncio.sleep(0.3 + 0.3 * float(rng.random()))
             link.press(BumperBits.CENTRE)
             async with asyncio.timeout(10):
@@ -473,6 +513,66 @@ async def bench_bus(robot: RobotConfig, args: argparse.Namespace) -> None:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         threads.shutdown(wait=True)
+
+
+async def bench_blind(
+    bus: Bus,
+    senses: Senses,
+    rec: Recorder,
+    statuses: Subscription[NavStatus],
+    goal_id: int,
+    trials: int,
+) -> int:
+    """The lidar goes silent (SLAM's pose stops with it) and comes back, while the robot
+    drives along its circle and while it turns in place (the start of a radius change):
+    time from the last revolution's end until the base is still, what it travelled and
+    turned meanwhile, and time from the first revolution back until it moves again."""
+    for doing in ("along the circle", "turning in place"):
+        still_s, dist_m, turn_deg, again_s = [], [], [], []
+        for k in range(trials):
+            goal_id += 1
+            if doing == "along the circle":
+                bus.publish(NAV_GOAL, far_goal(senses.world, senses.depart, RADIUS, goal_id))
+                async with asyncio.timeout(30):
+                    await wait_status(statuses, goal_id, lambda s: s.reason == "circle")
+                await asyncio.sleep(1.0)
+            else:  # a radius change begins with a quarter turn at the controller's rate
+                d = RADIUS - 0.3 if k % 2 else RADIUS + 0.3
+                bus.publish(NAV_GOAL, far_goal(senses.world, senses.depart, d, goal_id))
+                async with asyncio.timeout(30):
+                    await wait_status(statuses, goal_id, lambda s: s.reason == "radius")
+                await asyncio.sleep(0.15)
+            senses.blind = True
+            await asyncio.sleep(SCAN_S)  # the revolution under way when it went silent
+            silent = senses.last_scan_end
+            await asyncio.sleep(3.0)
+            window = [(t, p) for t, p in rec.samples if t >= silent]
+            start, end = window[0][1], window[-1][1]
+            still_at = window[-1][0]
+            for (t, a), (_, b) in zip(reversed(window[:-1]), reversed(window[1:]), strict=True):
+                if not a.is_close(b, 1e-9):
+                    break
+                still_at = t
+            still_s.append(still_at - silent)
+            dist_m.append(math.hypot(end.x - start.x, end.y - start.y))
+            turn_deg.append(abs(math.degrees(wrap_angle(end.theta - start.theta))))
+            while statuses.get_nowait() is not None:  # what came before the lidar is back
+                pass
+            senses.blind = False
+            back = time.monotonic()
+            async with asyncio.timeout(30):
+                await wait_status(statuses, goal_id, lambda s: s.state is NavState.MOVING)
+            await asyncio.sleep(0.5)
+            moved = next(t for t, p in rec.samples if t >= back and not p.is_close(end, 1e-6))
+            again_s.append(moved - back)
+        print(f"== blind lidar {trials} times, {doing} (kinematic base: no ramp) ==")
+        print(
+            f"still after the last revolution: {stats_ms(still_s)}; travelled median "
+            f"{np.median(dist_m) * 100:.1f} cm max {max(dist_m) * 100:.1f} cm; turned median "
+            f"{np.median(turn_deg):.2f}° max {max(turn_deg):.2f}°"
+        )
+        print(f"moving again after the first revolution back: {stats_ms(again_s)}")
+    return goal_id
 
 
 def bench_sim_goals(robot: RobotConfig, n: int) -> None:
@@ -505,6 +605,55 @@ def bench_sim_goals(robot: RobotConfig, n: int) -> None:
     )
 
 
+def mission_of(state_dir: Path) -> MissionStatus | None:
+    """A robot's last recorded mission state, None if it recorded none."""
+    last = None
+    paths = sorted((state_dir / "recordings").glob("*.mcap"))
+    with contextlib.suppress(RecordingError):
+        for item in read_messages(paths, {"mission"}):
+            if isinstance(item.msg, MissionStatus):
+                last = item.msg
+    return last
+
+
+def report_sim(runs: list[Path]) -> None:
+    """Score `robotd sim` runs from their ground truth (truth.jsonl) and recordings: per
+    robot the angle it truly went round the scene centre (net, and the most it was ever
+    past its start), collisions, and the mission it recorded."""
+    print("run | robot | went round | most past start | collisions | mission")
+    totals = {"robots": 0, "completed": 0, "collisions": 0}
+    for run in runs:
+        truth = read_truth(run / "truth.jsonl")
+        cx, cy = truth.header["center"]  # type: ignore[misc]
+        names = [r["name"] for r in truth.header["robots"]]  # type: ignore[attr-defined]
+        for i, name in enumerate(names):
+            bearing = np.unwrap(np.arctan2(truth.poses[:, i, 1] - cy, truth.poses[:, i, 0] - cx))
+            went = np.degrees(bearing - bearing[0])
+            hits = sum(1 for c in truth.collisions if c["robot"] == name)
+            mission = mission_of(run / name / "state")
+            if mission is None:
+                said = "none recorded"
+            else:
+                t = mission.time_s(mission.stamp)
+                said = (
+                    f"{mission.goals_reached}/{mission.goals_total} goals, "
+                    f"{mission.detours} detours, "
+                    + ("completed" if mission.completed else f"not completed {mission.gave_up!r}")
+                    + (f" in {t:.0f} s" if t is not None and mission.completed else "")
+                )
+            totals["robots"] += 1
+            totals["completed"] += bool(mission and mission.completed)
+            totals["collisions"] += hits
+            print(
+                f"{run.name} | {name} | {went[-1]:+.1f}° | {max(0.0, went.max() - 360.0):.1f}° "
+                f"| {hits} | {said}"
+            )
+    print(
+        f"{totals['completed']}/{totals['robots']} missions completed, "
+        f"{totals['collisions']} collisions, over {len(runs)} runs"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--circle-s", type=float, default=20.0, help="seconds per load phase")
@@ -516,6 +665,7 @@ def main() -> None:
         help="CARMEN log the real-SLAM load phase loops over (phase skipped if absent)",
     )
     parser.add_argument("--presses", type=int, default=20)
+    parser.add_argument("--blind", type=int, default=10, help="lidar silences to measure")
     parser.add_argument("--sim-goals", type=int, default=20)
     parser.add_argument(
         "--base",
@@ -523,7 +673,16 @@ def main() -> None:
         default="kinematic",
         help="emulated: the Kobuki emulator on a pty + the driver (needs the drivers branch)",
     )
+    parser.add_argument(
+        "--sim",
+        type=Path,
+        nargs="+",
+        help="only score these `robotd sim` output folders (truth and recordings)",
+    )
     args = parser.parse_args()
+    if args.sim:
+        report_sim(args.sim)
+        return
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     robot = parse_config({"name": "bench", "state_dir": "/tmp/robotd-bench"}, "<bench>", {})
     bench_sim_goals(robot, args.sim_goals)

@@ -8,13 +8,12 @@ import math
 import os
 import subprocess
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from robotd.messages import MergeResult, NavState, NavStatus, PlanProgress
+from robotd.messages import MergeResult, MissionStatus, NavState, NavStatus
 from robotd.sim.report import Recording, merge_stats, mission_stats, render_markdown
 from robotd.sim.suite import Case, case_row, render_table
 from robotd.sim.world import Truth
@@ -71,52 +70,32 @@ def status(t: float, state: NavState, goal: int) -> NavStatus:
     return NavStatus(t, state, 1.5, 0.0, goal)
 
 
-def test_mission_from_the_planner_progress_and_blocked_episodes() -> None:
+def test_mission_from_the_planners_last_mission_state() -> None:
     rec = Recording()
-    rec.plans = [PlanProgress(10.0 + k, k, 8) for k in range(9)]
-    rec.blocked = 2
-    done = mission_stats(rec, since=5.0, goals_planned=8)
-    assert done == {
+    rec.missions = [
+        MissionStatus(10.0 + k, k, 8, detours=k // 4, started=9.0) for k in range(8)
+    ] + [MissionStatus(22.0, 8, 8, detours=2, completed=True, started=9.0, finished=22.0)]
+    assert mission_stats(rec, goals_planned=8) == {
         "completed": True,
         "goals_reached": 8,
         "goals_total": 8,
         "detours": 2,
         "time_s": pytest.approx(13.0),
         "gave_up": None,
-        "source": "plan",
     }
-    rec.plans = [PlanProgress(10.0, 0, 8), PlanProgress(20.0, 3, 8, "blocked both ways")]
-    stuck = mission_stats(rec, since=5.0, goals_planned=8)
-    assert (stuck["completed"], stuck["goals_reached"], stuck["time_s"]) == (False, 3, None)
+    rec.missions = [MissionStatus(20.0, 3, 8, 1, gave_up="blocked both ways", started=9.0)]
+    stuck = mission_stats(rec, goals_planned=8)
+    assert (stuck["completed"], stuck["goals_reached"], stuck["time_s"]) == (False, 3, 11.0)
     assert stuck["gave_up"] == "blocked both ways"
+    rec.missions = [MissionStatus(20.0, 3, 8, started=9.0)]  # still under way: no time yet
+    assert mission_stats(rec, goals_planned=8)["time_s"] is None
     # Nothing recorded: the goals the config plans, none reached.
-    nothing = mission_stats(Recording(), since=5.0, goals_planned=8)
+    nothing = mission_stats(Recording(), goals_planned=8)
     assert (nothing["completed"], nothing["goals_reached"], nothing["goals_total"]) == (
         False,
         0,
         8,
     )
-
-
-@dataclass(frozen=True)
-class FutureMission:
-    """What branch nav's message on topic "mission" may carry; read by field name."""
-
-    stamp: float
-    completed: bool
-    goals_reached: int
-    goals_total: int
-    detours: int
-
-
-def test_mission_topic_takes_precedence_and_unknown_fields_are_left_alone() -> None:
-    rec = Recording()
-    rec.plans = [PlanProgress(10.0, 2, 8)]
-    rec.missions = [FutureMission(30.0, True, 8, 8, 1)]
-    got = mission_stats(rec, since=5.0, goals_planned=8)
-    assert (got["completed"], got["goals_reached"], got["detours"]) == (True, 8, 1)
-    assert got["time_s"] == pytest.approx(25.0)
-    assert got["source"] == "mission"
 
 
 def sample_report(completed: bool, wrong: int) -> dict[str, object]:

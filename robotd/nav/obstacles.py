@@ -168,11 +168,16 @@ def map_blocked(
     return False
 
 
-def sector_count(scan: Scan, heading: float, sector: float, max_range: float) -> int:
+def sector_mask(scan: Scan, heading: float, sector: float, max_range: float) -> BoolArray:
     """Valid returns closer than ``max_range`` within ±sector/2 of ``heading`` (base_link)."""
     off = np.abs((scan.angles - heading + math.pi) % (2.0 * math.pi) - math.pi)
-    close = scan.valid & (scan.ranges < max_range) & (off <= sector / 2.0)
-    return int(np.count_nonzero(close))
+    close: BoolArray = scan.valid & (scan.ranges < max_range) & (off <= sector / 2.0)
+    return close
+
+
+def sector_count(scan: Scan, heading: float, sector: float, max_range: float) -> int:
+    """How many returns :func:`sector_mask` keeps."""
+    return int(np.count_nonzero(sector_mask(scan, heading, sector, max_range)))
 
 
 def lidar_blocked(scan: Scan, direction: float, cfg: GuardsConfig) -> int:
@@ -187,3 +192,34 @@ def lidar_blocked(scan: Scan, direction: float, cfg: GuardsConfig) -> int:
     flank = sector_count(scan, heading, math.radians(cfg.flank_deg), cfg.flank_range)
     n = max(ahead, flank)
     return n if n >= cfg.sector_min_points else 0
+
+
+def blocking_points(scan: Scan, direction: float, cfg: GuardsConfig) -> npt.NDArray[np.float64]:
+    """The returns either sector of :func:`lidar_blocked` counts, as (N, 2) base_link points:
+    what the guard saw, for telling a known robot from an obstacle."""
+    if direction == 0.0:
+        return np.zeros((0, 2))
+    heading = 0.0 if direction > 0.0 else math.pi
+    mask = sector_mask(scan, heading, math.radians(cfg.sector_deg), cfg.sector_range)
+    mask |= sector_mask(scan, heading, math.radians(cfg.flank_deg), cfg.flank_range)
+    a, r = scan.angles[mask], scan.ranges[mask]
+    return np.column_stack((r * np.cos(a), r * np.sin(a)))
+
+
+SIDE_MIN = 0.1
+"""Metres the returns must lie off the robot's own circle, on average, to name a side."""
+
+
+def obstacle_side(points: npt.NDArray[np.float64], x: float, y: float) -> int:
+    """Which side of the robot at (x, y) the returns ``points`` lie on, all in the centre
+    frame: +1 outwards, −1 towards the centre, 0 about on its circle (straight ahead).
+    Measured along the radius through the robot, so a return straight ahead on the tangent
+    counts as on the circle."""
+    d = math.hypot(x, y)
+    if len(points) == 0 or d < 1e-9:
+        return 0
+    radial = ((points[:, 0] - x) * x + (points[:, 1] - y) * y) / d
+    offset = float(np.mean(radial))
+    if abs(offset) < SIDE_MIN:
+        return 0
+    return 1 if offset > 0.0 else -1

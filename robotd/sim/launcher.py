@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robotd.config import DEFAULT_PIPELINE, RecordConfig
+from robotd.config import DEFAULT_PIPELINE
 from robotd.sim.report import read_proc_usage
 
 DEFAULT_WORLD = "chair_and_box"
@@ -114,7 +114,6 @@ def robot_config(
             "ymax": 6.0,
         },
         "nav": {"circle_steps": CIRCLE_STEPS},
-        "record": {"topics": [*RecordConfig().topics, "plan"]},  # the report's mission state
         "net": {
             "listen_host": "127.0.0.1",
             "listen_port": run.port,
@@ -418,8 +417,8 @@ async def monitor(
 
 
 def circle_done(run: RobotRun) -> bool:
-    planner = run.status.get("planner") or {}
-    return bool(planner.get("done"))
+    mission = run.status.get("mission") or {}
+    return bool(mission.get("completed"))
 
 
 async def stop_daemons(runs: list[RobotRun], progress: Progress) -> None:

@@ -30,11 +30,11 @@ from robotd.config import ConfigError, load_config
 from robotd.frames import wrap_angle
 from robotd.messages import (
     MergeResult,
+    MissionStatus,
     NavState,
     NavStatus,
     OccupancyGrid,
     PeerState,
-    PlanProgress,
     PoseStamped,
     SceneCenter,
 )
@@ -52,7 +52,6 @@ FloatArray = npt.NDArray[np.float64]
 MERGE_TOL_DEG = 2.0
 RUN_FILE = "run.json"
 """What the launcher measured live, beside truth.jsonl (module docstring)."""
-MISSION_FIELDS = ("completed", "goals_reached", "goals_total", "detours", "time_s")
 
 # Table 3.1 of the report: accepted matches, false positives, % false validation, time to
 # first match (s; None where the report has "n.A.").
@@ -79,11 +78,8 @@ class Recording:
     last_map: OccupancyGrid | None = None
     center: SceneCenter | None = None
     peers: dict[str, PeerState] = field(default_factory=dict)
-    plans: list[PlanProgress] = field(default_factory=list)
-    blocked: int = 0
-    """Times navigation went BLOCKED: each one starts a detour (or the planner gives up)."""
-    missions: list[Any] = field(default_factory=list)
-    """Messages on the "mission" topic (the planner's mission state), whatever their type."""
+    missions: list[MissionStatus] = field(default_factory=list)
+    """The planner's mission state, as it changed."""
     error: str = ""
     recovered: list[str] = field(default_factory=list)
     """What was recovered from files the daemon did not close (killed while recording)."""
@@ -96,22 +92,16 @@ def read_recording(state_dir: Path) -> Recording:
     if not paths:
         rec.error = f"no recording under {state_dir / 'recordings'}"
         return rec
-    nav_state: NavState | None = None
-    topics = {"pose", "merge", "map", "center", "peer_state", "nav_status", "plan", "mission"}
+    topics = {"pose", "merge", "map", "center", "peer_state", "nav_status", "mission"}
     stream = read_messages(paths, topics)
     try:
         for item in stream:
             msg = item.msg
-            if item.topic == "mission":
+            if isinstance(msg, MissionStatus):
                 rec.missions.append(msg)
             elif isinstance(msg, NavStatus):
                 if rec.moving_since is None and msg.state is NavState.MOVING:
                     rec.moving_since = msg.stamp
-                if msg.state is NavState.BLOCKED and nav_state is not NavState.BLOCKED:
-                    rec.blocked += 1
-                nav_state = msg.state
-            elif isinstance(msg, PlanProgress):
-                rec.plans.append(msg)
             elif isinstance(msg, PoseStamped):
                 rec.poses.append(msg)
             elif isinstance(msg, MergeResult):
@@ -230,36 +220,32 @@ def read_proc_usage(pid: int) -> tuple[float, float] | None:
     return cpu, rss_mb
 
 
-def mission_stats(rec: Recording, since: float, goals_planned: int | None) -> dict[str, Any]:
-    """Per robot ``{completed, goals_reached, goals_total, detours, time_s}``.
+def mission_stats(rec: Recording, goals_planned: int | None) -> dict[str, Any]:
+    """Per robot ``{completed, goals_reached, goals_total, detours, time_s, gave_up}``.
 
-    From the last message on the "mission" topic where it has these fields; the rest is
-    derived from the planner's progress ("plan") and navigation's BLOCKED episodes (each one
-    a detour or a give-up), with the goals the robot's config plans when nothing says more.
-    ``time_s`` counts from the start of motion to the plan's completion.
+    From the planner's last message on the "mission" topic (``MissionStatus``); ``time_s``
+    runs from the mission's start to its end, None while it has not ended. With nothing
+    recorded, the goals the robot's config plans and none reached.
     """
-    plan = rec.plans[-1] if rec.plans else None
-    done_at = next((p.stamp for p in rec.plans if p.done), None)
-    derived: dict[str, Any] = {
-        "completed": plan.done if plan is not None else False,
-        "goals_reached": plan.reached if plan is not None else 0,
-        "goals_total": plan.total if plan is not None and plan.total else goals_planned,
-        "detours": rec.blocked,
-        "time_s": None if done_at is None else done_at - since,
-        "gave_up": plan.gave_up if plan is not None and plan.gave_up else None,
-        "source": "plan" if plan is not None else "none",
+    last = rec.missions[-1] if rec.missions else None
+    if last is None:
+        return {
+            "completed": False,
+            "goals_reached": 0,
+            "goals_total": goals_planned,
+            "detours": 0,
+            "time_s": None,
+            "gave_up": None,
+        }
+    ended = last.completed or bool(last.gave_up)
+    return {
+        "completed": last.completed,
+        "goals_reached": last.goals_reached,
+        "goals_total": last.goals_total or goals_planned,
+        "detours": last.detours,
+        "time_s": last.time_s(last.stamp) if ended else None,
+        "gave_up": last.gave_up or None,
     }
-    if rec.missions:
-        last = rec.missions[-1]
-        for key in (*MISSION_FIELDS, "gave_up"):
-            value = getattr(last, key, None)
-            if value is not None:
-                derived[key] = value
-        derived["source"] = "mission"
-    if derived["completed"] and derived["time_s"] is None and rec.missions:
-        stamp = getattr(rec.missions[-1], "stamp", None)
-        derived["time_s"] = None if stamp is None else stamp - since
-    return derived
 
 
 def planned_goals(config_path: Path) -> int | None:
@@ -355,7 +341,7 @@ def score_run(out: Path) -> dict[str, Any]:
             "recording_recovered": rec.recovered,
             "slam": slam_errors(truth, index, rec.poses),
             "moving_since_s": None if rec.moving_since is None else rec.moving_since - start,
-            "mission": mission_stats(rec, start, planned_goals(directory / "robotd.yaml")),
+            "mission": mission_stats(rec, planned_goals(directory / "robotd.yaml")),
             "merge": merge_stats(truth, index, names, rec.merges, rec.moving_since or start),
             "collisions": sum(1 for c in truth.collisions if c.get("robot") == name),
             "cpu_percent": 100.0 * cpu_s / wall_s if wall_s and cpu_s is not None else None,
