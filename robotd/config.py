@@ -247,7 +247,8 @@ class MergeConfig(Section):
     n_min: int = Field(100, ge=0)
     """Whole-map agr + dis cells every pair must have."""
     flip_min: int = Field(8, ge=0)
-    """Symmetry-breaking votes (cells) by which a hypothesis must beat each 180° flip."""
+    """Symmetry-breaking votes (cells) by which a hypothesis must beat every symmetric
+    rival: each map turned by 180°, or by any angle of a symmetry the maps show."""
     pair_dissent: int = Field(2, ge=1)
     """Votes against its own relative angle that make any one pair refuse a hypothesis."""
     sum_margin: float = Field(0.05, ge=0.0)
@@ -255,7 +256,10 @@ class MergeConfig(Section):
     vote_cells: int = Field(2, ge=0)
     """Tolerance of a symmetry-breaking vote, cells."""
     mirror_cells: int = Field(3, ge=0)
-    """Tolerance of the mirror test that finds symmetry-breaking cells, cells."""
+    """Tolerance of the symmetry test that finds symmetry-breaking cells, cells."""
+    symmetry_min: float = Field(0.65, ge=0.0, le=1.0)
+    """Fraction of a map's occupied cells that a rotation by 360°/n must leave on occupied
+    cells for the scene to count as n-fold symmetric (180° is always checked)."""
     coarse_step_deg: float = Field(1.0, gt=0.0)
     fine_step_deg: float = Field(0.1, gt=0.0)
     fine_span_deg: float = Field(1.0, gt=0.0)

@@ -13,8 +13,8 @@ from robotd.config import MergeConfig
 from robotd.merge import hough
 from robotd.merge.evidence import (
     Evidence,
-    flip_margin,
-    flip_margin_py,
+    rival_margin,
+    rival_margin_py,
     tolerance_marks,
     tolerance_marks_py,
 )
@@ -165,19 +165,25 @@ def test_symmetric_room_without_objects_is_rejected(n: int) -> None:
     assert "180" in out.reason
 
 
-def test_flip_margin_at_own_shifts_is_antisymmetric() -> None:
-    a, b = (Evidence.of(m, Prepared.of(m, 5.7).occ, 2, 3) for m in maps(True, 2))
+def evidence(m: GridMap) -> Evidence:
+    return Evidence(m, Prepared.of(m, 5.7).occ, 2, 3)
+
+
+@pytest.mark.parametrize("rival_deg", [180.0, 90.0, -120.0])
+def test_rival_margin_at_own_shifts_is_antisymmetric(rival_deg: float) -> None:
+    a, b = (evidence(m) for m in maps(True, 2))
     th, t, f = math.radians(truth(1)), (0.05, -0.05), (-0.1, 0.0)
-    margin, votes = flip_margin(a, b, th, t, f)
+    rival = th + math.radians(rival_deg)
+    margin, votes = rival_margin(a, b, th, t, rival, f)
     assert votes > 0
-    assert flip_margin(a, b, th + math.pi, f, t) == (-margin, votes)
+    assert rival_margin(a, b, rival, f, th, t) == (-margin, votes)
 
 
 def test_flip_evidence_favours_truth_only_with_objects() -> None:
     for objects, expect_positive in ((True, True), (False, False)):
-        ms = maps(objects, 2)
-        ev = [Evidence.of(m, Prepared.of(m, 5.7).occ, 2, 3) for m in ms]
-        margin, _ = flip_margin(ev[0], ev[1], math.radians(truth(1)))
+        a, b = (evidence(m) for m in maps(objects, 2))
+        th = math.radians(truth(1))
+        margin, _ = rival_margin(a, b, th, (0.0, 0.0), th + math.pi, (0.0, 0.0))
         assert (margin >= 8) == expect_positive, margin
 
 
@@ -247,18 +253,20 @@ def test_superposition_kernel_matches_canvas_reference() -> None:
 @settings(max_examples=15, deadline=None)
 @given(
     theta=st.floats(-math.pi, math.pi),
+    phi=st.sampled_from([180.0, 90.0, 120.0, -72.0]),
     tx=st.floats(-0.1, 0.1),
     ty=st.floats(-0.1, 0.1),
     fx=st.floats(-0.1, 0.1),
     fy=st.floats(-0.1, 0.1),
 )
-def test_flip_margin_kernel_matches_reference(
-    theta: float, tx: float, ty: float, fx: float, fy: float
+def test_rival_margin_kernel_matches_reference(
+    theta: float, phi: float, tx: float, ty: float, fx: float, fy: float
 ) -> None:
     a, b = maps(True, 2)
-    ev = [Evidence.of(m, Prepared.of(m, 5.7).occ, 2, 3) for m in (a, b)]
-    got = flip_margin(ev[0], ev[1], theta, (tx, ty), (fx, fy))
-    ref = flip_margin_py(a, b, theta, (tx, ty), (fx, fy), 2, 3)
+    ev = [evidence(m) for m in (a, b)]
+    rival = theta + math.radians(phi)
+    got = rival_margin(ev[0], ev[1], theta, (tx, ty), rival, (fx, fy))
+    ref = rival_margin_py(a, b, theta, (tx, ty), rival, (fx, fy), 2, 3)
     # float32 cell offsets in the kernel: a point on a cell border may fall either way
     assert abs(got[0] - ref[0]) <= 3
     assert abs(got[1] - ref[1]) <= 3

@@ -1,20 +1,25 @@
-"""Symmetry-breaking evidence: does a hypothesis beat its own 180° flip? (§3.3.3)
+"""Symmetry-breaking evidence: does a hypothesis beat its symmetric rivals? (§3.3.3)
 
-In a scene symmetric about the centre (the two-pillar room) θ and θ + 180° explain the
-walls and pillars equally well, and the flip often scores *higher* on ω̃ because it brings
-the two robots' viewpoints closer together. Only cells that break the symmetry can decide.
-A map's own evidence tells which those are: an occupied cell whose mirror image about the
-centre the same map saw as free (with a tolerance of a few cells for centre error) is
-part of an asymmetric object. For each such cell of either map we look at the other map
-under θ and under θ + 180° (the mirror point) and vote: occupied nearby supports, free all
-around contradicts. The margin (support - contradiction) under θ minus that under the flip
-is counted in cells.
+In a scene symmetric about the centre (the two-pillar room, a square room with four
+pillars, ...) θ and θ + φ explain the walls and pillars equally well for every symmetry
+angle φ, and a rival often scores *higher* on ω̃ because it brings the two robots'
+viewpoints closer together. Only cells that break the symmetry can decide.
+
+Which symmetries a scene has is read off the maps: an occupied cell whose image under a
+rotation by φ about the centre lands near an occupied cell of the same map (within a
+tolerance of a few cells for the centre error) is symmetric under φ, one whose image the
+map saw as free all around breaks it. The rotations under which most cells are symmetric
+(:func:`symmetry_order`) make the scene's cyclic group; 180° is always in it.
+
+A map's breaking cells for φ then vote between a hypothesis and its rival θ + φ: each is
+looked up in the other map under both, occupied nearby supports, free all around
+contradicts. The margin (support - contradiction) under θ minus that under the rival is
+counted in cells, each hypothesis at its own best shift.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -105,28 +110,49 @@ def _mark_at(marks: UInt8Array, cx: float, cy: float, inv_res: float, x: float, 
 
 
 @njit(cache=True, nogil=True)
-def breaking_mask(
-    pts: Points, codes: UInt8Array, cx: float, cy: float, inv_res: float, r: int
-) -> BoolArray:
-    """Occupied cells (centre-relative ``pts``) whose mirror about the centre is CLEAR at
-    tolerance r: every cell of the (2r+1)² window about the mirror point free (outside the
-    map is not free). Looked up at the few mirror points rather than marked map-wide."""
+def rotation_images(
+    pts: Points,
+    codes: UInt8Array,
+    cx: float,
+    cy: float,
+    inv_res: float,
+    r: int,
+    c: float,
+    s: float,
+    stride: int,
+    near_too: bool,
+) -> UInt8Array:
+    """NEAR or CLEAR bit of the (2r+1)² window about the image R(φ) p of every
+    ``stride``-th occupied cell p (centre-relative ``pts``) in the same map: NEAR if an
+    occupied cell is in it, CLEAR if all of it is free (a window leaving the map is
+    neither). Without ``near_too`` only CLEAR is looked for, and a window's scan stops at
+    its first cell that is not free. Looked up at the few images rather than marked
+    map-wide."""
     h, w = codes.shape
-    out = np.zeros(pts.shape[0], np.bool_)
-    for k in range(pts.shape[0]):
-        col = math.floor(cx - pts[k, 0] * inv_res)
-        row = math.floor(cy - pts[k, 1] * inv_res)
+    out = np.zeros((pts.shape[0] + stride - 1) // stride, np.uint8)
+    for n in range(out.shape[0]):
+        k = n * stride
+        x = c * pts[k, 0] - s * pts[k, 1]
+        y = s * pts[k, 0] + c * pts[k, 1]
+        col = math.floor(cx + x * inv_res)
+        row = math.floor(cy + y * inv_res)
         if row < r or col < r or row + r >= h or col + r >= w:
             continue
+        near = False
         clear = True
         for i in range(row - r, row + r + 1):
             for j in range(col - r, col + r + 1):
-                if codes[i, j] != FREE:
-                    clear = False
+                v = codes[i, j]
+                if v == OCC:
+                    near = True
                     break
-            if not clear:
+                if v != FREE:
+                    clear = False
+                    if not near_too:
+                        break
+            if near or not (clear or near_too):
                 break
-        out[k] = clear
+        out[n] = NEAR if near else (CLEAR if clear else 0)
     return out
 
 
@@ -137,24 +163,23 @@ def _votes(
     cx: float,
     cy: float,
     inv_res: float,
-    c: float,
-    s: float,
-    tx: float,
-    ty: float,
-    mx: float,
-    my: float,
+    c0: float,
+    s0: float,
+    t0x: float,
+    t0y: float,
+    c1: float,
+    s1: float,
+    t1x: float,
+    t1y: float,
 ) -> tuple[int, int]:
-    """Σ vote(θ) - vote(θ+π) over ``pts`` rotated by (c, s), shifted by t; and the votes cast.
-
-    The point under the flipped hypothesis is the mirror -p of the point p plus (mx, my).
-    """
+    """Σ vote(T0 p) - vote(T1 p) over ``pts`` for two rigid transforms p -> R p + t of
+    them into the map of ``marks``, and the votes cast."""
     margin = 0
     cast = 0
     for k in range(pts.shape[0]):
-        x = c * pts[k, 0] - s * pts[k, 1] + tx
-        y = s * pts[k, 0] + c * pts[k, 1] + ty
-        m0 = _mark_at(marks, cx, cy, inv_res, x, y)
-        m1 = _mark_at(marks, cx, cy, inv_res, mx - x, my - y)
+        px, py = pts[k, 0], pts[k, 1]
+        m0 = _mark_at(marks, cx, cy, inv_res, c0 * px - s0 * py + t0x, s0 * px + c0 * py + t0y)
+        m1 = _mark_at(marks, cx, cy, inv_res, c1 * px - s1 * py + t1x, s1 * px + c1 * py + t1y)
         v0 = (1 if m0 & NEAR else 0) - (1 if m0 & CLEAR else 0)
         v1 = (1 if m1 & NEAR else 0) - (1 if m1 & CLEAR else 0)
         margin += v0 - v1
@@ -164,7 +189,7 @@ def _votes(
 
 
 @njit(cache=True, nogil=True)
-def flip_margin_kernel(
+def rival_margin_kernel(
     pa: FloatArray,
     marks_a: UInt8Array,
     ca_x: float,
@@ -175,103 +200,173 @@ def flip_margin_kernel(
     cb_x: float,
     cb_y: float,
     inv_res_b: float,
-    c: float,
-    s: float,
-    tx: float,
-    ty: float,
-    fx: float,
-    fy: float,
+    theta0: float,
+    t0x: float,
+    t0y: float,
+    theta1: float,
+    t1x: float,
+    t1y: float,
 ) -> tuple[int, int]:
-    """Margin of (θ, t) over (θ + π, f) from both maps' symmetry-breaking cells, and votes cast.
+    """Margin of (θ0, t0) over (θ1, t1) from A's and B's breaking cells, and votes cast.
 
-    B's cells go into A by p = R(θ) q + t, A's into B by the inverse q = R(-θ)(p - t).
-    Under (θ + π, f) the first become -p + t + f, the second -q - R(-θ)(t - f).
+    B's cells go into A by p = R(θ) q + t, A's into B by the inverse q = R(-θ) p - R(-θ) t.
     """
-    itx = -(c * tx + s * ty)
-    ity = -(-s * tx + c * ty)
-    dx, dy = tx - fx, ty - fy
-    amx = -(c * dx + s * dy)
-    amy = -(-s * dx + c * dy)
-    ma, na = _votes(pa, marks_b, cb_x, cb_y, inv_res_b, c, -s, itx, ity, amx, amy)
-    mb, nb = _votes(pb, marks_a, ca_x, ca_y, inv_res_a, c, s, tx, ty, tx + fx, ty + fy)
+    c0, s0, c1, s1 = math.cos(theta0), math.sin(theta0), math.cos(theta1), math.sin(theta1)
+    mb, nb = _votes(pb, marks_a, ca_x, ca_y, inv_res_a, c0, s0, t0x, t0y, c1, s1, t1x, t1y)
+    i0x, i0y = -(c0 * t0x + s0 * t0y), -(-s0 * t0x + c0 * t0y)
+    i1x, i1y = -(c1 * t1x + s1 * t1y), -(-s1 * t1x + c1 * t1y)
+    ma, na = _votes(pa, marks_b, cb_x, cb_y, inv_res_b, c0, -s0, i0x, i0y, c1, -s1, i1x, i1y)
     return ma + mb, na + nb
 
 
-@dataclass(frozen=True, eq=False)
-class Evidence:
-    """A map's tolerance marks and its symmetry-breaking occupied cells.
+def angle_key(angle: float) -> int:
+    """An angle as whole tenths of a degree in [0, 3600): the memo key of its images."""
+    return round(math.degrees(angle) * 10.0) % 3600
 
-    ``r_vote`` is the tolerance (cells) of a vote; ``r_mirror`` that of the mirror test,
-    larger because a centre error e moves a wall's mirror image by 2e.
+
+class Evidence:
+    """A map's tolerance marks, for votes, and its occupied cells' images under rotations
+    about the centre, for the symmetry test and the breaking cells (both memoised).
+
+    ``r_vote`` is the tolerance (cells) of a vote; ``r_mirror`` that of the symmetry test,
+    larger because a centre error e moves a wall's image under φ by 2 e sin(φ/2).
     """
 
-    marks: UInt8Array
-    breaking: FloatArray
-    cx: float
-    cy: float
-    inv_res: float
+    def __init__(self, m: GridMap, occ: Points, r_vote: int, r_mirror: int) -> None:
+        self.map = m
+        self.occ = np.ascontiguousarray(occ, np.float64)
+        self.marks = tolerance_marks(m.codes, r_vote)
+        self.cx, self.cy = m.center_cells()
+        self.inv_res = 1.0 / m.resolution
+        self.r_mirror = r_mirror
+        self._images: dict[tuple[int, int, bool], UInt8Array] = {}
+        self._breaking: dict[int, FloatArray] = {}
 
-    @classmethod
-    def of(cls, m: GridMap, occ: Points, r_vote: int, r_mirror: int) -> Evidence:
-        cx, cy = m.center_cells()
-        inv = 1.0 / m.resolution
-        mask = breaking_mask(occ, m.codes, cx, cy, inv, r_mirror)
-        return cls(tolerance_marks(m.codes, r_vote), np.ascontiguousarray(occ[mask]), cx, cy, inv)
+    def images(self, angle: float, stride: int = 1, near_too: bool = False) -> UInt8Array:
+        """Bits of :func:`rotation_images` for every ``stride``-th occupied cell."""
+        key = (angle_key(angle), stride, near_too)
+        got = self._images.get(key)
+        if got is None:
+            got = rotation_images(
+                self.occ, self.map.codes, self.cx, self.cy, self.inv_res, self.r_mirror,
+                math.cos(angle), math.sin(angle), stride, near_too,
+            )  # fmt: skip
+            self._images[key] = got
+        return got
+
+    def breaking(self, angle: float) -> FloatArray:
+        """Occupied cells whose image under +angle or -angle is clear: those that break a
+        symmetry by angle, and for either sign of it, so that the margin of θ over θ + φ
+        is minus that of θ + φ over θ."""
+        key = min(angle_key(angle), angle_key(-angle))
+        got = self._breaking.get(key)
+        if got is None:
+            mask = ((self.images(angle) | self.images(-angle)) & CLEAR) != 0
+            got = np.ascontiguousarray(self.occ[mask])
+            self._breaking[key] = got
+        return got
 
 
-def flip_margin(
+SYMMETRY_ORDERS = (2, 3, 4, 5, 6, 8)
+"""Orders of rotational symmetry looked for (rotations by 360°/n)."""
+MAX_ORDER = 12
+"""Largest group whose rivals are checked: a round room is symmetric under every angle,
+and 30° apart is as fine as the rivals need be (the search's own peaks are finer)."""
+SYMMETRY_STRIDE = 4
+"""The symmetry test looks at every 4th occupied cell: it needs a fraction, not cells."""
+
+
+def symmetric_fraction(maps: list[Evidence], angle: float) -> float:
+    """Of the occupied cells whose image under the rotation the maps decide (occupied
+    near it, or free all around), the fraction that are symmetric; pooled over the maps."""
+    near = decided = 0
+    for e in maps:
+        bits = e.images(angle, SYMMETRY_STRIDE, near_too=True)
+        near += int(np.count_nonzero(bits & NEAR))
+        decided += int(np.count_nonzero(bits))
+    return near / decided if decided else 0.0
+
+
+def symmetry_order(maps: list[Evidence], threshold: float) -> int:
+    """The order N of the scene's rotational symmetry group about the centre, as the maps
+    show it: the least common multiple of 2 and every order n whose rotation by 360°/n
+    leaves at least ``threshold`` of the decided cells symmetric (at most MAX_ORDER)."""
+    order = 2
+    for n in SYMMETRY_ORDERS:
+        if n > 2 and symmetric_fraction(maps, 2.0 * math.pi / n) >= threshold:
+            order = math.lcm(order, n)
+    return min(order, MAX_ORDER)
+
+
+def rival_margin(
     a: Evidence,
     b: Evidence,
     theta: float,
-    t: tuple[float, float] = (0.0, 0.0),
-    t_flip: tuple[float, float] | None = None,
+    t: tuple[float, float],
+    theta_rival: float,
+    t_rival: tuple[float, float],
 ) -> tuple[int, int]:
-    """(margin, votes) of θ shifted by t over θ + 180° shifted by ``t_flip`` (default t) for
-    B rotated into A.
+    """(margin, votes) of B rotated into A by θ and shifted by t over the rival θ' = θ + φ
+    shifted by ``t_rival``, from the cells that break the symmetry by φ.
 
     Each hypothesis should be judged at its own best shift: with the centres off by a few
-    centimetres, a symmetric scene's flip explains the maps as well as the truth, but only
-    at another shift, and judged at the truth's shift it would lose for no reason. With
-    each at its own, the margin of θ is minus the margin of θ + 180°.
+    centimetres, a symmetric scene's rival explains the maps as well as the truth, but
+    only at another shift, and judged at the truth's shift it would lose for no reason.
+    With each at its own, the margin of θ over θ' is minus that of θ' over θ.
     """
-    f = t if t_flip is None else t_flip
-    return flip_margin_kernel(
-        a.breaking, a.marks, a.cx, a.cy, a.inv_res, b.breaking, b.marks, b.cx, b.cy, b.inv_res,
-        math.cos(theta), math.sin(theta), t[0], t[1], f[0], f[1],
+    phi = theta_rival - theta
+    return rival_margin_kernel(
+        a.breaking(phi), a.marks, a.cx, a.cy, a.inv_res,
+        b.breaking(phi), b.marks, b.cx, b.cy, b.inv_res,
+        theta, t[0], t[1], theta_rival, t_rival[0], t_rival[1],
     )  # fmt: skip
 
 
-def flip_margin_py(
+def rival_margin_py(
     a: GridMap,
     b: GridMap,
     theta: float,
     t: tuple[float, float],
-    t_flip: tuple[float, float],
+    theta_rival: float,
+    t_rival: tuple[float, float],
     r_vote: int,
     r_mirror: int,
 ) -> tuple[int, int]:
-    """Plain-Python reference of :func:`flip_margin`, written from the definitions: both
-    hypotheses (θ, t) and (θ + π, t_flip) applied explicitly to every symmetry-breaking cell."""
+    """Plain-Python reference of :func:`rival_margin`, written from the definitions: the
+    breaking cells by window counts, both hypotheses applied explicitly to each of them."""
+
+    def cell(m: GridMap, x: float, y: float) -> tuple[int, int]:
+        cx, cy = m.center_cells()
+        return math.floor(cy + y / m.resolution), math.floor(cx + x / m.resolution)
 
     def mark(m: GridMap, marks: UInt8Array, x: float, y: float) -> int:
-        cx, cy = m.center_cells()
-        col, row = math.floor(cx + x / m.resolution), math.floor(cy + y / m.resolution)
+        row, col = cell(m, x, y)
         if 0 <= row < m.height and 0 <= col < m.width:
             return int(marks[row, col])
         return 0
 
+    def clear_at(m: GridMap, x: float, y: float) -> bool:
+        row, col = cell(m, x, y)
+        r = r_mirror
+        if row < r or col < r or row + r >= m.height or col + r >= m.width:
+            return False
+        window = m.codes[row - r : row + r + 1, col - r : col + r + 1]
+        return bool(np.all(window == FREE))
+
     def vote(v: int) -> int:
         return (1 if v & NEAR else 0) - (1 if v & CLEAR else 0)
 
+    phi = theta_rival - theta
     margin = cast = 0
     for src, dst, inverse in ((a, b, True), (b, a, False)):
-        own_mirror = tolerance_marks_py(src.codes, r_mirror)
         other = tolerance_marks_py(dst.codes, r_vote)
         for x0, y0 in src.occupied_offsets().tolist():
-            if not mark(src, own_mirror, -x0, -y0) & CLEAR:
+            images = [(math.cos(f) * x0 - math.sin(f) * y0, math.sin(f) * x0 + math.cos(f) * y0)
+                      for f in (phi, -phi)]  # fmt: skip
+            if not any(clear_at(src, x, y) for x, y in images):
                 continue
             votes = []
-            for th, sh in ((theta, t), (theta + math.pi, t_flip)):
+            for th, sh in ((theta, t), (theta_rival, t_rival)):
                 c, s = math.cos(th), math.sin(th)
                 if inverse:  # A's cell into B: q = R(-θ)(p - t)
                     x, y = x0 - sh[0], y0 - sh[1]

@@ -75,3 +75,30 @@ def read_map(path: str | Path) -> GridMap:
         origin[2],
         path.stem,
     )
+
+
+PIXELS = {UNKNOWN: 205, FREE: 254, OCC: 0}
+"""map_saver's grey levels: occupied black, free white, unknown grey."""
+
+
+def write_map(m: GridMap, path: str | Path, comment: str = "robotd") -> Path:
+    """Write a map as map_saver does (PGM beside the YAML, named after it) with the extra
+    ``center`` key; :func:`read_map` reads it back unchanged."""
+    path = Path(path)
+    image = path.with_suffix(".pgm")
+    pixels = np.zeros(m.codes.shape, np.uint8)
+    for code, value in PIXELS.items():
+        pixels[m.codes == code] = value
+    header = f"P5\n# {comment}\n{m.width} {m.height}\n255\n".encode()
+    image.write_bytes(header + np.ascontiguousarray(pixels[::-1]).tobytes())
+    meta = {
+        "image": image.name,
+        "resolution": m.resolution,
+        "origin": [m.origin[0], m.origin[1], m.yaw],
+        "negate": 0,
+        "occupied_thresh": 0.65,
+        "free_thresh": 0.196,
+        "center": [m.center[0], m.center[1]],
+    }
+    path.write_text(yaml.safe_dump(meta, default_flow_style=None, sort_keys=False))
+    return path

@@ -1,20 +1,30 @@
-"""Synthetic maps for tests and benchmarks: the report's room seen by robots on a circle.
+"""Synthetic maps for tests and benchmarks: rooms seen by robots on a circle about the centre.
 
-Ray-cast on a 5 cm grid; every map is expressed in its own frame, rotated about the centre.
+A world is a square code grid (:data:`~robotd.merge.grid.UNKNOWN` / ``FREE`` / ``OCC``, or
+a boolean occupancy) whose middle is the scene centre; rays are cast on it from positions on
+the robots' circles (occupied stops a ray and is seen, unknown stops it unseen), and every
+map is expressed in its own frame, rotated about the centre. Besides the report's room
+(Fig. 3.12) there are rooms with any rotational symmetry about the centre (90°, 120°, ...)
+and rooms whose centre is off their middle.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 
 RES = 0.05
 BoolGrid = npt.NDArray[np.bool_]
+UInt8Array = npt.NDArray[np.uint8]
+FloatArray = npt.NDArray[np.float64]
+Point = tuple[float, float]
 
 
 Box = tuple[float, float, float, float]
@@ -46,58 +56,183 @@ def room(objects: bool | Sequence[Box] = True, size: tuple[float, float] = (7.0,
     return occ
 
 
-def observe(
-    world: BoolGrid, poses: list[tuple[float, float]], max_range: float = 4.5
-) -> npt.NDArray[np.uint8]:
-    """Codes seen from the given positions (metres about the centre): cells along each ray
-    free up to the first occupied one, which is marked occupied."""
+def rotate(p: Point, angle: float) -> Point:
+    c, s = math.cos(angle), math.sin(angle)
+    return (c * p[0] - s * p[1], s * p[0] + c * p[1])
+
+
+def draw_polyline(occ: BoolGrid, points: Sequence[Point], closed: bool = True) -> None:
+    """Mark the cells a polyline (metres about the grid centre) passes through, sampled at
+    a quarter cell, so that no ray slips between two marked cells."""
+    n = occ.shape[0]
+    pts = [*points, points[0]] if closed else list(points)
+    for (x0, y0), (x1, y1) in itertools.pairwise(pts):
+        k = max(int(math.hypot(x1 - x0, y1 - y0) / (RES / 4)), 1)
+        t = np.linspace(0.0, 1.0, k + 1)
+        col = np.floor(n / 2 + (x0 + t * (x1 - x0)) / RES).astype(int)
+        row = np.floor(n / 2 + (y0 + t * (y1 - y0)) / RES).astype(int)
+        ok = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+        occ[row[ok], col[ok]] = True
+        # 4-connected: a diagonal step also marks the cell beside it
+        occ[row[ok][1:], col[ok][:-1]] = True
+
+
+def draw_box(occ: BoolGrid, center: Point, size: Point, angle: float = 0.0) -> None:
+    """The outline of a rotated rectangle (what a lidar sees of a box)."""
+    hx, hy = size[0] / 2, size[1] / 2
+    corners = [rotate(p, angle) for p in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy))]
+    draw_polyline(occ, [(center[0] + x, center[1] + y) for x, y in corners])
+
+
+def regular_polygon(sides: int, circumradius: float, phase: float = 0.0) -> list[Point]:
+    return [rotate((circumradius, 0.0), phase + 2.0 * math.pi * k / sides) for k in range(sides)]
+
+
+def symmetric_room(
+    order: int,
+    objects: Sequence[Box] = (),
+    *,
+    walls: Sequence[Point] | None = None,
+    pillar: Point = (2.4, 1.0),
+    pillar_size: float = 0.35,
+    half_side: float = 8.0,
+) -> BoolGrid:
+    """A room whose walls and pillars have ``order``-fold rotational symmetry about the
+    centre, plus asymmetric ``objects`` (boxes). The pillars are ``order`` copies of one
+    off-axis pillar turned by 360°/order, so the room has no more symmetry than that: a
+    square room with four pillars is symmetric under 90° and nothing less, a hexagonal
+    room with three is 120°-symmetric. ``walls`` default to a regular polygon with
+    ``order`` sides (a 7 x 6 m rectangle for order 2, a square for 4), circumradius about 4 m.
+    """
+    n = round(2 * half_side / RES)
+    occ = np.zeros((n, n), bool)
+    if walls is None:
+        if order == 2:
+            walls = [(-3.5, -3.0), (3.5, -3.0), (3.5, 3.0), (-3.5, 3.0)]
+        else:
+            sides = order if order >= 3 else 4
+            walls = regular_polygon(sides, 3.5 / math.cos(math.pi / sides), math.pi / sides)
+    draw_polyline(occ, walls)
+    for k in range(order):
+        c = rotate(pillar, 2.0 * math.pi * k / order)
+        draw_box(occ, c, (pillar_size, pillar_size), 2.0 * math.pi * k / order)
+    for bx, by, bw, bh in objects:
+        draw_box(occ, (bx, by), (bw, bh))
+    return occ
+
+
+def hall(
+    outline: Sequence[Point],
+    objects: Sequence[Box] = (),
+    pillars: Sequence[Point] = (),
+    half_side: float = 9.0,
+) -> BoolGrid:
+    """A room of any outline (metres about the scene centre, which need not be its middle),
+    with square pillars and box objects."""
+    n = round(2 * half_side / RES)
+    occ = np.zeros((n, n), bool)
+    draw_polyline(occ, outline)
+    for p in pillars:
+        draw_box(occ, p, (0.35, 0.35))
+    for bx, by, bw, bh in objects:
+        draw_box(occ, (bx, by), (bw, bh))
+    return occ
+
+
+@njit(cache=True, nogil=True)
+def cast_rays(
+    world: UInt8Array, poses: FloatArray, max_range: float, n_rays: int, res: float
+) -> UInt8Array:
+    """Codes seen from the positions ``poses`` (metres about the grid centre): along each
+    of ``n_rays`` rays, sampled every half cell, cells are free up to the first occupied
+    one, which is seen occupied; an unknown world cell stops the ray unseen."""
     n = world.shape[0]
-    c = n / 2
-    codes = np.full(world.shape, UNKNOWN, np.uint8)
-    a = np.linspace(0, 2 * math.pi, 720, endpoint=False)[:, None]
-    k = np.arange(int(max_range / (RES / 2)))[None, :] * (RES / 2)
-    occ_seen = np.zeros(world.shape, bool)
-    for px, py in poses:
-        col = np.floor(c + (px + np.cos(a) * k) / RES).astype(int)
-        row = np.floor(c + (py + np.sin(a) * k) / RES).astype(int)
-        inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
-        col, row = np.where(inside, col, 0), np.where(inside, row, 0)
-        hit = world[row, col] & inside
-        first = np.where(hit.any(axis=1), hit.argmax(axis=1), k.shape[1])
-        before = (np.arange(k.shape[1])[None, :] < first[:, None]) & inside
-        codes[row[before], col[before]] = FREE
-        rays = np.nonzero(first < k.shape[1])[0]
-        occ_seen[row[rays, first[rays]], col[rays, first[rays]]] = True
-    codes[occ_seen] = OCC
-    return codes
+    c = n / 2.0
+    steps = int(max_range / (res / 2.0))
+    free = np.zeros(world.shape, np.bool_)
+    hit = np.zeros(world.shape, np.bool_)
+    for p in range(poses.shape[0]):
+        for r in range(n_rays):
+            a = 2.0 * math.pi * r / n_rays
+            dx, dy = math.cos(a), math.sin(a)
+            for k in range(steps):
+                d = k * (res / 2.0)
+                col = math.floor(c + (poses[p, 0] + dx * d) / res)
+                row = math.floor(c + (poses[p, 1] + dy * d) / res)
+                if row < 0 or col < 0 or row >= n or col >= n:
+                    break
+                v = world[row, col]
+                if v == OCC:
+                    hit[row, col] = True
+                    break
+                if v != FREE:
+                    break
+                free[row, col] = True
+    out = np.zeros(world.shape, np.uint8)
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = OCC if hit[i, j] else (FREE if free[i, j] else UNKNOWN)
+    return out
+
+
+def world_codes(world: BoolGrid | UInt8Array) -> UInt8Array:
+    """A boolean occupancy as codes (free where not occupied); codes as they are."""
+    if world.dtype == np.bool_:
+        return np.where(world, OCC, FREE).astype(np.uint8)
+    return np.ascontiguousarray(world, np.uint8)
+
+
+def observe(
+    world: BoolGrid | UInt8Array,
+    poses: Sequence[Point],
+    max_range: float = 4.5,
+    n_rays: int = 720,
+) -> UInt8Array:
+    """Codes seen from the given positions (metres about the centre) by :func:`cast_rays`."""
+    pts = np.asarray(poses, np.float64).reshape(-1, 2)
+    return cast_rays(world_codes(world), pts, max_range, n_rays, RES)
+
+
+def arc_positions(start_deg: float, arc_deg: float, radius: float, n: int) -> list[Point]:
+    angles = np.radians(start_deg + np.linspace(-arc_deg, arc_deg, n))
+    return [(radius * math.cos(a), radius * math.sin(a)) for a in angles]
+
+
+def in_frame(seen: UInt8Array, frame_deg: float) -> UInt8Array:
+    """A world-aligned code grid expressed in a frame rotated by frame_deg about its middle
+    (nearest cell): map cell p shows world point R(frame) p."""
+    n = seen.shape[0]
+    half = n / 2
+    th = math.radians(frame_deg)
+    cs, sn = math.cos(th), math.sin(th)
+    rows, cols = np.mgrid[0:n, 0:n]
+    x, y = (cols + 0.5 - half) * RES, (rows + 0.5 - half) * RES
+    wc = np.floor(half + (cs * x - sn * y) / RES).astype(int)
+    wr = np.floor(half + (sn * x + cs * y) / RES).astype(int)
+    ok = (wc >= 0) & (wc < n) & (wr >= 0) & (wr < n)
+    out = np.full(seen.shape, UNKNOWN, np.uint8)
+    out[ok] = seen[wr[ok], wc[ok]]
+    return out
 
 
 def robot_map(
-    world: BoolGrid,
+    world: BoolGrid | UInt8Array,
     start_deg: float,
     arc_deg: float,
     radius: float,
     frame_deg: float,
     name: str,
     center_error: tuple[float, float] = (0.0, 0.0),
+    *,
+    n_poses: int = 7,
+    max_range: float = 4.5,
 ) -> GridMap:
-    """What a robot circling the centre sees over ±arc_deg about start_deg, expressed in a
-    frame rotated by frame_deg about the centre (so frame_deg brings it into the world);
-    the centre it declares is off by ``center_error`` (metres, its own frame)."""
-    angles = np.radians(start_deg + np.linspace(-arc_deg, arc_deg, 7))
-    seen = observe(world, [(radius * math.cos(a), radius * math.sin(a)) for a in angles])
-    n = seen.shape[0]
-    half = n / 2
-    out = np.full(seen.shape, UNKNOWN, np.uint8)
-    th = math.radians(frame_deg)
-    cs, sn = math.cos(th), math.sin(th)
-    rows, cols = np.mgrid[0:n, 0:n]
-    # map cell p (in the robot frame) shows world point R(frame) p
-    x, y = (cols + 0.5 - half) * RES, (rows + 0.5 - half) * RES
-    wx, wy = cs * x - sn * y, sn * x + cs * y
-    wc = np.floor(half + wx / RES).astype(int)
-    wr = np.floor(half + wy / RES).astype(int)
-    ok = (wc >= 0) & (wc < n) & (wr >= 0) & (wr < n)
-    out[ok] = seen[wr[ok], wc[ok]]
+    """What a robot circling the centre sees over ±arc_deg about start_deg (from
+    ``n_poses`` positions), expressed in a frame rotated by frame_deg about the centre (so
+    frame_deg brings it into the world); the centre it declares is off by
+    ``center_error`` (metres, its own frame)."""
+    seen = observe(world, arc_positions(start_deg, arc_deg, radius, n_poses), max_range)
+    half = seen.shape[0] / 2
     centre = (1.3 + center_error[0], 0.9 + center_error[1])
-    return GridMap(out, RES, (1.3 - half * RES, 0.9 - half * RES), centre, 0.0, name)
+    origin = (1.3 - half * RES, 0.9 - half * RES)
+    return GridMap(in_frame(seen, frame_deg), RES, origin, centre, 0.0, name).cropped()

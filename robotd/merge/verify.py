@@ -7,9 +7,10 @@ merged. A hypothesis is a rotation per map into map 0's frame, so it is consiste
 every cycle by construction; its checks are:
 
 * whole-map ω̃ ν_ij ≥ ν_min and agr + dis ≥ n_min for every pair (eq. 3.12);
-* no flip of any subset of the maps by 180° is as well supported by the symmetry-breaking
-  evidence (evidence.py): the flip of one map changes all pairs it belongs to, so a weak
-  pair is outvoted by the others — the cycle argument against a 180° error on one pair;
+* no turn of any subset of the maps by a symmetry angle of the scene (180°, and 90°,
+  120°, ... when the maps show such symmetry: evidence.py) is as well supported by the
+  symmetry-breaking evidence: turning one map changes all pairs it belongs to, so a weak
+  pair is outvoted by the others — the cycle argument against a symmetric error on one pair;
 * and no pair's own evidence is against its relative angle by ``pair_dissent`` votes or
   more: when the pairs disagree, one map's evidence is not to be trusted (a corrupted map's
   ghost walls look like symmetry-breaking objects), and outvoting it is a guess;
@@ -31,7 +32,7 @@ from numba import njit
 
 from robotd.config import MergeConfig
 from robotd.merge import hough
-from robotd.merge.evidence import Evidence, flip_margin
+from robotd.merge.evidence import Evidence, rival_margin, symmetry_order
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.similarity import (
     Candidate,
@@ -47,6 +48,7 @@ from robotd.merge.similarity import (
 
 UInt8Array = npt.NDArray[np.uint8]
 F32Array = npt.NDArray[np.float32]
+IntArray = npt.NDArray[np.int64]
 
 TWO_PI = 2.0 * math.pi
 POLISH_SLACK_NU = 0.15
@@ -76,6 +78,7 @@ class MergeParams:
     translation_step: float = 0.05
     vote_cells: int = 2
     mirror_cells: int = 3
+    symmetry_min: float = 0.65
     same_tol: float = math.radians(2.0)
     polish: bool = True
     coarse_subset: bool = True
@@ -205,7 +208,9 @@ def superpose(
 
 @dataclass
 class Pair:
-    """Whole-map verification of one pair at one relative angle (eq. 3.12)."""
+    """Whole-map verification of one pair at one relative angle (eq. 3.12); ``flip`` is
+    the pair's own evidence margin over its strongest symmetric rival, ``votes`` the votes
+    cast in that comparison."""
 
     nu: float
     n: int
@@ -250,10 +255,15 @@ class Merger:
         """What the rasters cover: every map, a superposition, each moved by a shift."""
         self.prep = [Prepared.of(m, params.roi_size, self.radius) for m in maps]
         self.evidence = [
-            Evidence.of(m, pr.occ, params.vote_cells, params.mirror_cells)
+            Evidence(m, pr.occ, params.vote_cells, params.mirror_cells)
             for m, pr in zip(maps, self.prep, strict=True)
         ]
+        self.order = symmetry_order(self.evidence, params.symmetry_min)
+        """The scene's rotational symmetry: every hypothesis has order - 1 symmetric rivals
+        θ + 2πk/order for each map."""
+        self.rivals = [TWO_PI * k / self.order for k in range(self.order)]
         self._fits: dict[tuple[int, int, int], tuple[int, int, tuple[float, float]]] = {}
+        self._margins: dict[tuple[int, int, int], tuple[IntArray, IntArray]] = {}
         shifts = shift_grid(params.translation, params.translation_step)
         self.shift_poses = np.array([(0.0, tx, ty) for tx, ty in shifts])
         """(0, tx, ty) for every shift of the translation search; a pair fills in its angle."""
@@ -320,15 +330,15 @@ class Merger:
 
     # -- verification ---------------------------------------------------------------------
     def fit(
-        self, i: int, j: int, delta: float, *, with_flip: bool = False
+        self, i: int, j: int, delta: float, *, with_rivals: bool = False
     ) -> tuple[int, int, tuple[float, float]]:
         """Whole-map (agr, dis) of map j rotated by delta into map i at its best shift,
-        and that shift, memoised per 0.1°; ``with_flip`` fits delta + 180° in the same
-        scan when delta is new (:meth:`pair` needs both)."""
+        and that shift, memoised per 0.1°; ``with_rivals`` fits the symmetric rivals of
+        delta in the same scan when delta is new (:meth:`margins` needs them all)."""
         hit = self._fits.get(self.fit_key(i, j, delta))
         if hit is not None:
             return hit
-        angles = (delta, delta + math.pi) if with_flip else (delta,)
+        angles = [delta + psi for psi in self.rivals] if with_rivals else [delta]
         m = len(self.shift_poses)
         poses = np.vstack([self.shift_poses] * len(angles))
         for side, angle in enumerate(angles):
@@ -345,13 +355,36 @@ class Merger:
     def fit_key(i: int, j: int, delta: float) -> tuple[int, int, int]:
         return (i, j, round(math.degrees(wrap(delta)) * 10.0))
 
+    def margins(self, i: int, j: int, delta: float) -> tuple[IntArray, IntArray]:
+        """Evidence margins among the symmetric states of map j rotated into map i by
+        delta: M[a, b] = margin of delta + ψ_a over delta + ψ_b (ψ_k = 2πk/order), each at
+        its own best shift, antisymmetric; and the votes cast in each comparison."""
+        key = self.fit_key(i, j, delta)
+        hit = self._margins.get(key)
+        if hit is not None:
+            return hit
+        angles = [delta + psi for psi in self.rivals]
+        shifts = [self.fit(i, j, a, with_rivals=True)[2] for a in angles]
+        n = self.order
+        margin = np.zeros((n, n), np.int64)
+        votes = np.zeros((n, n), np.int64)
+        for a in range(n):
+            for b in range(a + 1, n):
+                m, v = rival_margin(
+                    self.evidence[i], self.evidence[j], angles[a], shifts[a], angles[b], shifts[b]
+                )
+                margin[a, b], margin[b, a] = m, -m
+                votes[a, b] = votes[b, a] = v
+        self._margins[key] = (margin, votes)
+        return margin, votes
+
     def pair(self, i: int, j: int, delta: float) -> Pair:
-        """ν_ij, agr+dis and the flip margin of map j rotated by delta into map i, each of
-        delta and delta + 180° at its own best shift."""
-        g, d, t = self.fit(i, j, delta, with_flip=True)
-        _, _, t_flip = self.fit(i, j, delta + math.pi)
-        fm, votes = flip_margin(self.evidence[i], self.evidence[j], delta, t, t_flip)
-        return Pair(omega_of(g, d), g + d, fm, votes, t)
+        """ν_ij and agr+dis of map j rotated by delta into map i, and its margin over its
+        strongest symmetric rival."""
+        g, d, t = self.fit(i, j, delta, with_rivals=True)
+        margin, votes = self.margins(i, j, delta)
+        k = 1 + int(np.argmin(margin[0, 1:]))
+        return Pair(omega_of(g, d), g + d, int(margin[0, k]), int(votes[0, k]), t)
 
     def score(self, h: Hypothesis) -> None:
         n = len(h.thetas)
@@ -362,35 +395,41 @@ class Merger:
         }
 
     def resolve_flips(self, h: Hypothesis) -> Hypothesis:
-        """Replace h by its best-supported 180° variant; record the margin over the others.
+        """Replace h by its best-supported symmetric variant; record the margin over all
+        the others.
 
-        The margin of a variant over another is the sum of the pairwise flip margins of the
-        pairs whose relative angle differs by 180°, i.e. those with exactly one map flipped.
-        A variant keeps the flipped angles as they are, so that its pairs are the ones
-        already fitted as the flip sides; the polish refines it on the whole maps.
+        A variant turns each map k by one of the scene's symmetry angles ψ_{s_k} (map 0
+        stays); a pair's relative angle then moves by ψ_{s_j - s_i}, and the evidence of
+        one variant over another is the sum of its pairs' margins between their states
+        (:meth:`margins`). The best variant is the one best supported against h itself;
+        its margin is its worst against any other variant. A variant keeps the turned
+        angles as they are, so that its pairs are the states already fitted; the polish
+        refines it on the whole maps.
         """
-        n = len(h.thetas)
+        n, order = len(h.thetas), self.order
         self.score(h)
-        base = {k: v.flip for k, v in h.pairs.items()}
-        best: tuple[int, ...] = ()
-        best_support = -math.inf
-        subsets = [tuple(s) for r in range(n) for s in itertools.combinations(range(1, n), r)]
-        support = {}
-        for s in subsets:
-            # evidence of "h with the maps in s flipped" relative to h
-            sup = 0
-            for (i, j), m in base.items():
-                if (i in s) != (j in s):
-                    sup -= m
-            support[s] = sup
-            if sup > best_support:
-                best_support, best = sup, s
-        margin = min((best_support - v for s, v in support.items() if s != best), default=0)
+        states = np.array(list(itertools.product(range(order), repeat=n - 1)), np.int64)
+        full = np.hstack([np.zeros((len(states), 1), np.int64), states.reshape(len(states), -1)])
+        support = np.zeros(len(full), np.int64)
+        relative = []
+        for i, j in h.pairs:
+            margin, _ = self.margins(i, j, h.thetas[j] - h.thetas[i])
+            rel = (full[:, j] - full[:, i]) % order
+            relative.append((margin, rel))
+            support += margin[rel, 0]
+        best = int(np.argmax(support))  # the first maximum: h itself on a tie
+        against = np.zeros(len(full), np.int64)
+        for margin, rel in relative:
+            against += margin[rel[best], rel]
+        against[best] = np.iinfo(np.int64).max
+        worst = int(np.min(against)) if len(full) > 1 else 0
         if best:
-            thetas = tuple(th + math.pi if k in best else th for k, th in enumerate(h.thetas))
-            h = Hypothesis(thetas, h.order + "+flip")
+            thetas = tuple(
+                th + self.rivals[int(k)] for th, k in zip(h.thetas, full[best], strict=True)
+            )
+            h = Hypothesis(thetas, h.order + "+turn")
             self.score(h)
-        h.flip_margin = int(margin)
+        h.flip_margin = worst
         return h
 
     def polish(self, h: Hypothesis) -> Hypothesis:
@@ -480,12 +519,17 @@ class Merger:
         if bad:
             h.accepted, h.reason = False, "below threshold: " + ", ".join(bad)
         elif h.flip_margin < p.flip_min:
-            h.accepted, h.reason = False, f"180° ambiguity: flip margin {h.flip_margin}"
+            h.accepted, h.reason = False, f"{self.ambiguity}: margin {h.flip_margin}"
         elif (worst := min(h.pairs.items(), key=lambda kv: kv[1].flip))[1].flip <= -p.pair_dissent:
             (i, j), v = worst
-            h.accepted, h.reason = False, f"180° ambiguity: pair {i}{j} dissents by {-v.flip}"
+            h.accepted, h.reason = False, f"{self.ambiguity}: pair {i}{j} dissents by {-v.flip}"
         else:
             h.accepted, h.reason = True, "ok"
+
+    @property
+    def ambiguity(self) -> str:
+        """How a symmetric rejection is named: by the scene's smallest symmetry angle."""
+        return f"{360 / self.order:g}° ambiguity"
 
     def same(self, a: Hypothesis, b: Hypothesis, tol: float | None = None) -> bool:
         tol = self.p.same_tol if tol is None else tol
@@ -513,8 +557,8 @@ class Merger:
             if better is not None:
                 h.accepted = False
                 h.reason = (
-                    f"180° ambiguity: the better fit {better.order} of this merge has "
-                    f"flip margin {better.flip_margin}"
+                    f"{self.ambiguity}: the better fit {better.order} of this merge has "
+                    f"margin {better.flip_margin}"
                 )
 
     def run(self) -> tuple[Hypothesis, list[Hypothesis]]:
@@ -553,7 +597,8 @@ class MergeOutcome:
 def merge(maps: list[GridMap], params: MergeParams) -> MergeOutcome:
     """Merge maps about their centres; rotations keyed by map name (map 0 excluded)."""
     t0 = time.perf_counter()
-    best, _ = Merger(maps, params).run()
+    merger = Merger(maps, params)
+    best, _ = merger.run()
     yaw0 = maps[0].yaw
     rotations = {
         m.name: wrap(th + yaw0 - m.yaw) for m, th in zip(maps[1:], best.thetas[1:], strict=True)
@@ -561,6 +606,7 @@ def merge(maps: list[GridMap], params: MergeParams) -> MergeOutcome:
     scores: dict[str, float] = {f"nu{i}{j}": round(v.nu, 4) for (i, j), v in best.pairs.items()}
     scores.update({f"n{i}{j}": float(v.n) for (i, j), v in best.pairs.items()})
     scores["flip_margin"] = float(best.flip_margin)
+    scores["symmetry_order"] = float(merger.order)
     scores["flip_votes"] = float(sum(v.votes for v in best.pairs.values()))
     return MergeOutcome(
         best.accepted, rotations, scores, best.order, best.reason,
@@ -587,6 +633,7 @@ def params_from(
         translation_step=cfg.translation_step,
         vote_cells=cfg.vote_cells,
         mirror_cells=cfg.mirror_cells,
+        symmetry_min=cfg.symmetry_min,
     )
 
 
