@@ -1,23 +1,24 @@
 """Map-merge benchmark (§3.3): cycle time against a dense implementation, and accuracy.
 
     .venv/bin/python bench/merge.py [--cases DIR] [--repeats 5] [--dense-cases 12]
-                                    [--sim RUN_DIR ...]
+                                    [--held DIR ...] [--sim RUN_DIR ...]
 
 * time: the full three-robot cycle (three orders of eq. 3.10, two alignments each, coarse
-  1° + fine 0.1°, flip evidence, whole-map verification and polish) on the dev cases with
-  three robots, median per case; in the same run the same cycle with a straightforward
-  dense alignment (the whole ROI image rotated with numpy for every angle) on a subset,
-  and the ratio of the two medians. The machine is shared: figures are noisy.
-* accuracy: false accepts, true-accept rate and rotation error on the dev cases (unpacked
-  into a cache dir when absent), split into a tuning half (arc levels 5/20/45°) and a
-  held-out half (10/30/60°), with and without the translation search; and on synthetic
-  rooms generated here with known rotations.
+  1° + fine 0.1°, symmetry evidence, whole-map verification and polish) on the dev cases
+  with three robots, median per case, for both profiles (``robotd`` and the report's method
+  as printed, ``report``); in the same run the same cycle with a straightforward dense
+  alignment (the whole ROI image rotated with numpy for every angle) on a subset, and the
+  ratio of the two medians. The machine is shared: figures are noisy.
+* accuracy, both profiles side by side: false accepts, true-accept rate and rotation error
+  on the dev cases (unpacked into a cache dir when absent), split into a tuning half (arc
+  levels 5/20/45°) and a held-out half (10/30/60°), with ablations of robotd's additions;
+  on case folders written by ``python -m robotd.merge.cases`` (``--held``, per family and
+  robot count); and on rooms with 180°, 120° and 90° symmetry generated here.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
@@ -26,16 +27,16 @@ import tarfile
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robotd.config import MergeConfig
+from robotd.merge.cases import ROOM_OBJECTS, Case, load_cases, room_cases
 from robotd.merge.grid import FREE, OCC, GridMap
-from robotd.merge.mapfile import read_map
 from robotd.merge.similarity import Candidate, Prepared
-from robotd.merge.synthetic import robot_map, room
 from robotd.merge.verify import (
     MergeParams,
     Merger,
@@ -67,49 +68,20 @@ def ensure_cases(folder: Path, tarball: Path) -> Path:
     return folder
 
 
-def load_cases(folder: Path) -> list[tuple[str, list[GridMap], dict[str, object]]]:
-    out = []
-    for t in sorted(folder.glob("*/truth.json")):
-        truth = json.loads(t.read_text())
-        maps = [read_map(t.parent / f"{r}.yaml") for r in truth["robots"]]
-        out.append((t.parent.name, maps, truth))
-    return out
+def symmetric_room_cases(seed: int) -> list[Case]:
+    """Rooms with 180°, 120° and 90° symmetry about the centre (robotd.merge.cases), with
+    and without asymmetric objects, 2 and 3 robots, all arc levels: negatives without
+    objects, positives where every robot sees the objects."""
+    return [
+        c
+        for kind in ("sym2", "sym3", "sym4")
+        for robots in (3, 2)
+        for objects in ROOM_OBJECTS
+        for c in room_cases(kind, objects, robots, seed)
+    ]
 
 
-def synthetic_cases(n: int, seed: int) -> list[tuple[str, list[GridMap], dict[str, object]]]:
-    """Rooms with and without asymmetric objects, 2 or 3 robots, random frames and arcs,
-    centre error 0/3/8 cm; label positive with objects, negative without."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for k in range(n):
-        objects = k % 4 != 3
-        robots = 3 if k % 2 == 0 else 2
-        arc = float(rng.choice([10.0, 20.0, 30.0, 45.0, 60.0]))
-        err = float(rng.choice([0.0, 0.03, 0.08]))
-        world = room(objects)
-        start0 = float(rng.uniform(0, 360))
-        frames = rng.uniform(-180, 180, robots)
-        maps = []
-        for r in range(robots):
-            a = rng.uniform(0, 2 * math.pi)
-            maps.append(
-                robot_map(
-                    world,
-                    start0 + 120.0 * r,
-                    arc,
-                    float(rng.uniform(1.4, 2.3)),
-                    float(frames[r]),
-                    f"r{r}",
-                    (err * math.cos(a), err * math.sin(a)),
-                )
-            )
-        rot = {f"r{r}": float(frames[r] - frames[0]) for r in range(1, robots)}
-        label = "positive" if objects else "negative"
-        out.append((f"syn{k:03d}", maps, {"rotations_deg": rot, "label": label, "arc": arc}))
-    return out
-
-
-def sim_cases(run: Path, every: int) -> list[tuple[str, list[GridMap], dict[str, object]]]:
+def sim_cases(run: Path, every: int) -> list[Case]:
     """Three-robot cases from a ``robotd sim`` output folder: at every ``every``-th map
     update of the first robot, the newest map of each robot with its clicked centre, and
     the true rotations from the world's truth log. The label is "sim": a case counts as a
@@ -128,7 +100,7 @@ def sim_cases(run: Path, every: int) -> list[tuple[str, list[GridMap], dict[str,
                 maps[name].append(item.msg)
             elif isinstance(item.msg, SceneCenter) and name not in centres:
                 centres[name] = item.msg
-    out: list[tuple[str, list[GridMap], dict[str, object]]] = []
+    out: list[Case] = []
     for k, ref in enumerate(maps[names[0]][::every]):
         latest = [max((g for g in maps[n] if g.stamp <= ref.stamp), key=lambda g: g.stamp,
                       default=None) for n in names]  # fmt: skip
@@ -140,13 +112,11 @@ def sim_cases(run: Path, every: int) -> list[tuple[str, list[GridMap], dict[str,
             if g is not None
         ]
         rot = {n: math.degrees(truth.merge_angle(0, i)) for i, n in enumerate(names) if i}
-        out.append((f"{run.name}_{k:03d}", case, {"rotations_deg": rot, "label": "sim"}))
+        out.append(Case(f"{run.name}_{k:03d}", case, {"rotations_deg": rot, "label": "sim"}))
     return out
 
 
-def judge(
-    truth: dict[str, object], accepted: bool, rotations: dict[str, float]
-) -> tuple[str, float]:
+def judge(truth: dict[str, Any], accepted: bool, rotations: dict[str, float]) -> tuple[str, float]:
     rot = truth["rotations_deg"]
     assert isinstance(rot, dict)
     err = max(abs(math.degrees(wrap(math.radians(rotations[k] - v)))) for k, v in rot.items())
@@ -158,18 +128,18 @@ def judge(
     return ("TA" if label in SHOULD_MERGE else "OK"), err
 
 
-def evaluate(
-    cases: list[tuple[str, list[GridMap], dict[str, object]]], params: MergeParams
-) -> dict[str, float]:
+def evaluate(cases: list[Case], params: MergeParams) -> dict[str, float]:
     outcomes, errs, ms = [], [], []
-    for _name, maps, truth in cases:
-        out = merge(maps, params)
-        oc, err = judge(truth, out.accepted, {k: math.degrees(v) for k, v in out.rotations.items()})
+    for case in cases:
+        out = merge(case.maps, params)
+        oc, err = judge(
+            case.truth, out.accepted, {k: math.degrees(v) for k, v in out.rotations.items()}
+        )
         outcomes.append(oc)
         ms.append(out.compute_ms)
         if oc == "TA":
             errs.append(err)
-    pos = sum(1 for _, _, t in cases if t["label"] in SHOULD_MERGE)
+    pos = sum(1 for c in cases if c.truth["label"] in SHOULD_MERGE)
     return {
         "cases": len(cases),
         "positives": pos,
@@ -220,9 +190,7 @@ class DenseMerger(Merger):
 
 
 def tune_thresholds(
-    train: list[tuple[str, list[GridMap], dict[str, object]]],
-    test: list[tuple[str, list[GridMap], dict[str, object]]],
-    base: MergeParams,
+    train: list[Case], test: list[Case], base: MergeParams
 ) -> tuple[MergeParams, dict[str, float], dict[str, float]]:
     """Grid-search ν_min, n_min, flip_min on ``train`` (no false accept, then most true
     accepts, then the strictest), and score the choice on ``test``."""
@@ -240,19 +208,16 @@ def tune_thresholds(
 
 
 def time_cycles(
-    cases: list[tuple[str, list[GridMap], dict[str, object]]],
-    params: MergeParams,
-    repeats: int,
-    cls: type[Merger] = Merger,
+    cases: list[Case], params: MergeParams, repeats: int, cls: type[Merger] = Merger
 ) -> tuple[list[float], list[float], list[float]]:
     """Median per case of: the whole cycle incl. map preparation, the cycle with the maps
     prepared (wall clock), and the latter in process CPU time (less hurt by other jobs)."""
     full, prepared, cpu = [], [], []
-    for _name, maps, _t in cases:
+    for case in cases:
         f, p, c = [], [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            m = cls(maps, params)
+            m = cls(case.maps, params)
             t1 = time.perf_counter()
             c0 = time.process_time()
             m.run()
@@ -275,13 +240,47 @@ def line(name: str, r: dict[str, float]) -> str:
     )
 
 
+def profiles() -> dict[str, MergeParams]:
+    """The two profiles of merge.profile, and robotd's with one addition off at a time."""
+    ours = params_from(MergeConfig())
+    return {
+        "robotd": ours,
+        "report": params_from(MergeConfig(profile="report")),
+        "robotd, no translation": replace(ours, translation=0.0),
+        "robotd, no polish": replace(ours, polish=False),
+        "robotd, no symmetry vote": replace(ours, symmetry_vote=False),
+        "robotd, hough": replace(ours, method="hough"),
+    }
+
+
+def by_family(cases: list[Case]) -> dict[str, list[Case]]:
+    """Cases grouped by family and robot count (real/3, symmetric/2, ...)."""
+    out: dict[str, list[Case]] = {}
+    for c in cases:
+        out.setdefault(f"{c.truth.get('family', '?')}/{len(c.maps)}", []).append(c)
+    return dict(sorted(out.items()))
+
+
+def print_timing(title: str, cases: list[Case], params: MergeParams, repeats: int) -> float:
+    full, prep, cpu = time_cycles(cases, params, repeats)
+    print(f"{title}: {len(cases)} cases x {repeats}: median cycle "
+          f"{statistics.median(prep):.2f} ms with maps prepared ({statistics.median(cpu):.2f} ms "
+          f"CPU), {statistics.median(full):.2f} ms including map preparation "
+          f"(p90 {np.percentile(prep, 90):.2f} / {np.percentile(full, 90):.2f} ms)")  # fmt: skip
+    return statistics.median(prep)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases", type=Path, default=Path.home() / ".cache/robotd/merge-cases")
     ap.add_argument("--tarball", type=Path, default=TARBALL)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--dense-cases", type=int, default=12)
-    ap.add_argument("--synthetic", type=int, default=40)
+    ap.add_argument("--rooms-seed", type=int, default=11, help="seed of the symmetric rooms")
+    ap.add_argument(
+        "--held", type=Path, action="append", default=[],
+        help="a folder of cases written by `python -m robotd.merge.cases`: score it too",
+    )  # fmt: skip
     ap.add_argument("--tune", action="store_true", help="2-fold threshold tuning (slow)")
     ap.add_argument("--timing-only", action="store_true", help="skip the accuracy runs")
     ap.add_argument(
@@ -294,27 +293,25 @@ def main() -> int:
     ap.add_argument("--sim-every", type=int, default=4, help="every n-th map of the first robot")
     args = ap.parse_args()
 
-    params = params_from(MergeConfig())
+    variants = profiles()
+    params = variants["robotd"]
     cases = load_cases(ensure_cases(args.cases, args.tarball))
-    warm_up(params)  # numba: load the compiled kernels before timing
-    warm_up(replace(params, method="hough"))
+    for p in variants.values():
+        warm_up(p)  # numba: load the compiled kernels before timing
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores at start")
 
     print("== cycle time (three robots; machine shared by other jobs: noisy)")
-    three = [c for c in cases if len(c[1]) == 3]
-    full, prep, cpu = time_cycles(three, params, args.repeats)
-    print(f"ours  : {len(three)} cases x {args.repeats}: median cycle "
-          f"{statistics.median(prep):.2f} ms with maps prepared ({statistics.median(cpu):.2f} ms "
-          f"CPU), {statistics.median(full):.2f} ms including map preparation "
-          f"(p90 {np.percentile(prep, 90):.2f} / {np.percentile(full, 90):.2f} ms)")  # fmt: skip
-    _, h_prep, h_cpu = time_cycles(three, replace(params, method="hough"), args.repeats)
-    print(f"hough : median cycle {statistics.median(h_prep):.2f} ms prepared "
+    three = [c for c in cases if len(c.maps) == 3]
+    print_timing("ours   (robotd)", three, params, args.repeats)
+    print_timing("report (report)", three, variants["report"], args.repeats)
+    _, h_prep, h_cpu = time_cycles(three, variants["robotd, hough"], args.repeats)
+    print(f"hough  : median cycle {statistics.median(h_prep):.2f} ms prepared "
           f"({statistics.median(h_cpu):.2f} ms CPU)")  # fmt: skip
     step = max(len(three) // args.dense_cases, 1)
     subset = three[::step][: args.dense_cases]
     _, d_prep, d_cpu = time_cycles(subset, params, 1, DenseMerger)
     _, o_prep, o_cpu = time_cycles(subset, params, args.repeats)
-    print(f"dense : {len(subset)} cases: median cycle {statistics.median(d_prep):.1f} ms "
+    print(f"dense  : {len(subset)} cases: median cycle {statistics.median(d_prep):.1f} ms "
           f"({statistics.median(d_cpu):.1f} ms CPU); ours on the same cases "
           f"{statistics.median(o_prep):.2f} ms ({statistics.median(o_cpu):.2f} ms CPU): ratio "
           f"{statistics.median(d_prep) / statistics.median(o_prep):.0f}x wall, "
@@ -322,34 +319,25 @@ def main() -> int:
     for run in args.sim:
         sim = sim_cases(run, args.sim_every)
         if not sim:
-            print(f"sim   : {run}: no case (no recording with maps of every robot?)")
+            print(f"sim    : {run}: no case (no recording with maps of every robot?)")
             continue
-        full, prep, cpu = time_cycles(sim, params, args.repeats)
         cells = statistics.median(
-            float(sum(int(np.count_nonzero(m.codes == OCC)) for m in maps)) for _, maps, _ in sim
+            float(sum(int(np.count_nonzero(m.codes == OCC)) for m in c.maps)) for c in sim
         )
-        print(f"sim   : {run.name}: {len(sim)} cases of the simulated mission ({cells:.0f} "
-              f"occupied cells per case, median): median cycle {statistics.median(prep):.2f} ms "
-              f"prepared, {statistics.median(full):.2f} ms including map preparation "
-              f"(p90 {np.percentile(prep, 90):.2f} / "
-              f"{np.percentile(full, 90):.2f} ms)")  # fmt: skip
-        print(line(f"sim {run.name}", evaluate(sim, params)))
+        print_timing(f"sim    : {run.name} ({cells:.0f} occupied cells per case)", sim, params,
+                     args.repeats)  # fmt: skip
+        for name in ("robotd", "report"):
+            print(line(f"sim {run.name} [{name}]", evaluate(sim, variants[name])))
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
     if args.timing_only:
         return 0
     print("== accuracy on the dev cases (2° tolerance)")
-    tune = [c for c in cases if int(str(c[0]).rsplit("_a", 1)[1]) in TUNE_ARCS]
-    held = [c for c in cases if int(str(c[0]).rsplit("_a", 1)[1]) not in TUNE_ARCS]
-    for name, p in (
-        ("similarity", params),
-        ("similarity, no translation", replace(params, translation=0.0)),
-        ("similarity, no polish", replace(params, polish=False)),
-        ("similarity, every cell coarse", replace(params, coarse_subset=False)),
-        ("hough", replace(params, method="hough")),
-    ):
+    tune = [c for c in cases if int(c.name.rsplit("_a", 1)[1]) in TUNE_ARCS]
+    held = [c for c in cases if int(c.name.rsplit("_a", 1)[1]) not in TUNE_ARCS]
+    for name, p in variants.items():
         print(line(f"{name} [all]", evaluate(cases, p)))
-        if name == "similarity":
+        if name == "robotd":
             print(line(f"{name} [tuning half]", evaluate(tune, p)))
             print(line(f"{name} [held-out half]", evaluate(held, p)))
 
@@ -362,10 +350,18 @@ def main() -> int:
             print(line("  train", r_train))
             print(line("  test", r_test))
 
-    print("== accuracy on synthetic rooms generated here")
-    syn = synthetic_cases(args.synthetic, seed=11)
-    print(line("similarity [synthetic]", evaluate(syn, params)))
-    print(line("hough [synthetic]", evaluate(syn, replace(params, method="hough"))))
+    for folder in args.held:
+        print(f"== accuracy on {folder}, per family / robots, both profiles")
+        for family, group in by_family(load_cases(folder)).items():
+            for name in ("robotd", "report"):
+                print(line(f"{family} [{name}]", evaluate(group, variants[name])))
+
+    print(f"== accuracy on rooms with 180°/120°/90° symmetry (seed {args.rooms_seed})")
+    rooms = symmetric_room_cases(args.rooms_seed)
+    for kind in ("sym2", "sym3", "sym4"):
+        group = [c for c in rooms if c.name.startswith(kind)]
+        for name in ("robotd", "report", "robotd, hough"):
+            print(line(f"{kind} [{name}]", evaluate(group, variants[name])))
     return 0
 
 

@@ -239,6 +239,11 @@ class NetConfig(Section):
 
 
 class MergeConfig(Section):
+    profile: Literal["robotd", "report"] = "robotd"
+    """``report``: the report's method as printed (§3.3.1, eq. 3.10-3.12), to see what each
+    addition buys: no translation search, no symmetry vote, no polish, every occupied cell
+    in the coarse search, the best accepted order taken without a margin, and every accept
+    taken as the merge in use (``confirmations`` and ``flip_switch`` ignored)."""
     method: Literal["similarity", "hough"] = "similarity"
     roi_size: float = Field(5.7, gt=0.0)
     """Side of the square region of interest about the centre, metres (§3.3)."""

@@ -11,26 +11,24 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from robotd.merge import offline
+from robotd.merge import mapfile, offline
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.mapfile import MapFileError, read_map
 from robotd.merge.synthetic import robot_map, room
 
 
 def write_map(m: GridMap, folder: Path, negate: bool = False) -> Path:
-    img = np.full(m.codes.shape, 205, np.uint8)
-    img[m.codes == FREE] = 254
-    img[m.codes == OCC] = 0
+    """``m`` as map_saver writes it; ``negate``: with the grey levels inverted, as
+    ``negate: 1`` declares (written by PIL, so the reader is checked on a PNG too)."""
+    path = mapfile.write_map(m, folder / f"{m.name}.yaml")
     if negate:
-        img = 255 - img
-    Image.fromarray(img[::-1]).save(folder / f"{m.name}.pgm")
-    y = folder / f"{m.name}.yaml"
-    y.write_text(
-        f"image: {m.name}.pgm\nresolution: {m.resolution}\n"
-        f"origin: [{m.origin[0]}, {m.origin[1]}, 0.0]\nnegate: {int(negate)}\n"
-        f"occupied_thresh: 0.65\nfree_thresh: 0.196\ncenter: [{m.center[0]}, {m.center[1]}]\n"
-    )
-    return y
+        img = np.full(m.codes.shape, 255 - 205, np.uint8)
+        img[m.codes == FREE] = 255 - 254
+        img[m.codes == OCC] = 255
+        Image.fromarray(img[::-1]).save(folder / f"{m.name}.png")
+        text = path.read_text().replace(f"{m.name}.pgm", f"{m.name}.png")
+        path.write_text(text.replace("negate: 0", "negate: 1"))
+    return path
 
 
 @pytest.mark.parametrize("negate", [False, True])
@@ -107,3 +105,22 @@ def test_offline_text_output(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert text.startswith("rejected")
     assert "r1:" in text
     assert math.isfinite(float(text.split("r1:")[1].split("°")[0]))
+
+
+def test_offline_report_profile_takes_a_symmetric_room(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the room without objects is 180° ambiguous: robotd's symmetry vote refuses it, the
+    # report's method as printed does not look
+    w = room(False)
+    paths = [
+        str(write_map(robot_map(w, s, 45.0, 2.0, f, f"r{k}"), tmp_path))
+        for k, (s, f) in enumerate([(0.0, 0.0), (120.0, 50.0), (240.0, -70.0)])
+    ]
+    verdicts = {}
+    for profile in ("robotd", "report"):
+        assert run_cli([*paths, "--json", "--profile", profile]) == 0
+        out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert out["profile"] == profile
+        verdicts[profile] = out["accepted"]
+    assert verdicts == {"robotd": False, "report": True}

@@ -7,13 +7,15 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+import pytest
+import structlog
 
 from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.worker import MergePlugin, MergeTracker
+from robotd.merge.worker import MergePlugin, MergeTracker, change_of, turns
 from robotd.messages import (
     CENTER,
     MAP,
@@ -64,6 +66,42 @@ def test_tracker_turns_a_merged_peer_by_180_only_on_strong_evidence() -> None:
     assert t.update(True, flipped, 13) == flipped
 
 
+def test_turns_by_a_symmetry_angle_of_the_scene() -> None:
+    a = {"b": 0.3, "c": -1.0}
+    quarter = {"b": 0.3 + math.pi / 2, "c": -1.0}
+    assert turns(a, quarter, 4)
+    assert not turns(a, quarter, 2)  # a 90° change is no symmetric turn in a 2-fold scene
+    assert turns(a, {"b": 0.3 + math.pi}, 2)
+    assert turns(a, {"c": -1.0 + 2 * math.pi / 3 + math.radians(5)}, 6)
+    assert not turns(a, {"b": 0.31, "d": 2.0}, 4)  # a refinement and a new peer
+
+
+def test_tracker_turns_a_merged_peer_by_90_only_on_strong_evidence() -> None:
+    t = MergeTracker(confirmations=2, flip_switch=12)
+    t.update(True, {"b": 1.0}, 20, 4)
+    t.update(True, {"b": 1.0}, 20, 4)
+    turned = {"b": 1.0 + math.pi / 2}
+    for _ in range(3):
+        assert t.update(True, turned, 8, 4) == {"b": 1.0}
+    assert t.update(True, turned, 13, 4) == {"b": 1.0}
+    assert t.update(True, turned, 13, 4) == turned
+
+
+def test_report_profile_takes_the_first_accept(robot_config: Callable[..., RobotConfig]) -> None:
+    t = MergePlugin(robot_config(merge={"profile": "report"})).tracker
+    assert t.update(True, {"b": 1.0}) == {"b": 1.0}
+    assert t.update(True, {"b": 1.0 + math.pi}) == {"b": 1.0 + math.pi}  # no flip guard
+    assert MergePlugin(robot_config()).tracker.update(True, {"b": 1.0}) is None
+
+
+def test_only_changes_that_matter_are_news() -> None:
+    assert change_of(None, {"b": 1.0}) == "first"
+    assert change_of({"b": 1.0}, {"b": 1.0 + math.radians(1.5)}) is None  # a refinement
+    assert change_of({"b": 1.0}, {"b": 1.1}) == "rotation"
+    assert change_of({"b": 1.0}, {"b": 1.0, "c": 2.0}) == "peers"
+    assert change_of({"b": 1.0}, None) is None
+
+
 async def next_merge(sub: object, plugin: MergePlugin, revision: int) -> MergeResult:
     """Results until one computed from input revision >= revision."""
     async with asyncio.timeout(60):
@@ -73,21 +111,33 @@ async def next_merge(sub: object, plugin: MergePlugin, revision: int) -> MergeRe
                 return res
 
 
+@pytest.fixture(scope="module")
+def room_maps() -> dict[str, GridMap]:
+    """Maps of the report's room (built outside the event loop: ray casting takes a while):
+    lyon and nevers with objects, nevers without them (180° ambiguous)."""
+    w = room(True)
+    return {
+        "lyon": robot_map(w, 0.0, 30.0, 2.0, 10.0, "lyon"),
+        "nevers": robot_map(w, 120.0, 30.0, 2.0, -75.0, "nevers"),
+        "nevers_symmetric": robot_map(room(False), 120.0, 30.0, 2.0, -75.0, "nevers"),
+    }
+
+
 async def test_worker_coalesces_and_keeps_last_good_merge(
-    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    room_maps: dict[str, GridMap],
 ) -> None:
     robot = robot_config()
     ctx = make_ctx(robot, "merge")
     plugin = MergePlugin(robot)
-    frames = [(0.0, 10.0), (120.0, -75.0)]
-    good = [
-        robot_map(room(True), s, 30.0, 2.0, f, n)
-        for (s, f), n in zip(frames, ("lyon", "nevers"), strict=False)
-    ]
-    sym = robot_map(room(False), 120.0, 30.0, 2.0, -75.0, "nevers")
+    good = [room_maps["lyon"], room_maps["nevers"]]
+    sym = room_maps["nevers_symmetric"]
     results = ctx.bus.subscribe(MERGE, mode="queue")
     task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
+    logs = structlog.testing.capture_logs()
     try:
+        lines = logs.__enter__()
         ctx.bus.publish(CENTER, SceneCenter(0.0, *good[0].center))
         ctx.bus.publish(MAP, grid_of(good[0], 1))
         for seq in range(1, 6):  # a burst: only the newest may be computed after the first
@@ -110,18 +160,25 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
         assert not res.accepted
         assert res.current == {"nevers": first}
         assert res.depart_owner == "lyon"
+        # every cycle at debug; at info the first cycle's summary and the one change
+        info = [x["event"] for x in lines if x["log_level"] != "debug"]
+        assert info == ["merge cycles", "merge in use"], info
+        assert sum(x["event"] == "merge cycle" for x in lines) == len(plugin.cycles)
     finally:
+        logs.__exit__(None, None, None)
         await cancel_and_wait(task)
         results.close()
 
 
 async def test_worker_skips_an_unusable_peer_map(
-    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    room_maps: dict[str, GridMap],
 ) -> None:
     robot = robot_config()
     ctx = make_ctx(robot, "merge")
     plugin = MergePlugin(robot)
-    good = robot_map(room(True), 0.0, 30.0, 2.0, 10.0, "lyon")
+    good = room_maps["lyon"]
     bad = OccupancyGrid(0.0, 0.0, Pose2D(), np.zeros((5, 5), np.int8), 1)
     results = ctx.bus.subscribe(MERGE, mode="queue")
     task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
@@ -134,8 +191,7 @@ async def test_worker_skips_an_unusable_peer_map(
         assert not res.accepted
         assert res.order == "unusable map"
         assert res.current is None
-        peer_ok = robot_map(room(True), 120.0, 30.0, 2.0, -75.0, "nevers")
-        ctx.bus.publish(PEER_STATE, peer("nevers", peer_ok, 2))
+        ctx.bus.publish(PEER_STATE, peer("nevers", room_maps["nevers"], 2))
         res = await next_merge(results, plugin, plugin._revision)
         assert res.accepted
         assert not task.done()

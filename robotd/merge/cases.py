@@ -57,6 +57,9 @@ CENTRE_ERRORS_M = (0.0, 0.03, 0.08)
 """Largest error of the declared centre, cycled over the arc levels."""
 WINDOW_M = 9.0
 """Half side of the world about the centre: the largest circle plus the longest range."""
+LIDAR_RAYS = 360
+RANGE_SIGMA_M = 0.02
+"""The simulated lidar: 360 beams, Gaussian range error."""
 CLEARANCE_M = 0.1
 """Free space about every position of a robot's widest arc in a building."""
 OVERLAP_MIN = 40
@@ -254,9 +257,13 @@ def arc_poses(r: Robot, arc_deg: float) -> list[tuple[float, float]]:
     return arc_positions(r.start_deg, arc_deg, r.radius, n)
 
 
-def seen_world(world: UInt8Array, r: Robot, arc_deg: float) -> UInt8Array:
-    """World-aligned codes one robot has seen."""
-    return observe(world, arc_poses(r, arc_deg), r.max_range, n_rays=360)
+def seen_world(world: UInt8Array, r: Robot, arc_deg: float, rng: np.random.Generator) -> UInt8Array:
+    """World-aligned codes one robot has seen with a 1° lidar whose ranges are off by
+    RANGE_SIGMA_M (RPLidar: about 1 % of 2-3 m), which makes walls a cell or two thick and
+    ragged, as in a SLAM map."""
+    poses = arc_poses(r, arc_deg)
+    noise = rng.normal(0.0, RANGE_SIGMA_M, (len(poses), LIDAR_RAYS))
+    return observe(world, poses, r.max_range, LIDAR_RAYS, noise)
 
 
 def as_map(seen: UInt8Array, r: Robot, name: str) -> GridMap:
@@ -298,11 +305,12 @@ def make_case(
     robots: list[Robot],
     arc_deg: float,
     info: dict[str, Any],
+    rng: np.random.Generator,
     objects: BoolGrid | None = None,
 ) -> Case:
     """Render every robot's map and write the truth; ``objects`` marks the cells that
     break the world's symmetry (None: a world with no exact symmetry, a building)."""
-    seen = [seen_world(world, r, arc_deg) for r in robots]
+    seen = [seen_world(world, r, arc_deg, rng) for r in robots]
     maps = [as_map(s, r, f"r{k}") for k, (s, r) in enumerate(zip(seen, robots, strict=True))]
     pairs = overlaps(seen)
     joined = connected(len(maps), pairs, OVERLAP_MIN)
@@ -362,7 +370,7 @@ def arc_cases(
     for k, arc in enumerate(ARC_LEVELS_DEG):
         err = CENTRE_ERRORS_M[k % len(CENTRE_ERRORS_M)]
         drawn = [scale_error(r, err, rng) for r in robots]
-        out.append(make_case(f"{prefix}_a{arc:02d}", world, drawn, arc, info, objects))
+        out.append(make_case(f"{prefix}_a{arc:02d}", world, drawn, arc, info, rng, objects))
     return out
 
 

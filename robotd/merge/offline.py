@@ -15,16 +15,14 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    pass
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("maps", nargs="+", type=Path, help="map_server YAML files (>= 2)")
     parser.add_argument("--method", choices=("similarity", "hough"), default=None,
                         help="rotation search (default: the config's merge.method)")  # fmt: skip
+    parser.add_argument("--profile", choices=("robotd", "report"), default="robotd",
+                        help="report: the report's method as printed (merge.profile)")  # fmt: skip
     parser.add_argument("--png", type=Path, help="write the merged map here")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--translation", type=float, default=None,
@@ -48,7 +46,7 @@ def main(args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         print("robotd merge: map file stems must differ", file=sys.stderr)
         return 2
-    cfg = MergeConfig()
+    cfg = MergeConfig(profile=args.profile)
     params = params_from(cfg, method=args.method, translation=args.translation)
     load_ms = warm_up(params)
     out = merge(maps, params)
@@ -62,6 +60,7 @@ def main(args: argparse.Namespace) -> int:
             "rotations_deg": {k: round(math.degrees(v), 3) for k, v in out.rotations.items()},
             "scores": out.scores,
             "method": params.method,
+            "profile": args.profile,
             "order": out.order,
             "reason": out.reason,
             "ms": round(out.compute_ms, 3),

@@ -139,39 +139,72 @@ def hall(
     return occ
 
 
+OCCUPIED_RATIO = 0.25
+"""A robot's map cell is occupied when a quarter of the beams that reached it ended there
+(gmapping's occupancy threshold)."""
+
+
 @njit(cache=True, nogil=True)
 def cast_rays(
-    world: UInt8Array, poses: FloatArray, max_range: float, n_rays: int, res: float
+    world: UInt8Array,
+    poses: FloatArray,
+    max_range: float,
+    n_rays: int,
+    res: float,
+    noise: FloatArray,
 ) -> UInt8Array:
-    """Codes seen from the positions ``poses`` (metres about the grid centre): along each
-    of ``n_rays`` rays, sampled every half cell, cells are free up to the first occupied
-    one, which is seen occupied; an unknown world cell stops the ray unseen."""
+    """Codes seen from the positions ``poses`` (metres about the grid centre) along
+    ``n_rays`` rays each, sampled every half cell: a ray that meets an occupied world cell
+    returns its distance plus ``noise[pose, ray]`` (metres), the cells before that range
+    are passed and the one there is hit; an unknown world cell stops a ray unseen, one
+    that meets nothing passes up to ``max_range``. A cell is occupied when at least
+    OCCUPIED_RATIO of the beams reaching it hit it, free when beams only passed."""
     n = world.shape[0]
     c = n / 2.0
-    steps = int(max_range / (res / 2.0))
-    free = np.zeros(world.shape, np.bool_)
-    hit = np.zeros(world.shape, np.bool_)
+    step = res / 2.0
+    steps = int(max_range / step)
+    hits = np.zeros(world.shape, np.int32)
+    passes = np.zeros(world.shape, np.int32)
     for p in range(poses.shape[0]):
+        x0, y0 = poses[p, 0], poses[p, 1]
         for r in range(n_rays):
             a = 2.0 * math.pi * r / n_rays
             dx, dy = math.cos(a), math.sin(a)
+            end = steps
+            returned = False
             for k in range(steps):
-                d = k * (res / 2.0)
-                col = math.floor(c + (poses[p, 0] + dx * d) / res)
-                row = math.floor(c + (poses[p, 1] + dy * d) / res)
+                col = math.floor(c + (x0 + dx * k * step) / res)
+                row = math.floor(c + (y0 + dy * k * step) / res)
                 if row < 0 or col < 0 or row >= n or col >= n:
+                    end = k
                     break
                 v = world[row, col]
-                if v == OCC:
-                    hit[row, col] = True
-                    break
                 if v != FREE:
+                    end = k
+                    returned = v == OCC
                     break
-                free[row, col] = True
+            rng = end * step + (noise[p, r] if returned else 0.0)
+            last_row, last_col = -1, -1
+            for k in range(max(int(rng / step), 0)):
+                col = math.floor(c + (x0 + dx * k * step) / res)
+                row = math.floor(c + (y0 + dy * k * step) / res)
+                if (row != last_row or col != last_col) and 0 <= row < n and 0 <= col < n:
+                    passes[row, col] += 1
+                last_row, last_col = row, col
+            if returned:
+                col = math.floor(c + (x0 + dx * rng) / res)
+                row = math.floor(c + (y0 + dy * rng) / res)
+                if 0 <= row < n and 0 <= col < n:
+                    hits[row, col] += 1
+                    if row == last_row and col == last_col:
+                        passes[row, col] -= 1
     out = np.zeros(world.shape, np.uint8)
     for i in range(n):
         for j in range(n):
-            out[i, j] = OCC if hit[i, j] else (FREE if free[i, j] else UNKNOWN)
+            if hits[i, j] > 0 and hits[i, j] >= OCCUPIED_RATIO * (hits[i, j] + passes[i, j]):
+                out[i, j] = OCC
+            elif passes[i, j] > 0:
+                out[i, j] = FREE
     return out
 
 
@@ -187,10 +220,14 @@ def observe(
     poses: Sequence[Point],
     max_range: float = 4.5,
     n_rays: int = 720,
+    noise: FloatArray | None = None,
 ) -> UInt8Array:
-    """Codes seen from the given positions (metres about the centre) by :func:`cast_rays`."""
+    """Codes seen from the given positions (metres about the centre) by :func:`cast_rays`;
+    ``noise``: range errors per position and ray (none by default)."""
     pts = np.asarray(poses, np.float64).reshape(-1, 2)
-    return cast_rays(world_codes(world), pts, max_range, n_rays, RES)
+    if noise is None:
+        noise = np.zeros((len(pts), n_rays))
+    return cast_rays(world_codes(world), pts, max_range, n_rays, RES, noise)
 
 
 def arc_positions(start_deg: float, arc_deg: float, radius: float, n: int) -> list[Point]:

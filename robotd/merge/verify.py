@@ -24,7 +24,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -82,6 +82,7 @@ class MergeParams:
     same_tol: float = math.radians(2.0)
     polish: bool = True
     coarse_subset: bool = True
+    symmetry_vote: bool = True
 
 
 @njit(cache=True, nogil=True)
@@ -254,13 +255,17 @@ class Merger:
         )
         """What the rasters cover: every map, a superposition, each moved by a shift."""
         self.prep = [Prepared.of(m, params.roi_size, self.radius) for m in maps]
-        self.evidence = [
-            Evidence(m, pr.occ, params.vote_cells, params.mirror_cells)
-            for m, pr in zip(maps, self.prep, strict=True)
-        ]
-        self.order = symmetry_order(self.evidence, params.symmetry_min)
+        self.evidence = (
+            [
+                Evidence(m, pr.occ, params.vote_cells, params.mirror_cells)
+                for m, pr in zip(maps, self.prep, strict=True)
+            ]
+            if params.symmetry_vote
+            else []
+        )
+        self.order = symmetry_order(self.evidence, params.symmetry_min) if self.evidence else 1
         """The scene's rotational symmetry: every hypothesis has order - 1 symmetric rivals
-        θ + 2πk/order for each map."""
+        θ + 2πk/order for each map (none without the symmetry vote)."""
         self.rivals = [TWO_PI * k / self.order for k in range(self.order)]
         self._fits: dict[tuple[int, int, int], tuple[int, int, tuple[float, float]]] = {}
         self._margins: dict[tuple[int, int, int], tuple[IntArray, IntArray]] = {}
@@ -387,12 +392,17 @@ class Merger:
         return Pair(omega_of(g, d), g + d, int(margin[0, k]), int(votes[0, k]), t)
 
     def score(self, h: Hypothesis) -> None:
+        """Every pair verified on the whole maps (eq. 3.12), with its evidence against its
+        symmetric rivals unless the symmetry vote is off."""
         n = len(h.thetas)
+        pair = self.pair if self.p.symmetry_vote else self.fit_only
         h.pairs = {
-            (i, j): self.pair(i, j, h.thetas[j] - h.thetas[i])
-            for i in range(n)
-            for j in range(i + 1, n)
+            (i, j): pair(i, j, h.thetas[j] - h.thetas[i]) for i in range(n) for j in range(i + 1, n)
         }
+
+    def fit_only(self, i: int, j: int, delta: float) -> Pair:
+        g, d, t = self.fit(i, j, delta)
+        return Pair(omega_of(g, d), g + d, 0, 0, t)
 
     def resolve_flips(self, h: Hypothesis) -> Hypothesis:
         """Replace h by its best-supported symmetric variant; record the margin over all
@@ -518,6 +528,8 @@ class Merger:
         ]
         if bad:
             h.accepted, h.reason = False, "below threshold: " + ", ".join(bad)
+        elif not p.symmetry_vote:
+            h.accepted, h.reason = True, "ok"
         elif h.flip_margin < p.flip_min:
             h.accepted, h.reason = False, f"{self.ambiguity}: margin {h.flip_margin}"
         elif (worst := min(h.pairs.items(), key=lambda kv: kv[1].flip))[1].flip <= -p.pair_dissent:
@@ -563,12 +575,18 @@ class Merger:
 
     def run(self) -> tuple[Hypothesis, list[Hypothesis]]:
         """The chosen hypothesis (accepted or the best rejected) and all scored ones."""
-        hyps = self.distinct([self.resolve_flips(h) for h in self.distinct(self.hypotheses())])
+        if self.p.symmetry_vote:
+            hyps = self.distinct([self.resolve_flips(h) for h in self.distinct(self.hypotheses())])
+        else:
+            hyps = self.distinct(self.hypotheses())
+            for h in hyps:
+                self.score(h)
         if self.p.polish:
             hyps = self.polished(hyps)
         for h in hyps:
             self.check(h)
-        self.refuse_worse_fits_of_ambiguous(hyps)
+        if self.p.symmetry_vote:
+            self.refuse_worse_fits_of_ambiguous(hyps)
         ranked = sorted(hyps, key=lambda h: (h.accepted, h.nu_sum), reverse=True)
         best = ranked[0]
         if best.accepted:
@@ -617,8 +635,9 @@ def merge(maps: list[GridMap], params: MergeParams) -> MergeOutcome:
 def params_from(
     cfg: MergeConfig, *, method: str | None = None, translation: float | None = None
 ) -> MergeParams:
-    """MergeParams from the config section (degrees there, radians here)."""
-    return MergeParams(
+    """MergeParams from the config section (degrees there, radians here); the ``report``
+    profile turns robotd's additions off."""
+    params = MergeParams(
         method=method or cfg.method,
         roi_size=cfg.roi_size,
         nu_min=cfg.nu_min,
@@ -635,6 +654,12 @@ def params_from(
         mirror_cells=cfg.mirror_cells,
         symmetry_min=cfg.symmetry_min,
     )
+    if cfg.profile == "report":
+        params = replace(
+            params, translation=0.0 if translation is None else translation, polish=False,
+            coarse_subset=False, symmetry_vote=False, sum_margin=0.0,
+        )  # fmt: skip
+    return params
 
 
 def warm_up(params: MergeParams) -> float:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from robotd.config import MergeConfig, RobotConfig
 from robotd.frames import wrap_angle
+from robotd.log import Throttle
 from robotd.merge.grid import GridMap
 from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from
 from robotd.messages import CENTER, MAP, MERGE, PEER_STATE, MergeResult, OccupancyGrid, PeerState
@@ -24,8 +25,12 @@ from robotd.plugins import Plugin, PluginContext
 
 AGREE_TOL = math.radians(2.0)
 """Two merges agree when every common peer's rotation differs by at most this."""
-FLIP_TOL = math.radians(20.0)
-"""Two merges flip a peer when its rotations differ by 180° within this."""
+TURN_TOL = math.radians(20.0)
+"""Two merges turn a peer by a symmetry angle when its rotations differ by one within this
+(at most a quarter of the angle)."""
+SUMMARY_PERIOD_S = 60.0
+"""One info line about the cycles per this period; every change of the merge in use is
+one more."""
 
 
 MapInput = tuple[str, OccupancyGrid, tuple[float, float]]
@@ -39,13 +44,35 @@ def compute_merge(own: MapInput, peers: list[MapInput], params: MergeParams) -> 
     return merge(maps, params)
 
 
+def change_of(old: dict[str, float] | None, new: dict[str, float] | None) -> str | None:
+    """What a new merge in use changes of the old one, for the one log line a change
+    deserves: ``first``, ``peers`` (added or dropped) or ``rotation`` (some peer moved by
+    more than AGREE_TOL); None for a refinement within it, or no change."""
+    if new is None or new == old:
+        return None
+    if old is None:
+        return "first"
+    if old.keys() != new.keys():
+        return "peers"
+    return None if agree(old, new) else "rotation"
+
+
 def agree(a: dict[str, float], b: dict[str, float], tol: float = AGREE_TOL) -> bool:
     return all(abs(wrap_angle(a[k] - b[k])) <= tol for k in a.keys() & b.keys())
 
 
-def flips(a: dict[str, float], b: dict[str, float], tol: float = FLIP_TOL) -> bool:
-    """Whether some common peer is turned by about 180° between a and b."""
-    return any(abs(wrap_angle(a[k] - b[k] + math.pi)) <= tol for k in a.keys() & b.keys())
+def turns(a: dict[str, float], b: dict[str, float], order: int = 2) -> bool:
+    """Whether some common peer is turned between a and b by about a symmetry angle of a
+    scene with ``order``-fold symmetry (180° for the report's room; 90° steps in a square
+    room with four pillars ...)."""
+    step = 2.0 * math.pi / order
+    tol = min(TURN_TOL, step / 4.0)
+    for k in a.keys() & b.keys():
+        d = wrap_angle(b[k] - a[k])
+        nearest = round(d / step) * step
+        if nearest != 0.0 and abs(d - nearest) <= tol:
+            return True
+    return False
 
 
 @dataclass
@@ -56,8 +83,10 @@ class MergeTracker:
     contradicting it, must be accepted ``confirmations`` times in a row, agreeing with each
     other, before it is taken; an accepted refinement of it (the same peers, within 2°) is
     taken at once, and a rejection never unsets it. A change that turns a peer of the merge
-    in use by 180° must also win by ``flip_switch`` symmetry-breaking votes: in a symmetric
-    scene the flip is the likely mistake, and the merge in use won its own confirmations.
+    in use by a symmetry angle of the scene (180°, or 90°, 120° ... in a scene with more
+    symmetry: ``order`` of the merge) must also win by ``flip_switch`` symmetry-breaking
+    votes: in a symmetric scene the turn is the likely mistake, and the merge in use won its
+    own confirmations.
     """
 
     confirmations: int = 2
@@ -67,10 +96,14 @@ class MergeTracker:
     pending_wins: int = 0
 
     def update(
-        self, accepted: bool, rotations: dict[str, float], flip_margin: float = 0.0
+        self,
+        accepted: bool,
+        rotations: dict[str, float],
+        flip_margin: float = 0.0,
+        order: int = 2,
     ) -> dict[str, float] | None:
         cur = self.current or {}
-        if not accepted or (flips(cur, rotations) and flip_margin < self.flip_switch):
+        if not accepted or (turns(cur, rotations, order) and flip_margin < self.flip_switch):
             self.pending, self.pending_wins = None, 0
             return self.current
         if self.current is not None and rotations.keys() <= cur.keys() and agree(cur, rotations):
@@ -96,7 +129,15 @@ class MergePlugin(Plugin):
         super().__init__(robot)
         self.cfg: MergeConfig = robot.merge
         self.params = params_from(self.cfg)
-        self.tracker = MergeTracker(self.cfg.confirmations, self.cfg.flip_switch)
+        self.tracker = (
+            MergeTracker(1, 0)  # the report: every accept is taken
+            if self.cfg.profile == "report"
+            else MergeTracker(self.cfg.confirmations, self.cfg.flip_switch)
+        )
+        self._in_use_logged: dict[str, float] | None = None
+        """The merge in use as last logged: refinements within AGREE_TOL are not news."""
+        self._throttle = Throttle(SUMMARY_PERIOD_S)
+        self._since_summary: list[MergeOutcome] = []
         self._own: OccupancyGrid | None = None
         self._center: tuple[float, float] | None = None
         self._peers: dict[str, PeerState] = {}
@@ -151,7 +192,8 @@ class MergePlugin(Plugin):
         """The message for one cycle; the lead of the common depart point is the first
         robot by name among those merged (§3.2.4)."""
         margin = out.scores.get("flip_margin", 0.0)
-        current = self.tracker.update(out.accepted, out.rotations, margin)
+        order = int(out.scores.get("symmetry_order", 2))
+        current = self.tracker.update(out.accepted, out.rotations, margin, order)
         owner = min([self.robot.name, *current]) if current is not None else None
         return MergeResult(
             stamp=time.monotonic(),
@@ -177,15 +219,40 @@ class MergePlugin(Plugin):
             try:
                 out = await ctx.in_process(compute_merge, own, peers, self.params)
             except ValueError as exc:  # an unusable map: a rejection, the merge in use stays
-                ctx.log.warning("merge impossible", error=str(exc))
+                if (held := self._throttle.allow("unusable")) is not None:
+                    ctx.log.warning("merge impossible", error=str(exc), suppressed=held)
                 out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
             res = self.result(out)
-            ctx.log.info(
-                "merge", accepted=out.accepted, order=out.order, reason=out.reason,
-                ms=round(out.compute_ms, 1), current=res.current is not None,
-            )  # fmt: skip
+            self.log_cycle(ctx, out, res)
             self.history.append((self.cycles[-1], res))
             ctx.bus.publish(MERGE, res)
+
+    def log_cycle(self, ctx: PluginContext, out: MergeOutcome, res: MergeResult) -> None:
+        """Every cycle at debug; one info line per change of the merge in use, and one per
+        SUMMARY_PERIOD_S about the cycles (cycles run at map rate, ~1/s per peer)."""
+        ctx.log.debug(
+            "merge cycle", accepted=out.accepted, order=out.order, reason=out.reason,
+            ms=round(out.compute_ms, 1), in_use=res.current is not None,
+        )  # fmt: skip
+        change = change_of(self._in_use_logged, res.current)
+        if change is not None and res.current is not None:
+            self._in_use_logged = dict(res.current)
+            ctx.log.info(
+                "merge in use", change=change, order=out.order,
+                rotations_deg={k: round(math.degrees(v), 2) for k, v in res.current.items()},
+                symmetry=int(out.scores.get("symmetry_order", 2)),
+                margin=int(out.scores.get("flip_margin", 0)),
+            )  # fmt: skip
+        self._since_summary.append(out)
+        if self._throttle.allow("summary") is not None:
+            done = self._since_summary
+            ms = sorted(o.compute_ms for o in done)
+            ctx.log.info(
+                "merge cycles", cycles=len(done), accepted=sum(o.accepted for o in done),
+                ms_median=round(ms[len(ms) // 2], 1), in_use=res.current is not None,
+                last_reason=out.reason,
+            )  # fmt: skip
+            self._since_summary = []
 
     async def run(self, ctx: PluginContext) -> None:
         async with asyncio.TaskGroup() as tg:
