@@ -262,6 +262,9 @@ class MergeConfig(Section):
     """Tolerance of a symmetry-breaking vote, cells."""
     mirror_cells: int = Field(3, ge=0)
     """Tolerance of the symmetry test that finds symmetry-breaking cells, cells."""
+    precision_margin: float = Field(0.0, ge=0.0, le=1.0)
+    """ω̃ by which two maps must fit better at their merge's angle than 2-3° away: they have
+    no cycle to check each other (eq. 3.10), so a flat fit could be 2° off."""
     symmetry_min: float = Field(0.65, ge=0.0, le=1.0)
     """Fraction of a map's occupied cells that a rotation by 360°/n must leave on occupied
     cells for the scene to count as n-fold symmetric (180° is always checked)."""

@@ -312,3 +312,30 @@ def test_merge_params_defaults_are_the_config_defaults() -> None:
     # MergeParams repeats the config's defaults in SI units for the kernels and the tests;
     # this keeps the two from drifting apart
     assert params_from(MergeConfig()) == MergeParams()
+
+
+def test_polish_climbs_back_from_a_few_degrees_off() -> None:
+    # an ROI hypothesis several degrees off (a centre error tilts the ROI fit) used to be
+    # polished by two passes of ±1° and accepted 1.8° off; the polish now runs until it
+    # stops moving
+    merger = Merger(maps(True, 3), MergeParams())
+    off = (0.0, math.radians(truth(1) + 3.5), math.radians(truth(2) - 0.5))
+    h = Hypothesis(off, "3.5° off")
+    merger.score(h)
+    polished = merger.polish(h)
+    assert polished.converged
+    assert max(err_deg(polished.thetas[k], k) for k in (1, 2)) <= 0.5
+
+
+def test_two_maps_need_their_fit_to_be_sharp() -> None:
+    merger = Merger(maps(True, 2), MergeParams(nu_min=0.0))  # the fit's level aside
+    right = Hypothesis((0.0, math.radians(truth(1))), "right")
+    tilted = Hypothesis((0.0, math.radians(truth(1) + 2.5)), "2.5° off")
+    for h in (right, tilted):
+        merger.score(h)
+        h.flip_margin = 50
+        merger.check(h)
+    assert merger.sharpness(right) > 0.0 > merger.sharpness(tilted)
+    assert right.accepted, right.reason
+    assert not tilted.accepted
+    assert tilted.reason.startswith("imprecise")

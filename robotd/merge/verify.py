@@ -53,6 +53,10 @@ IntArray = npt.NDArray[np.int64]
 TWO_PI = 2.0 * math.pi
 POLISH_SLACK_NU = 0.15
 POLISH_SLACK_N = 0.7
+POLISH_PASSES = 8
+"""Polish passes (each ±fine_span) before a hypothesis counts as unconverged."""
+PRECISION_SPAN = math.radians(3.0)
+"""How far from a two-map merge's angle its sharpness looks (:meth:`Merger.sharpness`)."""
 
 
 def wrap(angle: float) -> float:
@@ -79,6 +83,7 @@ class MergeParams:
     vote_cells: int = 2
     mirror_cells: int = 3
     symmetry_min: float = 0.65
+    precision_margin: float = 0.0
     same_tol: float = math.radians(2.0)
     polish: bool = True
     coarse_subset: bool = True
@@ -228,6 +233,8 @@ class Hypothesis:
     order: str
     pairs: dict[tuple[int, int], Pair] = field(default_factory=dict)
     flip_margin: int = 0
+    converged: bool = True
+    """False for a polish stopped while it still moved the angles (:meth:`Merger.polish`)."""
     accepted: bool = False
     reason: str = ""
 
@@ -445,18 +452,30 @@ class Merger:
     def polish(self, h: Hypothesis) -> Hypothesis:
         """Fine search of each map's angle (±fine_span) on the whole maps against all the
         others, pooled agr / (agr + dis), each pair at its best shift: far walls give the
-        angle a longer lever arm than the ROI, the shift absorbs the centre error. Run twice:
-        the second pass uses the shifts re-estimated at the first pass's angles.
+        angle a longer lever arm than the ROI, the shift absorbs the centre error. Passes
+        are repeated, each with the shifts re-estimated at the last one's angles, until one
+        moves no angle: an ROI hypothesis can be a few degrees off (a centre error tilts
+        the ROI fit), and one stopped on the way is that far off whatever it scores. A
+        hypothesis still moving after POLISH_PASSES is marked unconverged (:meth:`check`).
 
         The flip evidence stays the unpolished hypothesis's: its flips were decided there
-        (:meth:`resolve_flips`), and the polish moves each angle by two fine spans at most.
+        (:meth:`resolve_flips`), and the polish moves each angle by a few degrees at most.
         """
-        thetas = self.polish_pass(self.polish_pass(list(h.thetas)))
+        thetas = list(h.thetas)
+        converged = False
+        for _ in range(POLISH_PASSES):
+            moved = self.polish_pass(thetas)
+            converged = all(
+                abs(a - b) < 1.5 * self.p.fine_step for a, b in zip(moved, thetas, strict=True)
+            )
+            thetas = moved
+            if converged:
+                break
         pairs = {}
         for (i, j), before in h.pairs.items():
             g, d, t = self.fit(i, j, thetas[j] - thetas[i])
             pairs[(i, j)] = Pair(omega_of(g, d), g + d, before.flip, before.votes, t)
-        return Hypothesis(tuple(thetas), h.order, pairs, h.flip_margin)
+        return Hypothesis(tuple(thetas), h.order, pairs, h.flip_margin, converged=converged)
 
     def polish_pass(self, thetas: list[float]) -> list[float]:
         p = self.p
@@ -528,6 +547,8 @@ class Merger:
         ]
         if bad:
             h.accepted, h.reason = False, "below threshold: " + ", ".join(bad)
+        elif not h.converged:
+            h.accepted, h.reason = False, f"imprecise: still moving after {POLISH_PASSES} polishes"
         elif not p.symmetry_vote:
             h.accepted, h.reason = True, "ok"
         elif h.flip_margin < p.flip_min:
@@ -535,8 +556,26 @@ class Merger:
         elif (worst := min(h.pairs.items(), key=lambda kv: kv[1].flip))[1].flip <= -p.pair_dissent:
             (i, j), v = worst
             h.accepted, h.reason = False, f"{self.ambiguity}: pair {i}{j} dissents by {-v.flip}"
+        elif len(h.thetas) == 2 and (sharp := self.sharpness(h)) < p.precision_margin:
+            h.accepted, h.reason = False, f"imprecise: nu 2° away within {sharp:.3f}"
         else:
             h.accepted, h.reason = True, "ok"
+
+    def sharpness(self, h: Hypothesis) -> float:
+        """How much better two maps fit at h's angle than at any angle ``same_tol`` to
+        PRECISION_SPAN away, each at its best shift (ν at h minus the best of those).
+
+        Three maps check each other around the cycle of eq. 3.10: one pair turned wrong
+        spoils the other two. Two maps have no cycle, and a fit that is as good 2° away
+        may be 2° off; so their accept needs its own margin, ``precision_margin``."""
+        p = self.p
+        k = round(PRECISION_SPAN / p.fine_step)
+        offsets = p.fine_step * np.arange(-k, k + 1)
+        far = offsets[np.abs(offsets) >= p.same_tol - 1e-9]
+        poses = np.vstack([self.shift_poses] * len(far))
+        poses[:, 0] = np.repeat(h.thetas[1] + far, len(self.shift_poses))
+        agr, dis = scan_poses(self.prep[0], self.prep[1], poses, roi=False)
+        return h.pairs[(0, 1)].nu - float(np.max(omega(agr, dis)))
 
     @property
     def ambiguity(self) -> str:
@@ -653,6 +692,7 @@ def params_from(
         vote_cells=cfg.vote_cells,
         mirror_cells=cfg.mirror_cells,
         symmetry_min=cfg.symmetry_min,
+        precision_margin=cfg.precision_margin,
     )
     if cfg.profile == "report":
         params = replace(
