@@ -125,6 +125,48 @@ def accumulate_scans(
     return hits, passes
 
 
+def accumulate_scans_py(
+    poses: FloatArray,
+    angles: FloatArray,
+    ranges: FloatArray,
+    ox: float,
+    oy: float,
+    n: int,
+    res: float,
+    max_range: float,
+    no_return: float,
+) -> tuple[Int32Array, Int32Array]:
+    """Plain-Python reference of :func:`accumulate_scans`: the cells each beam passes
+    (distinct, in order, the end cell excluded when it is hit) and its end cell."""
+    hits = np.zeros((n, n), np.int32)
+    passes = np.zeros((n, n), np.int32)
+    step = res / 2.0
+
+    def cell(x: float, y: float) -> tuple[int, int]:
+        return math.floor((y - oy) / res), math.floor((x - ox) / res)
+
+    for (x0, y0, th), beam_angles, beam_ranges in zip(poses, angles, ranges, strict=True):
+        for a, r in zip(beam_angles, beam_ranges, strict=True):
+            if not r > 0.05 or r >= no_return:
+                continue
+            dx, dy = math.cos(th + a), math.sin(th + a)
+            cells: list[tuple[int, int]] = []
+            for k in range(int(min(r, max_range) / step)):
+                c = cell(x0 + dx * k * step, y0 + dy * k * step)
+                if not cells or cells[-1] != c:
+                    cells.append(c)
+            end = cell(x0 + dx * r, y0 + dy * r) if r < max_range else None
+            if end is not None and cells and cells[-1] == end:
+                cells.pop()
+            for row, col in [*cells, *([end] if end is not None else [])]:
+                if 0 <= row < n and 0 <= col < n:
+                    if (row, col) == end:
+                        hits[row, col] += 1
+                    else:
+                        passes[row, col] += 1
+    return hits, passes
+
+
 @dataclass(frozen=True)
 class Building:
     """A corrected CARMEN log's reference map: codes on a 5 cm grid whose cell (0, 0) has

@@ -219,6 +219,25 @@ def rival_margin_kernel(
     return ma + mb, na + nb
 
 
+def rotation_images_py(m: GridMap, angle: float, r: int) -> UInt8Array:
+    """Reference of :func:`rotation_images` (every cell, NEAR and CLEAR looked for) by
+    window counts over the whole map."""
+    near = window_count(m.codes == OCC, r) > 0
+    clear = window_count(m.codes == FREE, r) == (2 * r + 1) ** 2
+    cx, cy = m.center_cells()
+    c, s = math.cos(angle), math.sin(angle)
+    out = []
+    for x, y in m.occupied_offsets().tolist():
+        col = math.floor(cx + (c * x - s * y) / m.resolution)
+        row = math.floor(cy + (s * x + c * y) / m.resolution)
+        inside = r <= row < m.height - r and r <= col < m.width - r
+        bits = 0
+        if inside:
+            bits = NEAR if near[row, col] else (CLEAR if clear[row, col] else 0)
+        out.append(bits)
+    return np.array(out, np.uint8)
+
+
 def angle_key(angle: float) -> int:
     """An angle as whole tenths of a degree in [0, 3600): the memo key of its images."""
     return round(math.degrees(angle) * 10.0) % 3600

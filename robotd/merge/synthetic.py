@@ -230,6 +230,32 @@ def observe(
     return cast_rays(world_codes(world), pts, max_range, n_rays, RES, noise)
 
 
+def observe_py(
+    world: BoolGrid, poses: Sequence[Point], max_range: float = 4.5, n_rays: int = 720
+) -> UInt8Array:
+    """Numpy reference of :func:`observe` without range noise on a boolean world: cells
+    along each ray free up to the first occupied one, which is marked occupied."""
+    n = world.shape[0]
+    c = n / 2
+    codes = np.full(world.shape, UNKNOWN, np.uint8)
+    a = (2.0 * math.pi * np.arange(n_rays) / n_rays)[:, None]
+    k = np.arange(int(max_range / (RES / 2)))[None, :] * (RES / 2)
+    occ_seen = np.zeros(world.shape, bool)
+    for px, py in poses:
+        col = np.floor(c + (px + np.cos(a) * k) / RES).astype(int)
+        row = np.floor(c + (py + np.sin(a) * k) / RES).astype(int)
+        inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+        col, row = np.where(inside, col, 0), np.where(inside, row, 0)
+        hit = world[row, col] & inside
+        first = np.where(hit.any(axis=1), hit.argmax(axis=1), k.shape[1])
+        before = (np.arange(k.shape[1])[None, :] < first[:, None]) & inside
+        codes[row[before], col[before]] = FREE
+        rays = np.nonzero(first < k.shape[1])[0]
+        occ_seen[row[rays, first[rays]], col[rays, first[rays]]] = True
+    codes[occ_seen] = OCC
+    return codes
+
+
 def arc_positions(start_deg: float, arc_deg: float, radius: float, n: int) -> list[Point]:
     angles = np.radians(start_deg + np.linspace(-arc_deg, arc_deg, n))
     return [(radius * math.cos(a), radius * math.sin(a)) for a in angles]
