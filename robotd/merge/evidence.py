@@ -286,8 +286,8 @@ class Evidence:
         return got
 
 
-SYMMETRY_ORDERS = (2, 3, 4, 5, 6, 8)
-"""Orders of rotational symmetry looked for (rotations by 360°/n)."""
+SYMMETRY_ORDERS = (3, 4, 5, 6, 8)
+"""Orders of rotational symmetry looked for besides 2 (rotations by 360°/n)."""
 MAX_ORDER = 12
 """Largest group whose rivals are checked: a round room is symmetric under every angle,
 and 30° apart is as fine as the rivals need be (the search's own peaks are finer)."""
@@ -309,12 +309,15 @@ def symmetric_fraction(maps: list[Evidence], angle: float) -> float:
 def symmetry_order(maps: list[Evidence], threshold: float) -> int:
     """The order N of the scene's rotational symmetry group about the centre, as the maps
     show it: the least common multiple of 2 and every order n whose rotation by 360°/n
-    leaves at least ``threshold`` of the decided cells symmetric (at most MAX_ORDER)."""
-    order = 2
+    leaves at least ``threshold`` of the decided cells symmetric (at most MAX_ORDER). An
+    order whose divisor > 2 was not found is not looked for: a 6-fold scene is 3-fold."""
+    found = [2]
     for n in SYMMETRY_ORDERS:
-        if n > 2 and symmetric_fraction(maps, 2.0 * math.pi / n) >= threshold:
-            order = math.lcm(order, n)
-    return min(order, MAX_ORDER)
+        if any(n % d == 0 and d not in found for d in SYMMETRY_ORDERS if d < n):
+            continue
+        if symmetric_fraction(maps, 2.0 * math.pi / n) >= threshold:
+            found.append(n)
+    return min(math.lcm(*found), MAX_ORDER)
 
 
 def rival_margin(
