@@ -160,9 +160,11 @@ async def test_worker_coalesces_and_keeps_last_good_merge(
         assert not res.accepted
         assert res.current == {"nevers": first}
         assert res.depart_owner == "lyon"
-        # every cycle at debug; at info the first cycle's summary and the one change
+        # every cycle at debug; at info the first cycle's summary (then one a minute) and
+        # the one change of the merge in use
         info = [x["event"] for x in lines if x["log_level"] != "debug"]
-        assert info == ["merge cycles", "merge in use"], info
+        assert info[0] == "merge cycles", info
+        assert [e for e in info if e != "merge cycles"] == ["merge in use"], info
         assert sum(x["event"] == "merge cycle" for x in lines) == len(plugin.cycles)
     finally:
         logs.__exit__(None, None, None)
