@@ -303,6 +303,11 @@ class NetConfig(Section):
 
 
 class MergeConfig(Section):
+    profile: Literal["robotd", "report"] = "robotd"
+    """``report``: the report's method as printed (§3.3.1, eq. 3.10-3.12), to see what each
+    addition buys: no translation search, no symmetry vote, no polish, every occupied cell
+    in the coarse search, the best accepted order taken without a margin, and every accept
+    taken as the merge in use (``confirmations`` and ``flip_switch`` ignored)."""
     method: Literal["similarity", "hough"] = "similarity"
     roi_size: float = Field(5.7, gt=0.0)
     """Side of the square region of interest about the centre, metres (§3.3)."""
@@ -311,7 +316,8 @@ class MergeConfig(Section):
     n_min: int = Field(100, ge=0)
     """Whole-map agr + dis cells every pair must have."""
     flip_min: int = Field(8, ge=0)
-    """Symmetry-breaking votes (cells) by which a hypothesis must beat each 180° flip."""
+    """Symmetry-breaking votes (cells) by which a hypothesis must beat every symmetric
+    rival: each map turned by 180°, or by any angle of a symmetry the maps show."""
     pair_dissent: int = Field(2, ge=1)
     """Votes against its own relative angle that make any one pair refuse a hypothesis."""
     sum_margin: float = Field(0.05, ge=0.0)
@@ -319,7 +325,13 @@ class MergeConfig(Section):
     vote_cells: int = Field(2, ge=0)
     """Tolerance of a symmetry-breaking vote, cells."""
     mirror_cells: int = Field(3, ge=0)
-    """Tolerance of the mirror test that finds symmetry-breaking cells, cells."""
+    """Tolerance of the symmetry test that finds symmetry-breaking cells, cells."""
+    precision_margin: float = Field(0.0, ge=0.0, le=1.0)
+    """ω̃ by which two maps must fit better at their merge's angle than 2-3° away: they have
+    no cycle to check each other (eq. 3.10), so a flat fit could be 2° off."""
+    symmetry_min: float = Field(0.65, ge=0.0, le=1.0)
+    """Fraction of a map's occupied cells that a rotation by 360°/n must leave on occupied
+    cells for the scene to count as n-fold symmetric (180° is always checked)."""
     coarse_step_deg: float = Field(1.0, gt=0.0)
     fine_step_deg: float = Field(0.1, gt=0.0)
     fine_span_deg: float = Field(1.0, gt=0.0)
