@@ -7,7 +7,10 @@
   restarts the whole daemon rather than running a robot without its safety.
 * SIGTERM/SIGINT stop the pipeline in stages (controllers first, then drivers, then the
   executors), each with a timeout; tasks that would not stop are named in the log.
-* sd_notify: READY=1 once every device reported up, WATCHDOG=1 only while healthy.
+* sd_notify: READY=1 once every device reported up; WATCHDOG=1 only while the loops the
+  robot's motion depends on tick (:meth:`Daemon.health`); STATUS= says what is degraded.
+* Process-pool workers die with the daemon, however it dies (PR_SET_PDEATHSIG), and a job
+  still running at shutdown is killed, not waited for.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import concurrent.futures
 import contextlib
 import functools
 import multiprocessing
+import os
 import random
 import signal
 import time
@@ -26,9 +30,10 @@ from typing import Any
 
 from robotd.bus import Bus
 from robotd.config import ConfigError, RobotConfig
+from robotd.log import Throttle
 from robotd.messages import BASE_CMD, CMD_VEL, DEVICE, VelocityCommand, VelocitySource
 from robotd.plugins import Plugin, PluginContext, UnknownPlugin, get_logger, load_plugin
-from robotd.systemd import Notifier, watchdog_interval
+from robotd.systemd import Notifier, die_with_parent, watchdog_interval
 
 EX_OK = 0
 EX_SOFTWARE = 70
@@ -56,6 +61,26 @@ class Timings:
     healthy_after_s: float = 30.0
     stage_timeout_s: float = 3.0
     emergency_timeout_s: float = 1.0
+    pool_grace_s: float = 0.5
+    """At shutdown, how long an idle process pool has to exit before its workers are
+    killed: a job still running then (a merge cycle) has no one left to take its result."""
+    status_period_s: float = 1.0
+    """How often health is checked for STATUS= when systemd asked for no watchdog."""
+
+
+@dataclass(frozen=True)
+class Health:
+    """The daemon's health, as systemd hears it.
+
+    ``motion_safe`` feeds the watchdog: every loop the robot's motion depends on (the
+    plugins with ``heartbeat_s``) ticks. When it is false systemd kills the daemon, runs
+    ``robotd base stop`` and restarts it. A plugin the motion does not depend on (merge,
+    peers, recording) crashing or in backoff only degrades ``status``: killing the whole
+    robot for it would stop a robot that can drive safely (issue 14).
+    """
+
+    motion_safe: bool
+    status: str
 
 
 @dataclass
@@ -76,6 +101,8 @@ class Daemon:
             max_workers=4, thread_name_prefix=f"robotd-{self.robot.name}"
         )
         self._processes: concurrent.futures.ProcessPoolExecutor | None = None
+        self.ready_at: float | None = None
+        """When READY=1 went out (every device up); heartbeats are due from then on."""
         self._background: set[asyncio.Task[Any]] = set()
         self.supervised: list[Supervised] = []
         for name, cls in self.plugin_classes.items():
@@ -108,9 +135,16 @@ class Daemon:
 
     def _process_pool(self) -> concurrent.futures.Executor:
         if self._processes is None:
-            # forkserver: never fork a process that holds the loop's and numba's threads.
-            context = multiprocessing.get_context("forkserver")
-            self._processes = concurrent.futures.ProcessPoolExecutor(1, mp_context=context)
+            # spawn: never fork a process that holds the loop's and numba's threads. The
+            # worker is our own child (no forkserver in between), so PR_SET_PDEATHSIG kills
+            # it with us; it is created on the loop (main) thread, which lives as long as we
+            # do (die_with_parent).
+            self._processes = concurrent.futures.ProcessPoolExecutor(
+                1,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=die_with_parent,
+                initargs=(os.getpid(),),
+            )
         return self._processes
 
     # -- lifecycle -----------------------------------------------------------------------
@@ -144,7 +178,7 @@ class Daemon:
             critical=[s.name for s in self.supervised if s.critical],
         )
         self._spawn(self._ready_watch(), "daemon:ready")
-        self._spawn(self._watchdog(), "daemon:watchdog")
+        self._spawn(self._health_watch(), "daemon:health")
         for sup in self.supervised:
             sup.task = asyncio.create_task(self._supervise(sup), name=f"plugin:{sup.name}")
         try:
@@ -252,36 +286,66 @@ class Daemon:
             self.log.error("tasks did not stop in time", stage=label, tasks=names)
 
     async def _stop_executors(self) -> None:
-        loop = asyncio.get_running_loop()
         pools: list[concurrent.futures.Executor] = [self._threads]
         if self._processes is not None:
             pools.append(self._processes)
         for pool in pools:
-            shutdown = functools.partial(pool.shutdown, wait=True, cancel_futures=True)
-            waiter = loop.run_in_executor(None, shutdown)
-            try:
-                async with asyncio.timeout(self.timings.stage_timeout_s):
-                    await waiter
-            except TimeoutError:
+            if not await self._stop_pool(pool):
                 self.not_stopped.append(type(pool).__name__)
                 self.log.error("executor did not stop in time", executor=type(pool).__name__)
 
+    async def _stop_pool(self, pool: concurrent.futures.Executor) -> bool:
+        """Shut a pool down within the stage timeout; a process pool's workers still busy
+        after ``pool_grace_s`` are killed (threads cannot be: a running kernel finishes)."""
+        loop = asyncio.get_running_loop()
+        workers = (
+            list(pool._processes.values())
+            if isinstance(pool, concurrent.futures.ProcessPoolExecutor)
+            else []
+        )
+        shutdown = functools.partial(pool.shutdown, wait=True, cancel_futures=True)
+        waiter = asyncio.ensure_future(loop.run_in_executor(None, shutdown))
+        if workers:
+            done, _ = await asyncio.wait({waiter}, timeout=self.timings.pool_grace_s)
+            if not done:
+                self.log.info("killing busy pool workers", workers=[w.pid for w in workers])
+                for worker in workers:
+                    worker.kill()
+        try:
+            async with asyncio.timeout(self.timings.stage_timeout_s):
+                await waiter
+        except TimeoutError:
+            return False
+        return True
+
     # -- health --------------------------------------------------------------------------
 
-    def healthy(self, now: float | None = None) -> tuple[bool, str]:
+    def health(self, now: float | None = None) -> Health:
+        """What the watchdog and STATUS= say now (see :class:`Health`).
+
+        A heartbeat plugin's loop is silent when its last ``ctx.beat()`` is older than its
+        ``heartbeat_s``, whatever its state (running, in backoff, finished). Before its
+        first beat it is due only once the daemon is READY: a robot waiting for its devices
+        or compiling its kernels is not frozen.
+        """
         now = time.monotonic() if now is None else now
+        silent: list[str] = []
+        degraded: list[str] = []
         for sup in self.supervised:
-            if sup.state == "backoff":
-                return False, f"{sup.name} restarting ({sup.last_error})"
-            if sup.state == "running" and not sup.ctx.healthy:
-                return False, f"{sup.name}: {sup.ctx.health_reason}"
             limit = type(sup.plugin).heartbeat_s
-            if limit is not None and sup.state == "running":
-                beat = sup.ctx.last_beat
-                since = now - (sup.ctx.started if beat is None else beat)
-                if since > limit:
-                    return False, f"{sup.name}: loop silent for {since:.1f} s"
-        return True, "running"
+            beat = sup.ctx.last_beat
+            due = beat if beat is not None else self.ready_at
+            if limit is not None and due is not None and now - due > limit:
+                silent.append(f"{sup.name}: loop silent for over {limit:g} s")
+            if sup.state == "backoff":
+                degraded.append(f"{sup.name} restarting ({sup.last_error})")
+            elif sup.state == "running" and not sup.ctx.healthy:
+                degraded.append(f"{sup.name}: {sup.ctx.health_reason}")
+        if silent:
+            return Health(False, "unsafe: " + "; ".join(silent + degraded))
+        if degraded:
+            return Health(True, "degraded: " + "; ".join(degraded))
+        return Health(True, "running" if self.ready_at is not None else "starting")
 
     async def _ready_watch(self) -> None:
         expected = {d for s in self.supervised for d in type(s.plugin).devices}
@@ -297,24 +361,33 @@ class Daemon:
                     up.discard(status.device)
                     self.notifier.notify(f"STATUS=waiting for {status.device}: {status.detail}")
         self.log.info("devices up", devices=sorted(expected))
-        self.notifier.notify(
-            "READY=1", f"STATUS=running: {', '.join(s.name for s in self.supervised)}"
-        )
+        self.ready_at = time.monotonic()
+        self.notifier.notify("READY=1", "STATUS=running")
 
-    async def _watchdog(self) -> None:
+    async def _health_watch(self) -> None:
+        """Feed systemd's watchdog while motion is safe; tell STATUS= whenever health changes.
+
+        A frozen process (SIGSTOP, a blocked loop) sends nothing, so systemd kills it
+        within WatchdogSec= and runs ``robotd base stop`` (deploy/robotd.service)."""
         interval = watchdog_interval()
-        if interval is None:
+        if interval is None and not self.notifier.enabled:
             return
+        throttle = Throttle(60.0)
         reported = ""
         while True:
-            ok, why = self.healthy()
-            if ok:
-                self.notifier.notify("WATCHDOG=1")
-            if why != reported:
-                self.notifier.notify(f"STATUS={why}")
-                (self.log.info if ok else self.log.warning)("health", status=why)
-                reported = why
-            await asyncio.sleep(interval)
+            health = self.health()
+            fields = ["WATCHDOG=1"] if interval is not None and health.motion_safe else []
+            if health.status != reported:
+                fields.append(f"STATUS={health.status}")
+            if fields:
+                self.notifier.notify(*fields)
+            if health.status != reported:
+                held = throttle.allow(health.status)
+                if held is not None and health.status != "starting":
+                    log = self.log.info if health.status == "running" else self.log.warning
+                    log("health", status=health.status, suppressed=held or None)
+                reported = health.status
+            await asyncio.sleep(interval or self.timings.status_period_s)
 
 
 async def run_daemon(robot: RobotConfig) -> int:

@@ -83,7 +83,8 @@ class PluginContext:
         self.last_beat = time.monotonic()
 
     def set_health(self, ok: bool, reason: str = "") -> None:
-        """Mark this plugin (un)healthy; the systemd watchdog is fed only while all are."""
+        """Mark this plugin (un)healthy: systemd's STATUS= names it; the watchdog goes by
+        the heartbeats alone."""
         self.healthy, self.health_reason = ok, reason
 
     async def in_thread(self, fn: Callable[..., R], *args: Any) -> R:
@@ -109,9 +110,12 @@ class Plugin:
     devices: ClassVar[tuple[str, ...]] = ()
     """Devices this plugin brings up; READY=1 waits for all of them."""
     heartbeat_s: ClassVar[float | None] = None
-    """If set, the daemon is healthy (and feeds systemd's watchdog) only while this plugin
-    called ``ctx.beat()`` within this many seconds: the loops a moving robot depends on
-    (the controller, the velocity mux, the base link) set it."""
+    """If set, the daemon feeds systemd's watchdog only while this plugin called
+    ``ctx.beat()`` within this many seconds (from its first beat, or from READY if it has
+    not beaten yet): the loops a moving robot depends on (the controller, the velocity mux,
+    the base link) set it, and beat on every turn of their loop, moving or not. A plugin
+    without it may crash and back off without the watchdog killing the robot
+    (:class:`robotd.daemon.Health`)."""
     shutdown_stage: ClassVar[int] = 0
     """Stage 0 stops first (consumers, controllers), then 1 (drivers), so the base's last
     command is a stop."""

@@ -1,13 +1,19 @@
-"""sd_notify over NOTIFY_SOCKET, written directly (the PyPI sdnotify package is unmaintained).
+"""sd_notify over NOTIFY_SOCKET, written directly (the PyPI sdnotify package is unmaintained),
+and the process lifetimes a unit gives: children that die with their parent.
 
-Outside systemd (no NOTIFY_SOCKET) every call is a no-op, so the daemon runs the same way
-from a terminal, a test or a unit.
+Outside systemd (no NOTIFY_SOCKET) every notify call is a no-op, so the daemon runs the same
+way from a terminal, a test or a unit.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
+import signal
 import socket
+
+PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal the kernel sends a process when its parent dies."""
 
 
 class Notifier:
@@ -54,3 +60,20 @@ def watchdog_interval() -> float | None:
         return max(int(usec) / 2e6, 0.05)
     except ValueError:
         return None
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> None:
+    """Have the kernel send this process ``sig`` the moment ``parent_pid`` (its parent) dies.
+
+    PR_SET_PDEATHSIG (Linux): nothing to poll, and it works whatever killed the parent,
+    SIGKILL and the OOM killer included. The kernel ties it to the parent *thread* that
+    forked us, so the parent must fork from a thread that lives as long as it does (the
+    daemon's and the launcher's event-loop threads are their main threads). It survives
+    ``exec``. If the parent is already gone when this runs, ``sig`` comes at once.
+    """
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, f"prctl(PR_SET_PDEATHSIG): {os.strerror(err)}")
+    if os.getppid() != parent_pid:  # died between our fork and the prctl
+        os.kill(os.getpid(), sig)

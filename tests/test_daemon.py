@@ -4,11 +4,12 @@ sd_notify readiness and watchdog, and the real CLI stopping cleanly on SIGTERM."
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import signal
 import socket
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Any, ClassVar
@@ -20,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from robotd import plugins as plugins_module
 from robotd.aio import cancel_and_wait
 from robotd.config import ConfigError, RobotConfig
-from robotd.daemon import EX_SOFTWARE, Daemon, Timings
+from robotd.daemon import EX_SOFTWARE, Daemon, Health, Timings
 from robotd.messages import BASE_CMD, VelocityCommand
 from robotd.plugins import ENTRY_POINT_GROUP, Plugin, PluginContext
 from robotd.systemd import Notifier
@@ -148,19 +149,27 @@ async def test_crashed_plugin_is_logged_and_restarted(
     assert [e["attempt"] for e in logs if e["event"] == "restarting plugin"] == [1, 2]
 
 
-async def test_backoff_is_unhealthy(robot_config: Callable[..., RobotConfig]) -> None:
-    slow = Timings(backoff_initial_s=5.0, backoff_max_s=5.0, stage_timeout_s=0.3)
-    daemon = Daemon(robot_config(critical=[]), {"flaky": Flaky}, timings=slow)
+async def test_a_plugin_in_backoff_degrades_status_but_feeds_the_watchdog(
+    robot_config: Callable[..., RobotConfig],
+    notify_socket: socket.socket,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 14: a merge plugin in backoff made the daemon unhealthy, so systemd's watchdog
+    would have killed a robot that could still drive safely."""
+    monkeypatch.setenv("WATCHDOG_USEC", "100000")
+    slow = Timings(backoff_initial_s=30.0, backoff_max_s=30.0, stage_timeout_s=0.3)
+    notifier = Notifier(notify_socket.getsockname())
+    daemon = Daemon(robot_config(critical=[]), {"flaky": Flaky}, timings=slow, notifier=notifier)
     run = asyncio.create_task(daemon.run())
-    for _ in range(100):
-        if daemon.supervised[0].state == "backoff":
-            break
-        await asyncio.sleep(0.01)
-    ok, why = daemon.healthy()
-    assert not ok
-    assert "flaky restarting" in why
+    got = await recv_until(
+        notify_socket, "STATUS=degraded: flaky restarting (RuntimeError: boom 1)"
+    )
+    after = await recv_until(notify_socket, "WATCHDOG=1")
+    assert daemon.supervised[0].state == "backoff"
+    assert daemon.health().motion_safe
     daemon.request_stop("test")
     assert await run == 0
+    assert not any("unsafe" in m for m in got + after)
 
 
 async def test_critical_failure_stops_base_and_exits_nonzero(
@@ -319,22 +328,162 @@ def test_third_party_plugins_come_from_entry_points(
         Daemon.from_config(robot_config(pipeline=["nothing"]))
 
 
-async def test_a_silent_heartbeat_makes_the_daemon_unhealthy(tmp_path: Path) -> None:
-    class Ticking(Plugin):
-        name = "ticking"
-        heartbeat_s = 0.5
+class Ticking(Plugin):
+    """A loop the robot's motion depends on: beats while ``ticking`` is set."""
 
-        async def run(self, ctx: PluginContext) -> None:
-            await asyncio.Event().wait()
+    name = "ticking"
+    heartbeat_s = 0.3
+    ticking: asyncio.Event
 
+    async def run(self, ctx: PluginContext) -> None:
+        while True:
+            await type(self).ticking.wait()
+            ctx.beat()
+            await asyncio.sleep(0.02)
+
+
+def test_heartbeats_are_due_from_the_first_beat_or_from_ready(tmp_path: Path) -> None:
     robot = RobotConfig(name="r", state_dir=tmp_path, pipeline=[], critical=[])
     daemon = Daemon(robot, {"ticking": Ticking})
     sup = daemon.supervised[0]
     sup.state = "running"
     t0 = sup.ctx.started
-    assert daemon.healthy(t0 + 0.4) == (True, "running")
-    ok, why = daemon.healthy(t0 + 0.6)
-    assert not ok
-    assert why.startswith("ticking: loop silent for 0.6 s")
+    # Waiting for devices (or compiling kernels) before the first beat is not frozen.
+    assert daemon.health(t0 + 100.0) == Health(True, "starting")
+    daemon.ready_at = t0 + 100.0
+    assert daemon.health(t0 + 100.2) == Health(True, "running")
+    assert daemon.health(t0 + 100.4) == Health(False, "unsafe: ticking: loop silent for over 0.3 s")
     sup.ctx.beat()
-    assert daemon.healthy(sup.ctx.last_beat + 0.4) == (True, "running")  # type: ignore[operator]
+    beat = sup.ctx.last_beat
+    assert beat is not None
+    assert daemon.health(beat + 0.2).motion_safe
+    # A heartbeat plugin in backoff is silent too: the robot's motion depends on it.
+    sup.state, sup.last_error = "backoff", "RuntimeError: x"
+    assert daemon.health(beat + 0.2) == Health(
+        True, "degraded: ticking restarting (RuntimeError: x)"
+    )
+    assert daemon.health(beat + 0.5) == Health(
+        False, "unsafe: ticking: loop silent for over 0.3 s; ticking restarting (RuntimeError: x)"
+    )
+
+
+async def test_watchdog_is_withheld_while_a_heartbeat_loop_is_silent(
+    robot_config: Callable[..., RobotConfig],
+    notify_socket: socket.socket,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("WATCHDOG_USEC", "100000")
+    Ticking.ticking = asyncio.Event()
+    Ticking.ticking.set()
+    notifier = Notifier(notify_socket.getsockname())
+    daemon = make_daemon(robot_config(critical=[]), Ticking, notifier=notifier)
+    run = asyncio.create_task(daemon.run())
+    await recv_until(notify_socket, "WATCHDOG=1")
+    Ticking.ticking.clear()
+    await recv_until(notify_socket, "STATUS=unsafe: ticking: loop silent")
+    Ticking.ticking.set()
+    frozen = await recv_until(notify_socket, "STATUS=running")
+    await recv_until(notify_socket, "WATCHDOG=1")
+    daemon.request_stop("test")
+    assert await run == 0
+    # Not one ping from the moment the loop fell silent until the one that says it is back.
+    assert frozen[-1] == "WATCHDOG=1\nSTATUS=running"
+    assert not any("WATCHDOG=1" in m for m in frozen[:-1])
+
+
+POOL_DAEMON = r"""
+import asyncio, sys
+from robotd.config import parse_config
+from robotd.daemon import Daemon
+from robotd.log import configure_logging
+from robotd.plugins import Plugin
+
+JOB = "import os, time; os.write(1, b'worker %d\\n' % os.getpid()); time.sleep(600)"
+
+class Busy(Plugin):
+    name = "busy"
+
+    async def run(self, ctx):
+        await ctx.in_process(exec, JOB)  # the worker says it is busy on our stdout
+
+configure_logging("info", "json")
+robot = parse_config(
+    {"name": "r", "state_dir": sys.argv[1], "pipeline": [], "critical": []}, environ={}
+)
+sys.exit(asyncio.run(Daemon(robot, {"busy": Busy}).run()))
+"""
+
+
+@contextlib.asynccontextmanager
+async def pool_daemon(tmp_path: Path) -> AsyncIterator[tuple[asyncio.subprocess.Process, int]]:
+    """A daemon whose process pool is busy with a ten-minute job: it and the worker's pid.
+    Whatever the test does, nothing of its process group outlives the test."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("NOTIFY_SOCKET", None)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-c",
+        POOL_DAEMON,
+        str(tmp_path / "state"),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+        env=env,
+        start_new_session=True,
+    )
+    try:
+        assert proc.stdout is not None
+        async with asyncio.timeout(60):
+            line = (await proc.stdout.readline()).decode()
+        assert line.startswith("worker "), line
+        yield proc, int(line.split()[1])
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        await proc.communicate()
+
+
+async def process_exit(pid: int) -> None:
+    """Wait until process ``pid`` (not necessarily our child) has exited."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return
+    loop = asyncio.get_running_loop()
+    gone = loop.create_future()
+    loop.add_reader(fd, gone.set_result, None)
+    try:
+        await gone
+    finally:
+        loop.remove_reader(fd)
+        os.close(fd)
+
+
+async def test_pool_workers_die_with_a_killed_daemon(tmp_path: Path) -> None:
+    """Issue 13: after kill -9 the forkserver and the pool worker (~160 MB) stayed for
+    minutes; nothing of the daemon's process group may outlive it."""
+    async with pool_daemon(tmp_path) as (proc, worker):
+        proc.kill()
+        await proc.wait()
+        async with asyncio.timeout(30):
+            await process_exit(worker)
+            while True:  # the resource tracker too: the whole group is gone
+                try:
+                    os.killpg(proc.pid, 0)
+                except ProcessLookupError:
+                    break
+                await asyncio.sleep(0.05)
+
+
+async def test_sigterm_stops_a_busy_pool_within_the_staged_shutdown(tmp_path: Path) -> None:
+    """Issue 13: on SIGTERM the log said "executor did not stop in time"."""
+    async with pool_daemon(tmp_path) as (proc, worker):
+        assert proc.stderr is not None
+        proc.send_signal(signal.SIGTERM)
+        async with asyncio.timeout(30):
+            log = (await proc.stderr.read()).decode()
+            await proc.wait()
+            await process_exit(worker)
+    assert proc.returncode == 0, log
+    assert "did not stop in time" not in log
+    assert '"killing busy pool workers"' in log
+    assert '"not_stopped": null' in log
