@@ -77,3 +77,19 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> None:
         raise OSError(err, f"prctl(PR_SET_PDEATHSIG): {os.strerror(err)}")
     if os.getppid() != parent_pid:  # died between our fork and the prctl
         os.kill(os.getpid(), sig)
+
+
+def exec_dying_with_parent(argv: list[str]) -> None:
+    """``python -m robotd.systemd PARENT_PID COMMAND...``: become COMMAND, which then dies
+    with PARENT_PID (the simulator starts its daemons so: none outlives the simulator, even
+    one killed with SIGKILL). ``exec`` keeps the pid, so the parent's child is COMMAND."""
+    if len(argv) < 2 or not argv[0].isdigit():
+        raise SystemExit("usage: python -m robotd.systemd PARENT_PID COMMAND [ARG...]")
+    die_with_parent(int(argv[0]))
+    os.execvp(argv[1], argv[1:])
+
+
+if __name__ == "__main__":
+    import sys
+
+    exec_dying_with_parent(sys.argv[1:])
