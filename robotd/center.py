@@ -9,6 +9,10 @@ After the first accepted merge every robot adopts the depart point of the merge'
 ``depart_owner``, so that (d, θ) names the same place on every robot. The adopted point is
 held while later merges refine the rotation by less than ``ADOPT_TOL``: a depart point that
 wandered with every merge would shift every goal under the planner's feet.
+
+The centre and our own depart point are kept in the robot's state store (``center``), so
+a restarted daemon publishes them at once, without the operator clicking again; the
+adopted depart comes back with the merge in use and the owner's next peer state.
 """
 
 from __future__ import annotations
@@ -46,9 +50,13 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.plugins import Plugin, PluginContext
+from robotd.state import StateError, StateStore
 
 ADOPT_TOL = math.radians(2.0)
 """A merge that moves the owner's rotation by more than this moves the adopted depart."""
+STATE_NAME = "center"
+"""The state store's piece: the centre, our own depart point, and the config's centre
+when they were saved (a config whose centre has changed since wins over them)."""
 
 
 @dataclass
@@ -126,6 +134,32 @@ class CenterState:
         # Re-aim at the (possibly re-clicked) centre, keeping the point where it was.
         return depart_pose(own)
 
+    def persisted(self) -> dict[str, Any] | None:
+        """What a restart needs: the centre and our depart point (map frame); None before
+        the centre is known."""
+        if self.center is None:
+            return None
+        depart = self.own_depart_map
+        return {
+            "center": list(self.center),
+            "depart": None if depart is None else [depart.x, depart.y, depart.theta],
+        }
+
+    def restore(self, saved: dict[str, Any]) -> None:
+        """Take back what :meth:`persisted` returned; ValueError if it is not that."""
+        center, depart = saved.get("center"), saved.get("depart")
+        values = [*(center or []), *(depart or [])]
+        if (
+            not isinstance(center, list)
+            or len(center) != 2
+            or not (depart is None or (isinstance(depart, list) and len(depart) == 3))
+            or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+        ):
+            raise ValueError(f"not a saved centre: {saved!r}")
+        self.center = (float(center[0]), float(center[1]))
+        if depart is not None:
+            self.own_depart_map = Pose2D(*(float(v) for v in depart))
+
     def tree(self) -> FrameTree:
         tree = FrameTree()
         if self.base_in_map is not None:
@@ -164,13 +198,49 @@ class CenterPlugin(Plugin):
             peers: state.on_peer,
             merges: state.on_merge,
         }
-        if self.robot.nav.center is not None and bus.latest(CENTER_TOPIC) is None:
-            x, y = self.robot.nav.center
-            bus.publish(CENTER_TOPIC, SceneCenter(time.monotonic(), x, y))
+        store = ctx.store
+        configured = None if self.robot.nav.center is None else list(self.robot.nav.center)
+        saved = self._restore(ctx, store, state, configured)
+        if bus.latest(CENTER_TOPIC) is None:
+            if state.center is not None:
+                bus.publish(CENTER_TOPIC, SceneCenter(time.monotonic(), *state.center))
+            elif configured is not None:
+                bus.publish(CENTER_TOPIC, SceneCenter(time.monotonic(), *configured))
         try:
             async for sub, msg in select(*handlers):
                 if handlers[sub](msg):
                     bus.publish(FRAMES, Frames(time.monotonic(), state.tree()))
+                    now = state.persisted()
+                    if now is not None and now != saved:
+                        self._save(ctx, store, {**now, "configured": configured})
+                        saved = now
         finally:
             for sub in handlers:
                 sub.close()
+
+    @staticmethod
+    def _restore(
+        ctx: PluginContext, store: StateStore, state: CenterState, configured: list[float] | None
+    ) -> dict[str, Any] | None:
+        """The saved centre and depart point, back in ``state``; None if there are none,
+        they cannot be read, or the config's centre has changed since they were saved."""
+        try:
+            saved = store.load_json(STATE_NAME)
+            if saved is None:
+                return None
+            if configured is not None and saved.get("configured") != configured:
+                ctx.log.info("the config's centre changed: the saved one is dropped")
+                return None
+            state.restore(saved)
+        except (StateError, ValueError) as exc:
+            ctx.log.warning("saved centre unusable: starting without it", error=str(exc))
+            return None
+        ctx.log.info("centre restored", center=list(state.center or ()))
+        return state.persisted()
+
+    @staticmethod
+    def _save(ctx: PluginContext, store: StateStore, value: dict[str, Any]) -> None:
+        try:
+            store.save_json(STATE_NAME, value)
+        except OSError as exc:
+            ctx.log.warning("cannot save the centre", error=str(exc))

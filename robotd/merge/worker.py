@@ -4,7 +4,8 @@ The work runs in the daemon's process pool, one cycle at a time; inputs arriving
 cycle only replace each other, so the next cycle starts from the newest maps. A rejected
 hypothesis never unsets the merge in use (the report: "several rejections between two
 correctly validated alignments have no consequences"), and what would change it must be
-accepted ``confirmations`` times in a row first (:class:`MergeTracker`).
+accepted ``confirmations`` times in a row first (:class:`MergeTracker`). The merge in use is
+kept in the state store (``merge``): a restarted daemon uses it again at once.
 """
 
 from __future__ import annotations
@@ -21,11 +22,14 @@ from robotd.merge.grid import GridMap
 from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from
 from robotd.messages import CENTER, MAP, MERGE, PEER_STATE, MergeResult, OccupancyGrid, PeerState
 from robotd.plugins import Plugin, PluginContext
+from robotd.state import StateError
 
 AGREE_TOL = math.radians(2.0)
 """Two merges agree when every common peer's rotation differs by at most this."""
 FLIP_TOL = math.radians(20.0)
 """Two merges flip a peer when its rotations differ by 180° within this."""
+STATE_NAME = "merge"
+"""The state store's piece: the merge in use (peer name → rotation, radians)."""
 
 
 MapInput = tuple[str, OccupancyGrid, tuple[float, float]]
@@ -106,6 +110,8 @@ class MergePlugin(Plugin):
         """Input revision each cycle started from (for tests and the log)."""
         self.history: collections.deque[tuple[int, MergeResult]] = collections.deque(maxlen=16)
         """The last results published, with the input revision each was computed from."""
+        self._saved: dict[str, float] | None = None
+        """The merge in use as last saved (or restored)."""
 
     def _changed(self) -> None:
         self._revision += 1
@@ -165,6 +171,47 @@ class MergePlugin(Plugin):
             depart_owner=owner,
         )
 
+    def _restore(self, ctx: PluginContext) -> None:
+        """Put the saved merge back in use and publish it, before any cycle ran."""
+        try:
+            saved = ctx.store.load_json(STATE_NAME)
+        except StateError as exc:
+            ctx.log.warning("saved merge unusable: starting without it", error=str(exc))
+            return
+        current = None if saved is None else saved.get("current")
+        if not isinstance(current, dict) or not current:
+            return
+        if not all(
+            isinstance(k, str) and isinstance(v, (int, float)) and math.isfinite(v)
+            for k, v in current.items()
+        ):
+            ctx.log.warning("saved merge unusable: starting without it", saved=saved)
+            return
+        self.tracker.current = {k: float(v) for k, v in current.items()}
+        self._saved = dict(self.tracker.current)
+        ctx.log.info("merge restored", peers=sorted(current))
+        owner = min([self.robot.name, *current])
+        ctx.bus.publish(
+            MERGE,
+            MergeResult(
+                time.monotonic(), False, {}, {}, self.params.method, "restored", 0.0,
+                dict(self.tracker.current), owner,
+            ),
+        )  # fmt: skip
+
+    def _save(self, ctx: PluginContext, current: dict[str, float] | None) -> None:
+        """Keep the merge in use; synced to disk when its peers change (a refinement only
+        has to outlive the process)."""
+        if current is None or current == self._saved:
+            return
+        durable = self._saved is None or self._saved.keys() != current.keys()
+        try:
+            ctx.store.save_json(STATE_NAME, {"current": current}, durable=durable)
+        except OSError as exc:
+            ctx.log.warning("cannot save the merge", error=str(exc))
+            return
+        self._saved = dict(current)
+
     async def _compute(self, ctx: PluginContext) -> None:
         while True:
             await self._dirty.wait()
@@ -186,8 +233,11 @@ class MergePlugin(Plugin):
             )  # fmt: skip
             self.history.append((self.cycles[-1], res))
             ctx.bus.publish(MERGE, res)
+            self._save(ctx, res.current)
 
     async def run(self, ctx: PluginContext) -> None:
+        if self._saved is None:  # once per daemon, not on a plugin restart
+            self._restore(ctx)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._watch_map(ctx), name="merge-map")
             tg.create_task(self._watch_center(ctx), name="merge-center")
