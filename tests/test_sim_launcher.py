@@ -12,10 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robotd.config import parse_config
+from robotd.config import ConfigError, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, PoseStamped
-from robotd.sim.launcher import RobotRun, default_duration, free_tcp_ports, robot_config
+from robotd.sim.launcher import (
+    SHIPPED_CONFIGS,
+    RobotRun,
+    default_duration,
+    free_tcp_ports,
+    load_template,
+    robot_config,
+    template_paths,
+)
 from robotd.sim.report import merge_stats, slam_errors
 from robotd.sim.world import Truth
 
@@ -33,18 +41,56 @@ def truth_two_robots() -> Truth:
     return Truth(header, times, poses, [])
 
 
-def test_generated_configs_are_valid_and_peer_each_other(tmp_path: Path) -> None:
-    ports = free_tcp_ports(3)
-    runs = [
-        RobotRun(i, name, tmp_path / name, ports[i], None)  # type: ignore[arg-type]
-        for i, name in enumerate(["lyon", "nevers", "auckland"])
-    ]
+def test_the_simulator_runs_the_shipped_configs(tmp_path: Path) -> None:
+    """Issue 15: the sim wrote its own SLAM settings; now only the name, ports, hosts, key
+    and paths differ from what ships, and a fourth robot runs lyon's config."""
+    names = ["lyon", "nevers", "auckland", "robot4"]
+    ports = free_tcp_ports(len(names))
+    runs = [RobotRun(i, name, tmp_path / name, ports[i]) for i, name in enumerate(names)]
+    templates = template_paths(names, None)
+    assert templates["robot4"] == templates["lyon"] == SHIPPED_CONFIGS / "lyon.yaml"
+    assert templates["nevers"] == SHIPPED_CONFIGS / "nevers.yaml"
     for run in runs:
-        cfg = parse_config(robot_config(run, runs, tmp_path / "fleet.key", True), environ={})
+        shipped = load_template(templates[run.name])
+        peers = [(p.name, p.port) for p in runs if p is not run]
+        cfg = parse_config(robot_config(shipped, run, peers, tmp_path / "key", True), environ={})
+        assert cfg.name == run.name
+        assert cfg.state_dir == run.state_dir
         assert cfg.devices.lidar.port == str(run.directory / "rplidar")
+        assert cfg.devices.base.port == str(run.directory / "kobuki")
         assert {p.port for p in cfg.net.peers} == set(ports) - {run.port}
+        assert {p.host for p in cfg.net.peers} == {"127.0.0.1"}
+        assert cfg.net.listen_port == run.port
         assert "record" in cfg.pipeline
-    assert len(set(ports)) == 3
+        ship = parse_config(shipped, environ={})
+        assert cfg.slam == ship.slam
+        assert cfg.nav == ship.nav
+        assert cfg.merge == ship.merge
+        assert cfg.devices.base.model_copy(update={"port": "/dev/kobuki"}) == ship.devices.base
+        assert [n for n in cfg.pipeline if n != "record"] == ship.pipeline
+    assert len(set(ports)) == len(names)
+
+
+def test_a_config_template_keeps_its_settings_and_gets_its_own_paths(tmp_path: Path) -> None:
+    template = tmp_path / "mine.yaml"
+    template.write_text(
+        "name: someone\nstate_dir: /var/lib/elsewhere\n"
+        "pipeline: [kobuki, rplidar, slam, safety, center, nav, planner, ctl, peers, record]\n"
+        "slam: {particles: 12, linearUpdate: 0.3}\n"
+        "nav: {control_socket: /run/robotd.sock}\nrecord: {directory: /var/log/rec}\n"
+    )
+    run = RobotRun(0, "lyon", tmp_path / "lyon", 4711)
+    cfg = parse_config(
+        robot_config(load_template(template), run, [], tmp_path / "key", False), environ={}
+    )
+    assert (cfg.slam.particles, cfg.slam.linearUpdate) == (12, 0.3)
+    assert cfg.resolve(Path(cfg.nav.control_socket)) == run.ctl_socket
+    assert cfg.resolve(cfg.record.directory) == run.state_dir / "recordings"
+    assert "record" not in cfg.pipeline  # --no-record
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("name: x\nslam: {particles: 0}\n")
+    with pytest.raises(ConfigError, match=r"broken\.yaml: slam\.particles"):
+        load_template(broken)
 
 
 def test_default_duration_covers_a_circle() -> None:

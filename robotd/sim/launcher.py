@@ -4,12 +4,20 @@ This process owns the world (:class:`~robotd.sim.world.World`) and, for each rob
 of pty-backed device emulators speaking the RPLidar and Kobuki bytes. Each robot's daemon
 is a separate ``robotd --config <generated>`` process that opens the ptys' symlinks as it
 would ``/dev/rplidar`` and ``/dev/kobuki``, talks to its peers over loopback TCP with a
-fleet key, and records its topics to MCAP. The launcher plays the operator: once a daemon
-says READY (sd_notify, over a socket of ours), it clicks the scene centre through
-``robotd ctl`` with the world's click error; each robot's planner then drives one circle.
+fleet key, and records its topics to MCAP. The simulator runs what ships: each robot's
+config is the shipped ``configs/<robot>.yaml`` (or ``--config-template``) with only its
+name, ports, hosts, key, paths and the recorder replaced.
 
-At the end (duration, all circles done, or Ctrl-C) the daemons get SIGTERM, and
-:mod:`robotd.sim.report` scores the recordings against the world's ground truth.
+It plays systemd's part too (:mod:`robotd.sim.supervisor`): each daemon runs as
+``deploy/robotd.service`` would run it, watchdog, ``robotd base stop`` after every death
+and restart included, and ``--faults FILE.yaml`` injects faults on a schedule
+(:mod:`robotd.sim.faults`). It plays the operator: once a daemon first says READY, it clicks
+the scene centre through ``robotd ctl`` with the world's click error, once; a restarted
+daemon carries on from its state directory.
+
+The run lasts until every robot has completed its mission (a timeout, or a robot that gave
+up, is a failure: exit status 1), or for ``--duration`` seconds; then the daemons get
+SIGTERM, and :mod:`robotd.sim.report` scores the recordings against the world's ground truth.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import copy
 import json
 import math
 import os
@@ -26,38 +35,40 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robotd.config import DEFAULT_PIPELINE
+from robotd.config import DEFAULT_PIPELINE, EX_CONFIG, ConfigError, parse_config
 from robotd.sim.report import read_proc_usage
+from robotd.sim.supervisor import DaemonUnit, EventLog, UnitSettings, leftover_processes
 
 DEFAULT_WORLD = "chair_and_box"
-CIRCLE_STEPS = 8
+SHIPPED_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 READY_TIMEOUT_S = 120.0
 """First start compiles numba kernels; allow for it on a loaded 2-core machine."""
-STOP_TIMEOUT_S = 20.0
+TIMEOUT_FACTOR = 2.0
+"""A mission not completed within this many times its nominal duration has failed."""
 
 
 @dataclass
 class RobotRun:
-    """One simulated robot: its files, its emulators and its daemon process."""
+    """One simulated robot: its files, its emulators and its daemon's unit."""
 
     index: int
     name: str
     directory: Path
     port: int
-    notify: socket.socket
+    """The daemon's own listening port."""
     config_path: Path = field(init=False)
     log_path: Path = field(init=False)
-    process: asyncio.subprocess.Process | None = None
-    ready_at: float | None = None
+    unit: DaemonUnit | None = None
     center_sent_at: float | None = None
     status: dict[str, Any] = field(default_factory=dict)
     devices: dict[str, float] = field(default_factory=dict)
     """What the emulators delivered: lidar revolutions and base packets per second."""
-    cpu_s: float = 0.0
+    cpu_by_pid: dict[int, float] = field(default_factory=dict)
     peak_rss_mb: float = 0.0
     exit_code: int | None = None
 
@@ -72,6 +83,40 @@ class RobotRun:
     @property
     def ctl_socket(self) -> Path:
         return self.state_dir / "robotd.sock"
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU seconds of every incarnation of the daemon (sampled once a second)."""
+        return sum(self.cpu_by_pid.values())
+
+    def sample_usage(self) -> None:
+        pid = None if self.unit is None else self.unit.pid
+        usage = None if pid is None else read_proc_usage(pid)
+        if pid is not None and usage is not None:
+            self.cpu_by_pid[pid] = usage[0]
+            self.peak_rss_mb = max(self.peak_rss_mb, usage[1])
+
+    @property
+    def mission(self) -> dict[str, Any] | None:
+        """The mission as the daemon last reported it (``robotd ctl status``)."""
+        return mission_of(self.status)
+
+
+def mission_of(status: Mapping[str, Any]) -> dict[str, Any] | None:
+    """``status["mission"]`` (completed, goals_reached, goals_total, detours, gave_up,
+    time_s), or what the planner's progress says of it where a daemon has no mission key."""
+    mission = status.get("mission")
+    if isinstance(mission, dict):
+        return mission
+    planner = status.get("planner")
+    if not isinstance(planner, dict):
+        return None
+    return {
+        "completed": bool(planner.get("done")) and not planner.get("gave_up"),
+        "goals_reached": planner.get("reached"),
+        "goals_total": planner.get("total"),
+        "gave_up": planner.get("gave_up") or "",
+    }
 
 
 def free_tcp_ports(n: int) -> list[int]:
@@ -88,42 +133,71 @@ def free_tcp_ports(n: int) -> list[int]:
             s.close()
 
 
-def robot_config(
-    run: RobotRun, fleet: list[RobotRun], key_file: Path, record: bool
-) -> dict[str, Any]:
-    """The YAML a simulated robot runs with: a real config, only ports and paths differ."""
-    pipeline = [*DEFAULT_PIPELINE, "record"] if record else list(DEFAULT_PIPELINE)
+def template_paths(names: Sequence[str], template: Path | None) -> dict[str, Path]:
+    """The config each simulated robot derives from: ``template`` for all, else the
+    shipped ``configs/<robot>.yaml``, and for a robot with no shipped config the first
+    robot's (robot4 runs what lyon runs, under its own name)."""
+    if template is not None:
+        return dict.fromkeys(names, template)
+    fallback = SHIPPED_CONFIGS / f"{names[0]}.yaml"
     return {
-        "name": run.name,
-        "state_dir": str(run.state_dir),
-        "pipeline": pipeline,
-        "devices": {
-            "lidar": {"port": str(run.directory / "rplidar"), "model": "A1"},
-            "base": {"port": str(run.directory / "kobuki")},
-        },
-        "slam": {
-            "particles": 30,
-            "maxUrange": 5.5,
-            "maxRange": 12.0,
-            "linearUpdate": 0.15,
-            "angularUpdate": 0.15,
-            "map_update_interval": 2.0,
-            "xmin": -6.0,
-            "ymin": -6.0,
-            "xmax": 6.0,
-            "ymax": 6.0,
-        },
-        "nav": {"circle_steps": CIRCLE_STEPS},
-        "net": {
-            "listen_host": "127.0.0.1",
-            "listen_port": run.port,
-            "key_file": str(key_file),
-            "peers": [
-                {"name": p.name, "host": "127.0.0.1", "port": p.port} for p in fleet if p is not run
-            ],
-        },
-        "log": {"level": "info", "format": "json"},
+        n: SHIPPED_CONFIGS / f"{n}.yaml" if (SHIPPED_CONFIGS / f"{n}.yaml").exists() else fallback
+        for n in names
     }
+
+
+def load_template(path: Path) -> dict[str, Any]:
+    """A config file as a mapping, validated as it stands (a broken template is named)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
+    parse_config(copy.deepcopy(data), str(path), environ={})
+    if not isinstance(data, dict):
+        raise ConfigError([f"{path}: (top level): expected a mapping"])
+    return data
+
+
+def robot_config(
+    template: Mapping[str, Any],
+    run: RobotRun,
+    peers: Sequence[tuple[str, int]],
+    key_file: Path,
+    record: bool,
+) -> dict[str, Any]:
+    """What a simulated robot runs: ``template`` (a shipped config) with only its name,
+    ports, hosts, key and paths replaced, and the recorder on (or off). ``peers`` are
+    (name, port) on loopback, as this robot dials them."""
+    cfg = copy.deepcopy(dict(template))
+    cfg["name"] = run.name
+    cfg["state_dir"] = str(run.state_dir)
+    devices = cfg.setdefault("devices", {})
+    devices.setdefault("lidar", {})["port"] = str(run.directory / "rplidar")
+    devices.setdefault("base", {})["port"] = str(run.directory / "kobuki")
+    net = cfg.setdefault("net", {})
+    net.update(
+        listen_host="127.0.0.1",
+        listen_port=run.port,
+        key_file=str(key_file),
+        peers=[{"name": n, "host": "127.0.0.1", "port": port} for n, port in peers],
+    )
+    nav = cfg.setdefault("nav", {})
+    if Path(nav.get("control_socket", "robotd.sock")).is_absolute():
+        nav["control_socket"] = "robotd.sock"  # in this robot's own state_dir
+    rec = cfg.get("record")
+    if isinstance(rec, dict) and Path(rec.get("directory", "recordings")).is_absolute():
+        rec["directory"] = "recordings"
+    pipeline = list(cfg.get("pipeline", DEFAULT_PIPELINE))
+    if record and "record" not in pipeline:
+        pipeline.append("record")
+    elif not record and "record" in pipeline:
+        pipeline.remove("record")
+    cfg["pipeline"] = pipeline
+    if "live" in pipeline:
+        cfg.setdefault("live", {})["port"] = free_tcp_ports(1)[0]
+    return cfg
 
 
 def write_fleet_key(path: Path) -> None:
@@ -166,10 +240,13 @@ class Progress:
 
 def describe_status(run: RobotRun) -> str:
     st = run.status
-    if run.exit_code is not None:
-        return f"{run.name:<9} exited with {run.exit_code}"
+    unit = run.unit
+    if unit is not None and unit.failed:
+        return f"{run.name:<9} lost: {unit.failed}"
+    if unit is not None and not unit.ready.is_set():
+        return f"{run.name:<9} {'starting' if unit.starts <= 1 else f'restarting ({unit.starts})'}"
     if not st:
-        return f"{run.name:<9} {'starting' if run.ready_at is None else 'ready'}"
+        return f"{run.name:<9} ready"
     nav = st.get("nav") or {}
     slam = st.get("slam") or {}
     merge = st.get("merge") or {}
@@ -212,10 +289,16 @@ class MissionSpec:
     world: str
     robots: int
     duration_s: float | None
+    """A fixed window: run this long and do not judge the mission."""
     out: Path
     seed: int
     click_sigma_m: float
     record: bool = True
+    timeout_s: float | None = None
+    """Without ``duration_s``: the mission has failed if not completed within this long
+    (default: TIMEOUT_FACTOR × its nominal duration)."""
+    template: Path | None = None
+    faults: Path | None = None
 
 
 def default_duration(circle_radius_m: float, speed: float) -> float:
@@ -223,21 +306,52 @@ def default_duration(circle_radius_m: float, speed: float) -> float:
     return 2.0 * math.pi * circle_radius_m / speed * 1.25 + 30.0
 
 
+@dataclass
+class Outcome:
+    """How a run ended: ``ok`` unless a mission was not completed or a daemon was lost."""
+
+    ok: bool = True
+    why: str = ""
+
+    def fail(self, why: str) -> None:
+        if self.ok:
+            self.ok, self.why = False, why
+
+
 async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
-    """Run one scene with N robots; returns the report (also written to spec.out)."""
-    from robotd.config import ControllerConfig
+    """Run one scene with N robots; returns the report (also written to spec.out), whose
+    ``supervision.outcome`` says whether the mission succeeded."""
     from robotd.sim.emulators import start_emulators
+    from robotd.sim.faults import (
+        FaultRunner,
+        FaultTargets,
+        PeerLinks,
+        PtyDeviceFaults,
+        load_faults,
+    )
     from robotd.sim.report import own_cpu_s, write_report
-    from robotd.sim.scene import load_scene
+    from robotd.sim.scene import load_scene, robot_names
     from robotd.sim.world import World, WorldParams
 
     spec.out.mkdir(parents=True, exist_ok=True)
     scene = load_scene(spec.world)
+    names = robot_names(spec.robots)
+    # Everything is checked before anything starts: the configs and the fault schedule.
+    templates = {n: load_template(p) for n, p in template_paths(names, spec.template).items()}
+    faults = [] if spec.faults is None else load_faults(spec.faults, names)
+    speeds = [
+        parse_config(copy.deepcopy(t), environ={}).nav.controller.speed for t in templates.values()
+    ]
+    nominal = default_duration(scene.circle_radius_m, min(speeds))
+    if spec.duration_s is None:
+        nominal = max(nominal, max((f.end for f in faults), default=0.0))
+    timeout = spec.timeout_s or TIMEOUT_FACTOR * nominal
     params = WorldParams(click_sigma_m=spec.click_sigma_m)
     t0 = time.monotonic()
     world = World(
         scene,
         spec.robots,
+        names=names,
         params=params,
         seed=spec.seed,
         t0=t0,
@@ -246,96 +360,139 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     progress.line(f"robotd sim: scene {scene.name!r}, {spec.robots} robots, out {spec.out}")
     # Compile the world's kernels before any clock matters.
     await asyncio.to_thread(world.revolution, 0, t0)
-    duration = spec.duration_s or default_duration(scene.circle_radius_m, ControllerConfig().speed)
     key_file = spec.out / "fleet.key"
     write_fleet_key(key_file)
     ports = free_tcp_ports(spec.robots)
     runs: list[RobotRun] = []
-    for i, name in enumerate(world.names):
+    for i, name in enumerate(names):
         directory = spec.out / name
         directory.mkdir(exist_ok=True)
-        # A previous run in the same folder must not leak into this one's scoring.
-        shutil.rmtree(directory / "state" / "recordings", ignore_errors=True)
-        notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_NONBLOCK)
-        notify_path = directory / "notify.sock"
-        notify_path.unlink(missing_ok=True)
-        notify.bind(str(notify_path))
-        runs.append(RobotRun(i, name, directory, ports[i], notify))
+        # A previous run in the same folder must not leak into this one: neither into its
+        # scoring nor into a daemon that would restore its centre, merge or map.
+        shutil.rmtree(directory / "state", ignore_errors=True)
+        runs.append(RobotRun(i, name, directory, ports[i]))
+        runs[-1].log_path.write_bytes(b"")
+    links = (
+        PeerLinks({r.name: r.port for r in runs})
+        if any(f.kind == "peers_cut" for f in faults)
+        else None
+    )
+    if links is not None:
+        await links.start()
     import yaml
 
     for run in runs:
-        cfg = robot_config(run, runs, key_file, spec.record)
+        peers = [
+            (p.name, p.port if links is None else links.port(run.name, p.name))
+            for p in runs
+            if p is not run
+        ]
+        cfg = robot_config(templates[run.name], run, peers, key_file, spec.record)
+        parse_config(copy.deepcopy(cfg), str(run.config_path), environ={})
         run.config_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
 
     emulators = await start_emulators(world, [r.directory for r in runs])
+    events = EventLog(spec.out / "events.jsonl")
+    settings = UnitSettings.shipped()
+    for run in runs:
+        run.unit = make_unit(run, settings, events)
     stop_requested = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop_requested.set)
     started = time.monotonic()
     cpu_at_start = own_cpu_s()
+    outcome = Outcome()
+    unit_tasks = [asyncio.create_task(r.unit.run(), name=f"unit:{r.name}") for r in runs if r.unit]
+    fault_task: asyncio.Task[None] | None = None
+    devices: PtyDeviceFaults | None = None
+    moving_since = time.monotonic()
     try:
-        for run in runs:
-            await start_daemon(run)
         await wait_ready_and_click(runs, world, progress, stop_requested)
         moving_since = time.monotonic()
-        await monitor(runs, duration, moving_since, progress, stop_requested)
+        if faults:
+            devices = PtyDeviceFaults(emulators.ports, [r.directory for r in runs])
+            targets = FaultTargets(
+                names=names,
+                units={r.name: r.unit for r in runs if r.unit is not None},
+                devices=devices,
+                links=links,
+                seed=spec.seed,
+            )
+            runner = FaultRunner(faults, targets, events)
+            fault_task = asyncio.create_task(runner.run(moving_since), name="faults")
+            progress.line(f"{len(faults)} faults scheduled from {spec.faults}")
+        await monitor(
+            runs, spec.duration_s, timeout, moving_since, progress, stop_requested, outcome
+        )
+        motion_s = time.monotonic() - moving_since
+    except RuntimeError as exc:
+        outcome.fail(str(exc))
         motion_s = time.monotonic() - moving_since
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
-        await stop_daemons(runs, progress)
+        if fault_task is not None:
+            fault_task.cancel()
+            await asyncio.gather(fault_task, return_exceptions=True)
+        await stop_units(runs, unit_tasks, progress)
+        left = leftover_processes(str(spec.out))
+        events.write("*", "leftover_processes", pids=left)
+        for pid in left:  # a bug to report; still, nothing of the run may stay
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        for run in runs:
+            events.write(run.name, "mission", mission=run.mission, exit_code=run.exit_code)
+        events.write("*", "outcome", outcome={"ok": outcome.ok, "why": outcome.why})
+        events.close()
         elapsed = time.monotonic() - started
         for run in runs:
             run.devices = {
                 "lidar_hz": emulators.lidars[run.index].revolutions_sent / elapsed,
                 "base_hz": emulators.bases[run.index].packets_sent / elapsed,
             }
+        if devices is not None:
+            devices.close()
         await emulators.stop()
+        if links is not None:
+            await links.close()
         world.close()
-        for run in runs:
-            run.notify.close()
     wall_s = time.monotonic() - started
     world_cpu_s = own_cpu_s() - cpu_at_start
+    if not outcome.ok:
+        progress.line(f"robotd sim: mission failed: {outcome.why}")
     progress.line("scoring the run against ground truth...")
     return await asyncio.to_thread(
         write_report, spec.out, world, runs, wall_s, moving_since, motion_s, world_cpu_s
     )
 
 
-async def start_daemon(run: RobotRun) -> None:
-    env = dict(os.environ)
-    env["NOTIFY_SOCKET"] = str(run.directory / "notify.sock")
-    env.pop("WATCHDOG_USEC", None)
-    log = run.log_path.open("wb")
-    try:
-        run.process = await asyncio.create_subprocess_exec(
-            sys.executable,
-            "-m",
-            "robotd",
-            "--config",
-            str(run.config_path),
-            stdin=asyncio.subprocess.DEVNULL,
-            stdout=log,
-            stderr=log,
-            env=env,
-            start_new_session=True,
-        )
-    finally:
-        log.close()
+def make_unit(run: RobotRun, settings: UnitSettings, events: EventLog) -> DaemonUnit:
+    """The robot's daemon as deploy/robotd.service runs it, on the generated config."""
+    robotd = [sys.executable, "-m", "robotd"]
+    stop_post = [str(run.config_path) if a == settings.config else a for a in settings.stop_post]
+    return DaemonUnit(
+        run.name,
+        [*robotd, "--config", str(run.config_path)],
+        [*robotd, *stop_post],
+        directory=run.directory,
+        settings=settings,
+        events=events,
+    )
 
 
 async def wait_ready_and_click(
     runs: list[RobotRun], world: Any, progress: Progress, stop: asyncio.Event
 ) -> None:
-    """Wait for READY=1 from every daemon, then give each its clicked centre."""
-    loop = asyncio.get_running_loop()
+    """Wait for the first READY=1 of every daemon, then give each its clicked centre, once
+    (a daemon restarted later finds it in its state directory)."""
 
     async def one(run: RobotRun) -> None:
-        while run.ready_at is None:
-            data = await loop.sock_recv(run.notify, 4096)
-            if b"READY=1" in data.split(b"\n"):
-                run.ready_at = time.monotonic()
+        unit = run.unit
+        assert unit is not None
+        await unit.changes.wait_until(lambda: unit.ready.is_set() or bool(unit.failed))
+        if unit.failed:
+            raise RuntimeError(f"{run.name}: {unit.failed} before READY; see {run.log_path}")
         x, y = world.center_in_map(run.index)
         for _ in range(50):
             with contextlib.suppress(OSError):
@@ -360,20 +517,15 @@ async def wait_ready_and_click(
                 for w in done:
                     if w is not stopper:
                         w.result()
-                for run in runs:
-                    if run.process is not None and run.process.returncode is not None:
-                        raise RuntimeError(
-                            f"{run.name} exited with {run.process.returncode} before READY; "
-                            f"see {run.log_path}"
-                        )
-                waiting = [r.name for r in runs if r.ready_at is None]
+                waiting = [r.name for r in runs if r.unit is not None and r.unit.ready_count == 0]
                 if waiting and waiting != reported:
                     progress.line("waiting for READY: " + ", ".join(waiting))
                 reported = waiting
     except TimeoutError:
         raise RuntimeError(
             "daemons not READY after "
-            f"{READY_TIMEOUT_S:.0f} s: " + ", ".join(r.name for r in runs if r.ready_at is None)
+            f"{READY_TIMEOUT_S:.0f} s: "
+            + ", ".join(r.name for r in runs if r.unit is not None and r.unit.ready_count == 0)
         ) from None
     finally:
         stopper.cancel()
@@ -384,64 +536,85 @@ async def wait_ready_and_click(
 
 async def monitor(
     runs: list[RobotRun],
-    duration: float,
+    duration: float | None,
+    mission_timeout: float,
     since: float,
     progress: Progress,
     stop: asyncio.Event,
+    outcome: Outcome,
 ) -> None:
-    """Poll every daemon's status once a second until the end of the mission."""
+    """Poll every daemon's status once a second until the run is over: the window has
+    passed, every robot has completed (or given up on) its mission, the timeout, a daemon
+    that is not restarted, or Ctrl-C."""
+    limit = duration if duration is not None else mission_timeout
     while not stop.is_set():
         elapsed = time.monotonic() - since
-        if elapsed >= duration:
+        if elapsed >= limit:
+            if duration is None:
+                outcome.fail(f"timeout after {mission_timeout:.0f} s: {unfinished(runs)}")
             break
         for run in runs:
-            if run.process is not None and run.process.returncode is not None:
-                run.exit_code = run.process.returncode
+            unit = run.unit
+            if unit is None or not unit.alive:
                 continue
             with contextlib.suppress(OSError, ValueError, TimeoutError):
                 async with asyncio.timeout(1.0):
                     reply = await ctl_call(run.ctl_socket, {"cmd": "status"})
                 if reply.get("ok"):
                     run.status = reply
-            if run.process is not None:
-                usage = read_proc_usage(run.process.pid)
-                if usage is not None:
-                    run.cpu_s, run.peak_rss_mb = usage
-        progress.robots(elapsed, duration, runs)
-        if all(circle_done(r) for r in runs):
-            progress.line("every robot completed its circle")
+            run.sample_usage()
+        lost = [f"{r.name}: {r.unit.failed}" for r in runs if r.unit is not None and r.unit.failed]
+        if lost:
+            outcome.fail("daemon not restarted: " + "; ".join(lost))
+            break
+        progress.robots(elapsed, limit, runs)
+        missions = [r.mission for r in runs]
+        if duration is None and all(
+            m and (m.get("completed") or m.get("gave_up")) for m in missions
+        ):
+            gave_up = [
+                f"{r.name} ({r.mission.get('gave_up')})"
+                for r in runs
+                if r.mission and not r.mission.get("completed")
+            ]
+            if gave_up:
+                outcome.fail("gave up: " + ", ".join(gave_up))
+            else:
+                progress.line("every robot completed its mission")
             break
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(1.0):
                 await stop.wait()
+    if stop.is_set():
+        outcome.fail("interrupted")
 
 
-def circle_done(run: RobotRun) -> bool:
-    planner = run.status.get("planner") or {}
-    return bool(planner.get("done"))
-
-
-async def stop_daemons(runs: list[RobotRun], progress: Progress) -> None:
+def unfinished(runs: Sequence[RobotRun]) -> str:
+    parts = []
     for run in runs:
-        proc = run.process
-        if proc is not None and proc.returncode is None:
-            usage = read_proc_usage(proc.pid)
-            if usage is not None:
-                run.cpu_s, run.peak_rss_mb = usage
-            with contextlib.suppress(ProcessLookupError):
-                proc.send_signal(signal.SIGTERM)
+        m = run.mission or {}
+        if not m.get("completed"):
+            parts.append(
+                f"{run.name} {m.get('goals_reached', '?')}/{m.get('goals_total', '?')} goals"
+            )
+    return ", ".join(parts) or "none"
+
+
+async def stop_units(
+    runs: Sequence[RobotRun], tasks: Sequence[asyncio.Task[None]], progress: Progress
+) -> None:
+    """``systemctl stop`` every daemon at once (SIGTERM, SIGKILL after TimeoutStopSec=,
+    then ``robotd base stop``) and wait for their units to end."""
     for run in runs:
-        proc = run.process
-        if proc is None:
-            continue
-        try:
-            async with asyncio.timeout(STOP_TIMEOUT_S):
-                run.exit_code = await proc.wait()
-        except TimeoutError:
-            progress.line(f"{run.name} did not stop within {STOP_TIMEOUT_S:.0f} s: killing it")
-            with contextlib.suppress(ProcessLookupError):
-                proc.kill()
-            run.exit_code = await proc.wait()
+        run.sample_usage()
+        if run.unit is not None:
+            await run.unit.stop()
+    results = await asyncio.gather(*tasks, return_exceptions=True)
+    for run, result in zip(runs, results, strict=False):
+        if isinstance(result, BaseException) and not isinstance(result, asyncio.CancelledError):
+            progress.line(f"{run.name}: supervisor failed: {result!r}")
+        if run.unit is not None:
+            run.exit_code = run.unit.exit_code
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -455,7 +628,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--duration",
         type=float,
         default=None,
-        help="seconds of motion (default: one full circle plus a margin)",
+        help="run for this many seconds of motion and do not judge the mission "
+        "(default: until every robot completed its mission)",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        help=f"a mission not completed within this many seconds has failed "
+        f"(default {TIMEOUT_FACTOR:g}× one circle's time plus a margin)",
     )
     parser.add_argument(
         "--out", type=Path, default=None, help="output folder (default runs/<time>-<world>)"
@@ -468,6 +649,20 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="σ per axis of the operator's centre click, metres",
     )
     parser.add_argument("--no-record", action="store_true", help="do not record MCAP files")
+    parser.add_argument(
+        "--config-template",
+        type=Path,
+        default=None,
+        help="the config every robot runs (default: the shipped configs/<robot>.yaml); only "
+        "its name, ports, hosts, key and paths are replaced",
+    )
+    parser.add_argument(
+        "--faults",
+        type=Path,
+        default=None,
+        help="a fault schedule (YAML, e.g. configs/faults/standard.yaml): SIGKILL, SIGSTOP, "
+        "unplugged devices, cut peer links, line noise",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -496,16 +691,24 @@ def main(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 click_sigma_m=args.center_error,
                 record=not args.no_record,
+                timeout_s=args.timeout,
+                template=args.config_template,
+                faults=args.faults,
             )
             reports.append(asyncio.run(run_mission(spec, progress)))
             progress.line(f"report: {spec.out / 'report.md'}")
     except KeyboardInterrupt:
         progress.line("interrupted")
         return 130
+    except ConfigError as err:
+        for line in err.lines:
+            print(f"robotd sim: {line}", file=sys.stderr)
+        return EX_CONFIG
     except RuntimeError as exc:
         progress.line(f"robotd sim: {exc}")
         return 1
     if len(worlds) > 1:
         write_table(out, reports)
         progress.line(f"table: {out / 'table.md'}")
-    return 0
+    failed = [r for r in reports if not r["supervision"]["outcome"]["ok"]]
+    return 1 if failed else 0

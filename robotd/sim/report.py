@@ -231,9 +231,22 @@ def write_report(
         },
         "robots": robots,
     }
+    from robotd.sim.faults import faults_section, render_faults
+    from robotd.sim.supervisor import read_events
+
+    supervision = faults_section(
+        read_events(out / "events.jsonl"),
+        truth,
+        names,
+        {name: rec.merges for name, rec in recordings.items()},
+        {name: rec.poses for name, rec in recordings.items()},
+        world.scene.center,
+        since,
+    )
+    report["supervision"] = supervision
     (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     write_pictures(out, world, truth, recordings)
-    (out / "report.md").write_text(render_markdown(report))
+    (out / "report.md").write_text(render_markdown(report) + render_faults(supervision))
     return report
 
 

@@ -117,6 +117,8 @@ class UnitSettings:
     """``RestartPreventExitStatus=``."""
     stop_post: tuple[str, ...]
     """The arguments of ``ExecStopPost=`` after the ``robotd`` executable."""
+    config: str
+    """The config ``ExecStart=`` runs (``--config``), as the unit names it."""
 
     @classmethod
     def from_unit(cls, text: str) -> UnitSettings:
@@ -130,6 +132,8 @@ class UnitSettings:
         abort = parse_timespan(last("TimeoutAbortSec", last("TimeoutStopSec", "90s")))
         watchdog = parse_timespan(last("WatchdogSec", "0"))
         stop_post = last("ExecStopPost", "").lstrip("-@:+!").split()
+        start = last("ExecStart", "").split()
+        config = start[start.index("--config") + 1] if "--config" in start[:-1] else ""
         return cls(
             watchdog_s=watchdog or None,
             restart_s=parse_timespan(last("RestartSec", "100ms")) or 0.0,
@@ -141,6 +145,7 @@ class UnitSettings:
                 for v in values.split()
             ),
             stop_post=tuple(stop_post[1:]),
+            config=config,
         )
 
     @classmethod
@@ -181,6 +186,26 @@ def read_events(path: Path) -> list[dict[str, Any]]:
     except FileNotFoundError:
         return []
     return [json.loads(line) for line in lines if line.strip()]
+
+
+def leftover_processes(marker: str) -> list[int]:
+    """Processes other than this one whose NOTIFY_SOCKET lies under ``marker`` (a run's
+    folder): what is left of a run's daemons, since their children inherit it."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue  # gone meanwhile, or not ours
+        for var in environ:
+            if var.startswith(b"NOTIFY_SOCKET=") and var[14:].decode(errors="replace").startswith(
+                marker
+            ):
+                found.append(int(entry.name))
+                break
+    return sorted(found)
 
 
 def describe_exit(returncode: int) -> str:

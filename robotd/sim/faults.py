@@ -1,0 +1,671 @@
+"""Faults injected into a simulated run (``robotd sim --faults FILE.yaml``) and what they did,
+measured against the world's ground truth.
+
+A fault file is a schedule per robot and time (seconds after the centre was clicked)::
+
+    faults:
+      - {robot: lyon, at: 30, kind: kill}                  # SIGKILL
+      - {robot: nevers, at: 34, kind: stop, duration: 6}   # SIGSTOP, SIGCONT after 6 s
+      - {robot: auckland, at: 38, kind: lidar_unplug, duration: 5}
+      - {robot: lyon, at: 60, kind: base_unplug, duration: 3}
+      - {robot: nevers, at: 70, kind: peers_cut, duration: 10}
+      - {robot: auckland, at: 80, kind: noise, port: base, duration: 5, rate: 0.2}
+
+The process faults go to the daemon under its :class:`~robotd.sim.supervisor.DaemonUnit`
+(which then does what systemd would); the device faults use the emulators' hooks
+(:class:`DeviceFaults`: an unplugged adapter vanishes with its link, line noise damages
+writes both ways); a robot's peer links run through :class:`PeerLinks`, loopback proxies that a
+cut stops dead in both directions (a partition: no byte flows, nothing is closed), as soon
+as the schedule has a ``peers_cut``. Every fault is written to the run's event log.
+
+:func:`faults_section` scores each fault from truth.jsonl, the event log and the robots'
+recordings: the time until the base was still, the distance and rotation travelled
+meanwhile, collisions, the time until the robot was back on its circle with a merge in use,
+and the SLAM error before and after.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import math
+import os
+import signal
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from robotd.config import ConfigError
+from robotd.messages import MergeResult, PoseStamped
+from robotd.sim.pty import PtyPort
+from robotd.sim.report import MERGE_TOL_DEG, merge_errors_deg, slam_errors
+from robotd.sim.supervisor import DaemonUnit, EventLog
+from robotd.sim.world import Truth
+
+FloatArray = npt.NDArray[np.float64]
+
+FaultKind = Literal["kill", "stop", "lidar_unplug", "base_unplug", "peers_cut", "noise"]
+PROCESS_FAULTS = ("kill", "stop")
+
+
+class Fault(BaseModel):
+    """One fault of the schedule."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    robot: str
+    at: float = Field(ge=0.0)
+    """Seconds after the centre was clicked (the start of the mission's motion)."""
+    kind: FaultKind
+    duration: float | None = Field(None, gt=0.0)
+    """Seconds the fault lasts; every kind but ``kill`` needs it."""
+    port: Literal["lidar", "base"] | None = None
+    """The port of a ``noise`` burst."""
+    rate: float = Field(0.2, gt=0.0, le=1.0)
+    """``noise``: the share of the writes on the cable (either way) that get damaged."""
+
+    @model_validator(mode="after")
+    def _fits_its_kind(self) -> Fault:
+        if self.kind == "kill" and self.duration is not None:
+            raise ValueError("a kill has no duration")
+        if self.kind != "kill" and self.duration is None:
+            raise ValueError(f"a {self.kind} needs a duration")
+        if (self.kind == "noise") != (self.port is not None):
+            raise ValueError("port is for noise (and noise needs one: lidar or base)")
+        return self
+
+    @property
+    def end(self) -> float:
+        return self.at + (self.duration or 0.0)
+
+
+class FaultFile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    faults: list[Fault] = Field(default_factory=list)
+
+
+def load_faults(path: Path, robots: Sequence[str]) -> list[Fault]:
+    """The schedule in ``path`` for a run of ``robots``; ConfigError lines name what is wrong."""
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
+    try:
+        faults = FaultFile.model_validate(data if data is not None else {}).faults
+    except ValidationError as exc:
+        raise ConfigError(
+            [
+                f"{path}: {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}"
+                for e in exc.errors()
+            ]
+        ) from None
+    unknown = [
+        f"{path}: faults.{i}.robot: no robot {f.robot!r} in this run ({', '.join(robots)})"
+        for i, f in enumerate(faults)
+        if f.robot not in robots
+    ]
+    if unknown:
+        raise ConfigError(unknown)
+    return sorted(faults, key=lambda f: f.at)
+
+
+# -- injection -------------------------------------------------------------------------
+
+
+Device = Literal["lidar", "base"]
+
+
+class DeviceFaults(Protocol):
+    """The emulators' fault hooks (robot index, device, seconds); each undoes itself."""
+
+    def unplug(self, robot: int, device: Device, seconds: float) -> None: ...
+
+    def line_noise(
+        self, robot: int, device: Device, seconds: float, rate: float = 0.2, seed: int = 0
+    ) -> object: ...
+
+
+class PtyDeviceFaults:
+    """Minimal :class:`DeviceFaults` on the emulators' pty ports (found by their links,
+    ``DIR/rplidar`` and ``DIR/kobuki``), with the signatures of the hooks branch drivers
+    gives ``Emulators``: once those are in, pass the ``Emulators`` itself instead."""
+
+    def __init__(self, ports: Sequence[PtyPort], directories: Sequence[Path]) -> None:
+        by_link = {p.link: p for p in ports}
+        self._ports = [
+            {"lidar": by_link[d / "rplidar"], "base": by_link[d / "kobuki"]} for d in directories
+        ]
+        self._timers: list[asyncio.TimerHandle] = []
+
+    def _later(self, seconds: float, undo: Callable[[], None]) -> None:
+        self._timers.append(asyncio.get_running_loop().call_later(seconds, undo))
+
+    def unplug(self, robot: int, device: Device, seconds: float) -> None:
+        port = self._ports[robot][device]
+        port.vanish()
+        self._later(seconds, port.reappear)
+
+    def line_noise(
+        self, robot: int, device: Device, seconds: float, rate: float = 0.2, seed: int = 0
+    ) -> object:
+        """Both directions of the cable: a ``rate`` share of the writes gets one byte
+        replaced by a random one."""
+        port = self._ports[robot][device]
+        rng = np.random.default_rng(seed)
+
+        def noise(data: bytes) -> bytes:
+            if not data or rng.random() >= rate:
+                return data
+            raw = bytearray(data)
+            raw[int(rng.integers(len(raw)))] = int(rng.integers(256))
+            return bytes(raw)
+
+        port.corrupt_out = port.corrupt_in = noise
+
+        def clean() -> None:
+            if port.corrupt_out is noise:
+                port.corrupt_out = port.corrupt_in = None
+
+        self._later(seconds, clean)
+        return noise
+
+    def close(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+
+
+@dataclass
+class _Link:
+    """One ordered pair's proxy: the dialling robot ``src`` reaches ``dst`` through it."""
+
+    src: str
+    dst: str
+    target_port: int
+    open: asyncio.Event = field(default_factory=asyncio.Event)
+    server: asyncio.Server | None = None
+    tasks: set[asyncio.Task[None]] = field(default_factory=set)
+
+
+class PeerLinks:
+    """Loopback TCP proxies, one per ordered pair of robots, that a fault can cut.
+
+    Robot A's config names peer B at ``port(A, B)``; the proxy there forwards to B's own
+    port. While A or B is cut, no byte moves on their links in either direction and a new
+    connection is held unanswered: what a network partition looks like to TCP (the peers
+    notice by their write, handshake and silence timeouts, not by a close).
+    """
+
+    def __init__(self, ports: Mapping[str, int]) -> None:
+        self._links = {(a, b): _Link(a, b, ports[b]) for a in ports for b in ports if a != b}
+        self._cuts: dict[str, int] = dict.fromkeys(ports, 0)
+        self._ports: dict[tuple[str, str], int] = {}
+
+    async def start(self) -> None:
+        for key, link in self._links.items():
+            link.open.set()
+            link.server = await asyncio.start_server(
+                functools.partial(self._accept, link), "127.0.0.1", 0
+            )
+            self._ports[key] = link.server.sockets[0].getsockname()[1]
+
+    def port(self, src: str, dst: str) -> int:
+        """Where ``src`` dials to reach ``dst``."""
+        return self._ports[(src, dst)]
+
+    def cut(self, robot: str) -> None:
+        self._cuts[robot] += 1
+        self._update()
+
+    def heal(self, robot: str) -> None:
+        self._cuts[robot] = max(0, self._cuts[robot] - 1)
+        self._update()
+
+    def _update(self) -> None:
+        for (a, b), link in self._links.items():
+            if self._cuts[a] or self._cuts[b]:
+                link.open.clear()
+            else:
+                link.open.set()
+
+    async def close(self) -> None:
+        for link in self._links.values():
+            if link.server is not None:
+                link.server.close()
+            for task in list(link.tasks):
+                task.cancel()
+        for link in self._links.values():
+            if link.tasks:
+                await asyncio.gather(*link.tasks, return_exceptions=True)
+            if link.server is not None:
+                await link.server.wait_closed()
+
+    async def _accept(
+        self, link: _Link, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        link.tasks.add(task)
+        upstream: asyncio.StreamWriter | None = None
+        try:
+            await link.open.wait()  # a partition holds a new connection unanswered
+            up_reader, upstream = await asyncio.open_connection("127.0.0.1", link.target_port)
+            async with asyncio.TaskGroup() as tg:
+                forward = tg.create_task(self._pump(link, reader, upstream))
+                back = tg.create_task(self._pump(link, up_reader, writer))
+                forward.add_done_callback(lambda _: back.cancel())
+                back.add_done_callback(lambda _: forward.cancel())
+        except (OSError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            for w in (writer, upstream):
+                if w is not None:
+                    w.close()
+            link.tasks.discard(task)
+
+    @staticmethod
+    async def _pump(
+        link: _Link, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        with contextlib.suppress(OSError):
+            while data := await reader.read(65536):
+                await link.open.wait()
+                writer.write(data)
+                await writer.drain()
+
+
+@dataclass
+class FaultTargets:
+    """What the faults act on."""
+
+    names: Sequence[str]
+    """Robot names in the world's order (the index the device hooks take)."""
+    units: Mapping[str, DaemonUnit]
+    devices: DeviceFaults
+    links: PeerLinks | None
+    seed: int = 0
+
+
+class FaultRunner:
+    """Applies a schedule from ``t0`` on (monotonic clock). What is still active when it is
+    cancelled is undone (a stopped daemon continued, cut links healed); unplugged devices
+    and noise undo themselves (their hooks)."""
+
+    def __init__(self, faults: Sequence[Fault], targets: FaultTargets, events: EventLog) -> None:
+        self.faults = list(faults)
+        self.targets = targets
+        self.events = events
+        self._undo: dict[int, tuple[Fault, Any]] = {}
+
+    async def run(self, t0: float) -> None:
+        try:
+            async with asyncio.TaskGroup() as tg:
+                for i, fault in enumerate(self.faults):
+                    tg.create_task(self._one(i, fault, t0), name=f"fault:{i}:{fault.kind}")
+        finally:
+            for i in list(self._undo):
+                self._end(i)
+
+    async def _one(self, i: int, fault: Fault, t0: float) -> None:
+        await asyncio.sleep(max(0.0, t0 + fault.at - time.monotonic()))
+        pid = self._start(i, fault)
+        if pid is None or fault.duration is None:
+            return
+        self._undo[i] = (fault, pid)
+        await asyncio.sleep(max(0.0, t0 + fault.end - time.monotonic()))
+        self._end(i)
+
+    def _start(self, i: int, fault: Fault) -> int | None:
+        """Apply one fault; the daemon's pid then (0 if it was not running but the fault
+        did not need it), None if it was skipped."""
+        robot = fault.robot
+        index = list(self.targets.names).index(robot)
+        fields: dict[str, Any] = {"kind": fault.kind, "index": i, "duration": fault.duration}
+        pid = self.targets.units[robot].pid
+        if fault.kind in PROCESS_FAULTS:
+            if pid is None:
+                self.events.write(robot, "fault_skipped", why="daemon not running", **fields)
+                return None
+            os.kill(pid, signal.SIGKILL if fault.kind == "kill" else signal.SIGSTOP)
+            fields["pid"] = pid
+        elif fault.kind in ("lidar_unplug", "base_unplug"):
+            assert fault.duration is not None
+            device: Device = "lidar" if fault.kind == "lidar_unplug" else "base"
+            self.targets.devices.unplug(index, device, fault.duration)
+        elif fault.kind == "peers_cut":
+            if self.targets.links is None:
+                raise RuntimeError("peers_cut needs the launcher's PeerLinks")
+            self.targets.links.cut(robot)
+        else:
+            assert fault.port is not None
+            assert fault.duration is not None
+            self.targets.devices.line_noise(
+                index, fault.port, fault.duration, fault.rate, self.targets.seed * 1000 + i
+            )
+            fields.update(port=fault.port, rate=fault.rate)
+        self.events.write(robot, "fault", **fields)
+        return pid or 0
+
+    def _end(self, i: int) -> None:
+        fault, pid = self._undo.pop(i)
+        if fault.kind == "stop":
+            if self.targets.units[fault.robot].pid == pid:
+                with contextlib.suppress(ProcessLookupError):  # not aborted by the watchdog
+                    os.kill(pid, signal.SIGCONT)
+        elif fault.kind == "peers_cut":
+            assert self.targets.links is not None
+            self.targets.links.heal(fault.robot)
+        self.events.write(fault.robot, "fault_end", kind=fault.kind, index=i)
+
+
+# -- scoring against ground truth --------------------------------------------------------
+
+STILL_SPEED_M_S = 0.01
+STILL_TURN_DEG_S = 1.0
+STILL_HOLD_S = 0.3
+"""Still: below both speeds for this long (one slow truth sample is not a stop)."""
+MOVING_SPEED_M_S = 0.05
+MOVING_HOLD_S = 1.0
+"""Driving again: at least this speed for this long."""
+ON_CIRCLE_M = 0.10
+"""On its circle: within this of the distance from the scene centre it started at."""
+SLAM_WINDOW_S = 10.0
+"""SLAM error is averaged over this long before a fault and after the robot is back."""
+
+
+@dataclass(frozen=True)
+class Motion:
+    """One robot's true motion: per interval between truth samples k and k+1, its speed
+    and turn rate; per sample, its distance from the scene centre."""
+
+    t: FloatArray
+    xy: FloatArray
+    theta: FloatArray
+    speed: FloatArray
+    turn_deg_s: FloatArray
+    d: FloatArray
+
+    @classmethod
+    def from_truth(cls, truth: Truth, i: int, center: tuple[float, float]) -> Motion:
+        t = truth.times
+        xy = truth.poses[:, i, :2]
+        theta = np.unwrap(truth.poses[:, i, 2])
+        dt = np.maximum(np.diff(t), 1e-9)
+        speed = np.hypot(*np.diff(xy, axis=0).T) / dt
+        turn = np.degrees(np.abs(np.diff(theta))) / dt
+        d = np.hypot(xy[:, 0] - center[0], xy[:, 1] - center[1])
+        return cls(t, xy, theta, speed, turn, d)
+
+    def still(self) -> npt.NDArray[np.bool_]:
+        return (self.speed < STILL_SPEED_M_S) & (self.turn_deg_s < STILL_TURN_DEG_S)
+
+    def first_held(
+        self, flags: npt.NDArray[np.bool_], since: float, until: float, hold: float
+    ) -> int | None:
+        """The first sample k with ``since <= t[k] < until`` from which ``flags`` (per
+        interval) hold for ``hold`` seconds."""
+        start: int | None = None
+        for k in range(int(np.searchsorted(self.t, since)), len(flags)):
+            if self.t[k] >= until and start is None:
+                return None
+            if not flags[k]:
+                start = None
+                continue
+            if start is None:
+                start = k
+            if self.t[k + 1] - self.t[start] >= hold:
+                return start
+        return None
+
+    def travel(self, lo: float, hi: float) -> tuple[float, float]:
+        """Distance (m) and rotation (°) travelled between two times."""
+        a, b = np.searchsorted(self.t, [lo, hi])
+        b = max(a, min(b, len(self.t) - 1))
+        steps = np.hypot(*np.diff(self.xy[a : b + 1], axis=0).T)
+        turns = np.abs(np.diff(self.theta[a : b + 1]))
+        return float(steps.sum()), float(np.degrees(turns.sum()))
+
+    def moving_before(self, t: float) -> bool:
+        a, b = np.searchsorted(self.t, [t - 2.0, t])
+        return bool(b > a and np.any(self.speed[a:b] >= MOVING_SPEED_M_S))
+
+
+def merge_timeline(
+    merges: Sequence[MergeResult], deaths: Sequence[float]
+) -> list[tuple[float, dict[str, float] | None]]:
+    """The merge in use over time: each result's ``current``, and none from each death of
+    the daemon until its next result (a dead robot uses nothing)."""
+    steps = [(m.stamp, m.current) for m in merges] + [(t, None) for t in deaths]
+    return sorted(steps, key=lambda s: s[0])
+
+
+def in_use_at(
+    timeline: Sequence[tuple[float, dict[str, float] | None]], t: float
+) -> dict[str, float] | None:
+    current = None
+    for stamp, value in timeline:
+        if stamp > t:
+            break
+        current = value
+    return current
+
+
+@dataclass
+class RobotEvidence:
+    """What the scoring of one robot's faults reads."""
+
+    index: int
+    motion: Motion
+    radius: float
+    timeline: list[tuple[float, dict[str, float] | None]]
+    poses: list[PoseStamped]
+    events: list[dict[str, Any]]
+
+
+def score_fault(
+    start: dict[str, Any],
+    end: dict[str, Any] | None,
+    until: float,
+    robot: RobotEvidence,
+    truth: Truth,
+    names: Sequence[str],
+    since: float,
+) -> dict[str, Any]:
+    """One fault's row (module docstring); ``until`` bounds the search (the robot's next
+    fault, or the end of the truth), ``since`` is the mission's start."""
+    m = robot.motion
+    t0 = float(start["t"])
+    t_end = float(end["t"]) if end is not None else t0
+    k_still = m.first_held(m.still(), t0, until, STILL_HOLD_S)
+    t_still = None if k_still is None else max(t0, float(m.t[k_still]))
+    travelled, rotated = m.travel(t0, t_still if t_still is not None else max(t_end, t0))
+    on_circle = np.abs(m.d - robot.radius) <= ON_CIRCLE_M
+    want_motion = m.moving_before(t0)
+    back_flags = on_circle[:-1] & (m.speed >= MOVING_SPEED_M_S if want_motion else True)
+    t_back = None
+    search = t_end
+    while search < until:
+        k = m.first_held(back_flags, search, until, MOVING_HOLD_S if want_motion else 0.0)
+        if k is None:
+            break
+        if in_use_at(robot.timeline, float(m.t[k])) is not None:
+            t_back = max(t_end, float(m.t[k]))
+            break
+        search = float(m.t[k + 1])
+    current = None if t_back is None else in_use_at(robot.timeline, t_back)
+    errors = merge_errors_deg(truth, robot.index, names, current or {})
+    window = [e for e in robot.events if t0 <= e["t"] <= (t_back or until)]
+    hits = [
+        c
+        for c in truth.collisions
+        if c.get("robot") == names[robot.index]
+        and t0 <= float(c["t"]) <= (t_back if t_back is not None else until)  # type: ignore[arg-type]
+    ]
+
+    def after(event: str) -> float | None:
+        found = next((e["t"] for e in window if e["event"] == event), None)
+        return None if found is None else float(found) - t0
+
+    def slam(lo: float, hi: float) -> float | None:
+        err = slam_errors(truth, robot.index, [p for p in robot.poses if lo <= p.stamp <= hi])
+        value = err.get("trans_mean_m")
+        return None if value is None else float(value)
+
+    after_from = t_back if t_back is not None else t_end
+    return {
+        "robot": names[robot.index],
+        "kind": start["kind"],
+        "at_s": t0 - since,
+        "duration_s": start.get("duration"),
+        "skipped": start["event"] == "fault_skipped",
+        "still_after_s": None if t_still is None else t_still - t0,
+        "travelled_m": travelled,
+        "rotated_deg": rotated,
+        "collisions": len(hits),
+        "died_after_s": after("died"),
+        "watchdog_after_s": after("watchdog_timeout"),
+        "base_stop_after_s": after("base_stop"),
+        "restarts": sum(1 for e in window if e["event"] == "started"),
+        "back_after_s": None if t_back is None else t_back - t0,
+        "merge_in_use": sorted(current or {}),
+        "merge_correct": None
+        if current is None
+        else all(e <= MERGE_TOL_DEG for e in errors.values()),
+        "slam_before_m": slam(t0 - SLAM_WINDOW_S, t0),
+        "slam_after_m": slam(after_from, after_from + SLAM_WINDOW_S),
+    }
+
+
+def faults_section(
+    events: Sequence[dict[str, Any]],
+    truth: Truth,
+    names: Sequence[str],
+    merges: Mapping[str, Sequence[MergeResult]],
+    poses: Mapping[str, Sequence[PoseStamped]],
+    center: tuple[float, float],
+    since: float,
+) -> dict[str, Any]:
+    """report.json's ``supervision`` section: every fault scored (:func:`score_fault`), and
+    per robot what the simulator's systemd did."""
+    by_robot: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+    for e in events:
+        by_robot.setdefault(e["robot"], []).append(e)
+    end_of_truth = float(truth.times[-1]) if len(truth.times) else since
+    rows: list[dict[str, Any]] = []
+    robots: dict[str, Any] = {}
+    for i, name in enumerate(names):
+        own = by_robot.get(name, [])
+        deaths = [float(e["t"]) for e in own if e["event"] == "died"]
+        start = truth.start(i)
+        evidence = RobotEvidence(
+            i,
+            Motion.from_truth(truth, i, center),
+            math.hypot(start.x - center[0], start.y - center[1]),
+            merge_timeline(merges.get(name, []), deaths),
+            list(poses.get(name, [])),
+            own,
+        )
+        starts = [e for e in own if e["event"] in ("fault", "fault_skipped")]
+        for n, fault in enumerate(starts):
+            end = next(
+                (e for e in own if e["event"] == "fault_end" and e["index"] == fault["index"]),
+                None,
+            )
+            until = float(starts[n + 1]["t"]) if n + 1 < len(starts) else end_of_truth
+            rows.append(score_fault(fault, end, until, evidence, truth, names, since))
+        stops = [e for e in own if e["event"] == "base_stop"]
+        mission = next((e for e in reversed(own) if e["event"] == "mission"), None)
+        robots[name] = {
+            "starts": sum(1 for e in own if e["event"] == "started"),
+            "watchdog_timeouts": sum(1 for e in own if e["event"] == "watchdog_timeout"),
+            "deaths": [e["how"] for e in own if e["event"] == "died"],
+            "base_stops_failed": sum(1 for e in stops if e["returncode"] != 0),
+            "base_stop_max_s": max((float(e["took_s"]) for e in stops), default=None),
+            "not_restarted": next((e["why"] for e in own if e["event"] == "not_restarted"), None),
+            "mission": None if mission is None else mission.get("mission"),
+        }
+    rows.sort(key=lambda r: r["at_s"])
+    leftovers = next((e for e in events if e["event"] == "leftover_processes"), None)
+    return {
+        "faults": rows,
+        "robots": robots,
+        "leftover_processes": None if leftovers is None else leftovers["pids"],
+        "outcome": next((e["outcome"] for e in events if e["event"] == "outcome"), None),
+    }
+
+
+def _fmt(value: Any, spec: str) -> str:
+    if value is None:
+        return "–"
+    return format(value, spec) if isinstance(value, float) else str(value)
+
+
+def render_faults(section: Mapping[str, Any]) -> str:
+    """report.md's part for :func:`faults_section`."""
+    lines = [
+        "## Supervision and faults",
+        "",
+        "The simulator runs each daemon as deploy/robotd.service would (watchdog, restart, "
+        "`robotd base stop` after every death). Times are from the fault's start; still: "
+        f"below {STILL_SPEED_M_S} m/s and {STILL_TURN_DEG_S} °/s for {STILL_HOLD_S} s; back: "
+        f"within {ON_CIRCLE_M} m of its circle, driving again, with a merge in use; SLAM "
+        f"error: mean over {SLAM_WINDOW_S:.0f} s before the fault and after it was back.",
+        "",
+        "| robot | starts | watchdog timeouts | deaths | base stops failed | "
+        "slowest base stop s | mission |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, r in section["robots"].items():
+        mission = r.get("mission") or {}
+        if r.get("not_restarted"):
+            outcome = f"not restarted: {r['not_restarted']}"
+        elif mission.get("completed"):
+            outcome = "completed"
+        elif mission.get("gave_up"):
+            outcome = f"gave up: {mission['gave_up']}"
+        else:
+            outcome = "not completed" if mission else "–"
+        lines.append(
+            f"| {name} | {r['starts']} | {r['watchdog_timeouts']} | "
+            f"{', '.join(r['deaths']) or '–'} | {r['base_stops_failed']} | "
+            f"{_fmt(r['base_stop_max_s'], '.2f')} | {outcome} |"
+        )
+    left = section.get("leftover_processes")
+    lines += [
+        "",
+        "Processes of the run left behind at its end: "
+        + ("not checked" if left is None else str(len(left)))
+        + ".",
+        "",
+    ]
+    if not section["faults"]:
+        return "\n".join(lines)
+    lines += [
+        "| robot | fault | at s | for s | still after s | travelled m | rotated ° | collisions "
+        "| restarts | back after s | merge in use then | SLAM error before → after m |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for f in section["faults"]:
+        merge = (
+            "–"
+            if f["merge_correct"] is None
+            else ("correct " if f["merge_correct"] else "WRONG ") + ", ".join(f["merge_in_use"])
+        )
+        kind = f["kind"] + (" (skipped: daemon down)" if f["skipped"] else "")
+        lines.append(
+            f"| {f['robot']} | {kind} | {f['at_s']:.1f} | {_fmt(f['duration_s'], '.0f')} | "
+            f"{_fmt(f['still_after_s'], '.2f')} | {f['travelled_m']:.3f} | "
+            f"{f['rotated_deg']:.1f} | {f['collisions']} | {f['restarts']} | "
+            f"{_fmt(f['back_after_s'], '.1f')} | {merge} | "
+            f"{_fmt(f['slam_before_m'], '.3f')} → {_fmt(f['slam_after_m'], '.3f')} |"
+        )
+    lines.append("")
+    return "\n".join(lines)
