@@ -24,6 +24,7 @@ from robotd.config import ConfigError, RobotConfig
 from robotd.daemon import EX_SOFTWARE, Daemon, Health, Timings
 from robotd.messages import BASE_CMD, VelocityCommand
 from robotd.plugins import ENTRY_POINT_GROUP, Plugin, PluginContext
+from robotd.sim.supervisor import group_members
 from robotd.systemd import Notifier
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -466,10 +467,8 @@ async def test_pool_workers_die_with_a_killed_daemon(tmp_path: Path) -> None:
         await proc.wait()
         async with asyncio.timeout(30):
             await process_exit(worker)
-            while True:  # the resource tracker too: the whole group is gone
-                try:
-                    os.killpg(proc.pid, 0)
-                except ProcessLookupError:
+            while True:  # the resource tracker too: nothing of the group is left
+                if not group_members(proc.pid):
                     break
                 await asyncio.sleep(0.05)
 

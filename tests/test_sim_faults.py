@@ -204,6 +204,7 @@ def test_a_killed_robot_is_scored_from_the_truth_and_the_event_log() -> None:
     assert row["base_stop_after_s"] == pytest.approx(0.3)
     assert row["restarts"] == 1
     # Back: on the circle and driving (for a second) with a merge in use: from 30 s.
+    assert row["driving_after_s"] == pytest.approx(20.0, abs=DT)
     assert row["back_after_s"] == pytest.approx(20.0, abs=DT)
     assert row["merge_in_use"] == ["nevers"]
     assert row["merge_correct"] is False  # the restored rotation (2 rad) is not the true one

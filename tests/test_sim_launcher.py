@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from robotd.cli import SUBCOMMANDS
 from robotd.config import ConfigError, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, PoseStamped
@@ -173,3 +174,48 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
     assert report["world"]["late_commands"] == 0
     assert (out / "truth.png").exists()
     assert "SLAM trajectory error" in (out / "report.md").read_text()
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.skipif("base" not in SUBCOMMANDS, reason="robotd base stop comes with branch drivers")
+def test_killed_and_frozen_daemons_are_stopped_restarted_and_back_on_their_circles(
+    tmp_path: Path,
+) -> None:
+    """Issue 13 through the real CLI: lyon gets kill -9 and nevers SIGSTOP mid-circle. The
+    simulator's systemd stops each base (`robotd base stop`), aborts the frozen one on its
+    watchdog, restarts both, and each drives its circle again with its centre restored;
+    nothing of the run is left behind."""
+    faults = tmp_path / "faults.yaml"
+    faults.write_text(
+        "faults:\n"
+        "  - {robot: lyon, at: 25, kind: kill}\n"
+        "  - {robot: nevers, at: 25, kind: stop, duration: 6}\n"
+    )
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    command = [sys.executable, "-m", "robotd", "sim", "--robots", "2", "--duration", "70"]
+    result = subprocess.run(
+        [*command, "--faults", str(faults), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=850,
+        env=env,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    supervision = json.loads((out / "report.json").read_text())["supervision"]
+    rows = {row["robot"]: row for row in supervision["faults"]}
+    robots = supervision["robots"]
+    assert robots["lyon"]["deaths"][0] == "killed by SIGKILL"
+    assert robots["nevers"]["watchdog_timeouts"] == 1
+    assert robots["nevers"]["deaths"][0] == "killed by SIGABRT"
+    for name in ("lyon", "nevers"):
+        row = rows[name]
+        assert robots[name]["starts"] == 2, name
+        assert robots[name]["base_stops_failed"] == 0, name
+        assert row["still_after_s"] is not None, name  # the base stopped...
+        assert row["restarts"] == 1, name
+        assert row["driving_after_s"] is not None, name  # ...and drives its circle again
+        assert "centre restored" in (out / name / "daemon.log").read_text(), name
+    assert supervision["leftover_processes"] == []
+    assert "## Supervision and faults" in (out / "report.md").read_text()

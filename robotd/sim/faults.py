@@ -490,14 +490,20 @@ def score_fault(
     on_circle = np.abs(m.d - robot.radius) <= ON_CIRCLE_M
     want_motion = m.moving_before(t0)
     back_flags = on_circle[:-1] & (m.speed >= MOVING_SPEED_M_S if want_motion else True)
+    # Back comes after the fault, and after the stop it caused if it caused one (a killed
+    # robot's base drives on for a moment, on its circle, with its merge in the timeline).
+    search_from = max(t_end, t_still if t_still is not None else t_end)
+    hold = MOVING_HOLD_S if want_motion else 0.0
+    k_moving = m.first_held(back_flags, search_from, until, hold)
+    t_moving = None if k_moving is None else max(search_from, float(m.t[k_moving]))
     t_back = None
-    search = t_end
+    search = search_from
     while search < until:
-        k = m.first_held(back_flags, search, until, MOVING_HOLD_S if want_motion else 0.0)
+        k = m.first_held(back_flags, search, until, hold)
         if k is None:
             break
         if in_use_at(robot.timeline, float(m.t[k])) is not None:
-            t_back = max(t_end, float(m.t[k]))
+            t_back = max(search_from, float(m.t[k]))
             break
         search = float(m.t[k + 1])
     current = None if t_back is None else in_use_at(robot.timeline, t_back)
@@ -534,6 +540,7 @@ def score_fault(
         "watchdog_after_s": after("watchdog_timeout"),
         "base_stop_after_s": after("base_stop"),
         "restarts": sum(1 for e in window if e["event"] == "started"),
+        "driving_after_s": None if t_moving is None else t_moving - t0,
         "back_after_s": None if t_back is None else t_back - t0,
         "merge_in_use": sorted(current or {}),
         "merge_correct": None
@@ -611,13 +618,16 @@ def _fmt(value: Any, spec: str) -> str:
 def render_faults(section: Mapping[str, Any]) -> str:
     """report.md's part for :func:`faults_section`."""
     lines = [
+        "",
         "## Supervision and faults",
         "",
         "The simulator runs each daemon as deploy/robotd.service would (watchdog, restart, "
-        "`robotd base stop` after every death). Times are from the fault's start; still: "
-        f"below {STILL_SPEED_M_S} m/s and {STILL_TURN_DEG_S} °/s for {STILL_HOLD_S} s; back: "
-        f"within {ON_CIRCLE_M} m of its circle, driving again, with a merge in use; SLAM "
-        f"error: mean over {SLAM_WINDOW_S:.0f} s before the fault and after it was back.",
+        "`robotd base stop` after every death). Times are from the fault's start. Still: "
+        f"below {STILL_SPEED_M_S} m/s and {STILL_TURN_DEG_S} °/s for {STILL_HOLD_S} s. On "
+        f"its circle again: after the fault (and the stop it caused), within {ON_CIRCLE_M} m "
+        f"of the circle it started on and driving again for {MOVING_HOLD_S} s; then also "
+        f"with a merge in use. SLAM error: mean over {SLAM_WINDOW_S:.0f} s before the fault "
+        "and after it was back.",
         "",
         "| robot | starts | watchdog timeouts | deaths | base stops failed | "
         "slowest base stop s | mission |",
@@ -650,8 +660,9 @@ def render_faults(section: Mapping[str, Any]) -> str:
         return "\n".join(lines)
     lines += [
         "| robot | fault | at s | for s | still after s | travelled m | rotated ° | collisions "
-        "| restarts | back after s | merge in use then | SLAM error before → after m |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| restarts | on its circle again after s | and with a merge in use after s "
+        "| merge in use then | SLAM error before → after m |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for f in section["faults"]:
         merge = (
@@ -664,7 +675,7 @@ def render_faults(section: Mapping[str, Any]) -> str:
             f"| {f['robot']} | {kind} | {f['at_s']:.1f} | {_fmt(f['duration_s'], '.0f')} | "
             f"{_fmt(f['still_after_s'], '.2f')} | {f['travelled_m']:.3f} | "
             f"{f['rotated_deg']:.1f} | {f['collisions']} | {f['restarts']} | "
-            f"{_fmt(f['back_after_s'], '.1f')} | {merge} | "
+            f"{_fmt(f['driving_after_s'], '.1f')} | {_fmt(f['back_after_s'], '.1f')} | {merge} | "
             f"{_fmt(f['slam_before_m'], '.3f')} → {_fmt(f['slam_after_m'], '.3f')} |"
         )
     lines.append("")

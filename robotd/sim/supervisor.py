@@ -208,6 +208,23 @@ def leftover_processes(marker: str) -> list[int]:
     return sorted(found)
 
 
+def group_members(pgid: int) -> list[int]:
+    """The processes of a process group that have not exited. A zombie has: it only waits
+    to be reaped by whoever adopted it (in a container that may be a slow init), and a
+    cgroup under systemd, which reaps at once, would be empty."""
+    members = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":  # state, ppid, pgrp
+            members.append(int(entry.name))
+    return sorted(members)
+
+
 def describe_exit(returncode: int) -> str:
     if returncode < 0:
         return f"killed by {signal.Signals(-returncode).name}"
@@ -448,16 +465,16 @@ class DaemonUnit:
 
     async def _empty_group(self, pgid: int) -> None:
         """KillMode=control-group: what is left of the daemon's process group (the pool
-        worker, should PR_SET_PDEATHSIG have failed) gets SIGTERM, then SIGKILL."""
+        worker, should PR_SET_PDEATHSIG have failed) gets SIGTERM, then SIGKILL; systemd
+        runs ExecStopPost= once the group is empty."""
         deadline = time.monotonic() + self.settings.stop_timeout_s
         sent: signal.Signals | None = None
         while True:
-            try:
-                os.killpg(pgid, 0)
-            except ProcessLookupError:
+            members = group_members(pgid)
+            if not members:
                 return
             if sent is None:
-                self._event("leftovers", pgid=pgid)
+                self._event("leftovers", pgid=pgid, pids=members)
                 self._signal_group(pgid, signal.SIGTERM, signal.SIGCONT)
                 sent = signal.SIGTERM
             elif sent is signal.SIGTERM and time.monotonic() > deadline:
