@@ -111,8 +111,9 @@ async def test_a_restarted_merge_worker_uses_its_merge_at_once(
     robot = robot_config()
     ctx = make_ctx(robot, "merge")
     plugin = MergePlugin(robot)
-    own = robot_map(room(True), 0.0, 30.0, 2.0, 10.0, "lyon")
-    other = robot_map(room(True), 120.0, 30.0, 2.0, -75.0, "nevers")
+    # Built off the loop: on a loaded machine this takes longer than the blocked-loop guard.
+    own = await asyncio.to_thread(robot_map, room(True), 0.0, 30.0, 2.0, 10.0, "lyon")
+    other = await asyncio.to_thread(robot_map, room(True), 120.0, 30.0, 2.0, -75.0, "nevers")
     results = ctx.bus.subscribe(MERGE, mode="queue")
     task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
     try:

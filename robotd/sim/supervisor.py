@@ -180,12 +180,20 @@ class EventLog:
 
 
 def read_events(path: Path) -> list[dict[str, Any]]:
-    """An event log read back (a missing file is an empty log)."""
+    """An event log read back (a missing file is an empty log; the last line of a killed
+    simulator's log may be cut off, and is left out)."""
     try:
-        lines = path.read_text().splitlines()
+        lines = [line for line in path.read_text().splitlines() if line.strip()]
     except FileNotFoundError:
         return []
-    return [json.loads(line) for line in lines if line.strip()]
+    records = []
+    for n, line in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if n != len(lines) - 1:
+                raise
+    return records
 
 
 def leftover_processes(marker: str) -> list[int]:
