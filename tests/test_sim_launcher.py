@@ -219,3 +219,25 @@ def test_killed_and_frozen_daemons_are_stopped_restarted_and_back_on_their_circl
         assert "centre restored" in (out / name / "daemon.log").read_text(), name
     assert supervision["leftover_processes"] == []
     assert "## Supervision and faults" in (out / "report.md").read_text()
+
+
+@pytest.mark.timeout(600)
+def test_a_mission_not_completed_in_time_is_a_failure(tmp_path: Path) -> None:
+    """Issue 15: the run ended on time with a circle unfinished and said nothing; without
+    --duration it runs until every mission is completed, and a timeout fails the run."""
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    command = [sys.executable, "-m", "robotd", "sim", "--robots", "1", "--timeout", "15"]
+    result = subprocess.run(
+        [*command, "--no-record", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=550,
+        env=env,
+        check=False,
+    )
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert "mission failed: timeout after 15 s: lyon" in result.stderr
+    outcome = json.loads((out / "report.json").read_text())["supervision"]["outcome"]
+    assert outcome["ok"] is False
+    assert outcome["why"].startswith("timeout after 15 s: lyon")

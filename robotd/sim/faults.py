@@ -376,7 +376,9 @@ MOVING_SPEED_M_S = 0.05
 MOVING_HOLD_S = 1.0
 """Driving again: at least this speed for this long."""
 ON_CIRCLE_M = 0.10
-"""On its circle: within this of the distance from the scene centre it started at."""
+"""On its circle: within this of the distance from the scene centre it drove at before
+the fault (the circle it started on, if it was not moving)."""
+CIRCLE_WINDOW_S = 5.0
 SLAM_WINDOW_S = 10.0
 """SLAM error is averaged over this long before a fault and after the robot is back."""
 
@@ -433,6 +435,13 @@ class Motion:
         turns = np.abs(np.diff(self.theta[a : b + 1]))
         return float(steps.sum()), float(np.degrees(turns.sum()))
 
+    def circle_before(self, t: float, default: float) -> float:
+        """The radius the robot was driving on in the seconds before ``t`` (the median of
+        its distance from the centre while it moved), else ``default``."""
+        a, b = np.searchsorted(self.t, [t - CIRCLE_WINDOW_S, t])
+        moving = self.speed[a:b] >= MOVING_SPEED_M_S
+        return float(np.median(self.d[a:b][moving])) if moving.any() else default
+
     def moving_before(self, t: float) -> bool:
         a, b = np.searchsorted(self.t, [t - 2.0, t])
         return bool(b > a and np.any(self.speed[a:b] >= MOVING_SPEED_M_S))
@@ -487,7 +496,7 @@ def score_fault(
     k_still = m.first_held(m.still(), t0, until, STILL_HOLD_S)
     t_still = None if k_still is None else max(t0, float(m.t[k_still]))
     travelled, rotated = m.travel(t0, t_still if t_still is not None else max(t_end, t0))
-    on_circle = np.abs(m.d - robot.radius) <= ON_CIRCLE_M
+    on_circle = np.abs(m.d - m.circle_before(t0, robot.radius)) <= ON_CIRCLE_M
     want_motion = m.moving_before(t0)
     back_flags = on_circle[:-1] & (m.speed >= MOVING_SPEED_M_S if want_motion else True)
     # Back comes after the fault, and after the stop it caused if it caused one (a killed
@@ -625,7 +634,7 @@ def render_faults(section: Mapping[str, Any]) -> str:
         "`robotd base stop` after every death). Times are from the fault's start. Still: "
         f"below {STILL_SPEED_M_S} m/s and {STILL_TURN_DEG_S} °/s for {STILL_HOLD_S} s. On "
         f"its circle again: after the fault (and the stop it caused), within {ON_CIRCLE_M} m "
-        f"of the circle it started on and driving again for {MOVING_HOLD_S} s; then also "
+        f"of the circle it drove on before and driving again for {MOVING_HOLD_S} s; then also "
         f"with a merge in use. SLAM error: mean over {SLAM_WINDOW_S:.0f} s before the fault "
         "and after it was back.",
         "",

@@ -376,8 +376,8 @@ class DaemonUnit:
             if proc.returncode is None:  # cancelled: leave nothing running behind us
                 self._signal_group(proc.pid, signal.SIGKILL)
         self.exit_code = returncode
-        self.events.write(
-            self.robot,
+        self.ready.clear()
+        self._event(
             "died",
             pid=proc.pid,
             how=describe_exit(returncode),
