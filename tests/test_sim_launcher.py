@@ -12,10 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robotd.config import parse_config
+from robotd.cli import SUBCOMMANDS
+from robotd.config import ConfigError, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, PoseStamped
-from robotd.sim.launcher import RobotRun, default_duration, free_tcp_ports, robot_config
+from robotd.sim.launcher import (
+    SHIPPED_CONFIGS,
+    RobotRun,
+    default_duration,
+    free_tcp_ports,
+    load_template,
+    robot_config,
+    template_paths,
+)
 from robotd.sim.report import merge_stats, slam_errors
 from robotd.sim.world import Truth
 
@@ -33,18 +42,56 @@ def truth_two_robots() -> Truth:
     return Truth(header, times, poses, [])
 
 
-def test_generated_configs_are_valid_and_peer_each_other(tmp_path: Path) -> None:
-    ports = free_tcp_ports(3)
-    runs = [
-        RobotRun(i, name, tmp_path / name, ports[i], None)  # type: ignore[arg-type]
-        for i, name in enumerate(["lyon", "nevers", "auckland"])
-    ]
+def test_the_simulator_runs_the_shipped_configs(tmp_path: Path) -> None:
+    """Issue 15: the sim wrote its own SLAM settings; now only the name, ports, hosts, key
+    and paths differ from what ships, and a fourth robot runs lyon's config."""
+    names = ["lyon", "nevers", "auckland", "robot4"]
+    ports = free_tcp_ports(len(names))
+    runs = [RobotRun(i, name, tmp_path / name, ports[i]) for i, name in enumerate(names)]
+    templates = template_paths(names, None)
+    assert templates["robot4"] == templates["lyon"] == SHIPPED_CONFIGS / "lyon.yaml"
+    assert templates["nevers"] == SHIPPED_CONFIGS / "nevers.yaml"
     for run in runs:
-        cfg = parse_config(robot_config(run, runs, tmp_path / "fleet.key", True), environ={})
+        shipped = load_template(templates[run.name])
+        peers = [(p.name, p.port) for p in runs if p is not run]
+        cfg = parse_config(robot_config(shipped, run, peers, tmp_path / "key", True), environ={})
+        assert cfg.name == run.name
+        assert cfg.state_dir == run.state_dir
         assert cfg.devices.lidar.port == str(run.directory / "rplidar")
+        assert cfg.devices.base.port == str(run.directory / "kobuki")
         assert {p.port for p in cfg.net.peers} == set(ports) - {run.port}
+        assert {p.host for p in cfg.net.peers} == {"127.0.0.1"}
+        assert cfg.net.listen_port == run.port
         assert "record" in cfg.pipeline
-    assert len(set(ports)) == 3
+        ship = parse_config(shipped, environ={})
+        assert cfg.slam == ship.slam
+        assert cfg.nav == ship.nav
+        assert cfg.merge == ship.merge
+        assert cfg.devices.base.model_copy(update={"port": "/dev/kobuki"}) == ship.devices.base
+        assert [n for n in cfg.pipeline if n != "record"] == ship.pipeline
+    assert len(set(ports)) == len(names)
+
+
+def test_a_config_template_keeps_its_settings_and_gets_its_own_paths(tmp_path: Path) -> None:
+    template = tmp_path / "mine.yaml"
+    template.write_text(
+        "name: someone\nstate_dir: /var/lib/elsewhere\n"
+        "pipeline: [kobuki, rplidar, slam, safety, center, nav, planner, ctl, peers, record]\n"
+        "slam: {particles: 12, linearUpdate: 0.3}\n"
+        "nav: {control_socket: /run/robotd.sock}\nrecord: {directory: /var/log/rec}\n"
+    )
+    run = RobotRun(0, "lyon", tmp_path / "lyon", 4711)
+    cfg = parse_config(
+        robot_config(load_template(template), run, [], tmp_path / "key", False), environ={}
+    )
+    assert (cfg.slam.particles, cfg.slam.linearUpdate) == (12, 0.3)
+    assert cfg.resolve(Path(cfg.nav.control_socket)) == run.ctl_socket
+    assert cfg.resolve(cfg.record.directory) == run.state_dir / "recordings"
+    assert "record" not in cfg.pipeline  # --no-record
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("name: x\nslam: {particles: 0}\n")
+    with pytest.raises(ConfigError, match=r"broken\.yaml: slam\.particles"):
+        load_template(broken)
 
 
 def test_default_duration_covers_a_circle() -> None:
@@ -127,3 +174,70 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
     assert report["world"]["late_commands"] == 0
     assert (out / "truth.png").exists()
     assert "SLAM trajectory error" in (out / "report.md").read_text()
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.skipif("base" not in SUBCOMMANDS, reason="robotd base stop comes with branch drivers")
+def test_killed_and_frozen_daemons_are_stopped_restarted_and_back_on_their_circles(
+    tmp_path: Path,
+) -> None:
+    """Issue 13 through the real CLI: lyon gets kill -9 and nevers SIGSTOP mid-circle. The
+    simulator's systemd stops each base (`robotd base stop`), aborts the frozen one on its
+    watchdog, restarts both, and each drives its circle again with its centre restored;
+    nothing of the run is left behind."""
+    faults = tmp_path / "faults.yaml"
+    faults.write_text(
+        "faults:\n"
+        "  - {robot: lyon, at: 25, kind: kill}\n"
+        "  - {robot: nevers, at: 25, kind: stop, duration: 6}\n"
+    )
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    command = [sys.executable, "-m", "robotd", "sim", "--robots", "2", "--duration", "70"]
+    result = subprocess.run(
+        [*command, "--faults", str(faults), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=850,
+        env=env,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    supervision = json.loads((out / "report.json").read_text())["supervision"]
+    rows = {row["robot"]: row for row in supervision["faults"]}
+    robots = supervision["robots"]
+    assert robots["lyon"]["deaths"][0] == "killed by SIGKILL"
+    assert robots["nevers"]["watchdog_timeouts"] == 1
+    assert robots["nevers"]["deaths"][0] == "killed by SIGABRT"
+    for name in ("lyon", "nevers"):
+        row = rows[name]
+        assert robots[name]["starts"] == 2, name
+        assert robots[name]["base_stops_failed"] == 0, name
+        assert row["still_after_s"] is not None, name  # the base stopped...
+        assert row["restarts"] == 1, name
+        assert row["driving_after_s"] is not None, name  # ...and drives its circle again
+        assert "centre restored" in (out / name / "daemon.log").read_text(), name
+    assert supervision["leftover_processes"] == []
+    assert "## Supervision and faults" in (out / "report.md").read_text()
+
+
+@pytest.mark.timeout(600)
+def test_a_mission_not_completed_in_time_is_a_failure(tmp_path: Path) -> None:
+    """Issue 15: the run ended on time with a circle unfinished and said nothing; without
+    --duration it runs until every mission is completed, and a timeout fails the run."""
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    command = [sys.executable, "-m", "robotd", "sim", "--robots", "1", "--timeout", "15"]
+    result = subprocess.run(
+        [*command, "--no-record", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=550,
+        env=env,
+        check=False,
+    )
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert "mission failed: timeout after 15 s: lyon" in result.stderr
+    outcome = json.loads((out / "report.json").read_text())["supervision"]["outcome"]
+    assert outcome["ok"] is False
+    assert outcome["why"].startswith("timeout after 15 s: lyon")

@@ -132,20 +132,16 @@ def sample_report(completed: bool, wrong: int) -> dict[str, object]:
         "wall_s": None,
         "robots": {"lyon": robot},
         "world": world,
-        "faults": [{"t": 12.5, "robot": "lyon", "kind": "lidar unplugged"}],
     }
 
 
-def test_markdown_says_plainly_who_did_not_complete_and_shows_faults() -> None:
+def test_markdown_says_plainly_who_did_not_complete() -> None:
     text = render_markdown(sample_report(completed=False, wrong=3))
     assert "**lyon did not complete its mission**: 5 of 8 goals reached" in text
     assert "blocked both ways" in text
     assert "| lyon | 10 | 4 | 1 | 8 | **3** |" in text
-    assert "## Faults injected" in text
-    assert "lidar unplugged" in text
-    ok = render_markdown({**sample_report(completed=True, wrong=0), "faults": []})
+    ok = render_markdown(sample_report(completed=True, wrong=0))
     assert "Every robot completed its mission." in ok
-    assert "Faults" not in ok
 
 
 def test_suite_table_rows_and_half_totals() -> None:

@@ -11,6 +11,8 @@ physically possible (robotd/limits.py) and cut to the merge's window about its c
 (:func:`merge_window`), which bounds the memory and time of a cycle whatever a peer sends.
 A refused input leaves the merge without that map (its pairs), counted by robot and
 reason on ``merge_rejected``; the other maps go on merging.
+The merge in use is kept in the state store (``merge``): a restarted daemon uses it again
+at once.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from robotd.messages import (
     Rejections,
 )
 from robotd.plugins import Plugin, PluginContext
+from robotd.state import StateError
 
 AGREE_TOL = math.radians(2.0)
 """Two merges agree when every common peer's rotation differs by at most this."""
@@ -48,6 +51,8 @@ TURN_TOL = math.radians(20.0)
 SUMMARY_PERIOD_S = 60.0
 """One info line about the cycles per this period; every change of the merge in use is
 one more."""
+STATE_NAME = "merge"
+"""The state store's piece: the merge in use (peer name → rotation, radians)."""
 
 
 MapInput = tuple[str, OccupancyGrid, tuple[float, float]]
@@ -208,6 +213,8 @@ class MergePlugin(Plugin):
         """Input revision each cycle started from (for tests and the log)."""
         self.history: collections.deque[tuple[int, MergeResult]] = collections.deque(maxlen=16)
         """The last results published, with the input revision each was computed from."""
+        self._saved: dict[str, float] | None = None
+        """The merge in use as last saved (or restored)."""
 
     def _changed(self) -> None:
         self._revision += 1
@@ -296,6 +303,47 @@ class MergePlugin(Plugin):
             depart_owner=owner,
         )
 
+    def _restore(self, ctx: PluginContext) -> None:
+        """Put the saved merge back in use and publish it, before any cycle ran."""
+        try:
+            saved = ctx.store.load_json(STATE_NAME)
+        except StateError as exc:
+            ctx.log.warning("saved merge unusable: starting without it", error=str(exc))
+            return
+        current = None if saved is None else saved.get("current")
+        if not isinstance(current, dict) or not current:
+            return
+        if not all(
+            isinstance(k, str) and isinstance(v, (int, float)) and math.isfinite(v)
+            for k, v in current.items()
+        ):
+            ctx.log.warning("saved merge unusable: starting without it", saved=saved)
+            return
+        self.tracker.current = {k: float(v) for k, v in current.items()}
+        self._saved = dict(self.tracker.current)
+        ctx.log.info("merge restored", peers=sorted(current))
+        owner = min([self.robot.name, *current])
+        ctx.bus.publish(
+            MERGE,
+            MergeResult(
+                time.monotonic(), False, {}, {}, self.params.method, "restored", 0.0,
+                dict(self.tracker.current), owner,
+            ),
+        )  # fmt: skip
+
+    def _save(self, ctx: PluginContext, current: dict[str, float] | None) -> None:
+        """Keep the merge in use; synced to disk when its peers change (a refinement only
+        has to outlive the process)."""
+        if current is None or current == self._saved:
+            return
+        durable = self._saved is None or self._saved.keys() != current.keys()
+        try:
+            ctx.store.save_json(STATE_NAME, {"current": current}, durable=durable)
+        except OSError as exc:
+            ctx.log.warning("cannot save the merge", error=str(exc))
+            return
+        self._saved = dict(current)
+
     async def _compute(self, ctx: PluginContext) -> None:
         while True:
             await self._dirty.wait()
@@ -315,6 +363,7 @@ class MergePlugin(Plugin):
             self.log_cycle(ctx, out, res)
             self.history.append((self.cycles[-1], res))
             ctx.bus.publish(MERGE, res)
+            self._save(ctx, res.current)
 
     def log_cycle(self, ctx: PluginContext, out: MergeOutcome, res: MergeResult) -> None:
         """Every cycle at debug; one info line per change of the merge in use, and one per
@@ -344,6 +393,8 @@ class MergePlugin(Plugin):
             self._since_summary = []
 
     async def run(self, ctx: PluginContext) -> None:
+        if self._saved is None:  # once per daemon, not on a plugin restart
+            self._restore(ctx)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._watch_map(ctx), name="merge-map")
             tg.create_task(self._watch_center(ctx), name="merge-center")

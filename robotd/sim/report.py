@@ -265,12 +265,9 @@ def write_report(
     since: float,
     motion_s: float,
     world_cpu_s: float,
-    faults: Sequence[dict[str, Any]] = (),
 ) -> dict[str, Any]:
-    """Keep what was measured live in ``run.json``, then score the folder (:func:`score_run`).
-
-    ``faults``: what was done to the run on purpose (injected faults), as JSON objects.
-    """
+    """Keep what was measured live in ``run.json``, then score the folder (:func:`score_run`);
+    the faults injected and what the simulator's systemd did are in ``events.jsonl``."""
     measured = {
         "wall_s": wall_s,
         "since": since,
@@ -291,7 +288,6 @@ def write_report(
             }
             for run in runs
         ],
-        "faults": list(faults),
     }
     (out / RUN_FILE).write_text(json.dumps(measured, indent=2) + "\n")
     return score_run(out)
@@ -307,7 +303,6 @@ def read_run(out: Path, names: Sequence[str]) -> dict[str, Any]:
         data = {}
     data.setdefault("robots", [{"name": n, "directory": n} for n in names])
     data.setdefault("world", {})
-    data.setdefault("faults", [])
     return data
 
 
@@ -367,12 +362,23 @@ def score_run(out: Path) -> dict[str, Any]:
             ],
         },
         "robots": robots,
-        "faults": run["faults"],
     }
+    from robotd.sim.faults import faults_section, render_faults
+    from robotd.sim.supervisor import read_events
+
+    report["supervision"] = faults_section(
+        read_events(out / "events.jsonl"),
+        truth,
+        names,
+        {name: rec.merges for name, rec in recordings.items()},
+        {name: rec.poses for name, rec in recordings.items()},
+        scene.center,
+        since if since is not None else float(truth.times[0]),
+    )
     report["summary"] = summarize(report)
     (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     write_pictures(out, scene, truth, recordings)
-    (out / "report.md").write_text(render_markdown(report))
+    (out / "report.md").write_text(render_markdown(report) + render_faults(report["supervision"]))
     return report
 
 
@@ -494,7 +500,6 @@ def render_markdown(report: dict[str, Any]) -> str:
             f"{m['cycles_in_use']} | {f'**{wrong}**' if wrong else 0} | "
             f"{_fmt(m['first_correct_s'], '.1f', 'never')} | {errs or '–'} |"
         )
-    lines += faults_markdown(report.get("faults") or [])
     lines += [
         "",
         "## Processes",
@@ -534,21 +539,6 @@ def render_markdown(report: dict[str, Any]) -> str:
     if notes:
         lines += ["## Recordings", "", *notes, ""]
     return "\n".join(lines)
-
-
-def faults_markdown(faults: Sequence[dict[str, Any]]) -> list[str]:
-    """The faults injected into the run, one row each (none: no section)."""
-    if not faults:
-        return []
-    keys = sorted({k for f in faults for k in f})
-    return [
-        "",
-        "## Faults injected",
-        "",
-        "| " + " | ".join(keys) + " |",
-        "| " + " | ".join("---" for _ in keys) + " |",
-        *("| " + " | ".join(_fmt(f.get(k)) for k in keys) + " |" for f in faults),
-    ]
 
 
 def write_table(out: Path, reports: Sequence[dict[str, Any]]) -> None:
