@@ -103,6 +103,16 @@ class SlamConfig(Section):
     occ_thresh: float = 0.25
     map_update_interval: float = Field(5.0, gt=0.0)
     seed: int = 0
+    angularOdometryReliability: float = Field(0.0, ge=0.0)
+    """gmapping's weight exp(-a dtheta^2) on a match straying from the odometry's heading
+    (off, as in slam_gmapping)."""
+    linearOdometryReliability: float = Field(0.0, ge=0.0)
+    """The same for the distance from the odometry's position (off)."""
+    gyro_stt: float = Field(0.01, ge=0.0)
+    """Heading noise per radian turned when the odometry's heading is the gyro's
+    (``devices.base.use_gyro_heading``); replaces stt and srt, which model wheel slip."""
+    gyro_drift: float = Field(0.001, ge=0.0)
+    """Heading drift of that gyro, radians per second (standard deviation)."""
 
 
 class ControllerConfig(Section):

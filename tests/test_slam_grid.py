@@ -12,6 +12,21 @@ ANGLES = np.linspace(-np.pi / 2, np.pi / 2, 31)
 LASER = np.zeros(3)
 
 
+def _register(
+    g: TiledGrids,
+    particle: int,
+    pose: np.ndarray,
+    angles: np.ndarray,
+    ranges: np.ndarray,
+    max_range: float,
+    max_urange: float,
+    trace_free: bool,
+) -> int:
+    return g.register(
+        np.array([particle]), pose, LASER, angles, ranges, max_range, max_urange, trace_free
+    )
+
+
 def test_bresenham_is_connected_and_inclusive() -> None:
     cells = bresenham(0, 0, 7, -3)
     assert cells[0] == (0, 0)
@@ -22,13 +37,13 @@ def test_bresenham_is_connected_and_inclusive() -> None:
 
 def test_resample_shares_tiles_and_writes_copy_on_write() -> None:
     g = TiledGrids(3, 0.05, -2.0, -2.0, 2.0, 2.0)
-    g.register(0, np.zeros(3), LASER, ANGLES, np.full(31, 1.5), 10.0, 10.0, True)
+    _register(g, 0, np.zeros(3), ANGLES, np.full(31, 1.5), 10.0, 10.0, True)
     before = g.tiles_in_use
     g.resample(np.array([0, 0, 0]))
     assert g.tiles_in_use == before  # only the tables were copied
     assert np.array_equal(g.tables[0], g.tables[2])
     snapshot = g.counts(0)[0].copy()
-    g.register(1, np.array([0.3, 0.2, 1.0]), LASER, ANGLES, np.full(31, 1.2), 10.0, 10.0, True)
+    _register(g, 1, np.array([0.3, 0.2, 1.0]), ANGLES, np.full(31, 1.2), 10.0, 10.0, True)
     np.testing.assert_array_equal(g.counts(0)[0], snapshot)  # particle 0 untouched
     np.testing.assert_array_equal(g.counts(2)[0], snapshot)
     assert g.counts(1)[0].sum() > snapshot.sum()
@@ -42,7 +57,7 @@ def test_resample_shares_tiles_and_writes_copy_on_write() -> None:
 def test_grid_grows_to_cover_far_scans() -> None:
     g = TiledGrids(2, 0.05, -1.0, -1.0, 1.0, 1.0)
     h0, w0 = g.shape
-    g.register(0, np.array([0.0, 0.0, 0.0]), LASER, ANGLES, np.full(31, 6.0), 10.0, 10.0, True)
+    _register(g, 0, np.array([0.0, 0.0, 0.0]), ANGLES, np.full(31, 6.0), 10.0, 10.0, True)
     h, w = g.shape
     assert h > h0
     assert w > w0
@@ -61,7 +76,7 @@ def test_occupancy_int8_convention() -> None:
     # one beam along +x, twice: the end cell is hit, the cells before it are free
     angles, ranges = np.array([0.0]), np.array([2.0])
     for _ in range(2):
-        g.register(0, np.array([0.05, 0.05, 0.0]), LASER, angles, ranges, 10.0, 10.0, True)
+        _register(g, 0, np.array([0.05, 0.05, 0.0]), angles, ranges, 10.0, 10.0, True)
     occ = g.occupancy(0, 0.25)
     row = int((0.05 - g.oy) / g.delta)
     x0, x_end = int((0.05 - g.ox) / g.delta), int((2.05 - g.ox) / g.delta)
@@ -70,7 +85,7 @@ def test_occupancy_int8_convention() -> None:
     assert occ[row, x_end] == 100
     assert occ[row + 2, x0] == -1
     # a beam past maxUrange (along +y) clears free space up to maxUrange, marks no hit
-    g.register(0, np.array([0.05, 0.05, 0.0]), LASER, np.array([np.pi / 2]), np.array([9.0]),
+    _register(g, 0, np.array([0.05, 0.05, 0.0]), np.array([np.pi / 2]), np.array([9.0]),
                10.0, 0.5, True)  # fmt: skip
     occ = g.occupancy(0, 0.25)
     col = int((0.05 - g.ox) / g.delta)

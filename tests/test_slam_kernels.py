@@ -9,14 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robotd.slam.grid import TiledGrids, register_scan_reference
+from robotd.slam.grid import NO_HIT, TiledGrids, register_scan_reference
 from robotd.slam.likelihood import (
     Beams,
     beam_errors,
     beam_errors_reference,
+    evaluate_poses,
     likelihood_reference,
-    scan_likelihood,
-    scan_score,
     score_reference,
 )
 from robotd.slam.motion import (
@@ -42,7 +41,8 @@ def _grid_with_scans(trace_free: bool, poses: list[tuple[float, float, float]]) 
     g = TiledGrids(1, 0.05, -1.0, -1.0, 9.0, 7.0)
     for p in poses:
         pose = np.array(p)
-        g.register(0, pose, LASER, ANGLES, cast(_laser_pose(pose), ANGLES), 30.0, 5.0, trace_free)
+        ranges = cast(_laser_pose(pose), ANGLES)
+        g.register(np.zeros(1, np.intp), pose, LASER, ANGLES, ranges, 30.0, 5.0, trace_free)
     return g
 
 
@@ -59,16 +59,18 @@ def test_register_scan_matches_reference(trace_free: bool) -> None:
     g = _grid_with_scans(trace_free, poses)
     h, w = g.shape
     cnt = np.zeros((h, w, 2), np.int64)
-    acc = np.zeros((h, w, 2))
+    sums = np.zeros((h, w, 2))
     for p in poses:
         pose = np.array(p)
         ranges = cast(_laser_pose(pose), ANGLES)
         register_scan_reference(
-            cnt, acc, g.ox, g.oy, g.delta, pose, LASER, ANGLES, ranges, 30.0, 5.0, trace_free
+            cnt, sums, g.ox, g.oy, g.delta, pose, LASER, ANGLES, ranges, 30.0, 5.0, trace_free
         )
-    got_cnt, got_acc = g.counts(0)
+    got_cnt, got_mean = g.counts(0)
     np.testing.assert_array_equal(got_cnt, cnt)
-    np.testing.assert_allclose(got_acc, acc, atol=1e-4)
+    hit = cnt[..., 0] > 0
+    np.testing.assert_allclose(got_mean[hit], sums[hit] / cnt[..., :1][hit], atol=1e-5)
+    assert np.all(got_mean[~hit] == NO_HIT)
     if not trace_free:
         assert np.array_equal(got_cnt[..., 0], got_cnt[..., 1])  # hits only
 
@@ -84,20 +86,25 @@ def _errors_setup() -> tuple[TiledGrids, Beams, np.ndarray]:
 
 def test_beam_errors_score_and_likelihood_match_reference() -> None:
     g, beams, pose = _errors_setup()
-    cnt, acc = g.counts(0)
-    want = beam_errors_reference(cnt, acc, g.ox, g.oy, g.delta, pose, LASER, beams, 1)
+    cnt, mean = g.counts(0)
+    want = beam_errors_reference(cnt, mean, g.ox, g.oy, g.delta, pose, LASER, beams, 1)
     got = np.empty(len(ANGLES))
     table = g.tables[0]
-    args = (table, g.acc, g.cnt, g.ox, g.oy, g.delta, pose, LASER, beams.ca, beams.sa)
-    beam_errors(*args, beams.ranges, beams.use, 1, got)
+    grid = (table, g.mean, g.ox, g.oy, g.delta)
+    beam_errors(*grid, pose, LASER, beams.ca, beams.sa, beams.ranges, beams.use, 1, got)
     np.testing.assert_allclose(got, want, atol=1e-6)
     assert (got >= 0).sum() >= 15
     assert np.all(got[~beams.use] == -1.0)
-    work = np.empty(len(ANGLES))
-    s = scan_score(*args, beams.ranges, beams.use, 1, 0.05, work)
-    assert s == pytest.approx(score_reference(want, 0.05), rel=1e-9)
-    lik = scan_likelihood(*args, beams.ranges, beams.use, 1, 0.075, work)
-    assert lik == pytest.approx(likelihood_reference(want, beams.use, 0.075), rel=1e-9)
+    # several poses in one pass: each as if alone
+    poses = pose + np.array([[0.0, 0.0, 0.0], [0.03, -0.02, 0.01], [-0.05, 0.04, -0.02]])
+    scores, liks = np.empty(3), np.empty(3)
+    beam_args = (LASER, beams.ca, beams.sa, beams.ranges, beams.use, 1)
+    evaluate_poses(*grid, poses, 3, *beam_args, 0.05, False, scores)
+    evaluate_poses(*grid, poses, 3, *beam_args, 0.075, True, liks)
+    for p, sc, lik in zip(poses, scores, liks, strict=True):
+        e = beam_errors_reference(cnt, mean, g.ox, g.oy, g.delta, p, LASER, beams, 1)
+        assert sc == pytest.approx(score_reference(e, 0.05), rel=1e-9)
+        assert lik == pytest.approx(likelihood_reference(e, beams.use, 0.075), rel=1e-9)
 
 
 def test_lskip_uses_every_other_beam() -> None:
@@ -107,21 +114,24 @@ def test_lskip_uses_every_other_beam() -> None:
     assert not b.use[1]
 
 
-def test_hill_climb_matches_reference_and_recovers_offset() -> None:
+@pytest.mark.parametrize("reliability", [(0.0, 0.0), (300.0, 50.0)])
+def test_hill_climb_matches_reference_and_recovers_offset(
+    reliability: tuple[float, float],
+) -> None:
     g, beams, _ = _errors_setup()
-    cnt, acc = g.counts(0)
+    cnt, mean = g.counts(0)
 
     def score(p: np.ndarray) -> float:
-        e = beam_errors_reference(cnt, acc, g.ox, g.oy, g.delta, p, LASER, beams, 1)
+        e = beam_errors_reference(cnt, mean, g.ox, g.oy, g.delta, p, LASER, beams, 1)
         return score_reference(e, 0.05)
 
     truth = np.array([2.17, 2.01, 0.43])
     init = truth + np.array([0.06, -0.04, 0.03])
-    want_pose, want_score = hill_climb_reference(score, init, 0.05, 0.05, 3)
+    want_pose, want_score = hill_climb_reference(score, init, 0.05, 0.05, 3, *reliability)
     out = np.empty(3)
     got_score = hill_climb(
-        g.tables[0], g.acc, g.cnt, g.ox, g.oy, g.delta, init, LASER, beams.ca, beams.sa,
-        beams.ranges, beams.use, 1, 0.05, 0.05, 0.05, 3, out,
+        g.tables[0], g.mean, g.ox, g.oy, g.delta, init, LASER, beams.ca, beams.sa,
+        beams.ranges, beams.use, 1, 0.05, 0.05, 0.05, 3, *reliability, out,
     )  # fmt: skip
     np.testing.assert_allclose(out, want_pose, atol=1e-9)
     assert got_score == pytest.approx(want_score, rel=1e-9)
@@ -130,7 +140,7 @@ def test_hill_climb_matches_reference_and_recovers_offset() -> None:
 
 def test_fit_proposal_matches_reference() -> None:
     g, beams, pose = _errors_setup()
-    cnt, acc = g.counts(0)
+    cnt, grid_mean = g.counts(0)
     offsets = sample_offsets(0.01, 0.01, 0.005, 0.005)
     assert offsets.shape == (27, 3)
     prev = np.array([1.9, 1.95, 0.35])
@@ -138,7 +148,7 @@ def test_fit_proposal_matches_reference() -> None:
     sigma = motion_sigmas(u, 0.1, 0.2, 0.1, 0.2)
 
     def lik(p: np.ndarray) -> float:
-        e = beam_errors_reference(cnt, acc, g.ox, g.oy, g.delta, p, LASER, beams, 1)
+        e = beam_errors_reference(cnt, grid_mean, g.ox, g.oy, g.delta, p, LASER, beams, 1)
         return likelihood_reference(e, beams.use, 0.075)
 
     def mot(p: np.ndarray) -> float:
@@ -147,7 +157,7 @@ def test_fit_proposal_matches_reference() -> None:
     want_mean, want_cov, want_eta = fit_proposal_reference(lik, mot, pose, offsets)
     mean, cov = np.empty(3), np.empty((3, 3))
     log_eta = fit_proposal(
-        g.tables[0], g.acc, g.cnt, g.ox, g.oy, g.delta, pose, LASER, beams.ca, beams.sa,
+        g.tables[0], g.mean, g.ox, g.oy, g.delta, pose, LASER, beams.ca, beams.sa,
         beams.ranges, beams.use, 1, 0.075, offsets, prev, u, sigma, mean, cov,
     )  # fmt: skip
     np.testing.assert_allclose(mean, want_mean, atol=1e-9)

@@ -1,17 +1,26 @@
 """The beam-endpoint observation model with gmapping's kernel search (report §2.3.3).
 
-For each beam, the cells in a (2k+1)^2 window around the endpoint are searched for an
-obstacle (n / visits > 0.1); the beam's error is the distance from the endpoint to the mean
-hit point of the nearest one. ``score`` sums ``exp(-mu^2 / sigma)`` (what the hill climber
-maximises); ``likelihood`` sums ``-mu^2 / lsigma`` per matched beam and ``-0.5 / lsigma``
-per unmatched one (the log p(z | m, x) of eqs. 2.12-2.16). Both use gmapping's constants.
+For each beam, the cells in a (2k+1)^2 window around the endpoint are searched for a hit;
+the beam's error is the distance from the endpoint to the mean hit point of the nearest one.
+``score`` sums ``exp(-mu^2 / sigma)`` (what the hill climber maximises); ``likelihood`` sums
+``-mu^2 / lsigma`` per matched beam and ``-0.5 / lsigma`` per unmatched one (the
+log p(z | m, x) of eqs. 2.12-2.16). Both use gmapping's constants.
+
+A cell is an obstacle here as soon as it holds a hit: slam_gmapping matches on particle
+maps of endpoints only, where every visited cell is a hit (n = visits), so its fullness test
+n / visits > 0.1 reduces to that; the particles' grids here also count the free-space
+visits (for the published map), which the matcher ignores.
 
 gmapping also asks that the cell one step back along the beam be free, but it computes that
 cell from a wrong offset (``world2map(pfree - phit)``), so the test practically never
-rejects a match. Done correctly on the particles' endpoint-only maps, it rejects every
-thick wall and makes the score jagged at the centimetre scale: from the reference pose on
-Intel, hill climbing then wandered 1.9 cm (median) instead of 0.3 cm, and the filter's
-error over all relations was 2.3x larger. The test is therefore left out.
+rejects a match. Done correctly on the particles' endpoint maps, it rejects every thick wall
+and makes the score jagged at the centimetre scale: from the reference pose on Intel, hill
+climbing then wandered 1.9 cm (median) instead of 0.3 cm, and the filter's error over all
+relations was 2.3x larger. The test is therefore left out.
+
+The kernels evaluate several poses per pass over the beams (the hill climber's moves, the
+proposal's samples): the endpoints of one beam under nearby poses fall in the same few
+tiles, which then stay in the cache.
 """
 
 from __future__ import annotations
@@ -23,12 +32,15 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from robotd.slam.grid import FULLNESS, TILE_MASK, TILE_SHIFT
+from robotd.slam.grid import NO_HIT, TILE, TILE_MASK, TILE_SHIFT, TILE_VALUES
 
 FloatArray = npt.NDArray[np.float64]
+Float32Array = npt.NDArray[np.float32]
 IntArray = npt.NDArray[np.int32]
 NULL_LIKELIHOOD = -0.5
 """gmapping's log likelihood of a beam with no match, before dividing by lsigma."""
+NO_MATCH_D2 = NO_HIT * NO_HIT / 4.0
+"""Squared distances from here on come from cells without a hit."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,24 +70,43 @@ class Beams:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _counts(table: IntArray, cnt: IntArray, x: int, y: int) -> tuple[int, int, int]:
-    """(tile, n, visits) of cell (x, y); tile -1 and visits 0 when unknown."""
-    if x < 0 or y < 0:
-        return -1, 0, 0
-    ty, tx = y >> TILE_SHIFT, x >> TILE_SHIFT
-    if ty >= table.shape[0] or tx >= table.shape[1]:
-        return -1, 0, 0
-    t = table[ty, tx]
-    if t < 0:
-        return -1, 0, 0
-    return t, cnt[t, y & TILE_MASK, x & TILE_MASK, 0], cnt[t, y & TILE_MASK, x & TILE_MASK, 1]
+def _nearest_hit_d2(
+    table: IntArray,
+    flat_mean: Float32Array,
+    ox: float,
+    oy: float,
+    inv_delta: float,
+    hx: float,
+    hy: float,
+    kernel: int,
+) -> float:
+    """Squared distance from (hx, hy) to the nearest mean hit point in the kernel window
+    around its cell; -1 when the window holds no hit. ``flat_mean`` is the tile pool's
+    mean hits raveled (cells without a hit sit at NO_HIT, far beyond any match)."""
+    ny = table.shape[0] << TILE_SHIFT
+    nx = table.shape[1] << TILE_SHIFT
+    ix = math.floor((hx - ox) * inv_delta)
+    iy = math.floor((hy - oy) * inv_delta)
+    best = NO_MATCH_D2
+    x0, x1 = max(ix - kernel, 0), min(ix + kernel + 1, nx)
+    for y in range(max(iy - kernel, 0), min(iy + kernel + 1, ny)):
+        ty = y >> TILE_SHIFT
+        row = (y & TILE_MASK) * (2 * TILE)
+        for x in range(x0, x1):
+            t = table[ty, x >> TILE_SHIFT]
+            if t < 0:
+                continue
+            at = t * TILE_VALUES + row + (x & TILE_MASK) * 2
+            dx = hx - flat_mean[at]
+            dy = hy - flat_mean[at + 1]
+            best = min(best, dx * dx + dy * dy)
+    return best if best < NO_MATCH_D2 else -1.0
 
 
 @njit(cache=True, nogil=True)
 def beam_errors(
     table: IntArray,
-    acc: npt.NDArray[np.float32],
-    cnt: IntArray,
+    mean: Float32Array,
     ox: float,
     oy: float,
     delta: float,
@@ -92,40 +123,25 @@ def beam_errors(
     c, s = math.cos(pose[2]), math.sin(pose[2])
     lx = pose[0] + c * laser[0] - s * laser[1]
     ly = pose[1] + s * laser[0] + c * laser[1]
+    inv = 1.0 / delta
+    flat = mean.reshape(-1)
     for k in range(ranges.shape[0]):
         out[k] = -1.0
-        if not use[k]:
-            continue
-        ux = c * ca[k] - s * sa[k]
-        uy = s * ca[k] + c * sa[k]
-        hx = lx + ranges[k] * ux
-        hy = ly + ranges[k] * uy
-        ix = math.floor((hx - ox) / delta)
-        iy = math.floor((hy - oy) / delta)
-        best = -1.0
-        for yy in range(-kernel, kernel + 1):
-            for xx in range(-kernel, kernel + 1):
-                t, n, visits = _counts(table, cnt, ix + xx, iy + yy)
-                if visits == 0 or n <= FULLNESS * visits:
-                    continue
-                cy, cx = (iy + yy) & TILE_MASK, (ix + xx) & TILE_MASK
-                mx = hx - acc[t, cy, cx, 0] / n
-                my = hy - acc[t, cy, cx, 1] / n
-                d2 = mx * mx + my * my
-                if best < 0.0 or d2 < best:
-                    best = d2
-        out[k] = best
+        if use[k]:
+            hx = lx + ranges[k] * (c * ca[k] - s * sa[k])
+            hy = ly + ranges[k] * (s * ca[k] + c * sa[k])
+            out[k] = _nearest_hit_d2(table, flat, ox, oy, inv, hx, hy, kernel)
 
 
 @njit(cache=True, nogil=True)
-def scan_score(
+def evaluate_poses(
     table: IntArray,
-    acc: npt.NDArray[np.float32],
-    cnt: IntArray,
+    mean: Float32Array,
     ox: float,
     oy: float,
     delta: float,
-    pose: FloatArray,
+    poses: FloatArray,
+    count: int,
     laser: FloatArray,
     ca: FloatArray,
     sa: FloatArray,
@@ -133,48 +149,41 @@ def scan_score(
     use: npt.NDArray[np.bool_],
     kernel: int,
     sigma: float,
-    work: FloatArray,
-) -> float:
-    """gmapping's ``score``: sum over matched beams of exp(-mu^2 / sigma)."""
-    beam_errors(table, acc, cnt, ox, oy, delta, pose, laser, ca, sa, ranges, use, kernel, work)
-    total = 0.0
-    for k in range(work.shape[0]):
-        if work[k] >= 0.0:
-            total += math.exp(-work[k] / sigma)
-    return total
-
-
-@njit(cache=True, nogil=True)
-def scan_likelihood(
-    table: IntArray,
-    acc: npt.NDArray[np.float32],
-    cnt: IntArray,
-    ox: float,
-    oy: float,
-    delta: float,
-    pose: FloatArray,
-    laser: FloatArray,
-    ca: FloatArray,
-    sa: FloatArray,
-    ranges: FloatArray,
-    use: npt.NDArray[np.bool_],
-    kernel: int,
-    lsigma: float,
-    work: FloatArray,
-) -> float:
-    """gmapping's ``likelihoodAndScore`` log likelihood: -mu^2/lsigma, or -0.5/lsigma."""
-    beam_errors(table, acc, cnt, ox, oy, delta, pose, laser, ca, sa, ranges, use, kernel, work)
-    total = 0.0
-    for k in range(work.shape[0]):
+    likelihood: bool,
+    out: FloatArray,
+) -> None:
+    """The score (or, with ``likelihood``, the log likelihood) of the first ``count`` rows
+    of ``poses`` into ``out``, in one pass over the beams."""
+    lx = np.empty(count)
+    ly = np.empty(count)
+    c = np.empty(count)
+    s = np.empty(count)
+    for m in range(count):
+        c[m] = math.cos(poses[m, 2])
+        s[m] = math.sin(poses[m, 2])
+        lx[m] = poses[m, 0] + c[m] * laser[0] - s[m] * laser[1]
+        ly[m] = poses[m, 1] + s[m] * laser[0] + c[m] * laser[1]
+        out[m] = 0.0
+    inv = 1.0 / delta
+    flat = mean.reshape(-1)
+    null = NULL_LIKELIHOOD / sigma
+    for k in range(ranges.shape[0]):
         if not use[k]:
             continue
-        total += -work[k] / lsigma if work[k] >= 0.0 else NULL_LIKELIHOOD / lsigma
-    return total
+        r, bx, by = ranges[k], ca[k], sa[k]
+        for m in range(count):
+            hx = lx[m] + r * (c[m] * bx - s[m] * by)
+            hy = ly[m] + r * (s[m] * bx + c[m] * by)
+            d2 = _nearest_hit_d2(table, flat, ox, oy, inv, hx, hy, kernel)
+            if likelihood:
+                out[m] += -d2 / sigma if d2 >= 0.0 else null
+            elif d2 >= 0.0:
+                out[m] += math.exp(-d2 / sigma)
 
 
 def beam_errors_reference(
     counts: npt.NDArray[np.int32],
-    sums: npt.NDArray[np.float32],
+    means: Float32Array,
     ox: float,
     oy: float,
     delta: float,
@@ -183,14 +192,8 @@ def beam_errors_reference(
     beams: Beams,
     kernel: int,
 ) -> FloatArray:
-    """Plain-Python :func:`beam_errors` on dense ``[H, W, 2]`` counts and hit sums."""
+    """Plain-Python :func:`beam_errors` on dense ``[H, W, 2]`` counts and mean hits."""
     h, w = counts.shape[:2]
-
-    def cell(x: int, y: int) -> tuple[int, int]:
-        if 0 <= x < w and 0 <= y < h:
-            return int(counts[y, x, 0]), int(counts[y, x, 1])
-        return 0, 0
-
     c, s = math.cos(pose[2]), math.sin(pose[2])
     lx = pose[0] + c * laser[0] - s * laser[1]
     ly = pose[1] + s * laser[0] + c * laser[1]
@@ -202,10 +205,10 @@ def beam_errors_reference(
         errors = []
         for yy in range(-kernel, kernel + 1):
             for xx in range(-kernel, kernel + 1):
-                n, visits = cell(ix + xx, iy + yy)
-                if visits > 0 and n > FULLNESS * visits:
-                    mx = hx - sums[iy + yy, ix + xx, 0] / n
-                    my = hy - sums[iy + yy, ix + xx, 1] / n
+                x, y = ix + xx, iy + yy
+                if 0 <= x < w and 0 <= y < h and counts[y, x, 0] > 0:
+                    mx = hx - float(means[y, x, 0])
+                    my = hy - float(means[y, x, 1])
                     errors.append(mx * mx + my * my)
         if errors:
             out[k] = min(errors)

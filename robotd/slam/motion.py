@@ -42,6 +42,15 @@ def motion_sigmas(
     return np.asarray(np.maximum(sig, MIN_SIGMA), dtype=np.float64)
 
 
+def gyro_heading_sigma(dtheta: float, dt: float, gyro_stt: float, gyro_drift: float) -> float:
+    """Standard deviation of a heading increment the gyro measured (the Kobuki driver's
+    odometry heading, ``devices.base.use_gyro_heading``): its scale error times the turn
+    plus its drift over the interval. Wheel slip, the bulk of ``stt``/``srt``, does not
+    enter a gyro's heading, so the scan matcher need not be trusted over it."""
+    return max(gyro_stt * abs(dtheta) + gyro_drift * abs(dt), MIN_SIGMA[2])
+
+
+@njit(cache=True, nogil=True)
 def relative(a: FloatArray, b: FloatArray) -> FloatArray:
     """``a^-1 * b``: pose b in the frame of pose a, angle wrapped to [-pi, pi)."""
     c, s = math.cos(a[2]), math.sin(a[2])
@@ -49,16 +58,19 @@ def relative(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2])])
 
 
+@njit(cache=True, nogil=True)
 def compose(a: FloatArray, d: FloatArray) -> FloatArray:
     """``a * d``: the increment d (in a's frame) applied to pose a."""
     c, s = math.cos(a[2]), math.sin(a[2])
     return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], _wrap(a[2] + d[2])])
 
 
+@njit(cache=True, nogil=True, inline="always")
 def _wrap(t: float) -> float:
     return (t + math.pi) % (2.0 * math.pi) - math.pi
 
 
+@njit(cache=True, nogil=True)
 def sample_motion(
     prev: FloatArray, odom_delta: FloatArray, sigma: FloatArray, normals: FloatArray
 ) -> FloatArray:

@@ -96,7 +96,7 @@ def main(args: argparse.Namespace) -> int:
 
     from robotd.slam.carmen import CarmenLog, LaserReading, count_scans
     from robotd.slam.mapio import write_map, write_png
-    from robotd.slam.rbpf import Rbpf
+    from robotd.slam.rbpf import Rbpf, map_along_path
 
     try:
         cfg = _slam_config(args)
@@ -109,7 +109,9 @@ def main(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     total = count_scans(args.log)
     progress = Progress(total, sys.stderr, not args.no_progress)
-    slam = Rbpf(cfg, laser=tuple(args.laser_offset))
+    # Endpoint maps and the trajectory tree; the map is made once, at the end.
+    slam = Rbpf(cfg, laser=tuple(args.laser_offset), keep_history=True, generate_map=False)
+    processed_scans: list[tuple[Any, Any]] = []
     log = CarmenLog(args.log)
     scans = 0
     busy = 0.0
@@ -119,6 +121,8 @@ def main(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         info = slam.process(reading.stamp, reading.odom, reading.angles, reading.ranges)
         busy += time.perf_counter() - t0
+        if info.processed:
+            processed_scans.append((reading.angles, reading.ranges))
         scans += 1
         ms = 1000.0 * busy / max(slam.processed, 1)
         progress.update(scans, f"{ms:.0f} ms/scan neff {info.neff:.1f}")
@@ -131,7 +135,7 @@ def main(args: argparse.Namespace) -> int:
     with (args.out / "trajectory.txt").open("w") as f:
         for t, (x, y, th) in zip(stamps, path, strict=True):
             f.write(f"{t:.6f} {x:.6f} {y:.6f} {th:.6f}\n")
-    grid = slam.grid_map()
+    grid = map_along_path(cfg, slam.laser, path, processed_scans)
     write_map(grid, args.out / "map")
     write_png(grid, np.asarray(path), args.out / "map.png")
     summary = {

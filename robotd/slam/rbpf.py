@@ -9,11 +9,14 @@ eqs. 2.14-2.16; (4) the new pose drawn from that Gaussian; (5) the weight multip
 (eq. 2.18). When the matcher finds nothing (score at most minimumScore) the pose is drawn
 from the motion model alone, as the report says.
 
-The particles' maps hold endpoints only (slam_gmapping runs the filter with generateMap
-off); the published map, with free space, is rebuilt along the best particle's path.
+Every particle's map also traces free space, so the published map is the best particle's
+own (slam_gmapping runs the filter on endpoint maps and re-registers every scan along the
+best path for each map update, which grows with the mission's length). Nothing else grows
+with the mission unless the trajectory tree is kept (``keep_history``, the offline tool).
 Weights are kept as logs. For N_eff and resampling they are normalised with gmapping's
 gain 1 / (ogain N), which flattens the very peaked beam likelihood. The best particle is the
-one with the largest accumulated log weight over its whole history (gmapping's weightSum).
+one with the largest accumulated log weight over its whole history (gmapping's weightSum),
+kept relative to the largest so that it stays precise however long the mission.
 All randomness comes from one numpy Generator seeded from the config, in a fixed order.
 """
 
@@ -26,17 +29,11 @@ import numpy as np
 import numpy.typing as npt
 
 from robotd.config import SlamConfig
-from robotd.slam.grid import TILE, TiledGrids
-from robotd.slam.likelihood import Beams, scan_likelihood
+from robotd.slam.grid import TILE, GridSnapshot, TiledGrids
+from robotd.slam.likelihood import Beams
 from robotd.slam.mapio import GridMap
-from robotd.slam.motion import (
-    compose,
-    motion_log_density,
-    motion_sigmas,
-    relative,
-    sample_motion,
-)
-from robotd.slam.scanmatch import fit_proposal, hill_climb, sample_offsets
+from robotd.slam.motion import compose, gyro_heading_sigma, motion_sigmas, relative
+from robotd.slam.scanmatch import propose, sample_offsets
 
 FloatArray = npt.NDArray[np.float64]
 IndexArray = npt.NDArray[np.intp]
@@ -65,13 +62,13 @@ def systematic_resample(weights: FloatArray, u0: float) -> IndexArray:
 
 @dataclass
 class History:
-    """Per processed scan: stamp, every particle's pose, its parent's index and the scan
-    (gmapping's trajectory tree, from which the published map is rebuilt)."""
+    """Per processed scan: stamp, every particle's pose and its parent's index (gmapping's
+    trajectory tree, from which the best particle's path is read). It grows with every
+    processed scan, so only the offline tool keeps one."""
 
     stamps: list[float] = field(default_factory=list)
     poses: list[FloatArray] = field(default_factory=list)
     parents: list[IndexArray] = field(default_factory=list)
-    scans: list[tuple[FloatArray, FloatArray]] = field(default_factory=list)
 
     def trajectory(self, particle: int) -> tuple[FloatArray, FloatArray]:
         """Stamps and poses ``[T, 3]`` of one particle's ancestry, oldest first."""
@@ -100,9 +97,13 @@ class Rbpf:
         self,
         config: SlamConfig,
         laser: tuple[float, float] = (0.0, 0.0),
-        keep_history: bool = True,
+        keep_history: bool = False,
+        generate_map: bool = True,
+        gyro_heading: bool = False,
     ) -> None:
         self.cfg = config
+        self.generate_map = generate_map
+        self.gyro_heading = gyro_heading
         self.n = config.particles
         self.laser = np.array([laser[0], laser[1], 0.0])
         self.rng = np.random.default_rng(config.seed)
@@ -124,11 +125,7 @@ class Rbpf:
         self._update_stamp = 0.0
         self._linear = 0.0
         self._angular = 0.0
-        self._mean = np.zeros(3)
-        self._cov = np.zeros((3, 3))
-        self._peak = np.zeros(3)
-        self._map = TiledGrids(1, config.delta, config.xmin, config.ymin, config.xmax, config.ymax)
-        self._map_path = np.zeros((0, 3))
+        self._copy_of = np.full(self.n, -1, np.intp)  # see scanmatch.propose
 
     @property
     def best(self) -> int:
@@ -143,36 +140,33 @@ class Rbpf:
         return np.asarray(self.poses[self.best].copy())
 
     def grid_map(self, particle: int | None = None) -> GridMap:
-        """A particle's map (the best one's by default) with free space, as slam_gmapping
-        publishes it: every stored scan re-registered along that particle's path.
+        """A particle's own map (the best one's by default), as slam_gmapping publishes it
+        (every scan registered along that particle's path, with free space): the grids
+        trace free space (``generate_map``), so it costs one export."""
+        if not self.generate_map:
+            raise RuntimeError("the filter was built without generate_map")
+        return cropped_map(self.grids, self.best if particle is None else particle, self.cfg)
 
-        The map is extended incrementally while the path's past stays the same (the usual
-        case between resamplings) and rebuilt when the lineage changed.
-        """
-        if self.history is None:
-            raise RuntimeError("the filter was built without keep_history")
-        _, path = self.history.trajectory(self.best if particle is None else particle)
-        done = self._map_path.shape[0]
-        if done > path.shape[0] or not np.array_equal(self._map_path, path[:done]):
-            cfg = self.cfg
-            self._map = TiledGrids(1, cfg.delta, cfg.xmin, cfg.ymin, cfg.xmax, cfg.ymax)
-            done = 0
-        for t in range(done, path.shape[0]):
-            angles, ranges = self.history.scans[t]
-            self._map.register(
-                0, path[t], self.laser, angles, ranges, self.cfg.maxRange, self.cfg.maxUrange,
-                True,
-            )  # fmt: skip
-        self._map_path = path
-        g = self._map
-        data = g.occupancy(0, self.cfg.occ_thresh)
-        rows, cols = np.nonzero(g.tables[0] >= 0)
-        if rows.size == 0:
-            return GridMap(data, g.delta, (g.ox, g.oy, 0.0))
-        r0, r1 = rows.min() * TILE, (rows.max() + 1) * TILE
-        c0, c1 = cols.min() * TILE, (cols.max() + 1) * TILE
-        origin = (g.ox + c0 * g.delta, g.oy + r0 * g.delta, 0.0)
-        return GridMap(np.ascontiguousarray(data[r0:r1, c0:c1]), g.delta, origin)
+    def snapshot(self) -> GridSnapshot:
+        """The best particle's grid, to save (see :meth:`restore`)."""
+        return self.grids.snapshot(self.best)
+
+    def restore(self, snap: GridSnapshot, pose: FloatArray, odom: FloatArray, stamp: float) -> None:
+        """Go on from a saved grid: every particle at ``pose`` on it, at odometry ``odom``."""
+        self.grids.restore(snap)
+        self.poses[:] = pose
+        self.log_weights[:] = 0.0
+        self.weight_sum[:] = 0.0
+        self.rebase(odom, stamp)
+        self._copy_of = np.zeros(self.n, np.intp)
+        self._copy_of[0] = -1  # all alike: the next proposal matches once
+
+    def rebase(self, odom: FloatArray, stamp: float) -> None:
+        """Odometry starts afresh at ``odom`` (a new odom frame): what it moved since the
+        last update is lost, and the next increments are taken from here."""
+        self._last_odom = self._update_odom = np.asarray(odom, dtype=np.float64)
+        self._update_stamp = stamp
+        self._linear = self._angular = 0.0
 
     def _due(self, stamp: float, odom: FloatArray) -> bool:
         """gmapping's update rule: travelled linearUpdate, turned angularUpdate, or timed out."""
@@ -205,15 +199,16 @@ class Rbpf:
             self._update_stamp = stamp
             self.poses[:] = odom
             self._integrate(np.zeros(self.n, np.intp), angles, ranges)
-            self._record(stamp, np.zeros(self.n, np.intp), angles, ranges)
+            self._record(stamp, np.zeros(self.n, np.intp))
             return StepInfo(True, self.neff)
         if not self._due(stamp, odom):
             return StepInfo(False, self.neff)
         assert self._update_odom is not None
         u = relative(self._update_odom, odom)
+        dt = stamp - self._update_stamp
         self._update_odom, self._update_stamp = odom, stamp
         self._linear = self._angular = 0.0
-        matched = self._propose(u, angles, ranges)
+        matched = self._propose(u, dt, angles, ranges)
         weights = normalized_weights(self.log_weights, self.cfg.ogain)
         self.neff = effective_sample_size(weights)
         resampled = self.neff < self.cfg.resampleThreshold * self.n
@@ -225,70 +220,49 @@ class Rbpf:
             self.resamples += 1
         else:
             idx = np.arange(self.n, dtype=np.intp)
+        # Only differences between particles matter: keep the sums near 0 all day long.
+        self.weight_sum -= self.weight_sum.max()
         self._integrate(idx, angles, ranges)
-        self._record(stamp, idx, angles, ranges)
+        self._record(stamp, idx)
         return StepInfo(True, self.neff, resampled, matched)
 
-    def _propose(self, u: FloatArray, angles: FloatArray, ranges: FloatArray) -> int:
+    def _propose(self, u: FloatArray, dt: float, angles: FloatArray, ranges: FloatArray) -> int:
         """Steps 1-5 for every particle; returns how many scan matches succeeded."""
         cfg = self.cfg
         sigma = motion_sigmas(u, cfg.srr, cfg.srt, cfg.str, cfg.stt)
+        if self.gyro_heading:
+            sigma[2] = gyro_heading_sigma(u[2], dt, cfg.gyro_stt, cfg.gyro_drift)
         draws = self.rng.standard_normal((self.n, 3))
         beams = Beams.prepare(angles, ranges, cfg.maxUrange, cfg.lskip)
         g = self.grids
-        matched = 0
-        for i in range(self.n):
-            prev = self.poses[i]
-            guess = compose(prev, u)
-            table = g.tables[i]
-            score = hill_climb(
-                table, g.acc, g.cnt, g.ox, g.oy, g.delta, guess, self.laser,
-                beams.ca, beams.sa, beams.ranges, beams.use, cfg.kernelSize, cfg.sigma,
-                cfg.lstep, cfg.astep, cfg.iterations, self._peak,
-            )  # fmt: skip
-            if score > cfg.minimumScore:
-                matched += 1
-                log_eta = fit_proposal(
-                    table, g.acc, g.cnt, g.ox, g.oy, g.delta, self._peak, self.laser,
-                    beams.ca, beams.sa, beams.ranges, beams.use, cfg.kernelSize, cfg.lsigma,
-                    self.offsets, prev, u, sigma, self._mean, self._cov,
-                )  # fmt: skip
-                new = self._mean + _gaussian_draw(self._cov, draws[i])
-                new[2] = math.remainder(new[2], 2.0 * math.pi)
-            else:
-                new = sample_motion(prev, u, sigma, draws[i])
-                log_eta = scan_likelihood(
-                    table, g.acc, g.cnt, g.ox, g.oy, g.delta, new, self.laser,
-                    beams.ca, beams.sa, beams.ranges, beams.use, cfg.kernelSize, cfg.lsigma,
-                    np.empty(ranges.shape[0]),
-                ) + motion_log_density(prev, u, sigma, new)  # fmt: skip
-            self.poses[i] = new
-            self.log_weights[i] += log_eta
-            self.weight_sum[i] += log_eta
-        return matched
+        log_eta = np.empty(self.n)
+        matched = propose(
+            g.tables, g.mean, g.ox, g.oy, g.delta, self.poses, self._copy_of, u, sigma, draws,
+            self.laser, beams.ca, beams.sa, beams.ranges, beams.use, cfg.kernelSize, cfg.sigma,
+            cfg.lsigma, cfg.lstep, cfg.astep, cfg.iterations, cfg.angularOdometryReliability,
+            cfg.linearOdometryReliability, cfg.minimumScore, self.offsets, log_eta,
+        )  # fmt: skip
+        self.log_weights += log_eta
+        self.weight_sum += log_eta
+        return int(matched)
 
     def _integrate(self, idx: IndexArray, angles: FloatArray, ranges: FloatArray) -> None:
-        """Step 6 once per surviving ancestor, then share its tiles among its copies."""
-        for i in np.unique(idx):
-            self.grids.register(
-                int(i),
-                self.poses[np.flatnonzero(idx == i)[0]],
-                self.laser,
-                angles,
-                ranges,
-                self.cfg.maxRange,
-                self.cfg.maxUrange,
-                False,
-            )
+        """Step 6 once per surviving ancestor, then share its tiles among its copies (which
+        the next proposal then matches once: same pose, same map)."""
+        ancestors, first = np.unique(idx, return_index=True)
+        self.grids.register(
+            ancestors, self.poses[first], self.laser, angles, ranges, self.cfg.maxRange,
+            self.cfg.maxUrange, self.generate_map,
+        )  # fmt: skip
+        self._copy_of = np.full(self.n, -1, np.intp)
         if not np.array_equal(idx, np.arange(self.n)):
             self.grids.resample(idx)
+            first_copy = first[np.searchsorted(ancestors, idx)]
+            self._copy_of = np.where(first_copy == np.arange(self.n), -1, first_copy)
         self.processed += 1
 
-    def _record(
-        self, stamp: float, idx: IndexArray, angles: FloatArray, ranges: FloatArray
-    ) -> None:
+    def _record(self, stamp: float, idx: IndexArray) -> None:
         if self.history is not None:
-            self.history.scans.append((angles, ranges))
             self.history.stamps.append(stamp)
             self.history.poses.append(self.poses.copy())
             self.history.parents.append(idx.copy())
@@ -306,7 +280,29 @@ class Rbpf:
         return compose(self.best_pose(), relative(self._update_odom, odom))
 
 
-def _gaussian_draw(cov: FloatArray, normals: FloatArray) -> FloatArray:
-    """A zero-mean draw with covariance ``cov`` (eigen-decomposed: it may be singular)."""
-    vals, vecs = np.linalg.eigh(cov)
-    return np.asarray(vecs @ (np.sqrt(np.maximum(vals, 0.0)) * normals), dtype=np.float64)
+def cropped_map(grids: TiledGrids, particle: int, config: SlamConfig) -> GridMap:
+    """One particle's grid as a ROS map, cropped to the tiles it holds."""
+    data = grids.occupancy(particle, config.occ_thresh)
+    rows, cols = np.nonzero(grids.tables[particle] >= 0)
+    if rows.size == 0:
+        return GridMap(data, grids.delta, (grids.ox, grids.oy, 0.0))
+    r0, r1 = rows.min() * TILE, (rows.max() + 1) * TILE
+    c0, c1 = cols.min() * TILE, (cols.max() + 1) * TILE
+    origin = (grids.ox + c0 * grids.delta, grids.oy + r0 * grids.delta, 0.0)
+    return GridMap(np.ascontiguousarray(data[r0:r1, c0:c1]), grids.delta, origin)
+
+
+def map_along_path(
+    config: SlamConfig,
+    laser: FloatArray,
+    path: FloatArray,
+    scans: list[tuple[FloatArray, FloatArray]],
+) -> GridMap:
+    """The map of ``scans`` (angles, ranges) registered with free space along ``path``
+    [T, 3]: what a filter of endpoint maps (no ``generate_map``) publishes at the end."""
+    cfg = config
+    grids = TiledGrids(1, cfg.delta, cfg.xmin, cfg.ymin, cfg.xmax, cfg.ymax)
+    one = np.zeros(1, np.intp)
+    for pose, (angles, ranges) in zip(path, scans, strict=True):
+        grids.register(one, pose, laser, angles, ranges, cfg.maxRange, cfg.maxUrange, True)
+    return cropped_map(grids, 0, cfg)

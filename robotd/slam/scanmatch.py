@@ -3,16 +3,24 @@
 ``hill_climb`` is gmapping's ``ScanMatcher::optimize``: from the initial guess, try a step
 forward, back, left, right and a turn each way; move to the best improvement; halve the steps
 whenever nothing improves, and stop after ``iterations`` halvings without improvement. It
-finds the peak of the likelihood, i.e. the region L of eq. 2.13.
+finds the peak of the likelihood, i.e. the region L of eq. 2.13. The move straight back to
+the previous pose is not tried again (its score is the one just beaten), and the other
+moves are scored in one pass over the beams. As in gmapping, the score may be weighed by
+how far a move strays from the initial guess (``m_angularOdometryReliability`` and
+``m_linearOdometryReliability``, off in slam_gmapping).
 
 ``fit_proposal`` then evaluates K poses on a grid around that peak (llsamplerange/step,
 lasamplerange/step) with the observation likelihood times the odometry motion model, and
 returns mean (eq. 2.14), covariance (eq. 2.15) and log normaliser eta (eq. 2.16), which is
 the particle's weight factor (eq. 2.17).
 
+``propose`` runs steps 1-5 of the report for every particle in one call; copies of one
+particle (just resampled: the same pose on the same map) share the match and the fit and
+differ only in their draw.
+
 numba's on-disk cache is checked against each function's own file only: after editing
-likelihood.py or motion.py, delete robotd/slam/__pycache__/*.nb[ic] or these kernels keep
-the old code inlined.
+likelihood.py, motion.py or grid.py, delete robotd/slam/__pycache__/*.nb[ic] or these
+kernels keep the old code inlined.
 """
 
 from __future__ import annotations
@@ -24,18 +32,38 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from robotd.slam.likelihood import scan_likelihood, scan_score
-from robotd.slam.motion import motion_log_density
+from robotd.slam.likelihood import Beams, beam_errors, evaluate_poses
+from robotd.slam.motion import compose, motion_log_density, sample_motion
 
 FloatArray = npt.NDArray[np.float64]
+Float32Array = npt.NDArray[np.float32]
 IntArray = npt.NDArray[np.int32]
+IndexArray = npt.NDArray[np.intp]
+
+RELOCALISE_STEP_XY = 0.1
+RELOCALISE_STEP_THETA = math.radians(2.0)
+RELOCALISE_REFINED = 5
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _odometry_gain(
+    pose: FloatArray, init: FloatArray, angular_reliability: float, linear_reliability: float
+) -> float:
+    """gmapping's odo_gain: exp(-a dtheta^2) exp(-l drho^2) from the initial guess."""
+    gain = 1.0
+    if angular_reliability > 0.0:
+        dth = (pose[2] - init[2] + math.pi) % (2.0 * math.pi) - math.pi
+        gain *= math.exp(-angular_reliability * dth * dth)
+    if linear_reliability > 0.0:
+        dx, dy = pose[0] - init[0], pose[1] - init[1]
+        gain *= math.exp(-linear_reliability * (dx * dx + dy * dy))
+    return gain
 
 
 @njit(cache=True, nogil=True)
 def hill_climb(
     table: IntArray,
-    acc: npt.NDArray[np.float32],
-    cnt: IntArray,
+    mean: Float32Array,
     ox: float,
     oy: float,
     delta: float,
@@ -50,71 +78,78 @@ def hill_climb(
     lstep: float,
     astep: float,
     iterations: int,
+    angular_reliability: float,
+    linear_reliability: float,
     out: FloatArray,
 ) -> float:
     """Best pose into ``out``; returns its score (0 when no beam matched anything)."""
-    work = np.empty(ranges.shape[0])
+    trials = np.empty((6, 3))
+    moves = np.empty(6, np.int64)
+    scores = np.empty(6)
     current = init.copy()
-    trial = np.empty(3)
-    current_score = scan_score(
-        table, acc, cnt, ox, oy, delta, current, laser, ca, sa, ranges, use, kernel, sigma, work
-    )
+    trials[0] = current
+    evaluate_poses(
+        table, mean, ox, oy, delta, trials, 1, laser, ca, sa, ranges, use, kernel, sigma,
+        False, scores,
+    )  # fmt: skip
+    current_score = scores[0]
     best_score = -1.0
     ldelta, adelta = lstep, astep
     refinement = 0
+    came = -1  # the move that led to ``current``; its opposite leads back
     while True:
         if best_score >= current_score:
             refinement += 1
             ldelta *= 0.5
             adelta *= 0.5
         best_score = current_score
-        best_x, best_y, best_t = current[0], current[1], current[2]
+        m = 0
         for move in range(6):
-            trial[0], trial[1], trial[2] = current[0], current[1], current[2]
+            if came >= 0 and move == came ^ 1:
+                continue
+            trials[m, 0], trials[m, 1], trials[m, 2] = current[0], current[1], current[2]
             if move == 0:
-                trial[0] += ldelta
+                trials[m, 0] += ldelta
             elif move == 1:
-                trial[0] -= ldelta
+                trials[m, 0] -= ldelta
             elif move == 2:
-                trial[1] -= ldelta
+                trials[m, 1] -= ldelta
             elif move == 3:
-                trial[1] += ldelta
+                trials[m, 1] += ldelta
             elif move == 4:
-                trial[2] += adelta
+                trials[m, 2] += adelta
             else:
-                trial[2] -= adelta
-            sc = scan_score(
-                table,
-                acc,
-                cnt,
-                ox,
-                oy,
-                delta,
-                trial,
-                laser,
-                ca,
-                sa,
-                ranges,
-                use,
-                kernel,
-                sigma,
-                work,
+                trials[m, 2] -= adelta
+            moves[m] = move
+            m += 1
+        evaluate_poses(
+            table, mean, ox, oy, delta, trials, m, laser, ca, sa, ranges, use, kernel, sigma,
+            False, scores,
+        )  # fmt: skip
+        winner = -1
+        for j in range(m):
+            sc = scores[j] * _odometry_gain(
+                trials[j], init, angular_reliability, linear_reliability
             )
             if sc > current_score:
                 current_score = sc
-                best_x, best_y, best_t = trial[0], trial[1], trial[2]
-        current[0], current[1], current[2] = best_x, best_y, best_t
+                winner = j
+        came = -1
+        if winner >= 0:
+            current[0] = trials[winner, 0]
+            current[1] = trials[winner, 1]
+            current[2] = trials[winner, 2]
+            came = int(moves[winner])
         if not (current_score > best_score or refinement < iterations):
             break
     out[:] = current
-    return best_score
+    return float(best_score)
 
 
 @njit(cache=True, nogil=True)
 def fit_proposal(
     table: IntArray,
-    acc: npt.NDArray[np.float32],
-    cnt: IntArray,
+    mean: Float32Array,
     ox: float,
     oy: float,
     delta: float,
@@ -130,7 +165,7 @@ def fit_proposal(
     prev: FloatArray,
     odom_delta: FloatArray,
     motion_sigma: FloatArray,
-    mean: FloatArray,
+    mean_out: FloatArray,
     cov: FloatArray,
 ) -> float:
     """Gaussian fit of likelihood x motion model over ``peak + offsets`` (eqs. 2.14-2.16).
@@ -139,45 +174,185 @@ def fit_proposal(
     so that the exponentials cannot underflow.
     """
     k = offsets.shape[0]
-    work = np.empty(ranges.shape[0])
-    logs = np.empty(k)
     xs = np.empty((k, 3))
     for j in range(k):
         for d in range(3):
             xs[j, d] = peak[d] + offsets[j, d]
-        logs[j] = scan_likelihood(
-            table,
-            acc,
-            cnt,
-            ox,
-            oy,
-            delta,
-            xs[j],
-            laser,
-            ca,
-            sa,
-            ranges,
-            use,
-            kernel,
-            lsigma,
-            work,
-        ) + motion_log_density(prev, odom_delta, motion_sigma, xs[j])
+    logs = np.empty(k)
+    evaluate_poses(
+        table, mean, ox, oy, delta, xs, k, laser, ca, sa, ranges, use, kernel, lsigma, True,
+        logs,
+    )  # fmt: skip
+    for j in range(k):
+        logs[j] += motion_log_density(prev, odom_delta, motion_sigma, xs[j])
     top = logs.max()
     eta = 0.0
-    mean[:] = 0.0
+    mean_out[:] = 0.0
     for j in range(k):
         w = math.exp(logs[j] - top)
         eta += w
         for d in range(3):
-            mean[d] += w * xs[j, d]
-    mean /= eta
+            mean_out[d] += w * xs[j, d]
+    mean_out /= eta
     cov[:, :] = 0.0
     for j in range(k):
         w = math.exp(logs[j] - top) / eta
         for a in range(3):
             for b in range(3):
-                cov[a, b] += w * (xs[j, a] - mean[a]) * (xs[j, b] - mean[b])
+                cov[a, b] += w * (xs[j, a] - mean_out[a]) * (xs[j, b] - mean_out[b])
     return float(top + math.log(eta))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def gaussian_draw(mu: FloatArray, cov: FloatArray, normals: FloatArray, out: FloatArray) -> None:
+    """``mu + L normals`` with L the Cholesky factor of ``cov``; a pivot that is not
+    positive (a degenerate fit) contributes nothing along its axis."""
+    l00 = math.sqrt(max(cov[0, 0], 0.0))
+    l10 = cov[1, 0] / l00 if l00 > 1e-12 else 0.0
+    l20 = cov[2, 0] / l00 if l00 > 1e-12 else 0.0
+    l11 = math.sqrt(max(cov[1, 1] - l10 * l10, 0.0))
+    l21 = (cov[2, 1] - l20 * l10) / l11 if l11 > 1e-12 else 0.0
+    l22 = math.sqrt(max(cov[2, 2] - l20 * l20 - l21 * l21, 0.0))
+    out[0] = mu[0] + l00 * normals[0]
+    out[1] = mu[1] + l10 * normals[0] + l11 * normals[1]
+    t = mu[2] + l20 * normals[0] + l21 * normals[1] + l22 * normals[2]
+    out[2] = (t + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True, nogil=True)
+def propose(
+    tables: IntArray,
+    mean: Float32Array,
+    ox: float,
+    oy: float,
+    delta: float,
+    poses: FloatArray,
+    copy_of: IndexArray,
+    odom_delta: FloatArray,
+    motion_sigma: FloatArray,
+    draws: FloatArray,
+    laser: FloatArray,
+    ca: FloatArray,
+    sa: FloatArray,
+    ranges: FloatArray,
+    use: npt.NDArray[np.bool_],
+    kernel: int,
+    sigma: float,
+    lsigma: float,
+    lstep: float,
+    astep: float,
+    iterations: int,
+    angular_reliability: float,
+    linear_reliability: float,
+    minimum_score: float,
+    offsets: FloatArray,
+    log_eta: FloatArray,
+) -> int:
+    """Steps 1-5 for every particle: ``poses`` are replaced by the new poses, ``log_eta``
+    receives the weight factors; returns how many scan matches succeeded.
+
+    ``copy_of[i]`` is an earlier particle with the same pose and map as particle i (or -1):
+    its match and fit are reused. When the matcher finds nothing (score at most
+    ``minimum_score``) the pose is drawn from the motion model alone.
+    """
+    n = poses.shape[0]
+    fits = np.empty((n, 3))
+    covs = np.empty((n, 3, 3))
+    matched_fit = np.zeros(n, np.bool_)
+    peak = np.empty(3)
+    work = np.empty((1, 3))
+    lik = np.empty(1)
+    new = np.empty(3)
+    matched = 0
+    for i in range(n):
+        prev = poses[i].copy()
+        j = copy_of[i]
+        if j >= 0 and matched_fit[j]:
+            fits[i] = fits[j]
+            covs[i] = covs[j]
+            log_eta[i] = log_eta[j]
+            matched_fit[i] = True
+        else:
+            guess = compose(prev, odom_delta)
+            table = tables[i]
+            score = hill_climb(
+                table, mean, ox, oy, delta, guess, laser, ca, sa, ranges, use, kernel, sigma,
+                lstep, astep, iterations, angular_reliability, linear_reliability, peak,
+            )  # fmt: skip
+            if score > minimum_score:
+                log_eta[i] = fit_proposal(
+                    table, mean, ox, oy, delta, peak, laser, ca, sa, ranges, use, kernel,
+                    lsigma, offsets, prev, odom_delta, motion_sigma, fits[i], covs[i],
+                )  # fmt: skip
+                matched_fit[i] = True
+        if matched_fit[i]:
+            matched += 1
+            gaussian_draw(fits[i], covs[i], draws[i], new)
+        else:
+            new[:] = sample_motion(prev, odom_delta, motion_sigma, draws[i])
+            work[0] = new
+            evaluate_poses(
+                tables[i], mean, ox, oy, delta, work, 1, laser, ca, sa, ranges, use, kernel,
+                lsigma, True, lik,
+            )  # fmt: skip
+            log_eta[i] = lik[0] + motion_log_density(prev, odom_delta, motion_sigma, new)
+        poses[i] = new
+    return matched
+
+
+def relocalise(
+    table: IntArray,
+    mean: Float32Array,
+    ox: float,
+    oy: float,
+    delta: float,
+    beams: Beams,
+    laser: FloatArray,
+    kernel: int,
+    sigma: float,
+    predicted: FloatArray,
+    reach_xy: float,
+    reach_theta: float,
+) -> tuple[FloatArray, float]:
+    """The pose near ``predicted`` (within ``reach_xy`` metres and ``reach_theta``
+    radians) where a scan fits the map best, and the fraction of its beams that end
+    within two cells of a hit there (what says whether to believe it).
+
+    Poses on a grid over the window (a tenth of a metre, two degrees: the score is smooth
+    on that scale) are scored, and the best few are refined by the hill climber.
+    """
+    steps = max(1, math.ceil(reach_xy / RELOCALISE_STEP_XY))
+    turns = max(1, math.ceil(reach_theta / RELOCALISE_STEP_THETA))
+    lin = np.linspace(-reach_xy, reach_xy, 2 * steps + 1)
+    ang = np.linspace(-reach_theta, reach_theta, 2 * turns + 1)
+    gx, gy, gt = np.meshgrid(lin, lin, ang, indexing="ij")
+    c, s = math.cos(predicted[2]), math.sin(predicted[2])
+    candidates = np.column_stack(
+        (
+            predicted[0] + c * gx.ravel() - s * gy.ravel(),
+            predicted[1] + s * gx.ravel() + c * gy.ravel(),
+            predicted[2] + gt.ravel(),
+        )
+    )
+    scores = np.empty(candidates.shape[0])
+    ca, sa, ranges, use = beams.ca, beams.sa, beams.ranges, beams.use
+    evaluate_poses(
+        table, mean, ox, oy, delta, candidates, candidates.shape[0], laser, ca, sa, ranges,
+        use, kernel, sigma, False, scores,
+    )  # fmt: skip
+    best, best_score = np.asarray(predicted, np.float64).copy(), -1.0
+    peak = np.empty(3)
+    for k in np.argsort(-scores)[:RELOCALISE_REFINED]:
+        score = hill_climb(
+            table, mean, ox, oy, delta, candidates[k], laser, ca, sa, ranges, use, kernel,
+            sigma, 0.05, 0.05, 5, 0.0, 0.0, peak,
+        )  # fmt: skip
+        if score > best_score:
+            best, best_score = peak.copy(), score
+    errors = np.empty(ranges.shape[0])
+    beam_errors(table, mean, ox, oy, delta, best, laser, ca, sa, ranges, use, kernel, errors)
+    close = (errors >= 0.0) & (errors <= (2.0 * delta) ** 2)
+    return best, float(close.sum() / max(int(beams.use.sum()), 1))
 
 
 def sample_offsets(
@@ -198,26 +373,38 @@ def hill_climb_reference(
     lstep: float,
     astep: float,
     iterations: int,
+    angular_reliability: float = 0.0,
+    linear_reliability: float = 0.0,
 ) -> tuple[FloatArray, float]:
     """Plain-Python :func:`hill_climb` over any score function of a pose."""
     moves = [(1, 0, 0), (-1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, 1), (0, 0, -1)]
+
+    def gain(p: FloatArray) -> float:
+        dth = math.remainder(float(p[2] - init[2]), 2.0 * math.pi)
+        drho = float((p[0] - init[0]) ** 2 + (p[1] - init[1]) ** 2)
+        return math.exp(-angular_reliability * dth * dth - linear_reliability * drho)
+
     current = np.array(init, dtype=np.float64)
     current_score = score(current)
     best_score = -1.0
     ldelta, adelta = lstep, astep
     refinement = 0
+    came: int | None = None
     while True:
         if best_score >= current_score:
             refinement += 1
             ldelta, adelta = ldelta * 0.5, adelta * 0.5
         best_score = current_score
-        best = current
-        for mx, my, mt in moves:
-            trial = current + np.array([mx * ldelta, my * ldelta, mt * adelta])
-            sc = score(trial)
+        best, winner = current, None
+        for k, (mx, my, mt) in enumerate(moves):
+            if came is not None and k == came ^ 1:
+                continue  # straight back to where the last move came from
+            trial = current.copy()
+            trial += np.array([mx * ldelta, my * ldelta, mt * adelta])
+            sc = score(trial) * gain(trial)
             if sc > current_score:
-                current_score, best = sc, trial
-        current = best
+                current_score, best, winner = sc, trial, k
+        current, came = best, winner
         if not (current_score > best_score or refinement < iterations):
             return current, best_score
 
