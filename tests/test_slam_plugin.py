@@ -13,7 +13,8 @@ from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.messages import MAP, ODOM, POSE, SCAN, Odometry, Scan
 from robotd.plugins import PluginContext
-from robotd.slam.plugin import OdometryBuffer, SlamPlugin
+from robotd.slam.frontend import OdometryBuffer
+from robotd.slam.plugin import SlamPlugin
 from tests.slam_world import cast, loop_path, scan_angles
 
 

@@ -1,24 +1,22 @@
 """The SLAM plugin: scans and odometry in, ``pose`` (map -> base_link) and ``map`` out.
 
-The filter runs in the daemon's thread pool, one update at a time. While it is busy, only
-the newest scan is kept (older ones are dropped, as slam_gmapping drops scans it cannot
-keep up with). The pose is published for every scan: the best particle's pose at the last
-update composed with the odometry travelled since, so consumers get it at scan rate. The
-best particle's map is rebuilt and published every ``map_update_interval`` when it changed.
+The pure part is :class:`~robotd.slam.frontend.SlamFrontEnd`. The filter runs in the
+daemon's thread pool, one update at a time. While it is busy, only the newest scan is kept
+(older ones are dropped, as slam_gmapping drops scans it cannot keep up with). The pose is
+published for every scan: the best particle's pose at the last update composed with the
+odometry travelled since, so consumers get it at scan rate. The best particle's own map is
+exported and published every ``map_update_interval`` when it changed.
 """
 
 from __future__ import annotations
 
 import asyncio
-import bisect
-import collections
-from dataclasses import dataclass
-
-import numpy as np
+from collections.abc import Callable
 
 from robotd.bus import Subscription
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
+from robotd.log import Throttle
 from robotd.messages import (
     MAP,
     ODOM,
@@ -32,51 +30,34 @@ from robotd.messages import (
     SlamStatus,
 )
 from robotd.plugins import Plugin, PluginContext
-from robotd.slam.rbpf import Rbpf, StepInfo
+from robotd.slam.frontend import PreparedScan, SavedSlam, SlamFrontEnd
+from robotd.slam.rbpf import StepInfo
+from robotd.state import StateError, StateStore
 
-ODOM_HISTORY = 512
-
-
-@dataclass(frozen=True, slots=True)
-class Anchor:
-    """The best pose in the map and the odometry pose at the same (last updated) scan."""
-
-    map_pose: Pose2D
-    odom_pose: Pose2D
-
-    def extrapolate(self, odom: Pose2D) -> Pose2D:
-        return self.map_pose @ (self.odom_pose.inverse() @ odom)
+SAVED_MAP = "slam-map.npz"
+"""The state piece of the map, its pose and odometry (durable, at every map update)."""
+SAVED_POSE = "slam-pose"
+"""The newest pose in that map (at every filter update; it only has to outlive the process)."""
+SAVE_WARNING_S = 300.0
 
 
-class OdometryBuffer:
-    """Recent odometry, to read the pose at a scan's stamp (linear interpolation)."""
-
-    def __init__(self, maxlen: int = ODOM_HISTORY) -> None:
-        self._stamps: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self._poses: collections.deque[Pose2D] = collections.deque(maxlen=maxlen)
-
-    def add(self, msg: Odometry) -> None:
-        if self._stamps and msg.stamp < self._stamps[-1]:
-            self._stamps.clear()
-            self._poses.clear()
-        self._stamps.append(msg.stamp)
-        self._poses.append(msg.pose)
-
-    def at(self, stamp: float) -> Pose2D | None:
-        """Odometry pose at ``stamp``; clamped to the oldest/newest known, None if empty."""
-        if not self._stamps:
-            return None
-        stamps = list(self._stamps)
-        i = bisect.bisect_left(stamps, stamp)
-        if i == 0:
-            return self._poses[0]
-        if i >= len(stamps):
-            return self._poses[-1]
-        t0, t1 = stamps[i - 1], stamps[i]
-        a, b = self._poses[i - 1], self._poses[i]
-        f = 0.0 if t1 <= t0 else (stamp - t0) / (t1 - t0)
-        step = a.inverse() @ b
-        return a @ Pose2D(f * step.x, f * step.y, f * step.theta)
+def load_saved(store: StateStore) -> tuple[SavedSlam | None, str]:
+    """The saved map with the newest saved pose; or None and why not ("" if there is none)."""
+    try:
+        data = store.load_bytes(SAVED_MAP)
+        if data is None:
+            return None, ""
+        saved = SavedSlam.decode(data)
+        pose = store.load_json(SAVED_POSE)
+    except (StateError, ValueError) as exc:
+        return None, str(exc)
+    if pose is not None and pose.get("session") == saved.session:
+        try:
+            newer = [Pose2D(*(float(v) for v in pose[k])) for k in ("pose", "odom")]
+            return saved.moved_to(newer[0], newer[1], int(pose["epoch"])), ""
+        except (KeyError, TypeError, ValueError):
+            pass  # the map's own pose is a few seconds older, and fine
+    return saved, ""
 
 
 class SlamPlugin(Plugin):
@@ -84,26 +65,31 @@ class SlamPlugin(Plugin):
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        # Scans arrive as ranges and bearings from base_link's origin (the lidar driver
-        # re-expresses an off-centre mount), so the filter's laser sits at the origin.
-        self.slam = Rbpf(robot.slam)
-        self.odometry = OdometryBuffer()
-        self.anchor: Anchor | None = None
+        self.slam = SlamFrontEnd(robot)
         self.map_version = 0
         self.updates = 0
         self.dropped_scans = 0
-        self._pending: tuple[Scan, Pose2D] | None = None
+        self.save_failures = 0
+        self._pending: PreparedScan | None = None
         self._wake = asyncio.Event()
         self._changed = False
         self._map_stamp = 0.0
         self._filter_lock = asyncio.Lock()
+        self._save_warning = Throttle(SAVE_WARNING_S)
+        self._last_save_error = ""
+        self._failures_reported = 0
 
     async def run(self, ctx: PluginContext) -> None:
-        ctx.set_health(True)
         with (
             ctx.bus.subscribe(SCAN, mode="queue", maxsize=8, name="slam") as scans,
             ctx.bus.subscribe(ODOM, mode="queue", maxsize=256, name="slam") as odoms,
         ):
+            saved, problem = await ctx.in_thread(load_saved, ctx.store)
+            if problem:
+                ctx.log.warning("saved SLAM map unusable; starting a new map", problem=problem)
+            if saved is not None:
+                self.slam = SlamFrontEnd(self.robot, saved)
+            ctx.set_health(True)
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._collect_odometry(odoms), name="slam-odom")
                 tg.create_task(self._filter_loop(ctx), name="slam-filter")
@@ -112,44 +98,48 @@ class SlamPlugin(Plugin):
 
     async def _collect_odometry(self, odoms: Subscription[Odometry]) -> None:
         async for msg in odoms:
-            self.odometry.add(msg)
+            self.slam.add_odometry(msg)
 
     async def _scan_loop(self, ctx: PluginContext, scans: Subscription[Scan]) -> None:
         async for scan in scans:
-            odom = self.odometry.at(scan.stamp)
-            if odom is None:
+            prepared = self.slam.prepare(scan)
+            if prepared is None:
                 # No odometry yet: nothing to do with the scan, but it gets its answer.
-                pose = self.anchor.map_pose if self.anchor is not None else Pose2D()
+                anchor = self.slam.anchor
+                pose = anchor.map_pose if anchor is not None else Pose2D()
                 status = SlamStatus(scan.stamp, pose, False, self.updates, self.dropped_scans)
                 ctx.bus.publish(SLAM_STATUS, status)
                 continue
-            if self.anchor is not None:
-                pose = self.anchor.extrapolate(odom)
-                ctx.bus.publish(POSE, PoseStamped(scan.stamp, pose))
+            estimate = self.slam.pose(prepared.odom)
+            if estimate is not None:
+                ctx.bus.publish(POSE, PoseStamped(scan.stamp, estimate))
             if self._pending is not None:
                 self.dropped_scans += 1
-            self._pending = (scan, odom)
+            self._pending = prepared
             self._wake.set()
 
     async def _filter_loop(self, ctx: PluginContext) -> None:
         while True:
             await self._wake.wait()
             self._wake.clear()
-            item, self._pending = self._pending, None
-            if item is None:
+            scan, self._pending = self._pending, None
+            if scan is None:
                 continue
-            scan, odom = item
+            first = self.slam.anchor is None
+            restoring = self.slam.restoration is None and first
             async with self._filter_lock:
-                info, anchor = await ctx.in_thread(self._update, scan, odom)
+                info: StepInfo = await ctx.in_thread(self._step, ctx.store, scan)
+            if restoring and self.slam.restoration is not None:
+                self._report_restoration(ctx)
+                first = self.slam.restoration.outcome == "fresh"
+            pose = self.slam.pose(scan.odom)
+            assert pose is not None  # the first scan with odometry is always processed
             if info.processed:
                 self.updates += 1
                 self._changed = True
                 self._map_stamp = scan.stamp
-                first = self.anchor is None
-                self.anchor = anchor
                 if first:
-                    ctx.bus.publish(POSE, PoseStamped(scan.stamp, anchor.map_pose))
-            pose = anchor.map_pose if info.processed else anchor.extrapolate(odom)
+                    ctx.bus.publish(POSE, PoseStamped(scan.stamp, pose))
             ctx.bus.publish(
                 SLAM_STATUS,
                 SlamStatus(
@@ -157,15 +147,48 @@ class SlamPlugin(Plugin):
                 ),
             )
 
-    def _update(self, scan: Scan, odom: Pose2D) -> tuple[StepInfo, Anchor]:
-        """One filter step (worker thread)."""
-        ranges = np.where(scan.valid, scan.ranges, 0.0)
-        info = self.slam.process(scan.stamp, odom.as_array(), scan.angles, ranges)
-        best = self.slam.best_pose()
-        ref = self.slam.update_odom
-        assert ref is not None
-        anchor = Anchor(Pose2D(*best.tolist()), Pose2D(*ref.tolist()))
-        return info, anchor
+    def _step(self, store: StateStore, scan: PreparedScan) -> StepInfo:
+        """One filter step and, if it updated, the new pose saved (worker thread)."""
+        info = self.slam.step(scan)
+        anchor = self.slam.anchor
+        if info.processed and anchor is not None:
+            piece = {
+                "session": self.slam.session,
+                "pose": list(anchor.map_pose.as_array()),
+                "odom": list(anchor.odom_pose.as_array()),
+                "epoch": self.slam.epoch,
+            }
+            self._save(lambda: store.save_json(SAVED_POSE, piece, durable=False))
+        return info
+
+    def _save_map(self, store: StateStore) -> None:
+        """The map, its pose and odometry, durable (worker thread)."""
+        saved = self.slam.saved()
+        if saved is not None:
+            data = saved.encode()
+            self._save(lambda: store.save_bytes(SAVED_MAP, data))
+
+    def _save(self, write: Callable[[], None]) -> None:
+        try:
+            write()
+        except (OSError, ValueError) as exc:
+            self.save_failures += 1
+            self._last_save_error = str(exc)
+
+    def _report_restoration(self, ctx: PluginContext) -> None:
+        r = self.slam.restoration
+        assert r is not None
+        if r.outcome == "fresh":
+            ctx.log.warning(
+                "SLAM starts a new map (a new map frame)", reason=r.reason, matched=r.matched
+            )
+        else:
+            ctx.log.info(
+                "SLAM goes on in its saved map",
+                how=r.outcome,
+                matched=round(r.matched, 2),
+                moved_m=round(r.moved, 3),
+            )
 
     async def _map_loop(self, ctx: PluginContext) -> None:
         period = self.robot.slam.map_update_interval
@@ -176,6 +199,17 @@ class SlamPlugin(Plugin):
             self._changed = False
             async with self._filter_lock:
                 grid = await ctx.in_thread(self.slam.grid_map)
+                await ctx.in_thread(self._save_map, ctx.store)
+            if (
+                self.save_failures > self._failures_reported
+                and self._save_warning.allow() is not None
+            ):
+                ctx.log.warning(
+                    "cannot save SLAM's state for a restart",
+                    error=self._last_save_error,
+                    failures=self.save_failures,
+                )
+                self._failures_reported = self.save_failures
             self.map_version += 1
             ctx.bus.publish(
                 MAP,
