@@ -1,7 +1,7 @@
-"""Benchmark robotd's SLAM on the real-scan benchmark against the original C++ gmapping.
+"""Benchmark robotd's SLAM: real-scan logs against the C++ gmapping, and simulated rooms.
 
-For each dataset: ``shared/tools/slam_bench.py make <log> --seed 1`` (once, cached), then
-``python -m robotd.slam.offline`` with 30 particles, maxUrange = maxRange = 49.9,
+Logs (default): for each dataset, ``shared/tools/slam_bench.py make <log> --seed 1`` (once,
+cached), then ``python -m robotd.slam.offline`` with 30 particles, maxUrange = maxRange = 49.9,
 linearUpdate = angularUpdate = 0 (as the C++ run) for each filter seed, then
 ``slam_bench.py eval --json``. Prints per dataset the median over seeds of the relation
 errors (mean +- std, local / loop / all), the wall time of the whole process per processed
@@ -11,8 +11,19 @@ shared/datasets/README.md (same benchmark, same machine, 30 particles, seeds 1-3
 The machine is shared: the load average before and after each run is printed with it, and
 timings under load are inflated.
 
-    /work/venv/bin/python bench/slam.py                       # intel, aces, fr079 x seeds 1-3
-    /work/venv/bin/python bench/slam.py --datasets intel --seeds 1
+    .venv/bin/python bench/slam.py                       # intel, aces, fr079 x seeds 1-3
+    .venv/bin/python bench/slam.py --datasets intel --seeds 1
+
+Simulated rooms (``--sim``): robotd.sim's world with its lidar, Kobuki and gyro noise, read
+through the drivers' byte codecs and driven round the circle (tests/slam_world.py), each
+robot's SLAM fed exactly as the plugin feeds it (:class:`~robotd.slam.frontend.SlamFrontEnd`),
+faster than real time. Per robot: the error of the pose SLAM published at every scan
+against the truth (mean and max, translation and heading, as ``robotd sim``'s report),
+and the filter's CPU time per update; then medians over robots and seeds per scene.
+``--settings sim`` uses the SLAM settings ``robotd sim`` writes into its robots' configs,
+``shipped`` those of configs/lyon.yaml.
+
+    .venv/bin/python bench/slam.py --sim --scenes chair_and_box square4 --sim-seeds 1 2
 """
 
 from __future__ import annotations
@@ -27,7 +38,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent.parent / "shared" if (ROOT.parent.parent / "shared").is_dir() else None
 
 DATASETS = {
@@ -126,14 +140,110 @@ def fmt_pair(mean: float, std: float) -> str:
     return f"{mean:.3f}±{std:.3f}"
 
 
+# What ``robotd sim`` writes into its robots' configs (robotd/sim/launcher.py).
+SIM_SETTINGS: dict[str, Any] = {
+    "particles": 30,
+    "maxUrange": 5.5,
+    "maxRange": 12.0,
+    "linearUpdate": 0.15,
+    "angularUpdate": 0.15,
+    "map_update_interval": 2.0,
+    "xmin": -6.0,
+    "ymin": -6.0,
+    "xmax": 6.0,
+    "ymax": 6.0,
+}
+SIM_SCENES = ["chair_and_box", "chair_and_box_symmetric", "room", "dense", "square4", "round_box"]
+
+
+def slam_settings(which: str) -> dict[str, Any]:
+    if which == "sim":
+        return dict(SIM_SETTINGS)
+    shipped: dict[str, Any] = yaml.safe_load((ROOT / "configs" / "lyon.yaml").read_text())["slam"]
+    return shipped
+
+
+def run_sim(
+    scene: str, seed: int, settings: dict[str, Any], robots: int, duration: float
+) -> list[dict[str, float]]:
+    """One simulated mission; per robot the SLAM pose errors and the filter's CPU time."""
+    from robotd.config import RobotConfig, SlamConfig
+    from robotd.slam.frontend import SlamFrontEnd
+    from tests.slam_world import WorldRobots, run_slam
+
+    world = WorldRobots(scene, robots, seed=seed)
+    fronts = [
+        SlamFrontEnd(RobotConfig(name=name, slam=SlamConfig(**settings, seed=seed)))
+        for name in world.world.names
+    ]
+    out = []
+    for run in run_slam(world, fronts, duration):
+        out.append(
+            {
+                "trans_mean": statistics.fmean(run.trans),
+                "trans_max": max(run.trans),
+                "rot_mean": statistics.fmean(run.rot_deg),
+                "rot_max": max(run.rot_deg),
+                "updates": float(run.updates),
+                "ms_per_update": 1000.0 * run.cpu_s / max(run.updates - 1, 1),
+            }
+        )
+    return out
+
+
+def main_sim(args: argparse.Namespace) -> int:
+    settings = slam_settings(args.settings)
+    if args.particles is not None:
+        settings["particles"] = args.particles
+    print(f"# robotd slam bench, simulated rooms, settings {args.settings}: {settings}")
+    print(f"# {args.robots} robots, {args.duration:.0f} s of robot time per mission")
+    keys = ("trans_mean", "trans_max", "rot_mean", "rot_max", "ms_per_update")
+    print(f"{'scene':<24} {'seed':>4} {'robot':>5} " + " ".join(f"{k:>13}" for k in keys))
+    per_scene: dict[str, list[dict[str, float]]] = {}
+    for scene in args.scenes:
+        for seed in args.sim_seeds:
+            before = loadavg()
+            rows = run_sim(scene, seed, settings, args.robots, args.duration)
+            for i, row in enumerate(rows):
+                print(
+                    f"{scene:<24} {seed:>4} {i:>5} "
+                    + " ".join(f"{row[k]:>13.3f}" for k in keys)
+                    + f"   load {before} -> {loadavg()}",
+                    flush=True,
+                )
+            per_scene.setdefault(scene, []).extend(rows)
+    print()
+    print("per scene: median over robots and seeds (max of the maxima); targets: mean error")
+    print("<= 0.05 m, heading error <= 3 deg")
+    print(f"{'scene':<24} {'trans mean':>10} {'trans max':>10} {'rot mean':>9} {'rot max':>9}")
+    for scene, rows in per_scene.items():
+        med = statistics.median
+        print(
+            f"{scene:<24} {med(r['trans_mean'] for r in rows):>10.3f}"
+            f" {max(r['trans_max'] for r in rows):>10.3f}"
+            f" {med(r['rot_mean'] for r in rows):>9.2f} {max(r['rot_max'] for r in rows):>9.2f}"
+        )
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--datasets", nargs="+", choices=sorted(DATASETS), default=list(DATASETS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
-    parser.add_argument("--particles", type=int, default=30)
+    parser.add_argument("--particles", type=int, default=None, help="default 30")
     parser.add_argument("--shared", default=None, help="path of shared/ (auto-detected)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/robotd-slam-bench"))
+    parser.add_argument("--sim", action="store_true", help="simulated rooms instead of logs")
+    parser.add_argument("--scenes", nargs="+", default=SIM_SCENES)
+    parser.add_argument("--sim-seeds", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--settings", choices=("sim", "shipped"), default="sim")
+    parser.add_argument("--robots", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=110.0, help="robot seconds")
     args = parser.parse_args()
+    if args.sim:
+        return main_sim(args)
+    if args.particles is None:
+        args.particles = 30
     shared = find_shared(args.shared)
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"# robotd slam bench, {args.particles} particles, params {' '.join(PARAMS)}")

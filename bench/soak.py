@@ -1,0 +1,203 @@
+"""Soak: one robot's SLAM over a day of robot time, faster than real time.
+
+A simulated robot (robotd.sim's world read through the drivers' codecs, tests/slam_world.py)
+drives ``--laps`` circles of a room once; every scan, prepared as the SLAM plugin prepares
+it (odometry pose, motion-compensated beams), is kept: that is the recording. The
+recording is then looped, its stamps and odometry carried on from pass to pass (odometry
+stays continuous, as on one long mission), into the filter with the simulator's SLAM
+settings. Every ``map_update_interval`` of robot time comes what the plugin does at a map
+update: export the best particle's map and encode its state for a restart.
+
+At each checkpoint (robot hours, default 1 4 24) it prints the process's RSS, the tiles of
+the particles' maps, and the median CPU milliseconds per filter update and per map update
+over the hour before; at the end, each figure's ratio to its 1 h value (target: within
+10 %). With ``--lock FILE`` it takes that flock only for ``--segment-s`` of wall time at a
+time, so a long soak on a shared machine lets others' runs through in between.
+
+    .venv/bin/python bench/soak.py --particles 30 --hours 1 4 24
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import os
+import statistics
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from robotd.config import RobotConfig, SlamConfig  # noqa: E402
+from robotd.messages import Odometry  # noqa: E402
+from robotd.slam.frontend import PreparedScan, SlamFrontEnd  # noqa: E402
+from tests.slam_world import WorldRobots  # noqa: E402
+
+SIM_SLAM = {
+    "maxUrange": 5.5,
+    "maxRange": 12.0,
+    "linearUpdate": 0.15,
+    "angularUpdate": 0.15,
+    "map_update_interval": 2.0,
+    "xmin": -6.0,
+    "ymin": -6.0,
+    "xmax": 6.0,
+    "ymax": 6.0,
+}
+"""What ``robotd sim`` writes into its robots' configs (robotd/sim/launcher.py)."""
+
+
+def record(scene: str, laps: int, seed: int) -> list[PreparedScan]:
+    """Every scan of ``laps`` circles, as the plugin would feed them to the filter."""
+    world = WorldRobots(scene, 1, seed=seed, face_centre=False)
+    front = SlamFrontEnd(RobotConfig(name="lyon"))
+    scans: list[PreparedScan] = []
+    for _, msg in world.events(3600.0 * 24):
+        if isinstance(msg, Odometry):
+            front.add_odometry(msg)
+            continue
+        prepared = front.prepare(msg)
+        if prepared is not None:
+            scans.append(prepared)
+        if world.driver.laps(0) >= laps:
+            return scans
+    raise RuntimeError("the robot never completed its laps")
+
+
+def looped(scans: list[PreparedScan]) -> Iterator[PreparedScan]:
+    """The recording again and again: stamps and odometry go on from the pass before."""
+    length = scans[-1].stamp - scans[0].stamp + (scans[1].stamp - scans[0].stamp)
+    first = scans[0].odom.inverse()
+    offset, base = 0.0, scans[0].odom
+    while True:
+        for s in scans:
+            odom = base @ (first @ s.odom)
+            yield PreparedScan(s.stamp + offset, odom, s.epoch, s.angles, s.ranges)
+        offset += length
+        base = odom
+
+
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class Segments:
+    """Hold a flock for at most ``segment_s`` of wall time at a stretch (or no lock)."""
+
+    def __init__(self, path: Path | None, segment_s: float) -> None:
+        self.path, self.segment_s = path, segment_s
+        self._fd: int | None = None
+        self._since = 0.0
+        self.waited_s = 0.0
+
+    def tick(self) -> None:
+        if self.path is None:
+            return
+        if self._fd is not None and time.monotonic() - self._since < self.segment_s:
+            return
+        self.release()
+        t0 = time.monotonic()
+        self._fd = os.open(self.path, os.O_RDONLY | os.O_CREAT, 0o644)
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        self._since = time.monotonic()
+        self.waited_s += self._since - t0
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def loadavg() -> str:
+    return " ".join(f"{v:.1f}" for v in os.getloadavg())
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scene", default="chair_and_box")
+    parser.add_argument("--laps", type=int, default=3, help="circles recorded, then looped")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--particles", type=int, default=30)
+    parser.add_argument("--hours", type=float, nargs="+", default=[1.0, 4.0, 24.0])
+    parser.add_argument("--lock", type=Path, default=None, help="e.g. /work/locks/cpu")
+    parser.add_argument("--segment-s", type=float, default=120.0)
+    args = parser.parse_args()
+    hours = sorted(args.hours)
+    cfg = SlamConfig(**SIM_SLAM, particles=args.particles, seed=args.seed)
+    t0 = time.perf_counter()
+    scans = record(args.scene, args.laps, args.seed)
+    lap_s = (scans[-1].stamp - scans[0].stamp) / args.laps
+    print(f"# soak: scene {args.scene}, {args.laps} laps recorded ({len(scans)} scans, "
+          f"{lap_s:.0f} s a lap) in {time.perf_counter() - t0:.0f} s, looped; {cfg.particles}"
+          f" particles, linearUpdate {cfg.linearUpdate}, angularUpdate {cfg.angularUpdate},"
+          f" map update every {cfg.map_update_interval} s of robot time")  # fmt: skip
+    print(f"# {os.cpu_count()} CPUs shared; figures are CPU time (time.process_time)")
+    front = SlamFrontEnd(RobotConfig(name="lyon", slam=cfg))
+    lock = Segments(args.lock, args.segment_s)
+    update_ms: list[float] = []
+    map_ms: list[float] = []
+    rows: list[tuple[float, float, int, int, float, float]] = []
+    start = scans[0].stamp
+    next_map = start + cfg.map_update_interval
+    wall0 = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        stack.callback(lock.release)
+        for scan in looped(scans):
+            lock.tick()
+            c0 = time.process_time()
+            info = front.step(scan)
+            if info.processed:
+                update_ms.append(1000.0 * (time.process_time() - c0))
+            if scan.stamp >= next_map:
+                next_map += cfg.map_update_interval
+                c0 = time.process_time()
+                front.grid_map()
+                saved = front.saved()
+                assert saved is not None
+                saved.encode()
+                map_ms.append(1000.0 * (time.process_time() - c0))
+            robot_h = (scan.stamp - start) / 3600.0
+            if robot_h >= hours[len(rows)]:
+                rows.append(
+                    (
+                        hours[len(rows)],
+                        rss_mb(),
+                        front.filter.grids.tiles_in_use,
+                        front.filter.processed,
+                        statistics.median(update_ms),
+                        statistics.median(map_ms),
+                    )
+                )
+                h, rss, tiles, updates, ums, mms = rows[-1]
+                print(
+                    f"robot {h:5.1f} h: RSS {rss:7.1f} MB, tiles {tiles:6d}, updates {updates:7d},"
+                    f" {ums:6.1f} ms/update, {mms:6.1f} ms/map update (medians over the last"
+                    f" hour), wall {time.perf_counter() - wall0:6.0f} s, load {loadavg()}",
+                    flush=True,
+                )  # fmt: skip
+                update_ms.clear()
+                map_ms.clear()
+                if len(rows) == len(hours):
+                    break
+    first = rows[0]
+    print()
+    print(f"ratios to the {first[0]:g} h values (target: within 10 %):")
+    for h, rss, tiles, _, ums, mms in rows[1:]:
+        print(
+            f"  {h:5.1f} h: RSS {rss / first[1]:.3f}, tiles {tiles / first[2]:.3f}, ms/update"
+            f" {ums / first[4]:.3f}, ms/map update {mms / first[5]:.3f}"
+        )
+    if args.lock is not None:
+        print(f"(waited {lock.waited_s:.0f} s for the lock between segments)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
