@@ -24,7 +24,7 @@ from robotd.plugins import Plugin, PluginContext, load_plugin
 from robotd.record import replay as replay_mod
 from robotd.record.plugin import RecordPlugin
 from robotd.record.reader import read_config, read_messages
-from robotd.record.replay import ReplayError, compare, replay
+from robotd.record.replay import ReplayError, compare, replay, with_seed
 from robotd.slam.plugin import SlamPlugin
 from tests._record_data import grid, odom, scan
 from tests.slam_world import cast, loop_path, noisy_odometry, scan_angles
@@ -285,7 +285,9 @@ async def test_replay_through_the_real_slam_reproduces_the_live_run(
         await asyncio.gather(*tasks, return_exceptions=True)
     assert recorder.recorder is not None
     files = recorder.recorder.files
-    result = await replay(read_messages(files), read_config(files[0]), load_plugin("slam"), None)
+    # Its own state, as the CLI gives it: the live run's saved map would be restored.
+    replayed = with_seed(read_config(files[0]), None, tmp_path / "replay-state")
+    result = await replay(read_messages(files), replayed, load_plugin("slam"), None)
     assert result.scans == len(truth)
     diff = compare(result.trajectory, result.recorded)
     assert diff.matched == len(truth)
