@@ -18,13 +18,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from robotd.drivers.kobuki import DiffDriveOdometry, PacketFinder, decode_feedback
-from robotd.drivers.rplidar import (
-    RevolutionAssembler,
-    SampleDecoder,
-    encode_samples,
-    revolution_to_scan,
-)
+from robotd.drivers.kobuki.motion import DiffDriveOdometry
+from robotd.drivers.kobuki.protocol import PacketFinder, decode_feedback
+from robotd.drivers.rplidar.protocol import SampleDecoder, encode_samples
+from robotd.drivers.rplidar.revolutions import RevolutionAssembler, revolution_to_scan
 from robotd.frames import Pose2D
 from robotd.messages import Odometry, Scan
 from robotd.sim.kobuki_emu import KobukiEmulator
