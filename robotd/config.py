@@ -198,8 +198,37 @@ class PeerAddress(Section):
     port: int = Field(gt=0, lt=65536)
 
 
+class OperatorAccess(Section):
+    """An operator this robot takes commands from (``robotd station``) and its own key."""
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    key_file: Path
+    """The operator's key (at least 16 bytes; not the fleet key), relative to state_dir
+    unless absolute: whoever holds it can steer this robot."""
+
+
+class OperatorLinkConfig(Section):
+    """The robot's end of the operator link (robotd/net/operator.py)."""
+
+    listen_host: str = "0.0.0.0"
+    listen_port: int = Field(47200, gt=0, lt=65536)
+    status_period_s: float = Field(0.2, gt=0.0)
+    """How often a report (state, place on the circle, SLAM, merge, links, faults) goes out."""
+    scan_period_s: float = Field(0.2, gt=0.0)
+    """How often a scan goes to a station that asked for scans (the latest one only)."""
+    max_clients: int = Field(4, gt=0)
+    """Operator connections at once, authenticated or not."""
+    handshake_timeout_s: float = Field(2.0, gt=0.0)
+    write_timeout_s: float = Field(2.0, gt=0.0)
+    """A station that does not take our bytes within this time is dropped (it redials)."""
+    teleop_max_v: float = Field(0.3, gt=0.0)
+    """Teleop speeds are clamped to these (and to the base's limits)."""
+    teleop_max_omega: float = Field(1.0, gt=0.0)
+
+
 class NetConfig(Section):
-    """Peer exchange (§3.2.3): one authenticated TCP link per ordered pair of robots."""
+    """Peer exchange (§3.2.3): one authenticated TCP link per ordered pair of robots;
+    the operator link (``operators``, ``operator``)."""
 
     listen_host: str = "0.0.0.0"
     listen_port: int = Field(47100, gt=0, lt=65536)
@@ -230,11 +259,17 @@ class NetConfig(Section):
     """A peer that does not take our bytes within this time is dropped and redialled."""
     max_inbound: int = Field(16, gt=0)
     """Concurrent inbound connections, authenticated or not."""
+    operators: list[OperatorAccess] = Field(default_factory=list)
+    """Operators (stations) this robot accepts commands from; none: no operator link."""
+    operator: OperatorLinkConfig = OperatorLinkConfig()
 
     @model_validator(mode="after")
     def _backoff_order(self) -> NetConfig:
         if self.reconnect_max_s < self.reconnect_min_s:
             raise ValueError("reconnect_max_s must be at least reconnect_min_s")
+        names = [o.name for o in self.operators]
+        if len(set(names)) != len(names):
+            raise ValueError("operators lists an operator twice")
         return self
 
 
@@ -333,6 +368,7 @@ DEFAULT_PIPELINE = [
     "planner",
     "ctl",
     "peers",
+    "operator",
     "merge",
 ]
 
@@ -435,18 +471,29 @@ def parse_config(
     try:
         return RobotConfig.model_validate(data)
     except ValidationError as exc:
-        lines = []
-        for err in exc.errors():
-            msg = err["msg"]
-            if err["type"] == "extra_forbidden":
-                msg = "unknown key"
-            lines.append(f"{source}: {_format_loc(tuple(err['loc']))}: {msg}")
-        raise ConfigError(lines) from None
+        raise ConfigError(validation_lines(exc, source)) from None
+
+
+def validation_lines(exc: ValidationError, source: str) -> list[str]:
+    """A pydantic error as ``FILE: dotted.path: message`` lines."""
+    lines = []
+    for err in exc.errors():
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        lines.append(f"{source}: {_format_loc(tuple(err['loc']))}: {msg}")
+    return lines
 
 
 def load_config(path: str | Path, environ: Mapping[str, str] | None = None) -> RobotConfig:
     """Read and validate a YAML config; every problem is reported as a ConfigError line."""
     path = Path(path)
+    return parse_config(read_yaml(path), str(path), environ)
+
+
+def read_yaml(path: Path) -> Any:
+    """A YAML file's document; every problem (missing, unreadable, bad syntax) is a
+    ConfigError line naming the file."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -463,4 +510,4 @@ def load_config(path: str | Path, environ: Mapping[str, str] | None = None) -> R
         raise ConfigError([f"{path}: {where}: YAML syntax error: {exc.problem}"]) from None
     except yaml.YAMLError as exc:
         raise ConfigError([f"{path}: YAML error: {exc}"]) from None
-    return parse_config(data, str(path), environ)
+    return data

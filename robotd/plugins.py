@@ -42,6 +42,7 @@ BUILTIN: dict[str, str] = {
     "planner": "robotd.nav.planner:PlannerPlugin",
     "ctl": "robotd.nav.ctl:ControlSocketPlugin",
     "peers": "robotd.net.peers:PeersPlugin",
+    "operator": "robotd.net.operator:OperatorPlugin",
     "merge": "robotd.merge.worker:MergePlugin",
     "record": "robotd.record.plugin:RecordPlugin",
     "live": "robotd.record.live:LivePlugin",

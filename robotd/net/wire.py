@@ -82,6 +82,16 @@ class MsgType(enum.IntEnum):
     STATE = 2
     MAP = 3
     MERGE = 4
+    # The operator link (robot <-> station, see "the operator link" below).
+    WELCOME = 5
+    REPORT = 6
+    SCAN = 7
+    ACK = 8
+    SUBSCRIBE = 9
+    CENTER_CMD = 10
+    GOAL_CMD = 11
+    STOP_CMD = 12
+    TELEOP_CMD = 13
 
 
 class WireError(Exception):
@@ -194,7 +204,153 @@ class CompressedMap:
     zdata: bytes
 
 
-Body = Challenge | Hello | State | CompressedMap | OccupancyGrid | MergeResult
+# --- bodies of the operator link ------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Welcome:
+    """The robot's first frame on the link's key: it echoes the station's nonce (its hello's
+    ``session``), which proves the robot holds the operator's key, now."""
+
+    nonce: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class PeerLink:
+    """A robot's view of one peer: seconds since its last state (None: never heard)."""
+
+    age_s: float | None
+    connected: bool
+
+
+@dataclass(frozen=True, slots=True)
+class Mission:
+    """The planner's progress: plan goals reached of total, done, and why it gave up."""
+
+    reached: int
+    total: int
+    completed: bool
+    gave_up: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Report:
+    """What a robot tells the station every ``operator.status_period_s``.
+
+    ``center`` is in the robot's map frame, ``pose`` is base_link in the map frame,
+    ``depart`` the depart point in the centre frame (§3.2, Fig. 3.10); ``d`` and ``theta``
+    its place on its circle (eqs. 3.1-3.2), None while unknown. ``merge_current`` is the
+    merge in use (each merged peer's rotation into our centre frame, radians).
+    """
+
+    seq: int
+    nav_state: str
+    d: float | None
+    theta: float | None
+    goal_id: int
+    reason: str
+    center: tuple[float, float] | None
+    pose: Pose2D | None
+    depart: Pose2D | None
+    slam_updates: int
+    slam_dropped: int
+    map_version: int | None
+    merge_current: dict[str, float] | None
+    merges_tried: int
+    merge_accepted: bool | None
+    depart_owner: str | None
+    mission: Mission | None
+    peers: dict[str, PeerLink]
+    faults: tuple[str, ...]
+    teleop: bool
+
+
+@dataclass(frozen=True, eq=False, slots=True)
+class ScanReport:
+    """A lidar revolution for display: ranges in millimetres (0: no return), spread evenly
+    from ``start_angle`` to ``end_angle`` (base_link, radians) as Foxglove draws them."""
+
+    seq: int
+    start_angle: float
+    end_angle: float
+    range_max: float
+    ranges_mm: bytes
+    """uint16 little-endian, one per sample."""
+
+
+@dataclass(frozen=True, slots=True)
+class Ack:
+    """The robot's answer to the command numbered ``seq``: done, or refused and why."""
+
+    seq: int
+    ok: bool
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Subscribe:
+    """What the station wants beyond the reports: maps (each new version) and scans."""
+
+    seq: int
+    maps: bool
+    scans: bool
+
+
+@dataclass(frozen=True, slots=True)
+class CenterCommand:
+    """Set the scene centre, in the robot's map frame (the report's clicked point)."""
+
+    seq: int
+    x: float
+    y: float
+
+
+@dataclass(frozen=True, slots=True)
+class GoalCommand:
+    """Go to (d, θ) about the centre (§3.2.1); θ in radians from the depart point."""
+
+    seq: int
+    d: float
+    theta: float
+    speed: float | None = None
+    direction: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class StopCommand:
+    """Drop the goal and the plan, stop teleoperation, hold still."""
+
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class TeleopCommand:
+    """Body velocities from the operator's teleop panel (the mux's TELEOP slot)."""
+
+    seq: int
+    v: float
+    omega: float
+
+
+Command = Subscribe | CenterCommand | GoalCommand | StopCommand | TeleopCommand
+"""What a station sends a robot after its hello."""
+RobotMessage = Welcome | Report | ScanReport | OccupancyGrid | Ack
+"""What a robot sends a station (a map goes out as a CompressedMap)."""
+
+
+Body = (
+    Challenge
+    | Hello
+    | State
+    | CompressedMap
+    | OccupancyGrid
+    | MergeResult
+    | Welcome
+    | Report
+    | ScanReport
+    | Ack
+    | Command
+)
 """What can be sealed (CompressedMap goes out) and opened (OccupancyGrid comes in)."""
 
 
@@ -206,7 +362,7 @@ class Envelope:
     sender: str
     recipient: str
     counter: int
-    body: Challenge | Hello | State | OccupancyGrid | MergeResult
+    body: Challenge | Hello | State | OccupancyGrid | MergeResult | RobotMessage | Command
 
     @property
     def type(self) -> MsgType:
@@ -220,6 +376,15 @@ _TYPE_OF: dict[type[Any], MsgType] = {
     CompressedMap: MsgType.MAP,
     OccupancyGrid: MsgType.MAP,
     MergeResult: MsgType.MERGE,
+    Welcome: MsgType.WELCOME,
+    Report: MsgType.REPORT,
+    ScanReport: MsgType.SCAN,
+    Ack: MsgType.ACK,
+    Subscribe: MsgType.SUBSCRIBE,
+    CenterCommand: MsgType.CENTER_CMD,
+    GoalCommand: MsgType.GOAL_CMD,
+    StopCommand: MsgType.STOP_CMD,
+    TeleopCommand: MsgType.TELEOP_CMD,
 }
 
 
@@ -276,6 +441,9 @@ def _body_wire(body: Body) -> list[Any]:
         ]
     if isinstance(body, MergeResult):
         return _merge_wire(body)
+    operator = _operator_wire(body)
+    if operator is not None:
+        return operator
     raise TypeError(f"cannot send {type(body).__name__}")
 
 
@@ -300,6 +468,8 @@ def encode_frame(
         _merge_of(wire, limits)
     elif isinstance(body, CompressedMap):
         _map_header(wire, limits)
+    elif _TYPE_OF[type(body)] in _OPERATOR_DECODERS:
+        _OPERATOR_DECODERS[_TYPE_OF[type(body)]](wire, limits)
     payload = msgpack.packb(
         [PROTOCOL_VERSION, int(_TYPE_OF[type(body)]), sender, recipient, counter, wire],
         use_bin_type=True,
@@ -562,6 +732,9 @@ def open_frame(key: bytes, frame: bytes, limits: Limits) -> Envelope:
         return Envelope(sender, recipient, counter, _map_of(body, limits))
     if mtype == MsgType.MERGE:
         return Envelope(sender, recipient, counter, _merge_of(body, limits))
+    decode = _OPERATOR_DECODERS.get(mtype) if isinstance(mtype, int) else None
+    if decode is not None:
+        return Envelope(sender, recipient, counter, decode(body, limits))
     raise InvalidMessage(f"unknown message type {mtype!r}")
 
 
@@ -660,3 +833,403 @@ class OutboundSession:
             raise ProtocolError("no challenge received yet")
         self._counter += 1
         return encode_frame(self.key, self.me, self.peer, self._counter, body, self.limits)
+
+
+# --- the operator link ------------------------------------------------------------------------
+#
+# A station (robotd/station/, the operator's computer) dials a robot's operator port and
+# speaks this protocol on the same framing as the peers, with its own key: each robot's
+# config names the operators it accepts (``net.operators``) and the file holding each one's
+# key. The handshake binds every later frame to this one connection:
+#
+#   robot   -> station  CHALLENGE(nonce_r)          sealed with OPERATOR_CHALLENGE_KEY (public)
+#   station -> robot    HELLO(nonce_s, nonce_r)     sealed with operator_hello_key(K)
+#   robot   -> station  WELCOME(nonce_s)            sealed with the link key
+#   then both ways      SUBSCRIBE/commands, REPORT/SCAN/MAP/ACK, all with the link key
+#
+# where the link key is operator_link_key(K, nonce_r, nonce_s): a frame recorded on another
+# connection (or sent with the fleet key) fails its tag here. A station without a key the
+# robot knows cannot produce the hello, so it gets no frame but the challenge and moves
+# nothing; a robot without the station's key cannot produce the welcome.
+
+OPERATOR_CHALLENGE_KEY = b"robotd-operator-challenge"
+"""Seals the robot's challenge. Not a secret: a challenge carries only a fresh nonce, and the
+robot proves who it is with its welcome, sealed with the link's key."""
+MAX_SCAN_SAMPLES = 8192
+MAX_FAULTS = 16
+MAX_SPEED = 10.0
+"""Largest |v| (m/s) or |ω| (rad/s) a teleop or goal frame may carry: garbage beyond; the
+robot clamps what it accepts to its base's own limits."""
+ROBOT_MESSAGES = frozenset(
+    {MsgType.WELCOME, MsgType.REPORT, MsgType.SCAN, MsgType.MAP, MsgType.ACK}
+)
+COMMANDS = frozenset(
+    {
+        MsgType.SUBSCRIBE,
+        MsgType.CENTER_CMD,
+        MsgType.GOAL_CMD,
+        MsgType.STOP_CMD,
+        MsgType.TELEOP_CMD,
+    }
+)
+
+
+def operator_hello_key(key: bytes) -> bytes:
+    """The key a station seals its hello with (derived: no frame uses an operator's key
+    itself, so no other protocol's frame can be replayed as one of these)."""
+    return hmac.new(key, b"robotd-operator-hello", hashlib.sha256).digest()
+
+
+def operator_link_key(key: bytes, robot_nonce: bytes, station_nonce: bytes) -> bytes:
+    """The key of one operator connection, from both ends' fresh nonces."""
+    mac = hmac.new(key, b"robotd-operator-link\x00", hashlib.sha256)
+    mac.update(robot_nonce)
+    mac.update(station_nonce)
+    return mac.digest()
+
+
+def _opt_float(v: Any, what: str, bound: float) -> float | None:
+    return None if v is None else _float(v, what, bound)
+
+
+def _bool(v: Any, what: str) -> bool:
+    if not isinstance(v, bool):
+        raise InvalidMessage(f"{what}: expected a boolean")
+    return v
+
+
+def _opt_pose(p: Any, what: str) -> Pose2D | None:
+    return None if p is None else _pose_of(p, what)
+
+
+def _xy(v: Any, what: str) -> tuple[float, float] | None:
+    if v is None:
+        return None
+    x, y = _list(v, what, 2)
+    return (_float(x, f"{what}.x", MAX_COORD), _float(y, f"{what}.y", MAX_COORD))
+
+
+def _report_wire(r: Report) -> list[Any]:
+    mission = (
+        None
+        if r.mission is None
+        else [r.mission.reached, r.mission.total, r.mission.completed, r.mission.gave_up]
+    )
+    return [
+        r.seq,
+        [r.nav_state, r.d, r.theta, r.goal_id, r.reason],
+        [
+            None if r.center is None else [float(r.center[0]), float(r.center[1])],
+            _pose(r.pose),
+            _pose(r.depart),
+        ],
+        [r.slam_updates, r.slam_dropped, r.map_version],
+        [
+            None
+            if r.merge_current is None
+            else {str(k): float(v) for k, v in r.merge_current.items()},
+            r.merges_tried,
+            r.merge_accepted,
+            r.depart_owner,
+        ],
+        mission,
+        {name: [link.age_s, link.connected] for name, link in r.peers.items()},
+        list(r.faults),
+        r.teleop,
+    ]
+
+
+def _report_of(v: Any, limits: Limits) -> Report:
+    seq, nav, where, slam, merge, mission, peers, faults, teleop = _list(v, "report", 9)
+    state, d, theta, goal_id, reason = _list(nav, "report.nav", 5)
+    center, pose, depart = _list(where, "report.frames", 3)
+    updates, dropped, map_version = _list(slam, "report.slam", 3)
+    current, tried, accepted, owner = _list(merge, "report.merge", 4)
+    m = None
+    if mission is not None:
+        reached, total, completed, gave_up = _list(mission, "report.mission", 4)
+        m = Mission(
+            _int(reached, "report.mission.reached"),
+            _int(total, "report.mission.total"),
+            _bool(completed, "report.mission.completed"),
+            _text(gave_up, "report.mission.gave_up"),
+        )
+    if not isinstance(peers, dict) or len(peers) > limits.max_entries:
+        raise InvalidMessage(f"report.peers: at most {limits.max_entries} entries")
+    links = {}
+    for name, link in peers.items():
+        age, connected = _list(link, "report.peers[]", 2)
+        links[_name(name, "report.peers key")] = PeerLink(
+            _opt_float(age, "report.peers[].age_s", 1.0e9), _bool(connected, "report.peers[]")
+        )
+    if not isinstance(faults, list) or len(faults) > MAX_FAULTS:
+        raise InvalidMessage(f"report.faults: a list of at most {MAX_FAULTS}")
+    if accepted is not None:
+        _bool(accepted, "report.merge.accepted")
+    return Report(
+        seq=_int(seq, "report.seq"),
+        nav_state=_text(state, "report.nav.state"),
+        d=_opt_float(d, "report.nav.d", MAX_COORD),
+        theta=_opt_float(theta, "report.nav.theta", 1.0e3),
+        goal_id=_int(goal_id, "report.nav.goal_id"),
+        reason=_text(reason, "report.nav.reason"),
+        center=_xy(center, "report.center"),
+        pose=_opt_pose(pose, "report.pose"),
+        depart=_opt_pose(depart, "report.depart"),
+        slam_updates=_int(updates, "report.slam.updates"),
+        slam_dropped=_int(dropped, "report.slam.dropped"),
+        map_version=None if map_version is None else _int(map_version, "report.map_version"),
+        merge_current=None if current is None else _angles(current, "report.merge", limits),
+        merges_tried=_int(tried, "report.merge.tried"),
+        merge_accepted=accepted,
+        depart_owner=None if owner is None else _name(owner, "report.merge.depart_owner"),
+        mission=m,
+        peers=links,
+        faults=tuple(_text(f, "report.faults[]") for f in faults),
+        teleop=_bool(teleop, "report.teleop"),
+    )
+
+
+def _scan_of(v: Any, limits: Limits) -> ScanReport:
+    seq, start, end, range_max, ranges = _list(v, "scan", 5)
+    if not isinstance(ranges, bytes) or len(ranges) % 2 or len(ranges) > 2 * MAX_SCAN_SAMPLES:
+        raise InvalidMessage(f"scan.ranges: uint16 samples, at most {MAX_SCAN_SAMPLES}")
+    top = _float(range_max, "scan.range_max", 1.0e3)
+    if top <= 0.0:
+        raise InvalidMessage("scan.range_max must be positive")
+    return ScanReport(
+        _int(seq, "scan.seq"),
+        _float(start, "scan.start_angle", 1.0e3),
+        _float(end, "scan.end_angle", 1.0e3),
+        top,
+        ranges,
+    )
+
+
+def _ack_of(v: Any, limits: Limits) -> Ack:
+    seq, ok, error = _list(v, "ack", 3)
+    return Ack(_int(seq, "ack.seq"), _bool(ok, "ack.ok"), _text(error, "ack.error"))
+
+
+def _welcome_of(v: Any, limits: Limits) -> Welcome:
+    (nonce,) = _list(v, "welcome", 1)
+    return Welcome(_bin(nonce, "welcome.nonce", SESSION_BYTES))
+
+
+def _subscribe_of(v: Any, limits: Limits) -> Subscribe:
+    seq, maps, scans = _list(v, "subscribe", 3)
+    return Subscribe(
+        _int(seq, "subscribe.seq"), _bool(maps, "subscribe.maps"), _bool(scans, "subscribe.scans")
+    )
+
+
+def _center_of(v: Any, limits: Limits) -> CenterCommand:
+    seq, x, y = _list(v, "center", 3)
+    return CenterCommand(
+        _int(seq, "center.seq"), _float(x, "center.x", MAX_COORD), _float(y, "center.y", MAX_COORD)
+    )
+
+
+def _goal_of(v: Any, limits: Limits) -> GoalCommand:
+    seq, d, theta, speed, direction = _list(v, "goal", 5)
+    return GoalCommand(
+        _int(seq, "goal.seq"),
+        _float(d, "goal.d", MAX_COORD),
+        _float(theta, "goal.theta", 1.0e3),
+        _opt_float(speed, "goal.speed", MAX_SPEED),
+        _int(direction, "goal.direction", -1, 1),
+    )
+
+
+def _stop_of(v: Any, limits: Limits) -> StopCommand:
+    (seq,) = _list(v, "stop", 1)
+    return StopCommand(_int(seq, "stop.seq"))
+
+
+def _teleop_of(v: Any, limits: Limits) -> TeleopCommand:
+    seq, lin, ang = _list(v, "teleop", 3)
+    return TeleopCommand(
+        _int(seq, "teleop.seq"),
+        _float(lin, "teleop.v", MAX_SPEED),
+        _float(ang, "teleop.omega", MAX_SPEED),
+    )
+
+
+_OPERATOR_DECODERS: dict[int, Any] = {
+    MsgType.WELCOME: _welcome_of,
+    MsgType.REPORT: _report_of,
+    MsgType.SCAN: _scan_of,
+    MsgType.ACK: _ack_of,
+    MsgType.SUBSCRIBE: _subscribe_of,
+    MsgType.CENTER_CMD: _center_of,
+    MsgType.GOAL_CMD: _goal_of,
+    MsgType.STOP_CMD: _stop_of,
+    MsgType.TELEOP_CMD: _teleop_of,
+}
+"""Validators of the operator link's bodies, by type: the wire form in, the body out."""
+
+
+def _operator_wire(body: object) -> list[Any] | None:
+    """The wire form of an operator link body, or None for another body."""
+    if isinstance(body, Welcome):
+        return [body.nonce]
+    if isinstance(body, Report):
+        return _report_wire(body)
+    if isinstance(body, ScanReport):
+        return [body.seq, body.start_angle, body.end_angle, body.range_max, body.ranges_mm]
+    if isinstance(body, Ack):
+        return [body.seq, body.ok, body.error]
+    if isinstance(body, Subscribe):
+        return [body.seq, body.maps, body.scans]
+    if isinstance(body, CenterCommand):
+        return [body.seq, body.x, body.y]
+    if isinstance(body, GoalCommand):
+        return [body.seq, body.d, body.theta, body.speed, body.direction]
+    if isinstance(body, StopCommand):
+        return [body.seq]
+    if isinstance(body, TeleopCommand):
+        return [body.seq, body.v, body.omega]
+    return None
+
+
+class OperatorInbound:
+    """The robot's end of one operator connection (see "the operator link" above).
+
+    ``operators`` maps each accepted operator's name to its key. Sends a challenge; then
+    expects a hello sealed with one of their hello keys, from that operator, answering the
+    challenge; then only commands from that operator with increasing counters.
+    """
+
+    def __init__(self, operators: dict[str, bytes], me: str, nonce: bytes, limits: Limits) -> None:
+        if len(nonce) != NONCE_BYTES:
+            raise ValueError(f"nonce must be {NONCE_BYTES} bytes")
+        self.me, self.nonce, self.limits = me, nonce, limits
+        self._keys = dict(operators)
+        self._hello_keys = {name: operator_hello_key(k) for name, k in operators.items()}
+        self.decoder = FrameDecoder(limits, HANDSHAKE_FRAME_BYTES)
+        self.operator: str | None = None
+        self.station_nonce: bytes | None = None
+        self._link_key = b""
+        self._counter_in = -1
+        self._counter_out = 0
+
+    def challenge(self) -> bytes:
+        return encode_frame(
+            OPERATOR_CHALLENGE_KEY, self.me, "", 0, Challenge(self.nonce), self.limits
+        )
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Envelope]:
+        """Bytes in, accepted envelopes out (the hello first); raises WireError."""
+        self.decoder.push(data)
+        out = []
+        while (frame := self.decoder.pop()) is not None:
+            out.append(self.open(frame))
+        return out
+
+    def open(self, frame: bytes) -> Envelope:
+        if self.operator is None:
+            return self._hello(frame)
+        env = open_frame(self._link_key, frame, self.limits)
+        if env.sender != self.operator or env.recipient != self.me:
+            raise ProtocolError(f"frame from {env.sender!r} to {env.recipient!r} on this link")
+        if env.counter <= self._counter_in:
+            raise ReplayError(f"counter {env.counter} after {self._counter_in}")
+        if env.type not in COMMANDS:
+            raise ProtocolError(f"unexpected {env.type.name} from an operator")
+        self._counter_in = env.counter
+        return env
+
+    def _hello(self, frame: bytes) -> Envelope:
+        for name, key in self._hello_keys.items():
+            try:
+                env = open_frame(key, frame, self.limits)
+            except BadMac:
+                continue
+            if not isinstance(env.body, Hello) or env.sender != name or env.recipient != self.me:
+                raise ProtocolError("expected a hello from the operator, to us")
+            if not hmac.compare_digest(env.body.nonce, self.nonce):
+                raise ReplayError("hello does not answer this connection's challenge")
+            self.operator, self.station_nonce = name, env.body.session
+            self._link_key = operator_link_key(self._keys[name], self.nonce, env.body.session)
+            self._counter_in = env.counter
+            self.decoder.max_frame = self.limits.max_frame_bytes
+            return env
+        raise BadMac("hello not sealed with the key of an operator this robot accepts")
+
+    def welcome(self) -> bytes:
+        assert self.station_nonce is not None
+        return self.seal(Welcome(self.station_nonce))
+
+    def seal(self, body: Welcome | Report | ScanReport | CompressedMap | Ack) -> bytes:
+        if self.operator is None:
+            raise ProtocolError("no operator authenticated yet")
+        self._counter_out += 1
+        return encode_frame(
+            self._link_key, self.me, self.operator, self._counter_out, body, self.limits
+        )
+
+
+class OperatorOutbound:
+    """The station's end of one connection to ``robot``, as operator ``me`` with ``key``.
+
+    ``feed`` returns the hello to send once the robot's challenge is in, and the robot's
+    frames once its welcome proved it holds the key (``ready``); commands may be sealed as
+    soon as the hello went out.
+    """
+
+    def __init__(self, key: bytes, me: str, robot: str, nonce: bytes, limits: Limits) -> None:
+        if len(nonce) != SESSION_BYTES:
+            raise ValueError(f"nonce must be {SESSION_BYTES} bytes")
+        self.key, self.me, self.robot, self.nonce, self.limits = key, me, robot, nonce, limits
+        self.decoder = FrameDecoder(limits, HANDSHAKE_FRAME_BYTES)
+        self.ready = False
+        self._link_key: bytes | None = None
+        self._counter_in = 0
+        self._counter_out = 0
+
+    def feed(self, data: bytes | bytearray | memoryview) -> tuple[bytes | None, list[Envelope]]:
+        self.decoder.push(data)
+        hello = None
+        out = []
+        while (frame := self.decoder.pop()) is not None:
+            if self._link_key is None:
+                hello = self._challenge(frame)
+                continue
+            env = open_frame(self._link_key, frame, self.limits)
+            if env.sender != self.robot or env.recipient != self.me:
+                raise ProtocolError(f"frame from {env.sender!r} to {env.recipient!r}")
+            if env.counter <= self._counter_in:
+                raise ReplayError(f"counter {env.counter} after {self._counter_in}")
+            self._counter_in = env.counter
+            if not self.ready:
+                if not isinstance(env.body, Welcome):
+                    raise ProtocolError(f"expected a welcome, got {env.type.name}")
+                if not hmac.compare_digest(env.body.nonce, self.nonce):
+                    raise ReplayError("welcome does not answer our hello")
+                self.ready = True
+                self.decoder.max_frame = self.limits.max_frame_bytes
+                continue
+            if env.type not in ROBOT_MESSAGES or isinstance(env.body, Welcome):
+                raise ProtocolError(f"unexpected {env.type.name} from a robot")
+            out.append(env)
+        return hello, out
+
+    def _challenge(self, frame: bytes) -> bytes:
+        env = open_frame(OPERATOR_CHALLENGE_KEY, frame, self.limits)
+        if not isinstance(env.body, Challenge):
+            raise ProtocolError(f"expected a challenge, got {env.type.name}")
+        if env.sender != self.robot:
+            raise ProtocolError(f"dialled {self.robot!r} but {env.sender!r} answered")
+        self._link_key = operator_link_key(self.key, env.body.nonce, self.nonce)
+        hello = Hello(self.nonce, env.body.nonce)
+        return encode_frame(
+            operator_hello_key(self.key), self.me, self.robot, 0, hello, self.limits
+        )
+
+    def seal(self, body: Command) -> bytes:
+        if self._link_key is None:
+            raise ProtocolError("no challenge received yet")
+        self._counter_out += 1
+        return encode_frame(
+            self._link_key, self.me, self.robot, self._counter_out, body, self.limits
+        )

@@ -1,0 +1,558 @@
+"""The operator link, the robot's end: the ``operator`` plugin (the station is robotd/station/).
+
+The report's operator clicked each robot's scene centre in RViz and watched the maps merge;
+here a station on the operator's computer dials each robot's operator port
+(``net.operator.listen_port``) and speaks :mod:`robotd.net.wire`'s operator protocol with
+its own key: a robot takes commands only from the operators its config names
+(``net.operators: [{name, key_file}]``). Per connection:
+
+* in: the station's hello (sealed with one of those operators' keys, else the connection
+  is closed and counted: no frame but the challenge ever goes out), then SUBSCRIBE and
+  commands. CENTER (the robot's map frame) and GOAL are checked like ``robotd ctl``'s and
+  published on ``center`` / ``nav_goal``; STOP publishes ``nav_stop`` and a zero teleop
+  command; TELEOP puts the panel's Twist in the velocity mux's TELEOP slot (clamped to
+  ``teleop_max_*`` and the base's limits), whose deadman (``nav.safety.teleop_timeout_s``,
+  0.5 s) stops the robot after the last one. The first teleop command of a session stops the
+  mission (``nav_stop``): when the operator lets go, the robot holds still rather than
+  resuming a goal from wherever it was driven to. Every command but TELEOP is acknowledged.
+* out: a REPORT every ``status_period_s`` (state, (d, θ), centre, pose and depart point,
+  SLAM updates, the merge in use, the mission, each peer's link age, faults); if
+  subscribed, each new map version (compressed once for all stations, off the loop) and the
+  latest scan every ``scan_period_s``. A station that stops reading is dropped after
+  ``write_timeout_s``; nothing queues up behind it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import os
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robotd.bus import Bus, Subscription, select
+from robotd.config import ConfigError, RobotConfig
+from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameError
+from robotd.log import Throttle
+from robotd.messages import CENTER as CENTER_TOPIC
+from robotd.messages import (
+    CMD_VEL,
+    DEVICE,
+    FRAMES,
+    MERGE,
+    NAV_GOAL,
+    NAV_STATUS,
+    NAV_STOP,
+    PEER_STATE,
+    PLAN,
+    SAFETY,
+    SCAN,
+    SLAM_STATUS,
+    DeviceStatus,
+    NavGoal,
+    NavState,
+    NavStop,
+    OccupancyGrid,
+    PeerState,
+    Scan,
+    SceneCenter,
+    VelocityCommand,
+    VelocitySource,
+)
+from robotd.messages import MAP as MAP_TOPIC
+from robotd.net.wire import (
+    NONCE_BYTES,
+    Ack,
+    CenterCommand,
+    CompressedMap,
+    GoalCommand,
+    KeyFileError,
+    Limits,
+    Mission,
+    OperatorInbound,
+    PeerLink,
+    Report,
+    ScanReport,
+    StopCommand,
+    Subscribe,
+    TeleopCommand,
+    WireError,
+    compress_map,
+    load_key,
+)
+from robotd.plugins import Plugin, PluginContext
+
+READ_CHUNK = 64 * 1024
+KEY_RETRY_S = 5.0
+"""How often an operator key not provisioned yet is looked for again."""
+REFUSAL_LOG_S = 60.0
+"""A refusal of one reason is logged once per this, with the count held back."""
+OPERATOR_GOAL_ID_BASE = 3 << 29
+"""Goal ids of the station's goals: apart from the planner's (from 1) and ctl's (1 << 30)."""
+MAX_CENTER = 1.0e4
+"""Centre coordinates beyond this (metres) are refused as garbage, as by ``robotd ctl``."""
+MAX_GOAL_D = 50.0
+
+
+class CommandRefused(ValueError):
+    """A command that cannot be carried out; its message goes back in the ack."""
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def _lookup(frames: Any, target: str, source: str) -> Any:
+    if frames is None:
+        return None
+    try:
+        return frames.tree.lookup(target, source)
+    except FrameError:
+        return None
+
+
+@dataclass
+class RobotView:
+    """What the robot's topics say now, as the reports need it (kept up to date by the
+    plugin; :func:`robot_report` turns it into a report)."""
+
+    peers: dict[str, PeerState] = field(default_factory=dict)
+    devices: dict[str, DeviceStatus] = field(default_factory=dict)
+    teleop_since: float | None = None
+    """When the current teleop session began; None while nobody drives by hand."""
+
+
+def robot_report(seq: int, bus: Bus, view: RobotView, now: float) -> Report:
+    """The report of this instant from the bus's latest messages (pure but for reading)."""
+    nav = bus.latest(NAV_STATUS)
+    frames = bus.latest(FRAMES)
+    center = bus.latest(CENTER_TOPIC)
+    slam = bus.latest(SLAM_STATUS)
+    grid = bus.latest(MAP_TOPIC)
+    merge = bus.latest(MERGE)
+    plan = bus.latest(PLAN)
+    safety = bus.latest(SAFETY)
+    faults: list[str] = []
+    for name, dev in sorted(view.devices.items()):
+        if not dev.up:
+            faults.append(f"{name} down: {dev.detail}"[:200])
+    if safety is not None and safety.active:
+        faults.append(f"{safety.kind}: {safety.detail}"[:200])
+    if nav is not None and nav.state is NavState.BLOCKED:
+        faults.append(f"blocked: {nav.reason}"[:200])
+    if plan is not None and plan.gave_up:
+        faults.append(f"gave up: {plan.gave_up}"[:200])
+    return Report(
+        seq=seq,
+        nav_state="unknown" if nav is None else nav.state.value,
+        d=None if nav is None else _finite_or_none(nav.d),
+        theta=None if nav is None else _finite_or_none(nav.theta),
+        goal_id=0 if nav is None else nav.goal_id,
+        reason="" if nav is None else nav.reason[:200],
+        center=None if center is None else (center.x, center.y),
+        pose=_lookup(frames, MAP, BASE_LINK),
+        depart=_lookup(frames, CENTER, DEPART),
+        slam_updates=0 if slam is None else slam.updates,
+        slam_dropped=0 if slam is None else slam.dropped,
+        map_version=None if grid is None else grid.version,
+        merge_current=None if merge is None else merge.current,
+        merges_tried=bus.stats[MERGE.name].published if MERGE.name in bus.stats else 0,
+        merge_accepted=None if merge is None else merge.accepted,
+        depart_owner=None if merge is None else merge.depart_owner,
+        mission=None
+        if plan is None
+        else Mission(plan.reached, plan.total, plan.done, plan.gave_up[:200]),
+        peers={
+            name: PeerLink(max(0.0, now - p.received), p.connected)
+            for name, p in sorted(view.peers.items())
+        },
+        faults=tuple(faults[:16]),
+        teleop=view.teleop_since is not None,
+    )
+
+
+def scan_report(seq: int, scan: Scan) -> ScanReport:
+    """A scan for display: millimetres as uint16, 0 where the sample is invalid."""
+    mm = np.clip(np.round(scan.ranges * 1000.0), 1, 65535)
+    ranges = np.where(scan.valid & np.isfinite(scan.ranges), mm, 0).astype("<u2")
+    n = len(scan)
+    return ScanReport(
+        seq,
+        float(scan.angles[0]) if n else 0.0,
+        float(scan.angles[-1]) if n else 0.0,
+        float(scan.range_max),
+        ranges.tobytes(),
+    )
+
+
+def clamp(x: float, limit: float) -> float:
+    return max(-limit, min(limit, x))
+
+
+@dataclass(eq=False)
+class _Station:
+    """One authenticated operator connection."""
+
+    operator: str
+    remote: str
+    writer: asyncio.StreamWriter
+    sess: OperatorInbound
+    maps: bool = False
+    scans: bool = False
+    bytes_out: int = 0
+    sent_map: int | None = None
+
+
+class OperatorPlugin(Plugin):
+    """The robot's end of the operator link; see the module docstring."""
+
+    name = "operator"
+
+    def __init__(self, robot: RobotConfig) -> None:
+        super().__init__(robot)
+        self.cfg = robot.net.operator
+        self.limits = Limits.from_config(robot.net)
+        self.key_paths: dict[str, Path] = {
+            op.name: robot.resolve(op.key_file) for op in robot.net.operators
+        }
+        self.keys: dict[str, bytes] = {}
+        for name, path in self.key_paths.items():
+            try:
+                self.keys[name] = load_key(path)
+            except KeyFileError as exc:
+                # Not provisioned yet: looked for again; present but unusable: a config error.
+                if path.exists():
+                    raise ConfigError([f"net.operators[{name}].key_file: {exc}"]) from None
+        self.port: int | None = None
+        self.listening = asyncio.Event()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        """Connections closed for bad input or refused, by reason."""
+        self.commands: collections.Counter[str] = collections.Counter()
+        self.view = RobotView()
+        self._stations: set[_Station] = set()
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._seq = 0
+        self._next_goal = OPERATOR_GOAL_ID_BASE
+        self._teleop_last = -math.inf
+        self._map_lock = asyncio.Lock()
+        self._map_wanted = asyncio.Event()
+        self._map_src: OccupancyGrid | None = None
+        self._map_wire: CompressedMap | None = None
+        self._refusals = Throttle(REFUSAL_LOG_S)
+        self._missing_logged: set[str] = set()
+
+    def snapshot(self) -> dict[str, Any]:
+        return {
+            "stations": sorted(s.operator for s in self._stations),
+            "rejected": dict(self.rejected),
+            "commands": dict(self.commands),
+        }
+
+    async def run(self, ctx: PluginContext) -> None:
+        if not self.key_paths:
+            ctx.log.info("operator.idle", reason="no operators configured")
+            await asyncio.get_running_loop().create_future()
+            return
+        bus = ctx.bus
+        peers = bus.subscribe(PEER_STATE, "queue", maxsize=64, name="operator.peers")
+        devices = bus.subscribe(DEVICE, "queue", maxsize=64, name="operator.devices")
+        scans = bus.subscribe(SCAN, "latest", name="operator.scan")
+        maps = bus.subscribe(MAP_TOPIC, "latest", name="operator.map")
+        server = await asyncio.start_server(
+            lambda r, w: self._spawn(ctx, r, w),
+            self.cfg.listen_host,
+            self.cfg.listen_port,
+            limit=READ_CHUNK,
+        )
+        self.port = int(server.sockets[0].getsockname()[1])
+        self.listening.set()
+        ctx.log.info(
+            "operator.listening",
+            host=self.cfg.listen_host,
+            port=self.port,
+            operators=sorted(self.key_paths),
+        )
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._watch(peers, devices), name="operator.watch")
+                tg.create_task(self._report_loop(ctx), name="operator.report")
+                tg.create_task(self._scan_loop(ctx, scans), name="operator.scan")
+                tg.create_task(self._map_loop(ctx, maps), name="operator.map")
+                if len(self.keys) < len(self.key_paths):
+                    tg.create_task(self._key_loop(ctx), name="operator.keys")
+        finally:
+            server.close()
+            for task in self._tasks:
+                task.cancel()
+            if self._tasks:
+                await asyncio.wait(self._tasks)
+            for sub in (peers, devices, scans, maps):
+                sub.close()
+            await server.wait_closed()
+
+    async def _key_loop(self, ctx: PluginContext) -> None:
+        """Operators whose key file is not there yet: say so once, look again every few s."""
+        while len(self.keys) < len(self.key_paths):
+            for name, path in self.key_paths.items():
+                if name in self.keys:
+                    continue
+                try:
+                    self.keys[name] = await ctx.in_thread(load_key, path)
+                except KeyFileError as exc:
+                    if name not in self._missing_logged:
+                        self._missing_logged.add(name)
+                        ctx.log.error(
+                            "operator.no_key", operator=name, error=str(exc), retry_s=KEY_RETRY_S
+                        )
+                else:
+                    ctx.log.info("operator.key_loaded", operator=name, path=str(path))
+            await asyncio.sleep(KEY_RETRY_S)
+
+    async def _watch(self, peers: Subscription[PeerState], devices: Subscription[Any]) -> None:
+        async for _, msg in select(peers, devices):
+            if isinstance(msg, PeerState):
+                self.view.peers[msg.name] = msg
+            elif isinstance(msg, DeviceStatus):
+                self.view.devices[msg.device] = msg
+
+    # --- connections -------------------------------------------------------------------
+
+    def _refuse(self, ctx: PluginContext, reason: str, remote: str, detail: str) -> None:
+        self.rejected[reason] += 1
+        held = self._refusals.allow(reason)
+        if held is not None:
+            ctx.log.warning(
+                "operator.rejected", reason=reason, remote=remote, detail=detail, suppressed=held
+            )
+
+    def _spawn(
+        self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        remote = str(writer.get_extra_info("peername"))
+        if len(self._tasks) >= self.cfg.max_clients:
+            self._refuse(ctx, "too_many_connections", remote, "")
+            writer.close()
+            return
+        task = asyncio.get_running_loop().create_task(
+            self._serve(ctx, reader, writer, remote), name=f"operator.conn.{remote}"
+        )
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(lambda _task: writer.close())
+
+    async def _serve(
+        self,
+        ctx: PluginContext,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        remote: str,
+    ) -> None:
+        sess = OperatorInbound(self.keys, self.robot.name, os.urandom(NONCE_BYTES), self.limits)
+        station: _Station | None = None
+        try:
+            writer.write(sess.challenge())
+            async with asyncio.timeout(self.cfg.handshake_timeout_s):
+                await writer.drain()
+                envelopes: list[Any] = []
+                while sess.operator is None:
+                    data = await reader.read(READ_CHUNK)
+                    if not data:
+                        return
+                    envelopes = sess.feed(data)
+            assert sess.operator is not None
+            station = _Station(sess.operator, remote, writer, sess)
+            writer.write(sess.welcome())
+            self._stations.add(station)
+            ctx.log.info("operator.connected", operator=station.operator, remote=remote)
+            for env in envelopes[1:]:
+                self._command(ctx, station, env.body)
+            while True:
+                data = await reader.read(READ_CHUNK)
+                if not data:
+                    return
+                for env in sess.feed(data):
+                    self._command(ctx, station, env.body)
+        except TimeoutError:
+            self._refuse(ctx, "handshake_timeout", remote, "no hello in time")
+        except WireError as exc:
+            self._refuse(ctx, exc.reason, remote, str(exc))
+        except OSError as exc:
+            ctx.log.debug("operator.connection_error", remote=remote, error=repr(exc))
+        finally:
+            writer.close()
+            if station is not None:
+                self._stations.discard(station)
+                ctx.log.info("operator.disconnected", operator=station.operator, remote=remote)
+
+    # --- commands -----------------------------------------------------------------------
+
+    def _command(self, ctx: PluginContext, station: _Station, body: object) -> None:
+        now = time.monotonic()
+        if isinstance(body, TeleopCommand):
+            self.commands["teleop"] += 1
+            self._teleop(ctx, station.operator, body, now)
+            return
+        if isinstance(body, Subscribe):
+            station.maps, station.scans = body.maps, body.scans
+            station.sent_map = None
+            self._map_wanted.set()
+            return
+        assert isinstance(body, CenterCommand | GoalCommand | StopCommand)
+        self.commands[type(body).__name__] += 1
+        try:
+            self._apply(ctx, station.operator, body, now)
+        except CommandRefused as exc:
+            ctx.log.warning("operator.refused", operator=station.operator, error=str(exc))
+            ack = Ack(body.seq, False, str(exc)[:200])
+        else:
+            ack = Ack(body.seq, True)
+        self._write(station, [station.sess.seal(ack)])
+
+    def _apply(
+        self,
+        ctx: PluginContext,
+        operator: str,
+        cmd: CenterCommand | GoalCommand | StopCommand,
+        now: float,
+    ) -> None:
+        bus = ctx.bus
+        if isinstance(cmd, StopCommand):
+            bus.publish(NAV_STOP, NavStop(now, f"operator {operator}"))
+            bus.publish(CMD_VEL, VelocityCommand.stop(now, VelocitySource.TELEOP))
+            self._teleop_last = -math.inf
+            self.view.teleop_since = None
+            ctx.log.info("operator stop", operator=operator)
+        elif isinstance(cmd, CenterCommand):
+            if abs(cmd.x) > MAX_CENTER or abs(cmd.y) > MAX_CENTER:
+                raise CommandRefused(f"centre beyond {MAX_CENTER:.0f} m")
+            bus.publish(CENTER_TOPIC, SceneCenter(now, cmd.x, cmd.y))
+            ctx.log.info("operator centre", operator=operator, x=cmd.x, y=cmd.y)
+        else:
+            max_v = self.robot.devices.base.max_v
+            if not self.robot.nav.guards.robot_radius < cmd.d <= MAX_GOAL_D:
+                raise CommandRefused(
+                    f"'d' must be in ({self.robot.nav.guards.robot_radius:g}, {MAX_GOAL_D:g}] m"
+                )
+            if cmd.speed is not None and not 0.0 < cmd.speed <= max_v:
+                raise CommandRefused(f"'speed' must be in (0, {max_v:g}] m/s")
+            self._next_goal += 1
+            theta = math.atan2(math.sin(cmd.theta), math.cos(cmd.theta))
+            bus.publish(
+                NAV_GOAL, NavGoal(now, cmd.d, theta, cmd.speed, cmd.direction, self._next_goal)
+            )
+            ctx.log.info(
+                "operator goal",
+                operator=operator,
+                d=cmd.d,
+                theta_deg=round(math.degrees(theta), 2),
+                goal_id=self._next_goal,
+            )
+
+    def _teleop(self, ctx: PluginContext, operator: str, cmd: TeleopCommand, now: float) -> None:
+        """The panel's Twist into the mux's TELEOP slot; a new session stops the mission."""
+        timeout = self.robot.nav.safety.teleop_timeout_s
+        if now - self._teleop_last > timeout:
+            ctx.bus.publish(NAV_STOP, NavStop(now, f"teleop by {operator}"))
+            ctx.log.info("operator teleop", operator=operator)
+            self.view.teleop_since = now
+        self._teleop_last = now
+        base = self.robot.devices.base
+        v = clamp(cmd.v, min(self.cfg.teleop_max_v, base.max_v))
+        omega = clamp(cmd.omega, min(self.cfg.teleop_max_omega, base.max_omega))
+        ctx.bus.publish(CMD_VEL, VelocityCommand(now, v, omega, VelocitySource.TELEOP))
+
+    # --- sending ------------------------------------------------------------------------
+
+    def _write(self, station: _Station, frames: list[bytes]) -> None:
+        """Queue frames on a station's connection (``_drain`` bounds how much may wait)."""
+        if not frames or station.writer.is_closing():
+            return
+        payload = b"".join(frames)
+        station.writer.write(payload)
+        station.bytes_out += len(payload)
+
+    async def _drain(self, stations: Mapping[_Station, list[bytes]]) -> None:
+        """Write each station's frames and wait for them to leave; a station that takes
+        longer than ``write_timeout_s`` is dropped (its link redials)."""
+
+        async def one(station: _Station, frames: list[bytes]) -> None:
+            self._write(station, frames)
+            try:
+                async with asyncio.timeout(self.cfg.write_timeout_s):
+                    await station.writer.drain()
+            except (TimeoutError, OSError):
+                station.writer.close()
+
+        if stations:
+            await asyncio.gather(*(one(s, f) for s, f in stations.items()))
+
+    async def _report_loop(self, ctx: PluginContext) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.cfg.status_period_s
+        timeout = self.robot.nav.safety.teleop_timeout_s
+        deadline = loop.time()
+        while True:
+            now = time.monotonic()
+            if self.view.teleop_since is not None and now - self._teleop_last > timeout:
+                ctx.log.info("operator teleop ended", held_s=round(now - self.view.teleop_since, 1))
+                self.view.teleop_since = None
+            if self._stations:
+                self._seq += 1
+                report = robot_report(self._seq, ctx.bus, self.view, now)
+                await self._drain({s: [s.sess.seal(report)] for s in list(self._stations)})
+            deadline = max(deadline + period, loop.time())
+            await asyncio.sleep(deadline - loop.time())
+
+    async def _scan_loop(self, ctx: PluginContext, scans: Subscription[Scan]) -> None:
+        period = self.cfg.scan_period_s
+        seq = 0
+        while True:
+            scan = await scans.get()
+            wanted = [s for s in self._stations if s.scans]
+            if wanted:
+                seq += 1
+                report = scan_report(seq, scan)
+                await self._drain({s: [s.sess.seal(report)] for s in wanted})
+            await asyncio.sleep(period)
+
+    async def _map_loop(self, ctx: PluginContext, maps: Subscription[OccupancyGrid]) -> None:
+        """Each new map version to every station that asked for maps; a station that just
+        subscribed gets the current one at once."""
+        while True:
+            arrived = asyncio.ensure_future(maps.get())
+            wanted = asyncio.ensure_future(self._map_wanted.wait())
+            try:
+                await asyncio.wait({arrived, wanted}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                arrived.cancel()
+                wanted.cancel()
+            self._map_wanted.clear()
+            grid = ctx.bus.latest(MAP_TOPIC)
+            stations = [s for s in self._stations if s.maps]
+            if grid is None or all(s.sent_map == grid.version for s in stations):
+                continue
+            wire_map = await self._compressed(ctx, grid)
+            frames: dict[_Station, list[bytes]] = {}
+            for s in stations:
+                if s.sent_map == grid.version:
+                    continue
+                s.sent_map = grid.version
+                try:
+                    frames[s] = [s.sess.seal(wire_map)]
+                except WireError as exc:
+                    self._refuse(ctx, f"map_not_sent:{exc.reason}", s.remote, str(exc))
+            await self._drain(frames)
+
+    async def _compressed(self, ctx: PluginContext, grid: OccupancyGrid) -> CompressedMap:
+        """The wire form of ``grid``, compressed once (in a thread) for every station."""
+        async with self._map_lock:
+            if self._map_wire is None or self._map_src is not grid:
+                self._map_wire = await ctx.in_thread(compress_map, grid, self.robot.net.zlib_level)
+                self._map_src = grid
+            return self._map_wire
