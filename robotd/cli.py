@@ -23,6 +23,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "slam": ("robotd.slam.offline", "run SLAM on a CARMEN log"),
     "merge": ("robotd.merge.offline", "merge ROS map_server maps about their centres"),
     "ctl": ("robotd.nav.ctl", "talk to a running daemon: status, center, goal, stop"),
+    "station": (
+        "robotd.station.cli",
+        "the operator's station: Foxglove view of the fleet, status, center, goal, stop",
+    ),
     "replay": ("robotd.record.replay", "feed a recorded MCAP run back through SLAM/merging"),
 }
 

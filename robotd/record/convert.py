@@ -114,33 +114,38 @@ def laser_scan(scan: Scan, offset: float, frame: str = BASE_LINK) -> LaserScan:
     )
 
 
-def odometry(odom: Odometry, offset: float) -> FoxOdometry:
+def odometry(odom: Odometry, offset: float, prefix: str = "") -> FoxOdometry:
     return FoxOdometry(
         timestamp=timestamp(odom.stamp, offset),
-        frame_id="odom",
-        body_frame_id=BASE_LINK,
+        frame_id=prefix + "odom",
+        body_frame_id=prefix + BASE_LINK,
         pose=pose(odom.pose),
         linear_velocity=Vector3(x=odom.v, y=0.0, z=0.0),
         angular_velocity=Vector3(x=0.0, y=0.0, z=odom.omega),
     )
 
 
-def pose_in_frame(p: PoseStamped, offset: float) -> PoseInFrame:
-    return PoseInFrame(timestamp=timestamp(p.stamp, offset), frame_id=p.frame, pose=pose(p.pose))
-
-
-def pose_transform(p: PoseStamped, offset: float) -> FrameTransforms:
-    return FrameTransforms(
-        transforms=[transform(p.frame, p.child, p.pose, timestamp(p.stamp, offset))]
+def pose_in_frame(p: PoseStamped, offset: float, prefix: str = "") -> PoseInFrame:
+    """``prefix`` goes in front of frame names (the station shows robots as ``lyon/map``)."""
+    return PoseInFrame(
+        timestamp=timestamp(p.stamp, offset), frame_id=prefix + p.frame, pose=pose(p.pose)
     )
 
 
-def frame_transforms(frames: Frames, offset: float) -> FrameTransforms:
+def pose_transform(p: PoseStamped, offset: float, prefix: str = "") -> FrameTransforms:
+    return FrameTransforms(
+        transforms=[
+            transform(prefix + p.frame, prefix + p.child, p.pose, timestamp(p.stamp, offset))
+        ]
+    )
+
+
+def frame_transforms(frames: Frames, offset: float, prefix: str = "") -> FrameTransforms:
     """Every edge of the robot's frame tree (Fig. 3.10), parent -> child."""
     ts = timestamp(frames.stamp, offset)
     return FrameTransforms(
         transforms=[
-            transform(parent, child, edge, ts)
+            transform(prefix + parent, prefix + child, edge, ts)
             for child, (parent, edge) in frames.tree.edges.items()
         ]
     )

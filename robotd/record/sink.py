@@ -28,7 +28,7 @@ from foxglove import channels as fxc
 
 from robotd import messages
 from robotd.bus import Subscription, Topic
-from robotd.frames import BASE_LINK
+from robotd.frames import BASE_LINK, MAP
 from robotd.record import convert
 from robotd.record.codec import to_jsonable
 
@@ -50,12 +50,15 @@ def _safe(name: str) -> str:
 
 @dataclass(frozen=True, slots=True)
 class BusItem:
-    """One message as the bus delivered it."""
+    """One message as the bus delivered it. ``origin`` names the robot it is about when one
+    writer shows several (the station): its topics become ``/<origin>/scan`` ..., its frames
+    ``<origin>/map`` ...; "" for the robot's own recorder and live view."""
 
     seq: int
     topic: str
     msg: Any
     recv: float
+    origin: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,7 +87,8 @@ class ChannelWriter:
         self.offset = offset
         self.exact = exact
         self._channels: dict[str, Any] = {}
-        self._frames_have_base = False
+        self._based: set[str] = set()
+        """Frame prefixes whose base_link the frame tree places (then it alone does)."""
         self._peer_map_versions: dict[str, int] = {}
         self._last_log_time = 0
         self.written = 0
@@ -127,28 +131,38 @@ class ChannelWriter:
         lt = self._log_time(item.recv + self.offset)
         msg, off = item.msg, self.offset
         name = item.topic
+        ns = f"/{_safe(item.origin)}" if item.origin else ""
+        fp = f"{item.origin}/" if item.origin else ""
         if name == "scan":
-            self._typed(fxc.LaserScanChannel, "/scan").log(
-                convert.laser_scan(msg, off), log_time=lt
+            self._typed(fxc.LaserScanChannel, ns + "/scan").log(
+                convert.laser_scan(msg, off, fp + BASE_LINK), log_time=lt
             )
         elif name == "odom":
-            self._typed(fxc.OdometryChannel, "/odom").log(convert.odometry(msg, off), log_time=lt)
-        elif name == "pose":
-            self._typed(fxc.PoseInFrameChannel, "/pose").log(
-                convert.pose_in_frame(msg, off), log_time=lt
+            self._typed(fxc.OdometryChannel, ns + "/odom").log(
+                convert.odometry(msg, off, fp), log_time=lt
             )
-            if not self._frames_have_base:
+        elif name == "pose":
+            self._typed(fxc.PoseInFrameChannel, ns + "/pose").log(
+                convert.pose_in_frame(msg, off, fp), log_time=lt
+            )
+            if fp not in self._based:
                 self._typed(fxc.FrameTransformsChannel, "/tf").log(
-                    convert.pose_transform(msg, off), log_time=lt
+                    convert.pose_transform(msg, off, fp), log_time=lt
                 )
         elif name == "map":
-            self._typed(fxc.GridChannel, "/map").log(convert.grid(msg, off), log_time=lt)
+            self._typed(fxc.GridChannel, ns + "/map").log(
+                convert.grid(msg, off, fp + MAP), log_time=lt
+            )
         elif name == "frames":
             # Once the tree places base_link, it alone publishes that transform: two
             # parents for one frame would make Foxglove flicker between them.
-            self._frames_have_base = self._frames_have_base or BASE_LINK in msg.tree.edges
+            for child in msg.tree.edges:
+                if child.endswith(BASE_LINK) and child != BASE_LINK:
+                    self._based.add(fp + child[: -len(BASE_LINK)])
+                elif child == BASE_LINK:
+                    self._based.add(fp)
             self._typed(fxc.FrameTransformsChannel, "/tf").log(
-                convert.frame_transforms(msg, off), log_time=lt
+                convert.frame_transforms(msg, off, fp), log_time=lt
             )
         elif name == "peer_state":
             self._write_peer(msg, lt)

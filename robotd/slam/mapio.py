@@ -39,8 +39,12 @@ def to_pgm_pixels(data: Int8Array) -> npt.NDArray[np.uint8]:
     return np.ascontiguousarray(px[::-1])
 
 
-def write_map(grid: GridMap, stem: Path) -> tuple[Path, Path]:
-    """Write ``stem.pgm`` (binary P5) and ``stem.yaml``; returns both paths."""
+def write_map(
+    grid: GridMap, stem: Path, center: tuple[float, float] | None = None
+) -> tuple[Path, Path]:
+    """Write ``stem.pgm`` (binary P5) and ``stem.yaml``; returns both paths. ``center`` (the
+    scene centre, map frame) goes in the YAML as ``center: [x, y]``, which ``robotd merge``
+    reads (§3.3)."""
     pgm, yml = stem.with_suffix(".pgm"), stem.with_suffix(".yaml")
     px = to_pgm_pixels(grid.data)
     h, w = px.shape
@@ -55,6 +59,8 @@ def write_map(grid: GridMap, stem: Path) -> tuple[Path, Path]:
         "occupied_thresh": 0.65,
         "free_thresh": 0.196,
     }
+    if center is not None:
+        meta["center"] = [float(center[0]), float(center[1])]
     yml.write_text(yaml.safe_dump(meta, sort_keys=False))
     return pgm, yml
 
