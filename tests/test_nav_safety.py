@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
+import numpy as np
 import pytest
 
 from robotd.aio import cancel_and_wait
@@ -19,11 +22,13 @@ from robotd.messages import (
     CMD_VEL,
     ODOM,
     SAFETY,
+    SCAN,
     Bumper,
     BumperBits,
     CliffBits,
     Odometry,
     SafetyEvent,
+    Scan,
     VelocityCommand,
     VelocitySource,
     WheelDropBits,
@@ -264,3 +269,59 @@ async def test_shutdown_publishes_a_stop(
     # Cancelled: its last word is a stop.
     last = drain(base)[-1]
     assert (last.v, last.omega) == (0.0, 0.0)
+
+
+def test_teleop_falls_silent_half_a_second_after_its_last_command() -> None:
+    """The deadman of the operator's Teleop panel: the mux keeps a teleop command for
+    ``teleop_timeout_s`` (0.5 s by default), then lets the next source (or a stop) win."""
+    mux = Mux.from_config(SafetyConfig())
+    tele = cmd(0.15, S.TELEOP)
+    mux.offer(tele, 10.0)
+    assert mux.winner(10.0 + 0.49) is tele
+    assert mux.winner(10.0 + 0.51) is None
+
+
+def scan_with_wall(distance: float | None, stamp: float) -> Scan:
+    """A revolution with a wall ``distance`` ahead over ±20° (None: nothing near)."""
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    ranges = np.full(360, 4.0)
+    if distance is not None:
+        ranges[np.abs(angles) < math.radians(20)] = distance
+    return Scan(stamp, angles, ranges, np.ones(360, bool), np.full(360, 40, np.uint8),
+                0.15, 12.0, 0.2)  # fmt: skip
+
+
+async def test_the_obstacle_guards_hold_teleop_but_let_it_turn(
+    safety_robot: Any, make_ctx: Callable[..., PluginContext]
+) -> None:
+    ctx = make_ctx(safety_robot, "safety")
+    base = ctx.bus.subscribe(BASE_CMD, "queue", maxsize=1000)
+    events = ctx.bus.subscribe(SAFETY, "queue")
+    async with running(SafetyPlugin(safety_robot), ctx):
+        ctx.bus.publish(SCAN, scan_with_wall(0.3, time.monotonic()))
+        ctx.bus.publish(CMD_VEL, VelocityCommand(0.0, 0.15, 0.4, S.TELEOP))
+        held = await until(base, lambda c: c.source is S.TELEOP)
+        assert held[-1].v == 0.0
+        assert held[-1].omega == pytest.approx(0.4)
+        event = await events.get()
+        assert (event.kind, event.active) == ("guard", True)
+        assert "lidar" in event.detail
+        ctx.bus.publish(CMD_VEL, VelocityCommand(0.0, -0.1, 0.0, S.TELEOP))  # backing away
+        away = await until(base, lambda c: c.source is S.TELEOP and c.v != 0.0)
+        assert away[-1].v == pytest.approx(-0.1)
+        assert not (await events.get()).active
+        ctx.bus.publish(SCAN, scan_with_wall(None, time.monotonic()))
+        ctx.bus.publish(CMD_VEL, VelocityCommand(0.0, 0.15, 0.0, S.TELEOP))
+        free = await until(base, lambda c: c.source is S.TELEOP and c.v > 0.0)
+        assert free[-1].v == pytest.approx(0.15)
+
+
+async def test_teleop_without_a_recent_scan_does_not_drive_blind(
+    safety_robot: Any, make_ctx: Callable[..., PluginContext]
+) -> None:
+    ctx = make_ctx(safety_robot, "safety")
+    base = ctx.bus.subscribe(BASE_CMD, "queue", maxsize=1000)
+    async with running(SafetyPlugin(safety_robot), ctx):
+        ctx.bus.publish(CMD_VEL, VelocityCommand(0.0, 0.15, 0.0, S.TELEOP))
+        seen = await until(base, lambda c: c.source is S.TELEOP)
+        assert seen[-1].v == 0.0

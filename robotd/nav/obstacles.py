@@ -187,3 +187,32 @@ def lidar_blocked(scan: Scan, direction: float, cfg: GuardsConfig) -> int:
     flank = sector_count(scan, heading, math.radians(cfg.flank_deg), cfg.flank_range)
     n = max(ahead, flank)
     return n if n >= cfg.sector_min_points else 0
+
+
+def motion_blocked(
+    v: float,
+    scan: Scan | None,
+    now: float,
+    inflated: InflatedMap | None,
+    base_in_map: Pose2D | None,
+    cfg: GuardsConfig,
+) -> str:
+    """Why moving along x at speed ``v`` must not go on (§3.2.2), or "" if it may: no scan
+    recent enough to see by, close returns in the lidar's sectors ahead of the motion, or an
+    inflated obstacle of the pretreated map within ``lookahead``. Turning in place (v = 0)
+    is never blocked."""
+    if v == 0.0:
+        return ""
+    direction = 1.0 if v > 0.0 else -1.0
+    if scan is None or now - scan.stamp > cfg.scan_timeout_s:
+        return "lidar: no recent scan"
+    n = lidar_blocked(scan, direction, cfg)
+    if n:
+        return f"lidar: {n} returns within {cfg.sector_range:.2f} m ahead"
+    if (
+        inflated is not None
+        and base_in_map is not None
+        and map_blocked(inflated, base_in_map, direction, cfg.lookahead)
+    ):
+        return "map: obstacle ahead"
+    return ""

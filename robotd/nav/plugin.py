@@ -42,7 +42,7 @@ from robotd.messages import (
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav import controller
 from robotd.nav.controller import ControllerState, Observation, Phase, Target
-from robotd.nav.obstacles import InflatedMap, lidar_blocked, map_blocked, pretreat
+from robotd.nav.obstacles import InflatedMap, motion_blocked, pretreat
 from robotd.plugins import Plugin, PluginContext
 
 MAX_GOAL_D = 50.0
@@ -248,20 +248,10 @@ class NavPlugin(Plugin):
 
     def _guard(self, v: float, scan: Scan | None, now: float) -> str:
         """Why the motion must not go on, or "" (§3.2.2)."""
-        if v == 0.0:
-            return ""
-        direction = 1.0 if v > 0.0 else -1.0
-        g = self.guards
-        if scan is None or now - scan.stamp > g.scan_timeout_s:
-            return "lidar: no recent scan"
-        n = lidar_blocked(scan, direction, g)
-        if n:
-            return f"lidar: {n} returns within {g.sector_range:.2f} m ahead"
-        if self.inflated is not None and self.frames is not None:
+        base_in_map = None
+        if self.frames is not None:
             try:
                 base_in_map = self.frames.tree.lookup(MAP, BASE_LINK)
             except FrameError:
-                return ""
-            if map_blocked(self.inflated, base_in_map, direction, g.lookahead):
-                return "map: obstacle ahead"
-        return ""
+                base_in_map = None
+        return motion_blocked(v, scan, now, self.inflated, base_in_map, self.guards)

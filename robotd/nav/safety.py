@@ -7,7 +7,14 @@ stops and reports on SAFETY. A cliff or a wheel drop stops the base while it las
 
 Otherwise the mux forwards the highest-priority source (safety > teleop > controller) whose
 last command is still fresh, and a stop when every source fell silent. It re-sends its
-output at ``mux_rate_hz`` so the driver's deadman stays fed.
+output at ``mux_rate_hz`` so the driver's deadman stays fed. A teleop command older than
+``teleop_timeout_s`` is stale: the operator's panel went quiet, the base stops (the deadman).
+
+The obstacle guards of §3.2.2 (:func:`robotd.nav.obstacles.motion_blocked`: no recent scan,
+the lidar sectors, the pretreated map) hold teleop's forward or backward motion here, where
+every teleop command passes; turning in place stays allowed. The controller's commands are
+guarded by the nav plugin with the same function, since its verdict there also decides
+detours. A held teleop command is reported once on ``safety`` (kind ``guard``).
 
 :class:`Mux` and :class:`SafetyLatch` are pure; :class:`SafetyPlugin` wires them to the bus.
 """
@@ -18,23 +25,33 @@ import asyncio
 import enum
 import math
 import time
+from typing import Any
 
 from robotd.bus import Bus, Subscription
 from robotd.config import RobotConfig, SafetyConfig
-from robotd.frames import Pose2D
+from robotd.frames import BASE_LINK, MAP, FrameError, Pose2D
+from robotd.log import Throttle
 from robotd.messages import (
     BASE_CMD,
     BUMPER,
     CMD_VEL,
+    FRAMES,
     ODOM,
     SAFETY,
+    SCAN,
     Bumper,
+    OccupancyGrid,
     Odometry,
     SafetyEvent,
     VelocityCommand,
     VelocitySource,
 )
+from robotd.messages import MAP as MAP_TOPIC
+from robotd.nav.obstacles import InflatedMap, motion_blocked, pretreat
 from robotd.plugins import Plugin, PluginContext
+
+GUARD_LOG_S = 60.0
+"""A teleop command held by the guards is logged once per this (with the count)."""
 
 
 class Mux:
@@ -178,22 +195,31 @@ class SafetyPlugin(Plugin):
         self.cfg = robot.nav.safety
         self.mux = Mux.from_config(self.cfg)
         self.latch = SafetyLatch(self.cfg)
+        self.guards = robot.nav.guards
+        self.inflated: InflatedMap | None = None
+        self.guard_reason = ""
+        """Why the guards hold teleop's motion now ("" while they do not)."""
         self._bus: Bus | None = None
         self._odom: Odometry | None = None
+        self._guard_log = Throttle(GUARD_LOG_S)
+        self._log: Any = None
 
     async def run(self, ctx: PluginContext) -> None:
         self._bus = ctx.bus
         bumpers = ctx.bus.subscribe(BUMPER, "queue", maxsize=256, name="safety.bumper")
         commands = ctx.bus.subscribe(CMD_VEL, "queue", maxsize=64, name="safety.cmd_vel")
         odom = ctx.bus.subscribe(ODOM, "latest", name="safety.odom", replay_latest=True)
+        maps = ctx.bus.subscribe(MAP_TOPIC, "latest", name="safety.map", replay_latest=True)
+        self._log = ctx.log
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._bumper_loop(ctx, bumpers), name="safety.bumper")
                 tg.create_task(self._command_loop(commands), name="safety.cmd_vel")
                 tg.create_task(self._odom_loop(odom), name="safety.odom")
+                tg.create_task(self._map_loop(ctx, maps), name="safety.map")
                 tg.create_task(self._tick_loop(), name="safety.tick")
         finally:
-            for sub in (bumpers, commands, odom):
+            for sub in (bumpers, commands, odom, maps):
                 sub.close()
             self._publish(VelocityCommand.stop(time.monotonic()))
 
@@ -217,7 +243,37 @@ class SafetyPlugin(Plugin):
         if winner is None:
             self._publish(VelocityCommand.stop(now, VelocitySource.CONTROLLER))
         else:
-            self._publish(winner)
+            self._publish(self._guarded(winner, now))
+
+    def _guarded(self, cmd: VelocityCommand, now: float) -> VelocityCommand:
+        """A teleop command as the obstacle guards let it go: its translation held while
+        they object (turning stays), reported once per hold."""
+        if cmd.source is not VelocitySource.TELEOP or self._bus is None:
+            return cmd
+        reason = ""
+        if cmd.v != 0.0:
+            base_in_map = None
+            frames = self._bus.latest(FRAMES)
+            if frames is not None:
+                try:
+                    base_in_map = frames.tree.lookup(MAP, BASE_LINK)
+                except FrameError:
+                    base_in_map = None
+            scan = self._bus.latest(SCAN)
+            reason = motion_blocked(cmd.v, scan, now, self.inflated, base_in_map, self.guards)
+        if reason != self.guard_reason:
+            kind = reason.partition(":")[0]
+            if reason:
+                held = self._guard_log.allow(kind)
+                if held is not None and self._log is not None:
+                    self._log.warning("teleop held", reason=reason, suppressed=held)
+                self._report(SafetyEvent(now, "guard", f"teleop held: {reason}"))
+            else:
+                self._report(SafetyEvent(now, "guard", "teleop free", False))
+            self.guard_reason = reason
+        if not reason:
+            return cmd
+        return VelocityCommand(cmd.stamp, 0.0, cmd.omega, cmd.source)
 
     def _report(self, event: SafetyEvent) -> None:
         if self._bus is not None:
@@ -242,7 +298,13 @@ class SafetyPlugin(Plugin):
             now = time.monotonic()
             self.mux.offer(cmd, now)
             if self.latch.state is Hazard.CLEAR and self.mux.winner(now) is cmd:
-                self._publish(cmd)
+                self._publish(self._guarded(cmd, now))
+
+    async def _map_loop(self, ctx: PluginContext, maps: Subscription[OccupancyGrid]) -> None:
+        """Pretreat each new map version for the teleop guard, off the loop (Fig. 3.6)."""
+        async for grid in maps:
+            if self.inflated is None or grid.version != self.inflated.version:
+                self.inflated = await ctx.in_thread(pretreat, grid, self.guards)
 
     async def _odom_loop(self, sub: Subscription[Odometry]) -> None:
         async for msg in sub:
