@@ -88,7 +88,8 @@ def test_merge_stats_count_false_accepts_and_first_correct_merge() -> None:
 @pytest.mark.timeout(600)
 def test_short_mission_end_to_end(tmp_path: Path) -> None:
     """Two robots for half a minute: daemons start on the emulated devices, SLAM, merge and
-    record, and the report scores every robot against the truth. (On a fresh checkout the
+    record, and the report scores every robot against the truth; a station (--station)
+    serves Foxglove and reaches both robots over the operator link. (On a fresh checkout the
     first SLAM update waits for numba to compile, which eats into the 30 s.)"""
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -104,6 +105,7 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
             "30",
             "--out",
             "run",  # relative, as `make demo` passes it
+            "--station",
         ],
         capture_output=True,
         text=True,
@@ -127,3 +129,8 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
     assert report["world"]["late_commands"] == 0
     assert (out / "truth.png").exists()
     assert "SLAM trajectory error" in (out / "report.md").read_text()
+    assert "station: ws://127.0.0.1:" in result.stderr
+    log = (out / "station.log").read_text().splitlines()
+    links = [json.loads(line[line.index("{") :]) for line in log if '"robot link"' in line]
+    up = {e["robot"] for e in links if e["state"] == "up"}
+    assert up == {"lyon", "nevers"}

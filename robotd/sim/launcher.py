@@ -8,6 +8,9 @@ fleet key, and records its topics to MCAP. The launcher plays the operator: once
 says READY (sd_notify, over a socket of ours), it clicks the scene centre through
 ``robotd ctl`` with the world's click error; each robot's planner then drives one circle.
 
+With ``--station`` a ``robotd station`` joins too, with its own operator key that every
+robot's ``net.operators`` names; its ``ws://`` address is printed for Foxglove.
+
 At the end (duration, all circles done, or Ctrl-C) the daemons get SIGTERM, and
 :mod:`robotd.sim.report` scores the recordings against the world's ground truth.
 """
@@ -38,6 +41,8 @@ CIRCLE_STEPS = 8
 READY_TIMEOUT_S = 120.0
 """First start compiles numba kernels; allow for it on a loaded 2-core machine."""
 STOP_TIMEOUT_S = 20.0
+OPERATOR = "operator"
+"""The station's name in the robots' ``net.operators`` (``--station``)."""
 
 
 @dataclass
@@ -125,6 +130,73 @@ def robot_config(
         },
         "log": {"level": "info", "format": "json"},
     }
+
+
+def admit_station(cfg: dict[str, Any], key_file: Path, port: int) -> None:
+    """Let the ``--station`` operator in: its key in ``net.operators``, a loopback port."""
+    cfg["net"]["operators"] = [{"name": OPERATOR, "key_file": str(key_file)}]
+    cfg["net"]["operator"] = {"listen_host": "127.0.0.1", "listen_port": port}
+
+
+def station_config(runs: list[RobotRun], operator_ports: list[int]) -> dict[str, Any]:
+    """``station.yaml`` for ``--station``: every robot's operator port, Foxglove on a free
+    loopback port."""
+    return {
+        "name": OPERATOR,
+        "key_file": "operator.key",
+        "robots": [
+            {"name": r.name, "host": "127.0.0.1", "port": port}
+            for r, port in zip(runs, operator_ports, strict=True)
+        ],
+        "foxglove": {"host": "127.0.0.1", "port": 0},
+        "log": {"level": "info", "format": "json"},
+    }
+
+
+async def start_station(out: Path) -> tuple[asyncio.subprocess.Process, str]:
+    """``robotd station`` on ``out/station.yaml`` and the ``ws://`` address it printed."""
+    log = (out / "station.log").open("wb")
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "robotd",
+            "station",
+            "--config",
+            str(out / "station.yaml"),
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=log,
+            start_new_session=True,
+        )
+    finally:
+        log.close()
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(READY_TIMEOUT_S):
+            line = (await proc.stdout.readline()).decode().strip()
+    except TimeoutError:
+        line = ""
+    if not line.startswith("ws://"):
+        proc.kill()
+        await proc.wait()
+        raise RuntimeError(f"the station did not start; see {out / 'station.log'}")
+    return proc, line
+
+
+async def stop_station(proc: asyncio.subprocess.Process, progress: Progress) -> None:
+    if proc.returncode is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        proc.send_signal(signal.SIGTERM)
+    try:
+        async with asyncio.timeout(STOP_TIMEOUT_S):
+            await proc.wait()
+    except TimeoutError:
+        progress.line(f"the station did not stop within {STOP_TIMEOUT_S:.0f} s: killing it")
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+        await proc.wait()
 
 
 def write_fleet_key(path: Path) -> None:
@@ -217,6 +289,7 @@ class MissionSpec:
     seed: int
     click_sigma_m: float
     record: bool = True
+    station: bool = False
 
 
 def default_duration(circle_radius_m: float, speed: float) -> float:
@@ -264,8 +337,15 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         runs.append(RobotRun(i, name, directory, ports[i], notify))
     import yaml
 
+    operator_ports = free_tcp_ports(spec.robots) if spec.station else []
+    if spec.station:
+        write_fleet_key(spec.out / "operator.key")
+        doc = yaml.safe_dump(station_config(runs, operator_ports), sort_keys=False)
+        (spec.out / "station.yaml").write_text(doc)
     for run in runs:
         cfg = robot_config(run, runs, key_file, spec.record)
+        if spec.station:
+            admit_station(cfg, spec.out / "operator.key", operator_ports[run.index])
         run.config_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
 
     emulators = await start_emulators(world, [r.directory for r in runs])
@@ -275,9 +355,16 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         loop.add_signal_handler(sig, stop_requested.set)
     started = time.monotonic()
     cpu_at_start = own_cpu_s()
+    station: asyncio.subprocess.Process | None = None
     try:
         for run in runs:
             await start_daemon(run)
+        if spec.station:
+            station, station_url = await start_station(spec.out)
+            progress.line(
+                f"station: {station_url} (Foxglove: open connection; a layout: robotd station "
+                f"layout --config {spec.out / 'station.yaml'})"
+            )
         await wait_ready_and_click(runs, world, progress, stop_requested)
         moving_since = time.monotonic()
         await monitor(runs, duration, moving_since, progress, stop_requested)
@@ -285,6 +372,8 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
+        if station is not None:
+            await stop_station(station, progress)
         await stop_daemons(runs, progress)
         elapsed = time.monotonic() - started
         for run in runs:
@@ -470,6 +559,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-record", action="store_true", help="do not record MCAP files")
     parser.add_argument(
+        "--station",
+        action="store_true",
+        help="start a robotd station beside the fleet and print its ws:// address",
+    )
+    parser.add_argument(
         "--suite",
         nargs="?",
         const="smoke",
@@ -519,6 +613,7 @@ def main(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 click_sigma_m=args.center_error,
                 record=not args.no_record,
+                station=args.station,
             )
             reports.append(asyncio.run(run_mission(spec, progress)))
             progress.line(f"report: {spec.out / 'report.md'}")
