@@ -91,6 +91,12 @@ class FoxgloveClient:
         op = {"op": "subscribe", "subscriptions": [{"id": sub, "channelId": ch["id"]}]}
         await self.ws.send(json.dumps(op))
 
+    async def subscribe_all(self) -> None:
+        """Subscribe to every channel advertised so far (as a layout's panels would)."""
+        for topic in list(self.channels):
+            if topic not in self._subs.values():
+                await self.subscribe(topic)
+
     async def advertise(self, topic: str, schema_name: str) -> int:
         chan = self._next_chan
         self._next_chan += 1
