@@ -6,13 +6,14 @@ speaking the Foxglove protocol (tests/foxglove_client.py) subscribed to every ch
 an operator's Foxglove with the layout open would be. Prints:
 
 - click → moving: a centre published on ``/<robot>/clicked_point`` until the world's truth
-  shows the robot moving (pose changed by 1 mm or 0.1°), each click after a stop;
+  shows the robot moving (pose changed by 1 mm or 0.1°), once per robot from rest (the
+  planner starts its circle on the first centre only; ``--robots`` sets the sample count);
 - ``stop --all`` acknowledged: one stop to every robot at once over the station's links
   until the last acknowledgement (in process), and the CLI's wall time (Python start
   included);
 - the station's CPU (% of one core) for N circling robots with that client attached;
-- each robot's CPU with and without a station, measured in alternating windows
-  (on, off, off, on) of one run while the robots circle.
+- each robot's CPU with and without a station, measured in windows (on, off, off, on) of
+  one run while the robots circle; then the stops (the robots stop).
 
 Run: ``flock /work/locks/cpu .venv/bin/python bench/station.py [--robots 3] [--window-s 8]``
 
@@ -122,15 +123,6 @@ class Fleet:
                     return now - sent
                 await asyncio.sleep(0.002)
 
-    async def still(self, i: int) -> None:
-        before = self.world.pose_at(i, time.monotonic())
-        while True:
-            await asyncio.sleep(0.3)
-            now = self.world.pose_at(i, time.monotonic())
-            if now.is_close(before, 1e-4):
-                return
-            before = now
-
 
 async def wait_ready(runs: list[RobotRun]) -> None:
     loop = asyncio.get_running_loop()
@@ -218,15 +210,7 @@ async def bench(args: argparse.Namespace, out: Path) -> None:
             await start_daemon(run)
         await wait_ready(runs)
         await fleet.attach()
-        clicks = []
-        for k in range(args.clicks):
-            i = k % len(runs)
-            clicks.append(await fleet.click(i))
-            await asyncio.sleep(0.5)
-        acks, cli = await stop_all_acks(out, args.stops)
-        await asyncio.gather(*(fleet.still(i) for i in range(len(runs))))
-        for i in range(len(runs)):
-            await fleet.click(i)  # every robot circles during the CPU windows
+        clicks = [await fleet.click(i) for i in range(len(runs))]
         with_station: list[list[float]] = []
         without: list[list[float]] = []
         station_cpu = []
@@ -240,6 +224,7 @@ async def bench(args: argparse.Namespace, out: Path) -> None:
             (with_station if attached else without).append(robots)
             if station is not None:
                 station_cpu.append(station)
+        acks, cli = await stop_all_acks(out, args.stops)
     finally:
         await fleet.detach()
         await stop_daemons(runs, Progress())
@@ -273,9 +258,8 @@ def main() -> None:
     parser.add_argument("--robots", type=int, default=3)
     parser.add_argument("--scene", default="chair_and_box")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--clicks", type=int, default=6)
     parser.add_argument("--stops", type=int, default=10)
-    parser.add_argument("--window-s", type=float, default=8.0)
+    parser.add_argument("--window-s", type=float, default=6.0)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     args.load = os.getloadavg()
