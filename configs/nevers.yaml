@@ -3,7 +3,7 @@
 name: nevers
 state_dir: /var/lib/robotd
 # robotd's default pipeline, and the recorder
-pipeline: [kobuki, rplidar, slam, safety, center, nav, planner, ctl, peers, merge, record]
+pipeline: [kobuki, rplidar, slam, safety, center, nav, planner, ctl, peers, operator, merge, record]
 devices:
   lidar:
     port: /dev/rplidar        # udev rule deploy/99-robotd.rules

@@ -95,6 +95,16 @@ def own_box(robot: RobotConfig, grid: OccupancyGrid | None) -> Box:
     return slam_box(robot.slam) if grid is None else map_box(grid)
 
 
+def goal_reach(
+    robot: RobotConfig, center: tuple[float, float] | None, grid: OccupancyGrid | None
+) -> float | None:
+    """How far from the centre a goal's circle may reach: the robot's own map and its
+    margin (None while there is no centre: then only ``max_goal_d_m`` bounds it)."""
+    if center is None:
+        return None
+    return own_box(robot, grid).grown(robot.limits.center_margin_m).reach(*center)
+
+
 # --- checks --------------------------------------------------------------------------------
 
 

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robotd.cli import SUBCOMMANDS
 from robotd.config import ConfigError, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, PoseStamped
@@ -137,7 +136,8 @@ def test_merge_stats_count_false_accepts_and_first_correct_merge() -> None:
 @pytest.mark.timeout(600)
 def test_short_mission_end_to_end(tmp_path: Path) -> None:
     """Two robots for half a minute: daemons start on the emulated devices, SLAM, merge and
-    record, and the report scores every robot against the truth. (On a fresh checkout the
+    record, and the report scores every robot against the truth; a station (--station)
+    serves Foxglove and reaches both robots over the operator link. (On a fresh checkout the
     first SLAM update waits for numba to compile, which eats into the 30 s.)"""
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -153,6 +153,7 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
             "30",
             "--out",
             "run",  # relative, as `make demo` passes it
+            "--station",
         ],
         capture_output=True,
         text=True,
@@ -176,10 +177,14 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
     assert report["world"]["late_commands"] == 0
     assert (out / "truth.png").exists()
     assert "SLAM trajectory error" in (out / "report.md").read_text()
+    assert "station: ws://127.0.0.1:" in result.stderr
+    log = (out / "station.log").read_text().splitlines()
+    links = [json.loads(line[line.index("{") :]) for line in log if '"robot link"' in line]
+    up = {e["robot"] for e in links if e["state"] == "up"}
+    assert up == {"lyon", "nevers"}
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.skipif("base" not in SUBCOMMANDS, reason="robotd base stop comes with branch drivers")
 def test_killed_and_frozen_daemons_are_stopped_restarted_and_back_on_their_circles(
     tmp_path: Path,
 ) -> None:

@@ -30,7 +30,7 @@ from typing import Any
 
 from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, MAP, FrameError
-from robotd.limits import OutOfBounds, check_center, check_goal, own_box
+from robotd.limits import OutOfBounds, check_center, check_goal, goal_reach, own_box
 from robotd.log import Throttle
 from robotd.messages import (
     CENTER,
@@ -193,10 +193,8 @@ class ControlSocketPlugin(Plugin):
             if isinstance(direction, bool) or not isinstance(direction, int):
                 raise RequestError("'direction' must be -1, 0 or 1")
             center = bus.latest(CENTER)
-            reach = None
-            if center is not None:
-                own = own_box(self.robot, bus.latest(MAP_TOPIC))
-                reach = own.grown(limits.center_margin_m).reach(center.x, center.y)
+            xy = None if center is None else (center.x, center.y)
+            reach = goal_reach(self.robot, xy, bus.latest(MAP_TOPIC))
             try:
                 check_goal(
                     limits, d, math.radians(theta_deg), speed, direction,

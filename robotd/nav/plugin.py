@@ -62,8 +62,7 @@ from robotd.nav.controller import ControllerState, Observation, Phase, Target
 from robotd.nav.obstacles import (
     InflatedMap,
     blocking_points,
-    lidar_blocked,
-    map_blocked,
+    motion_blocked,
     obstacle_side,
     pretreat,
 )
@@ -392,7 +391,7 @@ class NavPlugin(Plugin):
         if cmd.phase is Phase.REACHED:
             self.state = cmd.state
             return out(0.0, 0.0, NavState.REACHED)
-        reason = self._guard(cmd.v)
+        reason = self._guard(cmd.v, now)
         side = 0
         if reason_kind(reason) == "lidar" and motion is not None and self.scan is not None:
             # What the guard saw, if it is all known robots, is traffic: wait, do not detour.
@@ -421,21 +420,13 @@ class NavPlugin(Plugin):
         omega, _ = controller.turn_to_center(self.cfg, obs)
         return out(0.0, omega, NavState.BLOCKED, reason)
 
-    def _guard(self, v: float) -> str:
-        """Why the motion must not go on, or "" (§3.2.2). The scan is fresh (checked first)."""
-        if v == 0.0:
-            return ""
-        direction = 1.0 if v > 0.0 else -1.0
-        g = self.guards
-        if self.scan is not None:
-            n = lidar_blocked(self.scan, direction, g)
-            if n:
-                return f"lidar: {n} returns within {g.sector_range:.2f} m ahead"
-        if self.inflated is not None and self.frames is not None:
+    def _guard(self, v: float, now: float) -> str:
+        """Why the motion must not go on, or "" (§3.2.2): the one guard, which the mux also
+        applies to teleop (robotd/nav/obstacles.motion_blocked)."""
+        base_in_map = None
+        if self.frames is not None:
             try:
                 base_in_map = self.frames.tree.lookup(MAP, BASE_LINK)
             except FrameError:
-                return ""
-            if map_blocked(self.inflated, base_in_map, direction, g.lookahead):
-                return "map: obstacle ahead"
-        return ""
+                base_in_map = None
+        return motion_blocked(v, self.scan, now, self.inflated, base_in_map, self.guards)

@@ -15,6 +15,9 @@ and restart included, and ``--faults FILE.yaml`` injects faults on a schedule
 the scene centre through ``robotd ctl`` with the world's click error, once; a restarted
 daemon carries on from its state directory.
 
+With ``--station`` a ``robotd station`` joins too, with its own operator key that every
+robot's ``net.operators`` names; its ``ws://`` address is printed for Foxglove.
+
 The run lasts until every robot has completed its mission (a timeout, or a robot that gave
 up, is a failure: exit status 1), or for ``--duration`` seconds; then the daemons get
 SIGTERM, and :mod:`robotd.sim.report` scores the recordings against the world's ground truth.
@@ -50,6 +53,9 @@ READY_TIMEOUT_S = 120.0
 """First start compiles numba kernels; allow for it on a loaded 2-core machine."""
 TIMEOUT_FACTOR = 2.0
 """A mission not completed within this many times its nominal duration has failed."""
+STATION_STOP_TIMEOUT_S = 20.0
+OPERATOR = "operator"
+"""The station's name in the robots' ``net.operators`` (``--station``)."""
 
 
 @dataclass
@@ -200,6 +206,73 @@ def robot_config(
     return cfg
 
 
+def admit_station(cfg: dict[str, Any], key_file: Path, port: int) -> None:
+    """Let the ``--station`` operator in: its key in ``net.operators``, a loopback port."""
+    cfg["net"]["operators"] = [{"name": OPERATOR, "key_file": str(key_file)}]
+    cfg["net"]["operator"] = {"listen_host": "127.0.0.1", "listen_port": port}
+
+
+def station_config(runs: list[RobotRun], operator_ports: list[int]) -> dict[str, Any]:
+    """``station.yaml`` for ``--station``: every robot's operator port, Foxglove on a free
+    loopback port."""
+    return {
+        "name": OPERATOR,
+        "key_file": "operator.key",
+        "robots": [
+            {"name": r.name, "host": "127.0.0.1", "port": port}
+            for r, port in zip(runs, operator_ports, strict=True)
+        ],
+        "foxglove": {"host": "127.0.0.1", "port": 0},
+        "log": {"level": "info", "format": "json"},
+    }
+
+
+async def start_station(out: Path) -> tuple[asyncio.subprocess.Process, str]:
+    """``robotd station`` on ``out/station.yaml`` and the ``ws://`` address it printed."""
+    log = (out / "station.log").open("wb")
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "robotd",
+            "station",
+            "--config",
+            str(out / "station.yaml"),
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=log,
+            start_new_session=True,
+        )
+    finally:
+        log.close()
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(READY_TIMEOUT_S):
+            line = (await proc.stdout.readline()).decode().strip()
+    except TimeoutError:
+        line = ""
+    if not line.startswith("ws://"):
+        proc.kill()
+        await proc.wait()
+        raise RuntimeError(f"the station did not start; see {out / 'station.log'}")
+    return proc, line
+
+
+async def stop_station(proc: asyncio.subprocess.Process, progress: Progress) -> None:
+    if proc.returncode is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        proc.send_signal(signal.SIGTERM)
+    try:
+        async with asyncio.timeout(STATION_STOP_TIMEOUT_S):
+            await proc.wait()
+    except TimeoutError:
+        progress.line(f"the station did not stop within {STATION_STOP_TIMEOUT_S:.0f} s: killing it")
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+        await proc.wait()
+
+
 def write_fleet_key(path: Path) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -294,6 +367,7 @@ class MissionSpec:
     seed: int
     click_sigma_m: float
     record: bool = True
+    station: bool = False
     timeout_s: float | None = None
     """Without ``duration_s``: the mission has failed if not completed within this long
     (default: TIMEOUT_FACTOR × its nominal duration)."""
@@ -381,6 +455,11 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         await links.start()
     import yaml
 
+    operator_ports = free_tcp_ports(spec.robots) if spec.station else []
+    if spec.station:
+        write_fleet_key(spec.out / "operator.key")
+        doc = yaml.safe_dump(station_config(runs, operator_ports), sort_keys=False)
+        (spec.out / "station.yaml").write_text(doc)
     for run in runs:
         peers = [
             (p.name, p.port if links is None else links.port(run.name, p.name))
@@ -388,6 +467,8 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
             if p is not run
         ]
         cfg = robot_config(templates[run.name], run, peers, key_file, spec.record)
+        if spec.station:
+            admit_station(cfg, spec.out / "operator.key", operator_ports[run.index])
         parse_config(copy.deepcopy(cfg), str(run.config_path), environ={})
         run.config_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
 
@@ -407,7 +488,14 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     fault_task: asyncio.Task[None] | None = None
     devices: PtyDeviceFaults | None = None
     moving_since = time.monotonic()
+    station: asyncio.subprocess.Process | None = None
     try:
+        if spec.station:
+            station, station_url = await start_station(spec.out)
+            progress.line(
+                f"station: {station_url} (Foxglove: open connection; a layout: robotd station "
+                f"layout --config {spec.out / 'station.yaml'})"
+            )
         await wait_ready_and_click(runs, world, progress, stop_requested)
         moving_since = time.monotonic()
         if faults:
@@ -435,6 +523,8 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         if fault_task is not None:
             fault_task.cancel()
             await asyncio.gather(fault_task, return_exceptions=True)
+        if station is not None:
+            await stop_station(station, progress)
         await stop_units(runs, unit_tasks, progress)
         left = leftover_processes(str(spec.out))
         events.write("*", "leftover_processes", pids=left)
@@ -650,6 +740,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-record", action="store_true", help="do not record MCAP files")
     parser.add_argument(
+        "--station",
+        action="store_true",
+        help="start a robotd station beside the fleet and print its ws:// address",
+    )
+    parser.add_argument(
         "--suite",
         nargs="?",
         const="smoke",
@@ -713,6 +808,7 @@ def main(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 click_sigma_m=args.center_error,
                 record=not args.no_record,
+                station=args.station,
                 timeout_s=args.timeout,
                 template=args.config_template,
                 faults=args.faults,
