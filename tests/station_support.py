@@ -59,6 +59,7 @@ async def operator_robot(
 ) -> AsyncIterator[Robot]:
     key = tmp_path / "op.key"
     key.write_bytes(KEY + b"\n")
+    key.chmod(0o600)  # a key others may read is refused (issue 14)
     cfg = robot_config(
         net={
             "operators": [{"name": "op", "key_file": str(key)}],
@@ -79,6 +80,7 @@ async def operator_robot(
 
 def station_config(tmp_path: Path, port: int, key: bytes = KEY) -> StationConfig:
     (tmp_path / "station.key").write_bytes(key)
+    (tmp_path / "station.key").chmod(0o600)
     return parse_station_config(
         {
             "name": "op",

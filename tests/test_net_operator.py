@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from robotd.aio import cancel_and_wait
-from robotd.config import ConfigError, RobotConfig
+from robotd.config import ConfigError, LimitsConfig, RobotConfig
 from robotd.frames import FrameTree, Pose2D
 from robotd.messages import (
     CENTER,
@@ -62,7 +62,9 @@ from robotd.plugins import PluginContext
 from robotd.station.link import LinkDown
 from tests.station_support import KEY, OTHER, Robot, grid, open_link, operator_robot
 
-LIMITS = Limits(max_frame_bytes=256 * 1024, max_map_cells=300 * 300, max_entries=8)
+LIMITS = Limits(
+    max_frame_bytes=256 * 1024, max_entries=8, bounds=LimitsConfig(max_map_cells=300 * 300)
+)
 R_NONCE = bytes(range(16))
 S_NONCE = bytes(range(16, 32))
 

@@ -240,8 +240,8 @@ def motion_blocked(
     if v == 0.0:
         return ""
     direction = 1.0 if v > 0.0 else -1.0
-    if scan is None or now - scan.stamp > cfg.scan_timeout_s:
-        return "lidar: no recent scan"
+    if scan is None or now - (scan.stamp + scan.scan_time) > cfg.scan_timeout_s:
+        return "lidar: no recent scan"  # the age nav's stale_input uses: since the turn ended
     n = lidar_blocked(scan, direction, cfg)
     if n:
         return f"lidar: {n} returns within {cfg.sector_range:.2f} m ahead"

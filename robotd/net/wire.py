@@ -1085,7 +1085,7 @@ def _goal_of(v: Any, limits: Limits) -> GoalCommand:
     seq, d, theta, speed, direction = _list(v, "goal", 5)
     return GoalCommand(
         _int(seq, "goal.seq"),
-        _float(d, "goal.d", limits.bounds.max_goal_d_m),
+        _float(d, "goal.d", limits.bounds.max_coord_m),  # the robot checks its own reach
         _float(theta, "goal.theta", 1.0e3),
         _opt_float(speed, "goal.speed", MAX_SPEED),
         _int(direction, "goal.direction", -1, 1),
