@@ -338,3 +338,31 @@ def test_shipped_robots_record_under_a_cap(name: str) -> None:
     record = robot.record
     assert record.max_total_mb >= 2 * record.max_file_mb
     assert record.flush_s <= 1.0  # a SIGKILL loses at most about this much
+
+
+def test_a_restarted_daemons_recordings_read_as_one_run(
+    robot_config: Callable[..., RobotConfig], tmp_path: Path
+) -> None:
+    """A daemon restarted by systemd (or the simulator's unit) records a new session whose
+    bus sequence starts again at 1: the reader read the sessions by first sequence number,
+    raised "out of order" and lost everything after the restart (the sim report of a fault
+    run). Sessions are read in the order they started, each in its own sequence."""
+    robot = robot_config(record={"directory": str(tmp_path / "rec")})
+    rng = np.random.default_rng(0)
+    files = []
+    starts = [dt.datetime(2026, 12, 16, 21, 35, s, tzinfo=dt.UTC) for s in (24, 59)]
+    for session, start in enumerate(starts):
+        recorder = Recorder(robot, 0.0, start, structlog.get_logger())
+        recorder.open()
+        try:
+            for i in range(4):
+                stamp = 10.0 * session + i
+                recorder.handle(BusItem(i + 1, "scan", scan(4 * session + i, rng), stamp))
+        finally:
+            recorder.close()
+        files += recorder.files
+    stream = read_messages(list(reversed(files)))
+    back = list(stream)
+    assert [r.seq for r in back] == [1, 2, 3, 4, 1, 2, 3, 4]
+    assert [r.msg.stamp for r in back] == sorted(r.msg.stamp for r in back)
+    assert stream.damage() == []

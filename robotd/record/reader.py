@@ -240,6 +240,14 @@ def _iter_file(path: Path, topics: Collection[str] | None, status: FileRead) -> 
         yield Recorded(seq, name, recv, msg)
 
 
+def session_of(path: Path) -> str:
+    """The daemon run a file belongs to: its name without the rotation index. The recorder
+    names files ``<robot>-<start, UTC>[.n]-<index>.mcap``, so sessions sort as they started
+    and each has its own bus sequence (a restart starts again at 1)."""
+    head, sep, index = path.stem.rpartition("-")
+    return head if sep and index.isdigit() else path.stem
+
+
 def _first_seq(path: Path) -> int:
     for rec in _iter_file(path, None, FileRead(path, _size(path))):
         return rec.seq
@@ -265,9 +273,11 @@ class MessageStream(Iterator[Recorded]):
         return next(self._messages)
 
     def _generate(self) -> Iterator[Recorded]:
-        ordered = sorted(self.paths, key=_first_seq)
-        last = 0
+        ordered = sorted(self.paths, key=lambda p: (session_of(p), _first_seq(p)))
+        session, last = None, 0
         for path in ordered:
+            if session_of(path) != session:  # a restarted daemon counts from 1 again
+                session, last = session_of(path), 0
             status = FileRead(path, _size(path))
             self.files.append(status)
             for rec in _iter_file(path, self.topics, status):
