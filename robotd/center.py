@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,6 +51,15 @@ from robotd.messages import (
 )
 from robotd.plugins import Plugin, PluginContext
 from robotd.state import StateError, StateStore
+
+
+def depart_owner(robot: str, merged: Iterable[str]) -> str:
+    """Whose depart point is the common one (§3.2.4): the first name, in sorted order, of
+    ``robot`` and the robots merged with it. One rule on the merged set alone, so every
+    robot using the same merge (shared merges, robotd/merge/worker.py) names the same
+    owner, whatever order it heard of them in."""
+    return min([robot, *merged])
+
 
 ADOPT_TOL = math.radians(2.0)
 """A merge that moves the owner's rotation by more than this moves the adopted depart."""

@@ -656,10 +656,45 @@ def merge(maps: list[GridMap], params: MergeParams) -> MergeOutcome:
     t0 = time.perf_counter()
     merger = Merger(maps, params)
     best, _ = merger.run()
+    return outcome(merger, best, maps, t0)
+
+
+def verify_merge(
+    maps: list[GridMap], rotations: dict[str, float], params: MergeParams
+) -> MergeOutcome:
+    """Verification only of a merge found elsewhere (a peer's, §3.3.1 eq. 3.12): the
+    rotations (map frame, into map 0's frame, keyed by map name) scored on our own maps by
+    the checks of :meth:`Merger.check`, with no alignment search and no polish; a
+    symmetric variant better supported than it (:meth:`Merger.resolve_flips`) refuses it.
+    Every map but map 0 must have a rotation (KeyError otherwise)."""
+    t0 = time.perf_counter()
+    merger = Merger(maps, params)
     yaw0 = maps[0].yaw
-    rotations = {
-        m.name: wrap(th + yaw0 - m.yaw) for m, th in zip(maps[1:], best.thetas[1:], strict=True)
-    }
+    thetas = (0.0, *(wrap(rotations[m.name] - yaw0 + m.yaw) for m in maps[1:]))
+    h = Hypothesis(thetas, "shared")
+    if params.symmetry_vote:
+        h = merger.resolve_flips(h)
+    else:
+        merger.score(h)
+    merger.check(h)
+    if h.accepted and h.thetas != thetas:
+        h.accepted, h.reason = False, f"{merger.ambiguity}: a turned variant is better supported"
+    return outcome(merger, h, maps, t0, {m.name: rotations[m.name] for m in maps[1:]})
+
+
+def outcome(
+    merger: Merger,
+    best: Hypothesis,
+    maps: list[GridMap],
+    t0: float,
+    rotations: dict[str, float] | None = None,
+) -> MergeOutcome:
+    """The MergeOutcome of ``best`` (its map-frame rotations unless given) and its scores."""
+    yaw0 = maps[0].yaw
+    if rotations is None:
+        rotations = {
+            m.name: wrap(th + yaw0 - m.yaw) for m, th in zip(maps[1:], best.thetas[1:], strict=True)
+        }
     scores: dict[str, float] = {f"nu{i}{j}": round(v.nu, 4) for (i, j), v in best.pairs.items()}
     scores.update({f"n{i}{j}": float(v.n) for (i, j), v in best.pairs.items()})
     scores["flip_margin"] = float(best.flip_margin)

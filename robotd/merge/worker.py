@@ -13,22 +13,34 @@ A refused input leaves the merge without that map (its pairs), counted by robot 
 reason on ``merge_rejected``; the other maps go on merging.
 The merge in use is kept in the state store (``merge``): a restarted daemon uses it again
 at once.
+
+Shared merges (issue 18): every robot's merge in use travels to its peers with its result.
+A peer's merge that names us is brought into our frame (:func:`in_our_frame`) and, when it
+would tell us something (our first merge, more robots, or a refinement by a robot whose name
+sorts before ours), verified on our own maps (:func:`robotd.merge.verify.verify_merge`,
+verification only, a few times cheaper than a search) and adopted at once if it passes.
+A robot whose merge in use already covers every map it holds, and agrees with that of a
+connected peer whose name sorts before its own, follows it: it verifies instead of
+searching. So one robot per merged group searches (the first by name that nobody before it
+covers), the others follow its merge, and all of them use the same rotations.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
 
+from robotd.center import depart_owner
 from robotd.config import LimitsConfig, MergeConfig, RobotConfig
 from robotd.frames import Pose2D, wrap_angle
 from robotd.limits import OutOfBounds, check_center, check_map, map_box
 from robotd.log import Throttle
 from robotd.merge.grid import GridMap
-from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from
+from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from, verify_merge
 from robotd.messages import (
     CENTER,
     MAP,
@@ -99,6 +111,69 @@ def compute_merge(own: MapInput, peers: list[MapInput], params: MergeParams) -> 
     peer into our frame."""
     maps = [GridMap.from_occupancy(grid, center, name) for name, grid, center in [own, *peers]]
     return merge(maps, params)
+
+
+def verify_shared(
+    own: MapInput, peers: list[MapInput], rotations: dict[str, float], params: MergeParams
+) -> MergeOutcome:
+    """Verification of a shared merge (runs in the process pool): ``rotations`` bring the
+    peers of ``peers`` into our frame."""
+    maps = [GridMap.from_occupancy(grid, center, name) for name, grid, center in [own, *peers]]
+    return verify_merge(maps, rotations, params)
+
+
+def in_our_frame(me: str, peer: str, theirs: dict[str, float]) -> dict[str, float] | None:
+    """A peer's merge in use (its rotations of the others into its frame) as rotations into
+    ours, or None if it does not name us: with ``p_peer = R(θ_me) p_me`` and
+    ``p_peer = R(θ_k) p_k``, ``p_me = R(θ_k - θ_me) p_k`` and the peer's own is ``-θ_me``."""
+    ours = theirs.get(me)
+    if ours is None:
+        return None
+    out = {k: wrap_angle(v - ours) for k, v in theirs.items() if k != me}
+    out[peer] = wrap_angle(-ours)
+    return out
+
+
+@dataclass(frozen=True)
+class Shared:
+    """A peer's merge in use in our frame, cut to the robots whose maps we hold."""
+
+    peer: str
+    rotations: dict[str, float]
+
+
+def news(me: str, current: dict[str, float] | None, shared: Shared) -> bool:
+    """Whether adopting ``shared`` would tell us something: our first merge, more robots
+    in agreement with ours, or a refinement of ours by a robot whose name sorts before our
+    own (the one the fleet follows). A contradicting merge is never news: changing a merge
+    in use takes our own confirmed search (:class:`MergeTracker`)."""
+    if current is None:
+        return True
+    if not agree(current, shared.rotations):
+        return False
+    if not shared.rotations.keys() <= current.keys():
+        return True
+    return (
+        shared.peer < me
+        and shared.rotations.keys() == current.keys()
+        and any(abs(wrap_angle(shared.rotations[k] - v)) > 1e-9 for k, v in current.items())
+    )
+
+
+def leader(
+    me: str, current: dict[str, float] | None, usable: set[str], shared: list[Shared]
+) -> Shared | None:
+    """The shared merge we follow instead of searching: that of the first robot by name,
+    before us, whose merge covers every map we hold and agrees with ours (or any, before we
+    have one); None: we search."""
+    for s in sorted(shared, key=lambda s: s.peer):
+        if s.peer >= me:
+            break
+        if s.rotations.keys() == usable and (
+            current is None or (current.keys() <= usable and agree(current, s.rotations))
+        ):
+            return s
+    return None
 
 
 def change_of(old: dict[str, float] | None, new: dict[str, float] | None) -> str | None:
@@ -178,6 +253,12 @@ class MergeTracker:
             self.pending, self.pending_wins = None, 0
         return self.current
 
+    def adopt(self, rotations: dict[str, float]) -> dict[str, float]:
+        """Take a verified shared merge (:func:`news`: it agrees with the merge in use)."""
+        self.current = {**(self.current or {}), **rotations}
+        self.pending, self.pending_wins = None, 0
+        return self.current
+
 
 class MergePlugin(Plugin):
     name = "merge"
@@ -202,6 +283,12 @@ class MergePlugin(Plugin):
         """The latest input seen from each peer, used or refused."""
         self._usable: dict[str, MapInput] = {}
         """The peers' inputs that passed :func:`intake`, windowed."""
+        self._shared: dict[str, dict[str, float]] = {}
+        """The merge in use of each connected peer, as it sent it (its frame)."""
+        self.searched = 0
+        """Cycles that searched; the others verified a shared merge (or had nothing to do)."""
+        self.verified = 0
+        """Cycles that verified a shared merge."""
         self.rejected: dict[str, collections.Counter[str]] = {}
         """Inputs refused at the intake, by robot (ours too) and reason."""
         self._refusing: dict[str, str] = {}
@@ -238,6 +325,7 @@ class MergePlugin(Plugin):
         # replay: a peer heard before this plugin subscribed is not lost
         with ctx.bus.subscribe(PEER_STATE, mode="queue", maxsize=256, replay_latest=True) as sub:
             async for st in sub:
+                self._take_shared(st)
                 old = self._peers.get(st.name)
                 if st.map is None or st.center is None:
                     continue
@@ -254,6 +342,28 @@ class MergePlugin(Plugin):
                 self._accept(ctx, st.name)
                 self._usable[st.name] = (st.name, window, st.center)
                 self._changed()
+
+    def _take_shared(self, st: PeerState) -> None:
+        """Keep a connected peer's merge in use; a new one starts a cycle (it may be news)."""
+        theirs = None if not st.connected or st.merge is None else st.merge.current
+        if theirs is None:
+            self._shared.pop(st.name, None)
+        elif theirs != self._shared.get(st.name):
+            self._shared[st.name] = dict(theirs)
+            self._changed()
+
+    def shared(self) -> list[Shared]:
+        """The connected peers' merges in use that name us, in our frame, cut to the robots
+        whose maps we hold (there is nothing to verify the others on)."""
+        out = []
+        for peer, theirs in sorted(self._shared.items()):
+            ours = in_our_frame(self.robot.name, peer, theirs)
+            if ours is None:
+                continue
+            cut = {k: v for k, v in ours.items() if k in self._usable}
+            if cut:
+                out.append(Shared(peer, cut))
+        return out
 
     def _refuse(self, ctx: PluginContext, name: str, exc: OutOfBounds) -> None:
         """Count a refused input; say so when a robot's inputs start being refused, or for
@@ -284,13 +394,19 @@ class MergePlugin(Plugin):
         self._accept(ctx, self.robot.name)
         return (self.robot.name, own, self._center), [v for _, v in sorted(self._usable.items())]
 
-    def result(self, out: MergeOutcome) -> MergeResult:
-        """The message for one cycle; the lead of the common depart point is the first
-        robot by name among those merged (§3.2.4)."""
-        margin = out.scores.get("flip_margin", 0.0)
-        order = int(out.scores.get("symmetry_order", 2))
-        current = self.tracker.update(out.accepted, out.rotations, margin, order)
-        owner = min([self.robot.name, *current]) if current is not None else None
+    def result(self, out: MergeOutcome, shared: Shared | None = None) -> MergeResult:
+        """The message for one cycle (a search, or the verification of ``shared``, adopted if
+        it passed); the lead of the common depart point follows from the merged set by
+        :func:`robotd.center.depart_owner`."""
+        if shared is None:
+            margin = out.scores.get("flip_margin", 0.0)
+            order = int(out.scores.get("symmetry_order", 2))
+            current = self.tracker.update(out.accepted, out.rotations, margin, order)
+        elif out.accepted:
+            current = self.tracker.adopt(shared.rotations)
+        else:
+            current = self.tracker.current
+        owner = depart_owner(self.robot.name, current) if current is not None else None
         return MergeResult(
             stamp=time.monotonic(),
             accepted=out.accepted,
@@ -322,7 +438,7 @@ class MergePlugin(Plugin):
         self.tracker.current = {k: float(v) for k, v in current.items()}
         self._saved = dict(self.tracker.current)
         ctx.log.info("merge restored", peers=sorted(current))
-        owner = min([self.robot.name, *current])
+        owner = depart_owner(self.robot.name, current)
         ctx.bus.publish(
             MERGE,
             MergeResult(
@@ -351,19 +467,57 @@ class MergePlugin(Plugin):
             got = self.inputs(ctx)
             if got is None:
                 continue
-            own, peers = got
             self.cycles.append(self._revision)
-            try:
-                out = await ctx.in_process(compute_merge, own, peers, self.params)
-            except ValueError as exc:  # an unusable map: a rejection, the merge in use stays
-                if (held := self._warnings.allow("unusable")) is not None:
-                    ctx.log.warning("merge impossible", error=str(exc), suppressed=held)
-                out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
-            res = self.result(out)
-            self.log_cycle(ctx, out, res)
+            res = await self._verify_shared(ctx, *got)
+            if res is None:
+                self.searched += 1
+                res = await self._search(ctx, *got)
             self.history.append((self.cycles[-1], res))
             ctx.bus.publish(MERGE, res)
             self._save(ctx, res.current)
+
+    async def _verify_shared(
+        self, ctx: PluginContext, own: MapInput, peers: list[MapInput]
+    ) -> MergeResult | None:
+        """Verify the shared merge worth it: the leader's (:func:`leader`), or one that is
+        :func:`news`. None when the cycle must search: nothing to follow, the shared merge
+        failed, or it was news from a robot we do not follow (we adopted it; the next cycle
+        searches on from it)."""
+        if self.cfg.profile == "report":
+            return None
+        shared = self.shared()
+        cur = self.tracker.current
+        lead = leader(self.robot.name, cur, set(self._usable), shared)
+        fresh = [s for s in shared if news(self.robot.name, cur, s)]
+        pick = lead or (max(fresh, key=lambda s: len(s.rotations)) if fresh else None)
+        if pick is None:
+            return None
+        maps = [p for p in peers if p[0] in pick.rotations]
+        self.verified += 1
+        try:
+            out = await ctx.in_process(verify_shared, own, maps, pick.rotations, self.params)
+        except ValueError as exc:
+            out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
+        out = dataclasses.replace(out, order=f"shared:{pick.peer}")
+        if not out.accepted and lead is None:
+            ctx.log.debug("shared merge refused", peer=pick.peer, reason=out.reason)
+            return None
+        res = self.result(out, pick)
+        self.log_cycle(ctx, out, res)
+        return res if out.accepted else None
+
+    async def _search(
+        self, ctx: PluginContext, own: MapInput, peers: list[MapInput]
+    ) -> MergeResult:
+        try:
+            out = await ctx.in_process(compute_merge, own, peers, self.params)
+        except ValueError as exc:  # an unusable map: a rejection, the merge in use stays
+            if (held := self._warnings.allow("unusable")) is not None:
+                ctx.log.warning("merge impossible", error=str(exc), suppressed=held)
+            out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
+        res = self.result(out)
+        self.log_cycle(ctx, out, res)
+        return res
 
     def log_cycle(self, ctx: PluginContext, out: MergeOutcome, res: MergeResult) -> None:
         """Every cycle at debug; one info line per change of the merge in use, and one per
