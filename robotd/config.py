@@ -262,7 +262,11 @@ class NetConfig(Section):
     """Name of the systemd credential holding the fleet key (``LoadCredential=NAME:PATH``);
     when ``$CREDENTIALS_DIRECTORY`` holds it, it is used instead of ``key_file``."""
     period_s: float = Field(2.0, gt=0.0)
-    """How often state (and the map, if it changed) goes to each peer."""
+    """How often the map goes to each peer at most (only when it changed)."""
+    pose_period_s: float = Field(0.2, gt=0.0)
+    """How often our state (centre, pose, depart point) goes to each peer, with our merge
+    result when there is a new one: the controller's pace, so that peers' positions in the
+    common frame are current (issue 18; the report used tf for this)."""
     max_frame_bytes: int = Field(4 * 1024 * 1024, gt=1024)
     """Largest frame accepted or sent; checked on the length prefix, before buffering."""
     max_entries: int = Field(64, gt=0)

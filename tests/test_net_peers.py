@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import logging
 import math
 import os
@@ -308,6 +309,35 @@ async def test_states_flow_between_three_robots(fleet: Fleet) -> None:
     updated = await nevers.state_of("lyon", lambda s: s.map is not None and s.map.version == 2)
     assert updated.map is not None
     assert fleet.robots["lyon"].plugin.links["nevers"].connects_out == 1
+
+
+async def test_poses_go_at_the_controllers_pace_and_maps_only_when_changed(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> None:
+    """A map that changes at every state goes out once per ``period_s``; the pose at every
+    ``pose_period_s`` (issue 18: peers' positions in the common frame are current)."""
+    f = Fleet(robot_config, make_ctx, ports, key_file, period_s=1.0, pose_period_s=0.05)
+    lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
+    try:
+        await nevers.state_of("lyon", lambda s: s.map is not None)
+        heard: list[PeerState] = []
+        for k in range(2, 42):  # lyon moves and its map changes before every state heard
+            lyon.publish(0, version=k)
+            pose = Pose2D(1.0 + 0.01 * k, 1.0, 0.0)
+            tree = lyon.bus.latest(FRAMES).tree.with_edge("map", "base_link", pose)  # type: ignore[union-attr]
+            lyon.bus.publish(FRAMES, Frames(time.monotonic(), tree))
+            heard.append(await nevers.state_of("lyon"))
+        versions = [s.map.version for s in heard if s.map is not None]
+        poses = [s.pose for s in heard]
+        assert len(set(versions)) <= len(heard) // 4, versions  # maps: at most every period_s
+        assert len({(p.x, p.y) for p in poses if p is not None}) >= len(heard) // 2  # fresh poses
+        runs = [len(list(g)) for _, g in itertools.groupby(versions)]
+        assert max(runs) >= 4, runs  # several fresh poses within one map's period
+    finally:
+        await f.stop()
 
 
 async def test_killed_peer_is_kept_then_reconnected(fleet: Fleet) -> None:

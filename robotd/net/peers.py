@@ -8,9 +8,10 @@ this?" is answered once per connection by the authenticated hello (:mod:`robotd.
 not by which port it arrived on (the report used one receiving port per peer instead).
 
 * Outbound (one task per peer): connect, read the peer's challenge, answer with our hello,
-  then every ``net.period_s`` send MAP (only when its version changed since it was last
-  sent on this connection; a new connection starts with the map), MERGE (when a new result
-  was published) and STATE (centre in our map frame, pose and depart in our centre frame).
+  then every ``net.pose_period_s`` send STATE (centre in our map frame, pose and depart in
+  our centre frame), MERGE when a new result was published, and MAP when its version
+  changed since it was last sent on this connection, at most every ``net.period_s`` (a new
+  connection starts with the map): poses at the controller's pace, maps only when changed.
   Writes have a timeout; at most one cycle is ever pending, so nothing queues up behind a
   peer that stopped reading. Failures redial with jittered exponential backoff.
 * Inbound (one task per connection): challenge, hello, then frames. Until its hello a
@@ -596,16 +597,18 @@ class PeersPlugin(Plugin):
         loop = asyncio.get_running_loop()
         sent_version: int | None = None
         sent_merge: MergeResult | None = None
-        next_at = loop.time()
+        tick = min(self.net.pose_period_s, self.net.period_s)
+        next_at = map_due = loop.time()
         seq = 0
         while True:
             seq += 1
             frames: list[bytes] = []
             grid = bus.latest(MAP)
-            if grid is not None and grid.version != sent_version:
+            if grid is not None and grid.version != sent_version and loop.time() >= map_due:
                 wire_map = await self._compressed(ctx, grid)
                 if self._seal(ctx, sess, wire_map, frames):
                     sent_version = grid.version
+                    map_due = loop.time() + self.net.period_s
             merge = bus.latest(MERGE)
             if merge is not None and merge is not sent_merge:
                 self._seal(ctx, sess, merge, frames)
@@ -613,7 +616,7 @@ class PeersPlugin(Plugin):
             state = local_state(seq, bus.latest(CENTER), bus.latest(FRAMES), sent_version)
             self._seal(ctx, sess, state, frames)
             await self._write(writer, frames, link)
-            next_at += self.net.period_s
+            next_at += tick
             now = loop.time()
             next_at = max(next_at, now)
             await asyncio.sleep(next_at - now)
