@@ -57,6 +57,23 @@ POLISH_PASSES = 8
 """Polish passes (each ±fine_span) before a hypothesis counts as unconverged."""
 PRECISION_SPAN = math.radians(3.0)
 """How far from a two-map merge's angle its sharpness looks (:meth:`Merger.sharpness`)."""
+EXHAUSTIVE_VARIANTS = 4096
+""":meth:`Merger.resolve_flips` weighs every symmetric variant of a hypothesis up to this
+many (order^(n-1)); beyond, it climbs to the best one map at a time."""
+PAIR_SCORES = 12
+"""A result lists each verified pair's ν and n up to this many pairs; beyond, their minima
+(the wire carries at most ``net.max_entries`` scores)."""
+
+
+def verified_pairs(n: int) -> list[tuple[int, int]]:
+    """The pairs of n maps a hypothesis is searched and verified on: all three for three
+    maps (eq. 3.10); beyond, a star about map 0 and a chain through the others, 2n - 3
+    pairs instead of n(n-1)/2 (issue 18). Every map is in two pairs at least, and each
+    chain link closes a triangle with the star (0, k, k+1): turning one map by a wrong
+    angle spoils two pairs, as around the cycle of eq. 3.10."""
+    if n <= 3:
+        return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    return [(0, k) for k in range(1, n)] + [(k, k + 1) for k in range(1, n - 1)]
 
 
 def wrap(angle: float) -> float:
@@ -274,6 +291,13 @@ class Merger:
         """The scene's rotational symmetry: every hypothesis has order - 1 symmetric rivals
         θ + 2πk/order for each map (none without the symmetry vote)."""
         self.rivals = [TWO_PI * k / self.order for k in range(self.order)]
+        self.pairs = verified_pairs(len(maps))
+        self.neighbours = [
+            sorted({j for p in self.pairs if k in p for j in p} - {k}) for k in range(len(maps))
+        ]
+        """The maps each map is verified (and polished) against."""
+        self.searched = 0
+        """Alignments searched this cycle (the cost that :func:`verified_pairs` bounds)."""
         self._fits: dict[tuple[int, int, int], tuple[int, int, tuple[float, float]]] = {}
         self._margins: dict[tuple[int, int, int], tuple[IntArray, IntArray]] = {}
         shifts = shift_grid(params.translation, params.translation_step)
@@ -284,6 +308,7 @@ class Merger:
     def align(self, a: Prepared, b: Prepared) -> Candidate:
         """Best rotation of B into A on A's ROI, by the configured method."""
         p = self.p
+        self.searched += 1
         if p.method == "hough":
             # candidates are ranked on the whole maps; a superposition only exists on its ROI
             whole = a in self.prep and b in self.prep
@@ -303,13 +328,15 @@ class Merger:
         return Prepared.of_canvas(canvas, self.p.roi_size, occ)
 
     def hypotheses(self) -> list[Hypothesis]:
-        """The three orders of eq. 3.10 for three maps; trees of pairwise alignments for any N."""
+        """The three orders of eq. 3.10 for three maps; for more, trees of the pairwise
+        alignments of :func:`verified_pairs`: the star (n - 1 pairs searched) and, when
+        some map fits the star badly, the chain too (2n - 3), not every pair."""
         n = len(self.maps)
         pair = {(0, k): self.align(self.prep[0], self.prep[k]) for k in range(1, n)}
-        out: list[Hypothesis] = []
         if n == 2:
             c = pair[(0, 1)]
             return [Hypothesis((0.0, c.theta), "0<-1")]
+        out: list[Hypothesis] = []
         if n == 3:
             for j, k in ((1, 2), (2, 1)):  # (0 <- j) <- k
                 s = self.superposed(0, j, pair[(0, j)])
@@ -321,24 +348,53 @@ class Merger:
             s12 = self.superposed(1, 2, c12)
             c0 = self.align(self.prep[0], s12)
             out.append(Hypothesis((0.0, c0.theta, c0.theta + c12.theta), "0<-(1<-2)"))
-            rel = {(1, 2): c12}
-        else:
-            rel = {
-                (j, k): self.align(self.prep[j], self.prep[k])
-                for j in range(1, n)
-                for k in range(j + 1, n)
-            }
-        out.append(Hypothesis((0.0, *(pair[(0, k)].theta for k in range(1, n))), "star"))
-        for j in range(1, n):
-            th = [0.0] * n
-            th[j] = pair[(0, j)].theta
-            for k in range(1, n):
-                if k != j:
-                    c = rel[(j, k)] if j < k else rel[(k, j)]
-                    d = c.theta if j < k else -c.theta
-                    th[k] = th[j] + d
-            out.append(Hypothesis(tuple(th), f"via{j}"))
+            spokes = (0.0, pair[(0, 1)].theta, pair[(0, 2)].theta)
+            out.append(Hypothesis(spokes, "star"))
+            for j, k in ((1, 2), (2, 1)):
+                th = list(spokes)
+                th[k] = spokes[j] + (c12.theta if j == 1 else -c12.theta)
+                out.append(Hypothesis(tuple(th), f"via{j}"))
+            return out
+        star = [0.0, *(pair[(0, k)].theta for k in range(1, n))]
+        out.append(Hypothesis(tuple(star), "star"))
+        weak = {k for k in range(1, n) if not self.fits_well(0, k, star[k])}
+        if not weak:
+            return out  # the chain is verified on the star's angles (score), not searched
+        link = [self.align(self.prep[k], self.prep[k + 1]).theta for k in range(1, n - 1)]
+        chain = [0.0, star[1]]
+        for d in link:
+            chain.append(chain[-1] + d)
+        out.append(Hypothesis(tuple(chain), "chain"))
+        if len(weak) < n - 1:
+            out.append(Hypothesis(tuple(self.repaired(star, link, weak)), "star+chain"))
         return out
+
+    def fits_well(self, i: int, j: int, delta: float) -> bool:
+        """Whether map j at delta from map i passes eq. 3.12's thresholds (fit only)."""
+        g, d, _ = self.fit(i, j, delta)
+        return omega_of(g, d) >= self.p.nu_min and g + d >= self.p.n_min
+
+    @staticmethod
+    def repaired(star: list[float], link: list[float], weak: set[int]) -> list[float]:
+        """The star with each weakly fitting map placed through its chain neighbours
+        instead (``link[k-1]`` is map k+1's angle from map k), outward from the good ones."""
+        th = list(star)
+        placed = set(range(len(star))) - weak
+        while weak:
+            done = set()
+            for k in sorted(weak):
+                if k - 1 in placed and k - 1 >= 1:
+                    th[k] = th[k - 1] + link[k - 2]
+                elif k + 1 in placed and k + 1 < len(star):
+                    th[k] = th[k + 1] - link[k - 1]
+                else:
+                    continue
+                done.add(k)
+            if not done:
+                break
+            placed |= done
+            weak -= done
+        return th
 
     # -- verification ---------------------------------------------------------------------
     def fit(
@@ -401,11 +457,8 @@ class Merger:
     def score(self, h: Hypothesis) -> None:
         """Every pair verified on the whole maps (eq. 3.12), with its evidence against its
         symmetric rivals unless the symmetry vote is off."""
-        n = len(h.thetas)
         pair = self.pair if self.p.symmetry_vote else self.fit_only
-        h.pairs = {
-            (i, j): pair(i, j, h.thetas[j] - h.thetas[i]) for i in range(n) for j in range(i + 1, n)
-        }
+        h.pairs = {(i, j): pair(i, j, h.thetas[j] - h.thetas[i]) for i, j in self.pairs}
 
     def fit_only(self, i: int, j: int, delta: float) -> Pair:
         g, d, t = self.fit(i, j, delta)
@@ -425,22 +478,28 @@ class Merger:
         """
         n, order = len(h.thetas), self.order
         self.score(h)
-        states = np.array(list(itertools.product(range(order), repeat=n - 1)), np.int64)
-        full = np.hstack([np.zeros((len(states), 1), np.int64), states.reshape(len(states), -1)])
-        support = np.zeros(len(full), np.int64)
         relative = []
         for i, j in h.pairs:
             margin, _ = self.margins(i, j, h.thetas[j] - h.thetas[i])
-            rel = (full[:, j] - full[:, i]) % order
-            relative.append((margin, rel))
-            support += margin[rel, 0]
-        best = int(np.argmax(support))  # the first maximum: h itself on a tie
+            relative.append((i, j, margin))
+        if order ** (n - 1) <= EXHAUSTIVE_VARIANTS:
+            states = np.array(list(itertools.product(range(order), repeat=n - 1)), np.int64)
+            zero = np.zeros((len(states), 1), np.int64)
+            full = np.hstack([zero, states.reshape(len(states), -1)])
+            support = np.zeros(len(full), np.int64)
+            for i, j, margin in relative:
+                support += margin[(full[:, j] - full[:, i]) % order, 0]
+            best = int(np.argmax(support))  # the first maximum: h itself on a tie
+        else:
+            full = self.turns_of(self.climb(n, relative))
+            best = 0
         against = np.zeros(len(full), np.int64)
-        for margin, rel in relative:
+        for i, j, margin in relative:
+            rel = (full[:, j] - full[:, i]) % order
             against += margin[rel[best], rel]
         against[best] = np.iinfo(np.int64).max
         worst = int(np.min(against)) if len(full) > 1 else 0
-        if best:
+        if full[best].any():
             thetas = tuple(
                 th + self.rivals[int(k)] for th, k in zip(h.thetas, full[best], strict=True)
             )
@@ -448,6 +507,46 @@ class Merger:
             self.score(h)
         h.flip_margin = worst
         return h
+
+    def climb(self, n: int, relative: list[tuple[int, int, IntArray]]) -> IntArray:
+        """The symmetric variant (a state per map, map 0's 0) reached from the hypothesis
+        itself by turning one map at a time to its best-supported state, until none moves:
+        :meth:`resolve_flips` beyond EXHAUSTIVE_VARIANTS, linear in the pairs per sweep."""
+        order = self.order
+        state = np.zeros(n, np.int64)
+        for _ in range(n):
+            moved = False
+            for k in range(1, n):
+                support = np.zeros(order, np.int64)
+                for i, j, margin in relative:
+                    if k == i:
+                        support += margin[(state[j] - np.arange(order)) % order, 0]
+                    elif k == j:
+                        support += margin[(np.arange(order) - state[i]) % order, 0]
+                s = int(np.argmax(support))
+                if support[s] > support[state[k]]:
+                    state[k], moved = s, True
+            if not moved:
+                break
+        return state
+
+    def turns_of(self, state: IntArray) -> IntArray:
+        """``state`` first, then every variant that turns one more map (map 0 too: all the
+        others turned back), and the hypothesis itself: the rivals its margin is over."""
+        order, n = self.order, len(state)
+        rows = [state]
+        for k in range(n):
+            for s in range(1, order):
+                v = state.copy()
+                v[k] = (v[k] + s) % order
+                rows.append((v - v[0]) % order)
+        rows.append(np.zeros(n, np.int64))
+        out, seen = [], set()
+        for r in rows:  # a variant once: a copy of ``state`` would be a rival with no margin
+            if (key := tuple(r.tolist())) not in seen:
+                seen.add(key)
+                out.append(r)
+        return np.array(out, np.int64)
 
     def polish(self, h: Hypothesis) -> Hypothesis:
         """Fine search of each map's angle (±fine_span) on the whole maps against all the
@@ -486,9 +585,7 @@ class Merger:
         for k in range(1, n):
             agr_sum = np.zeros(len(offsets))
             n_sum = np.zeros(len(offsets))
-            for j in range(n):
-                if j == k:
-                    continue
+            for j in self.neighbours[k]:
                 a, b = min(j, k), max(j, k)
                 delta = thetas[b] - thetas[a]
                 t = self.fit(a, b, delta)[2]
@@ -695,10 +792,19 @@ def outcome(
         rotations = {
             m.name: wrap(th + yaw0 - m.yaw) for m, th in zip(maps[1:], best.thetas[1:], strict=True)
         }
-    scores: dict[str, float] = {f"nu{i}{j}": round(v.nu, 4) for (i, j), v in best.pairs.items()}
-    scores.update({f"n{i}{j}": float(v.n) for (i, j), v in best.pairs.items()})
+    if len(best.pairs) <= PAIR_SCORES:
+        scores = {f"nu{i}{j}": round(v.nu, 4) for (i, j), v in best.pairs.items()}
+        scores.update({f"n{i}{j}": float(v.n) for (i, j), v in best.pairs.items()})
+    else:
+        scores = {
+            "nu_min": round(min(v.nu for v in best.pairs.values()), 4),
+            "n_min": float(min(v.n for v in best.pairs.values())),
+            "pairs": float(len(best.pairs)),
+        }
     scores["flip_margin"] = float(best.flip_margin)
     scores["symmetry_order"] = float(merger.order)
+    scores["searched"] = float(merger.searched)
+    scores["verified"] = float(len(best.pairs))
     scores["flip_votes"] = float(sum(v.votes for v in best.pairs.values()))
     return MergeOutcome(
         best.accepted, rotations, scores, best.order, best.reason,
