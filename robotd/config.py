@@ -347,6 +347,10 @@ class MergeConfig(Section):
     peer, or a rotation contradicting it."""
     flip_switch: int = Field(12, ge=0)
     """Symmetry-breaking votes a change turning a merged peer by 180° must win by."""
+    share: bool = True
+    """Use the peers' merges (issue 18): verify a peer's merge in use on our maps and adopt
+    it, and follow the first robot by name whose merge covers ours instead of searching.
+    False: every robot searches alone (what bench/fleet.py compares against)."""
 
 
 class RecordConfig(Section):

@@ -122,9 +122,10 @@ async def run_lyon(
     make_ctx: Callable[..., PluginContext],
     maps: dict[str, GridMap],
     auckland_current: dict[str, float],
+    **sections: Any,
 ) -> tuple[MergePlugin, MergeResult]:
     """lyon's worker hearing auckland (with its merge in use) and nevers; its first result."""
-    robot = robot_config()
+    robot = robot_config(**sections)
     ctx = make_ctx(robot, "merge")
     plugin = MergePlugin(robot)
     results = ctx.bus.subscribe(MERGE, mode="queue")
@@ -171,6 +172,19 @@ async def test_a_wrong_shared_merge_is_refused_and_we_search(
     assert res.order != "shared:auckland"
     assert res.current is None  # our own search needs its confirmations
     assert plugin.tracker.current is None
+
+
+async def test_without_sharing_every_robot_searches_alone(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    maps: dict[str, GridMap],
+    auckland_merge: dict[str, float],
+) -> None:
+    plugin, res = await run_lyon(
+        robot_config, make_ctx, maps, auckland_merge, merge={"share": False}
+    )
+    assert (plugin.searched, plugin.verified) == (1, 0)
+    assert res.order != "shared:auckland"
 
 
 def free_port() -> int:

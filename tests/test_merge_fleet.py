@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 
 from robotd.merge.grid import GridMap
-from robotd.merge.synthetic import robot_map, room
+from robotd.merge.synthetic import fleet_maps
 from robotd.merge.verify import (
     EXHAUSTIVE_VARIANTS,
     MergeParams,
@@ -18,15 +17,6 @@ from robotd.merge.verify import (
     verified_pairs,
     verify_merge,
 )
-
-
-def fleet_maps(n: int, seed: int) -> tuple[list[GridMap], list[float]]:
-    """n robots spread around the report's room, each map frame turned at random."""
-    rng = np.random.default_rng(seed)
-    frames = [float(rng.uniform(-180.0, 180.0)) for _ in range(n)]
-    w = room(True)
-    maps = [robot_map(w, 360.0 * k / n, 30.0, 2.0, frames[k], f"r{k:02d}") for k in range(n)]
-    return maps, frames
 
 
 def error_deg(rotations: dict[str, float], frames: list[float]) -> float:

@@ -299,3 +299,14 @@ def robot_map(
     centre = (1.3 + center_error[0], 0.9 + center_error[1])
     origin = (1.3 - half * RES, 0.9 - half * RES)
     return GridMap(in_frame(seen, frame_deg), RES, origin, centre, 0.0, name).cropped()
+
+
+def fleet_maps(n: int, seed: int, arc_deg: float = 30.0) -> tuple[list[GridMap], list[float]]:
+    """n robots spread evenly on a 2 m circle in the report's room, each over ±arc_deg, each
+    map frame turned at random (named r00, r01 ...); and those frame angles (degrees): the
+    rotation of map k into map 0 is frame_k - frame_0."""
+    rng = np.random.default_rng(seed)
+    frames = [float(rng.uniform(-180.0, 180.0)) for _ in range(n)]
+    w = room(True)
+    maps = [robot_map(w, 360.0 * k / n, arc_deg, 2.0, frames[k], f"r{k:02d}") for k in range(n)]
+    return maps, frames

@@ -483,7 +483,7 @@ class MergePlugin(Plugin):
         :func:`news`. None when the cycle must search: nothing to follow, the shared merge
         failed, or it was news from a robot we do not follow (we adopted it; the next cycle
         searches on from it)."""
-        if self.cfg.profile == "report":
+        if self.cfg.profile == "report" or not self.cfg.share:
             return None
         shared = self.shared()
         cur = self.tracker.current
