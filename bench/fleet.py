@@ -1,0 +1,359 @@
+"""Fleet benchmark (issue 18): N robots on this machine, each a real daemon in its own
+process with the peers, merge and centre plugins over loopback TCP, and a feeder standing
+in for SLAM and the drivers (its map of the report's room, a new version every second; its
+pose on its circle at 5 Hz). Maps: :func:`robotd.merge.synthetic.fleet_maps`.
+
+Run: ``flock /work/locks/cpu .venv/bin/python bench/fleet.py [--sizes 3 8 16]
+[--duration 40] [--compare 8] [--out /tmp/fleet-bench]``
+
+For each N it prints, per robot (medians over the robots, and the worst): CPU (% of one
+core, daemon plus its merge process, over the measured window), bytes/s sent and received,
+TCP connections; the merge: median search cycle and verification (ms, as computed in the
+merge process), cycles that searched and that verified; the time from the start to the
+first robot with a merge in use covering everyone, and from there to fleet-wide agreement
+(every robot using the same merge: each one's rotations, brought into r00's frame, within
+2° of r00's), also in r00's cycles. ``--compare N`` runs that size again with
+``merge.share: false`` (every robot searches alone) for the CPU saved.
+
+Every robot is a separate process: on 2 cores, 16 or 32 robots starve each other, and the
+figures then show this machine's limit, not the software's (see docs/fleet.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import resource
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from robotd.config import RobotConfig, parse_config
+from robotd.frames import Pose2D, wrap_angle
+from robotd.merge.grid import FREE, OCC, GridMap
+from robotd.merge.worker import AGREE_TOL, in_our_frame
+from robotd.messages import CENTER, MAP, MERGE, POSE, OccupancyGrid, PoseStamped, SceneCenter
+from robotd.plugins import Plugin, PluginContext
+
+ROOT = Path(__file__).resolve().parents[1]
+MAP_PERIOD_S = 1.0
+"""How often a feeder publishes a new version of its map (SLAM's pace)."""
+POSE_PERIOD_S = 0.2
+BOOT_S = 4.0
+"""Seconds per robot given to the daemons to start before the feeders begin."""
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def grid_of(m: GridMap, version: int) -> OccupancyGrid:
+    data = np.full(m.codes.shape, -1, np.int8)
+    data[m.codes == FREE] = 0
+    data[m.codes == OCC] = 100
+    return OccupancyGrid(0.0, m.resolution, Pose2D(m.origin[0], m.origin[1], 0.0), data, version)
+
+
+def free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [int(s.getsockname()[1]) for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def proc_cpu_s(pid: int) -> float:
+    """utime + stime of a process, seconds (from /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+# --- one robot (a member process) ------------------------------------------------------------
+
+
+def feeder(m: GridMap, start_at: float, records: list[dict[str, Any]]) -> type[Plugin]:
+    class Feed(Plugin):
+        """SLAM's and the drivers' stand-in: centre, pose at 5 Hz, map every second; and
+        the merge results, recorded."""
+
+        name = "feed"
+
+        async def run(self, ctx: PluginContext) -> None:
+            from robotd.merge.verify import params_from, warm_up
+
+            await ctx.in_process(warm_up, params_from(self.robot.merge))  # pool up, numba in
+            await asyncio.sleep(max(0.0, start_at - time.time()))
+            ctx.bus.publish(CENTER, SceneCenter(time.monotonic(), *m.center))
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._record(ctx))
+                version, next_map = 0, time.monotonic()
+                angle = 0.0
+                while True:
+                    now = time.monotonic()
+                    if now >= next_map:
+                        version += 1
+                        ctx.bus.publish(MAP, grid_of(m, version))
+                        next_map = now + MAP_PERIOD_S
+                    angle += 0.05
+                    x, y = m.center[0] + 2.0 * math.cos(angle), m.center[1] + 2.0 * math.sin(angle)
+                    pose = Pose2D(x, y, angle + math.pi / 2)
+                    ctx.bus.publish(POSE, PoseStamped(time.monotonic(), pose))
+                    await asyncio.sleep(POSE_PERIOD_S)
+
+        async def _record(self, ctx: PluginContext) -> None:
+            with ctx.bus.subscribe(MERGE, "queue", 256, name="feed") as sub:
+                async for res in sub:
+                    records.append(
+                        {
+                            "t": time.time(),
+                            "accepted": res.accepted,
+                            "order": res.order,
+                            "ms": res.compute_ms,
+                            "current": res.current,
+                        }
+                    )
+
+    return Feed
+
+
+async def run_member(
+    robot: RobotConfig, m: GridMap, start_at: float, end_at: float
+) -> dict[str, Any]:
+    from robotd.center import CenterPlugin
+    from robotd.daemon import Daemon
+    from robotd.merge.worker import MergePlugin
+    from robotd.net.peers import PeersPlugin
+
+    records: list[dict[str, Any]] = []
+    classes = {
+        "feed": feeder(m, start_at, records),
+        "peers": PeersPlugin,
+        "merge": MergePlugin,
+        "center": CenterPlugin,
+    }
+    daemon = Daemon(robot, classes)
+    plugins = {s.name: s.plugin for s in daemon.supervised}
+    task = asyncio.create_task(daemon.run())
+    await asyncio.sleep(max(0.0, start_at - time.time()))
+
+    def cpu() -> float:
+        own = resource.getrusage(resource.RUSAGE_SELF)
+        pool = daemon._processes
+        children = [] if pool is None else list(getattr(pool, "_processes", {}) or {})
+        return own.ru_utime + own.ru_stime + sum(proc_cpu_s(pid) for pid in children)
+
+    def traffic() -> tuple[int, int]:
+        links = plugins["peers"].links  # type: ignore[attr-defined]
+        return sum(s.bytes_in for s in links.values()), sum(s.bytes_out for s in links.values())
+
+    cpu0, (in0, out0), t0 = cpu(), traffic(), time.time()
+    await asyncio.sleep(max(0.0, end_at - time.time()))
+    cpu1, (in1, out1), t1 = cpu(), traffic(), time.time()
+    merge = plugins["merge"]
+    links = plugins["peers"].links  # type: ignore[attr-defined]
+    connections = sum(
+        (s.connects_out > 0) + (s.accepts_in > 0) for s in links.values()
+    )  # established links, both directions
+    daemon.request_stop("bench over")
+    await task
+    return {
+        "name": robot.name,
+        "cpu_s": cpu1 - cpu0,
+        "window_s": t1 - t0,
+        "bytes_in": in1 - in0,
+        "bytes_out": out1 - out0,
+        "connections": connections,
+        "searched": merge.searched,  # type: ignore[attr-defined]
+        "verified": merge.verified,  # type: ignore[attr-defined]
+        "records": records,
+    }
+
+
+def member_main(args: argparse.Namespace) -> int:
+    from robotd.log import configure_logging
+
+    with open(args.log, "w") as log:
+        configure_logging("info", "console", stream=log)
+        robot = parse_config(json.loads(Path(args.config).read_text()), args.config, environ={})
+        data = np.load(args.map)
+        m = GridMap(data["codes"], float(data["res"]), tuple(data["origin"]), tuple(data["center"]))
+        m = GridMap(m.codes, m.resolution, m.origin, m.center, 0.0, robot.name)
+        report = asyncio.run(run_member(robot, m, args.start_at, args.end_at))
+    Path(args.report).write_text(json.dumps(report))
+    return 0
+
+
+# --- the fleet --------------------------------------------------------------------------------
+
+
+def agreement(reports: list[dict[str, Any]]) -> tuple[float | None, float | None]:
+    """(first time some robot's merge in use covers everyone, first time after it every
+    robot uses the same merge as r00 within AGREE_TOL), wall clock; None: never."""
+    names = sorted(r["name"] for r in reports)
+    ref = names[0]
+    events = sorted((rec["t"], r["name"], rec["current"]) for r in reports for rec in r["records"])
+    latest: dict[str, dict[str, float] | None] = dict.fromkeys(names)
+    first_full = None
+    for t, name, current in events:
+        latest[name] = current
+        full = [n for n, c in latest.items() if c is not None and len(c) == len(names) - 1]
+        if full and first_full is None:
+            first_full = t
+        base = latest[ref]
+        if len(full) < len(names) or base is None:
+            continue
+        if all(same_merge(n, latest[n], ref, base) for n in names if n != ref):
+            return first_full, t
+    return first_full, None
+
+
+def same_merge(
+    name: str, theirs: dict[str, float] | None, ref: str, base: dict[str, float]
+) -> bool:
+    """Whether robot ``name``'s merge is r00's (``base``) brought into its frame."""
+    want = in_our_frame(name, ref, base)
+    return (
+        theirs is not None
+        and want is not None
+        and theirs.keys() == want.keys()
+        and all(abs(wrap_angle(theirs[k] - v)) <= AGREE_TOL for k, v in want.items())
+    )
+
+
+def run_fleet(n: int, duration: float, out: Path, share: bool) -> dict[str, Any]:
+    from robotd.merge.synthetic import fleet_maps
+
+    out.mkdir(parents=True, exist_ok=True)
+    maps, _ = fleet_maps(n, seed=n)
+    names = [m.name for m in maps]
+    ports = free_ports(n)
+    key = out / "fleet.key"
+    key.write_bytes(os.urandom(32))
+    key.chmod(0o600)
+    start_at = time.time() + BOOT_S + 0.5 * n
+    end_at = start_at + duration
+    procs = []
+    for k, m in enumerate(maps):
+        name = names[k]
+        addresses = zip(names, ports, strict=True)
+        peers = [{"name": o, "host": "127.0.0.1", "port": p} for o, p in addresses if o != name]
+        config = {
+            "name": name,
+            "state_dir": str(out / name),
+            "pipeline": [],
+            "net": {
+                "listen_host": "127.0.0.1",
+                "listen_port": ports[k],
+                "peers": peers,
+                "key_file": str(key),
+            },
+            "merge": {"share": share},
+        }
+        (out / f"{name}.json").write_text(json.dumps(config))
+        np.savez(
+            out / f"{name}.npz", codes=m.codes, res=m.resolution, origin=m.origin, center=m.center
+        )
+        files = {x: str(out / f"{name}.{x}") for x in ("json", "npz", "report.json", "log")}
+        argv = [sys.executable, __file__, "member", "--config", files["json"]]
+        argv += ["--map", files["npz"], "--report", files["report.json"], "--log", files["log"]]
+        argv += ["--start-at", str(start_at), "--end-at", str(end_at)]
+        procs.append(subprocess.Popen(argv))
+    codes = [p.wait() for p in procs]
+    if any(codes):
+        raise SystemExit(f"members failed: {codes} (logs in {out})")
+    reports = [json.loads((out / f"{name}.report.json").read_text()) for name in names]
+    return summarize(n, reports, start_at, share)
+
+
+def summarize(
+    n: int, reports: list[dict[str, Any]], start_at: float, share: bool
+) -> dict[str, Any]:
+    cpu = [100.0 * r["cpu_s"] / r["window_s"] for r in reports]
+    sent = [r["bytes_out"] / r["window_s"] for r in reports]
+    got = [r["bytes_in"] / r["window_s"] for r in reports]
+    search_ms = [
+        x["ms"] for r in reports for x in r["records"] if not x["order"].startswith("shared")
+    ]
+    verify_ms = [x["ms"] for r in reports for x in r["records"] if x["order"].startswith("shared")]
+    first_full, agreed = agreement(reports)
+    ref = min(reports, key=lambda r: r["name"])
+    times = [x["t"] for x in ref["records"]]
+    cycle = statistics.median(np.diff(times)) if len(times) > 2 else float("nan")
+    return {
+        "n": n,
+        "share": share,
+        "cpu_pct": (statistics.median(cpu), max(cpu)),
+        "sent_Bps": (statistics.median(sent), max(sent)),
+        "received_Bps": (statistics.median(got), max(got)),
+        "connections": statistics.median(r["connections"] for r in reports),
+        "search_ms": statistics.median(search_ms) if search_ms else float("nan"),
+        "verify_ms": statistics.median(verify_ms) if verify_ms else float("nan"),
+        "searched": sum(r["searched"] for r in reports),
+        "verified": sum(r["verified"] for r in reports),
+        "first_full_s": None if first_full is None else first_full - start_at,
+        "agreed_after_s": None if agreed is None or first_full is None else agreed - first_full,
+        "r00_cycle_s": cycle,
+    }
+
+
+def show(s: dict[str, Any]) -> str:
+    def f(x: float | None, spec: str = ".1f") -> str:
+        return "never" if x is None else format(x, spec)
+
+    agreed = s["agreed_after_s"]
+    cycles = None if agreed is None else agreed / s["r00_cycle_s"]
+    return (
+        f"N={s['n']:>2} share={'on ' if s['share'] else 'off'} "
+        f"cpu/robot {s['cpu_pct'][0]:5.1f}% (max {s['cpu_pct'][1]:5.1f}) "
+        f"sent {s['sent_Bps'][0] / 1000:6.1f} kB/s (max {s['sent_Bps'][1] / 1000:6.1f}) "
+        f"recv {s['received_Bps'][0] / 1000:6.1f} kB/s conns {s['connections']:.0f} | "
+        f"search {s['search_ms']:6.1f} ms verify {s['verify_ms']:5.1f} ms "
+        f"cycles searched {s['searched']} verified {s['verified']} | "
+        f"full merge at {f(s['first_full_s'])} s, all agree {f(agreed)} s later "
+        f"({f(cycles)} r00 cycles of {s['r00_cycle_s']:.2f} s)"
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="cmd")
+    member = sub.add_parser("member")
+    for opt in ("--config", "--map", "--report", "--log"):
+        member.add_argument(opt, required=True)
+    member.add_argument("--start-at", type=float, required=True)
+    member.add_argument("--end-at", type=float, required=True)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[3, 8, 16])
+    parser.add_argument("--duration", type=float, default=40.0)
+    parser.add_argument("--compare", type=int, nargs="*", default=[8])
+    parser.add_argument("--out", type=Path, default=Path("/tmp/fleet-bench"))
+    args = parser.parse_args()
+    if args.cmd == "member":
+        return member_main(args)
+    print(f"load before: {os.getloadavg()}", flush=True)
+    results = []
+    for n in args.sizes:
+        for share in (True, False) if n in args.compare else (True,):
+            s = run_fleet(
+                n, args.duration, args.out / f"n{n}-{'share' if share else 'alone'}", share
+            )
+            results.append(s)
+            print(show(s), f"load {os.getloadavg()[0]:.2f}", flush=True)
+    (args.out / "summary.json").write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
