@@ -27,6 +27,7 @@ import json
 import math
 import os
 import resource
+import shutil
 import socket
 import statistics
 import subprocess
@@ -50,8 +51,8 @@ ROOT = Path(__file__).resolve().parents[1]
 MAP_PERIOD_S = 1.0
 """How often a feeder publishes a new version of its map (SLAM's pace)."""
 POSE_PERIOD_S = 0.2
-BOOT_S = 4.0
-"""Seconds per robot given to the daemons to start before the feeders begin."""
+BOOT_LIMIT_S = 600.0
+"""How long the members have to come up (the measured window starts once all are)."""
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -84,7 +85,7 @@ def proc_cpu_s(pid: int) -> float:
 # --- one robot (a member process) ------------------------------------------------------------
 
 
-def feeder(m: GridMap, start_at: float, records: list[dict[str, Any]]) -> type[Plugin]:
+def feeder(m: GridMap, ready: Path, go: Path, records: list[dict[str, Any]]) -> type[Plugin]:
     class Feed(Plugin):
         """SLAM's and the drivers' stand-in: centre, pose at 5 Hz, map every second; and
         the merge results, recorded."""
@@ -95,6 +96,8 @@ def feeder(m: GridMap, start_at: float, records: list[dict[str, Any]]) -> type[P
             from robotd.merge.verify import params_from, warm_up
 
             await ctx.in_process(warm_up, params_from(self.robot.merge))  # pool up, numba in
+            await asyncio.to_thread(ready.touch)
+            start_at, _ = await wait_for_go(go)
             await asyncio.sleep(max(0.0, start_at - time.time()))
             ctx.bus.publish(CENTER, SceneCenter(time.monotonic(), *m.center))
             async with asyncio.TaskGroup() as tg:
@@ -129,9 +132,19 @@ def feeder(m: GridMap, start_at: float, records: list[dict[str, Any]]) -> type[P
     return Feed
 
 
-async def run_member(
-    robot: RobotConfig, m: GridMap, start_at: float, end_at: float
-) -> dict[str, Any]:
+def window_of(go: Path) -> tuple[float, float]:
+    """The measured window (wall clock), once the parent has written it: every robot up."""
+    while not go.exists():
+        time.sleep(0.1)
+    start_at, end_at = json.loads(go.read_text())
+    return float(start_at), float(end_at)
+
+
+async def wait_for_go(go: Path) -> tuple[float, float]:
+    return await asyncio.to_thread(window_of, go)
+
+
+async def run_member(robot: RobotConfig, m: GridMap, ready: Path, go: Path) -> dict[str, Any]:
     from robotd.center import CenterPlugin
     from robotd.daemon import Daemon
     from robotd.merge.worker import MergePlugin
@@ -139,7 +152,7 @@ async def run_member(
 
     records: list[dict[str, Any]] = []
     classes = {
-        "feed": feeder(m, start_at, records),
+        "feed": feeder(m, ready, go, records),
         "peers": PeersPlugin,
         "merge": MergePlugin,
         "center": CenterPlugin,
@@ -147,6 +160,7 @@ async def run_member(
     daemon = Daemon(robot, classes)
     plugins = {s.name: s.plugin for s in daemon.supervised}
     task = asyncio.create_task(daemon.run())
+    start_at, end_at = await wait_for_go(go)
     await asyncio.sleep(max(0.0, start_at - time.time()))
 
     def cpu() -> float:
@@ -191,7 +205,7 @@ def member_main(args: argparse.Namespace) -> int:
         data = np.load(args.map)
         m = GridMap(data["codes"], float(data["res"]), tuple(data["origin"]), tuple(data["center"]))
         m = GridMap(m.codes, m.resolution, m.origin, m.center, 0.0, robot.name)
-        report = asyncio.run(run_member(robot, m, args.start_at, args.end_at))
+        report = asyncio.run(run_member(robot, m, Path(args.ready), Path(args.go)))
     Path(args.report).write_text(json.dumps(report))
     return 0
 
@@ -236,15 +250,16 @@ def same_merge(
 def run_fleet(n: int, duration: float, out: Path, share: bool) -> dict[str, Any]:
     from robotd.merge.synthetic import fleet_maps
 
-    out.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(out, ignore_errors=True)  # fresh state dirs: no merge restored
+    out.mkdir(parents=True)
     maps, _ = fleet_maps(n, seed=n)
     names = [m.name for m in maps]
     ports = free_ports(n)
     key = out / "fleet.key"
     key.write_bytes(os.urandom(32))
     key.chmod(0o600)
-    start_at = time.time() + BOOT_S + 0.5 * n
-    end_at = start_at + duration
+    go = out / "go.json"
+    go.unlink(missing_ok=True)
     procs = []
     for k, m in enumerate(maps):
         name = names[k]
@@ -269,13 +284,24 @@ def run_fleet(n: int, duration: float, out: Path, share: bool) -> dict[str, Any]
         files = {x: str(out / f"{name}.{x}") for x in ("json", "npz", "report.json", "log")}
         argv = [sys.executable, __file__, "member", "--config", files["json"]]
         argv += ["--map", files["npz"], "--report", files["report.json"], "--log", files["log"]]
-        argv += ["--start-at", str(start_at), "--end-at", str(end_at)]
+        argv += ["--ready", str(out / f"{name}.ready"), "--go", str(go)]
+        (out / f"{name}.ready").unlink(missing_ok=True)
         procs.append(subprocess.Popen(argv))
+    t0 = time.time()
+    while not all((out / f"{name}.ready").exists() for name in names):
+        if any(p.poll() is not None for p in procs) or time.time() - t0 > BOOT_LIMIT_S:
+            for p in procs:
+                p.kill()
+            raise SystemExit(f"members did not come up (logs in {out})")
+        time.sleep(0.2)
+    boot_s = time.time() - t0
+    start_at = time.time() + 1.0
+    go.write_text(json.dumps([start_at, start_at + duration]))
     codes = [p.wait() for p in procs]
     if any(codes):
         raise SystemExit(f"members failed: {codes} (logs in {out})")
     reports = [json.loads((out / f"{name}.report.json").read_text()) for name in names]
-    return summarize(n, reports, start_at, share)
+    return {**summarize(n, reports, start_at, share), "boot_s": boot_s}
 
 
 def summarize(
@@ -327,22 +353,47 @@ def show(s: dict[str, Any]) -> str:
     )
 
 
+def merge_costs(sizes: list[int], repeats: int) -> None:
+    """The merge alone, in this process (no fleet around it): search and verification of
+    n maps, medians over ``repeats``, with the pairs searched and verified."""
+    from robotd.merge.synthetic import fleet_maps
+    from robotd.merge.verify import MergeParams, merge, verify_merge, warm_up
+
+    params = MergeParams()
+    warm_up(params)
+    for n in sizes:
+        maps, _ = fleet_maps(n, seed=n)
+        search, verify = [], []
+        for _ in range(repeats):
+            out = merge(maps, params)
+            search.append(out.compute_ms)
+            verify.append(verify_merge(maps, out.rotations, params).compute_ms)
+        print(
+            f"merge N={n:>2}: search {statistics.median(search):6.1f} ms "
+            f"verify {statistics.median(verify):5.1f} ms accepted={out.accepted} | pairs "
+            f"searched {out.scores['searched']:.0f} verified {out.scores['verified']:.0f} "
+            f"(all pairs: {n * (n - 1) // 2})",
+            flush=True,
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd")
     member = sub.add_parser("member")
-    for opt in ("--config", "--map", "--report", "--log"):
+    for opt in ("--config", "--map", "--report", "--log", "--ready", "--go"):
         member.add_argument(opt, required=True)
-    member.add_argument("--start-at", type=float, required=True)
-    member.add_argument("--end-at", type=float, required=True)
     parser.add_argument("--sizes", type=int, nargs="+", default=[3, 8, 16])
     parser.add_argument("--duration", type=float, default=40.0)
     parser.add_argument("--compare", type=int, nargs="*", default=[8])
     parser.add_argument("--out", type=Path, default=Path("/tmp/fleet-bench"))
+    parser.add_argument("--merge-sizes", type=int, nargs="*", default=[3, 4, 8, 16, 32])
+    parser.add_argument("--merge-repeats", type=int, default=7)
     args = parser.parse_args()
     if args.cmd == "member":
         return member_main(args)
     print(f"load before: {os.getloadavg()}", flush=True)
+    merge_costs(args.merge_sizes, args.merge_repeats)
     results = []
     for n in args.sizes:
         for share in (True, False) if n in args.compare else (True,):
@@ -350,7 +401,8 @@ def main() -> int:
                 n, args.duration, args.out / f"n{n}-{'share' if share else 'alone'}", share
             )
             results.append(s)
-            print(show(s), f"load {os.getloadavg()[0]:.2f}", flush=True)
+            up = f"(up in {s['boot_s']:.0f} s)"
+            print(show(s), up, f"load {os.getloadavg()[0]:.2f}", flush=True)
     (args.out / "summary.json").write_text(json.dumps(results, indent=1))
     return 0
 

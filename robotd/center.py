@@ -6,7 +6,9 @@ when the centre became known), ``map → base_link`` from SLAM, and for each pee
 ``center → center/<peer>`` rotated by the merge in use (zero until the first accepted
 merge), with ``base_link/<peer>`` and ``depart/<peer>`` under it as the peer reported them.
 After the first accepted merge every robot adopts the depart point of the merge's
-``depart_owner``, so that (d, θ) names the same place on every robot. The adopted point is
+``depart_owner`` (:func:`depart_owner`: one rule on the merged set; robots that share
+their merges use the same set, so they name the same owner), so that (d, θ) names the same
+place on every robot. The adopted point is
 held while later merges refine the rotation by less than ``ADOPT_TOL``: a depart point that
 wandered with every merge would shift every goal under the planner's feet.
 
