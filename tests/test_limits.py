@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -209,6 +210,7 @@ async def test_a_bad_peer_costs_only_its_own_pairs(
     log = Recorder()
     ctx.log = log
     plugin = MergePlugin(robot)
+    started = time.monotonic()
     lyon = robot_map(room(True), 0.0, 30.0, 2.0, 10.0, "lyon")
     nevers = robot_map(room(True), 120.0, 30.0, 2.0, -75.0, "nevers")
     results = ctx.bus.subscribe(MERGE, mode="queue")
@@ -235,10 +237,12 @@ async def test_a_bad_peer_costs_only_its_own_pairs(
             pass
         assert plugin.rejected == {"auckland": {"beyond_coord": 1}}
         assert not task.done()
-        # Issue 14: the worker logged every cycle at info. Now: one line per change.
+        # Issue 14: the worker logged every cycle at info. Now: one line per change and a
+        # summary of the cycles a minute (the first at once).
         info = [event for level, event in log.lines if level == "info"]
         assert len(plugin.cycles) >= 2
-        assert set(info) <= {"merge in use", "merge.input_accepted"}
+        assert set(info) <= {"merge in use", "merge cycles", "merge.input_accepted"}
+        assert info.count("merge cycles") <= 1 + (time.monotonic() - started) / 60.0
         assert info.count("merge in use") <= 2  # nevers taken, then auckland with it
         assert [e for level, e in log.lines if level == "warning"] == ["merge.input_refused"]
     finally:

@@ -14,7 +14,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from robotd.config import RobotConfig
-from robotd.drivers.rplidar import Revolution, Samples, revolution_to_scan
+from robotd.drivers.rplidar.protocol import Samples
+from robotd.drivers.rplidar.revolutions import Revolution, revolution_to_scan
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose, wrap_angle
 from robotd.messages import Frames, NavState, PeerState
 from robotd.nav.planner import Planner, plan_from_config
