@@ -14,7 +14,7 @@ import pytest
 
 from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
-from robotd.daemon import Daemon
+from robotd.daemon import Daemon, Health
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
 from robotd.messages import (
     BASE_CMD,
@@ -396,13 +396,13 @@ async def test_the_controller_and_the_mux_keep_the_daemon_healthy_while_they_tic
             await statuses.get()
             await commands.get()
         assert all(s.ctx.last_beat is not None for s in daemon.supervised)
-        assert daemon.healthy() == (True, "running")
+        assert daemon.health() == Health(True, "running")
         limits = [NavPlugin.heartbeat_s, SafetyPlugin.heartbeat_s]
         assert None not in limits
         later = time.monotonic() + max(limit or 0.0 for limit in limits) + 1.0
-        ok, why = daemon.healthy(later)
-        assert not ok
-        assert "loop silent" in why
+        health = daemon.health(later)
+        assert not health.motion_safe
+        assert "loop silent" in health.status
     finally:
         daemon.request_stop("test over")
         await asyncio.wait_for(task, 30.0)

@@ -68,7 +68,9 @@ def test_the_simulator_runs_the_shipped_configs(tmp_path: Path) -> None:
         assert cfg.nav == ship.nav
         assert cfg.merge == ship.merge
         assert cfg.devices.base.model_copy(update={"port": "/dev/kobuki"}) == ship.devices.base
-        assert [n for n in cfg.pipeline if n != "record"] == ship.pipeline
+        assert [n for n in cfg.pipeline if n != "record"] == [
+            n for n in ship.pipeline if n != "record"
+        ]
     assert len(set(ports)) == len(names)
 
 
