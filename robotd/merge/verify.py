@@ -511,18 +511,23 @@ class Merger:
     def climb(self, n: int, relative: list[tuple[int, int, IntArray]]) -> IntArray:
         """The symmetric variant (a state per map, map 0's 0) reached from the hypothesis
         itself by turning one map at a time to its best-supported state, until none moves:
-        :meth:`resolve_flips` beyond EXHAUSTIVE_VARIANTS, linear in the pairs per sweep."""
+        :meth:`resolve_flips` beyond EXHAUSTIVE_VARIANTS, each sweep linear in the pairs."""
         order = self.order
+        states = np.arange(order)
+        touching: list[list[tuple[int, int, IntArray]]] = [[] for _ in range(n)]
+        for i, j, margin in relative:
+            touching[i].append((i, j, margin))
+            touching[j].append((i, j, margin))
         state = np.zeros(n, np.int64)
         for _ in range(n):
             moved = False
             for k in range(1, n):
                 support = np.zeros(order, np.int64)
-                for i, j, margin in relative:
+                for i, j, margin in touching[k]:
                     if k == i:
-                        support += margin[(state[j] - np.arange(order)) % order, 0]
-                    elif k == j:
-                        support += margin[(np.arange(order) - state[i]) % order, 0]
+                        support += margin[(state[j] - states) % order, 0]
+                    else:
+                        support += margin[(states - state[i]) % order, 0]
                 s = int(np.argmax(support))
                 if support[s] > support[state[k]]:
                     state[k], moved = s, True
