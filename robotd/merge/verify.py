@@ -370,8 +370,9 @@ class Merger:
         return out
 
     def fits_well(self, i: int, j: int, delta: float) -> bool:
-        """Whether map j at delta from map i passes eq. 3.12's thresholds (fit only)."""
-        g, d, _ = self.fit(i, j, delta)
+        """Whether map j at delta from map i passes eq. 3.12's thresholds (fit only; with
+        the rivals in the same scan, as the symmetry vote needs them next)."""
+        g, d, _ = self.fit(i, j, delta, with_rivals=self.p.symmetry_vote)
         return omega_of(g, d) >= self.p.nu_min and g + d >= self.p.n_min
 
     @staticmethod
