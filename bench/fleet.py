@@ -4,7 +4,8 @@ in for SLAM and the drivers (its map of the report's room, a new version every s
 pose on its circle at 5 Hz). Maps: :func:`robotd.merge.synthetic.fleet_maps`.
 
 Run: ``flock /work/locks/cpu .venv/bin/python bench/fleet.py [--sizes 3 8 16]
-[--duration 40] [--compare 8] [--out /tmp/fleet-bench]``
+[--duration 40] [--compare 8] [--out /tmp/fleet-bench]`` (``--sizes`` with no
+value: the merge's own cost only)
 
 For each N it prints, per robot (medians over the robots, and the worst): CPU (% of one
 core, daemon plus its merge process, over the measured window), bytes/s sent and received,
@@ -383,7 +384,7 @@ def main() -> int:
     member = sub.add_parser("member")
     for opt in ("--config", "--map", "--report", "--log", "--ready", "--go"):
         member.add_argument(opt, required=True)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[3, 8, 16])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[3, 8, 16])
     parser.add_argument("--duration", type=float, default=40.0)
     parser.add_argument("--compare", type=int, nargs="*", default=[8])
     parser.add_argument("--out", type=Path, default=Path("/tmp/fleet-bench"))
@@ -403,6 +404,7 @@ def main() -> int:
             results.append(s)
             up = f"(up in {s['boot_s']:.0f} s)"
             print(show(s), up, f"load {os.getloadavg()[0]:.2f}", flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.json").write_text(json.dumps(results, indent=1))
     return 0
 
