@@ -6,7 +6,9 @@ when the centre became known), ``map → base_link`` from SLAM, and for each pee
 ``center → center/<peer>`` rotated by the merge in use (zero until the first accepted
 merge), with ``base_link/<peer>`` and ``depart/<peer>`` under it as the peer reported them.
 After the first accepted merge every robot adopts the depart point of the merge's
-``depart_owner``, so that (d, θ) names the same place on every robot. The adopted point is
+``depart_owner`` (:func:`depart_owner`: one rule on the merged set; robots that share
+their merges use the same set, so they name the same owner), so that (d, θ) names the same
+place on every robot. The adopted point is
 held while later merges refine the rotation by less than ``ADOPT_TOL``: a depart point that
 wandered with every merge would shift every goal under the planner's feet.
 
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,6 +53,15 @@ from robotd.messages import (
 )
 from robotd.plugins import Plugin, PluginContext
 from robotd.state import StateError, StateStore
+
+
+def depart_owner(robot: str, merged: Iterable[str]) -> str:
+    """Whose depart point is the common one (§3.2.4): the first name, in sorted order, of
+    ``robot`` and the robots merged with it. One rule on the merged set alone, so every
+    robot using the same merge (shared merges, robotd/merge/worker.py) names the same
+    owner, whatever order it heard of them in."""
+    return min([robot, *merged])
+
 
 ADOPT_TOL = math.radians(2.0)
 """A merge that moves the owner's rotation by more than this moves the adopted depart."""
