@@ -16,12 +16,14 @@ from robotd.config import ConfigError, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, PoseStamped
 from robotd.sim.launcher import (
+    FAULT_RECOVERY_S,
     SHIPPED_CONFIGS,
     RobotRun,
     default_duration,
     free_tcp_ports,
     load_template,
     robot_config,
+    run_over,
     template_paths,
 )
 from robotd.sim.report import merge_stats, slam_errors
@@ -71,6 +73,18 @@ def test_the_simulator_runs_the_shipped_configs(tmp_path: Path) -> None:
             n for n in ship.pipeline if n != "record"
         ]
     assert len(set(ports)) == len(names)
+
+
+def test_a_fault_schedule_that_outlasts_the_missions_is_played_to_its_end() -> None:
+    """Issue 13: the standard fault run ended when the missions did, at 93 s, and the 7
+    faults scheduled later were never injected, without a word. Now the run goes on until
+    the last fault has ended, and FAULT_RECOVERY_S more for the robots it hit."""
+    assert not run_over(50.0, None, False, None)  # missions under way
+    assert run_over(93.0, 93.0, False, None)  # no faults: over with the missions
+    assert not run_over(93.0, 93.0, True, None)  # faults still scheduled: go on
+    assert not run_over(126.0 + FAULT_RECOVERY_S - 0.1, 93.0, True, 126.0)
+    assert run_over(126.0 + FAULT_RECOVERY_S, 93.0, True, 126.0)
+    assert run_over(93.0, 93.0, True, 80.0)  # the schedule ended first: no wait
 
 
 def test_a_config_template_keeps_its_settings_and_gets_its_own_paths(tmp_path: Path) -> None:

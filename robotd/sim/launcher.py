@@ -53,6 +53,9 @@ READY_TIMEOUT_S = 120.0
 """First start compiles numba kernels; allow for it on a loaded 2-core machine."""
 TIMEOUT_FACTOR = 2.0
 """A mission not completed within this many times its nominal duration has failed."""
+FAULT_RECOVERY_S = 10.0
+"""After a fault schedule that outlasts the missions: how long its last robots get to come
+back before the run ends (a restart takes about 7 s here)."""
 STATION_STOP_TIMEOUT_S = 20.0
 OPERATOR = "operator"
 """The station's name in the robots' ``net.operators`` (``--station``)."""
@@ -511,8 +514,9 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
             fault_task = asyncio.create_task(runner.run(moving_since), name="faults")
             progress.line(f"{len(faults)} faults scheduled from {spec.faults}")
         await monitor(
-            runs, spec.duration_s, timeout, moving_since, progress, stop_requested, outcome
-        )
+            runs, spec.duration_s, timeout, moving_since, progress, stop_requested, outcome,
+            fault_task,
+        )  # fmt: skip
         motion_s = time.monotonic() - moving_since
     except RuntimeError as exc:
         outcome.fail(str(exc))
@@ -632,11 +636,15 @@ async def monitor(
     progress: Progress,
     stop: asyncio.Event,
     outcome: Outcome,
+    faults: asyncio.Task[None] | None = None,
 ) -> None:
     """Poll every daemon's status once a second until the run is over: the window has
     passed, every robot has completed (or given up on) its mission, the timeout, a daemon
-    that is not restarted, or Ctrl-C."""
+    that is not restarted, or Ctrl-C. A fault schedule that outlasts the missions is played
+    to its end (every fault injected and scored), then FAULT_RECOVERY_S more."""
     limit = duration if duration is not None else mission_timeout
+    missions_over_at: float | None = None
+    faults_done_at: float | None = None
     while not stop.is_set():
         elapsed = time.monotonic() - since
         if elapsed >= limit:
@@ -659,9 +667,18 @@ async def monitor(
             break
         progress.robots(elapsed, limit, runs)
         missions = [r.mission for r in runs]
-        if duration is None and all(
+        over = duration is None and all(
             m and (m.get("completed") or m.get("gave_up")) for m in missions
-        ):
+        )
+        now = time.monotonic()
+        if faults is not None and faults.done() and faults_done_at is None:
+            faults_done_at = now
+        if over and missions_over_at is None:
+            missions_over_at = now
+            if faults is not None and faults_done_at is None:
+                progress.line("every mission is over; the fault schedule goes on to its end")
+        over = over and run_over(now, missions_over_at, faults is not None, faults_done_at)
+        if over:
             gave_up = [
                 f"{r.name} ({r.mission.get('gave_up')})"
                 for r in runs
@@ -677,6 +694,21 @@ async def monitor(
                 await stop.wait()
     if stop.is_set():
         outcome.fail("interrupted")
+
+
+def run_over(
+    now: float, missions_over_at: float | None, faults_scheduled: bool, faults_done_at: float | None
+) -> bool:
+    """Whether a mission run (no ``--duration``) is over: every mission has been over since
+    ``missions_over_at`` and, with a fault schedule, its last fault has ended; if that was
+    after the missions, FAULT_RECOVERY_S ago (the robots it hit come back and are scored)."""
+    if missions_over_at is None:
+        return False
+    if not faults_scheduled:
+        return True
+    if faults_done_at is None:
+        return False
+    return faults_done_at <= missions_over_at or now - faults_done_at >= FAULT_RECOVERY_S
 
 
 def unfinished(runs: Sequence[RobotRun]) -> str:
