@@ -58,7 +58,7 @@ async def test_bumper_press_stops_reverses_and_stops_the_emulated_base(
         devices={"base": {"port": port.path}},
         nav={"safety": {"backoff_distance": 0.03, "backoff_speed": 0.1}},
     )
-    world = Unicycle(Pose2D(), UnicycleNoise.none())
+    world = Unicycle(Pose2D(), UnicycleNoise.none(), t=time.monotonic())  # the emulator's clock
     wire = WireLog(world)
     emu = kobuki_emu.KobukiEmulator(wire)
     ctx = make_ctx(robot, "safety")

@@ -69,8 +69,7 @@ async def mission(
     t0 = asyncio.get_running_loop().time()
     world = await asyncio.to_thread(World, box_room(), 1, params=QUIET, seed=3, t0=t0)
     # Compile the world's kernels (ray casting, physics) before any clock matters.
-    await asyncio.to_thread(world.revolution, 0, t0)
-    await asyncio.to_thread(world.feedback, 0, t0)
+    await asyncio.to_thread(world.compile_kernels)
     directory = tmp_path / "lyon"
     directory.mkdir()
     emulators = await start_emulators(world, [directory])

@@ -149,8 +149,7 @@ def warm_world() -> World:
     the event loop: the emulators then step it in the loop as the launcher's do."""
     t0 = time.monotonic()
     world = World(box_room(), 1, params=QUIET, seed=3, t0=t0)
-    world.revolution(0, t0)
-    world.feedback(0, t0 + 0.05)
+    world.compile_kernels()
     return world
 
 

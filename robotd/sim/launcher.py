@@ -436,7 +436,7 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     )
     progress.line(f"robotd sim: scene {scene.name!r}, {spec.robots} robots, out {spec.out}")
     # Compile the world's kernels before any clock matters.
-    await asyncio.to_thread(world.revolution, 0, t0)
+    await asyncio.to_thread(world.compile_kernels)
     key_file = spec.out / "fleet.key"
     write_fleet_key(key_file)
     ports = free_tcp_ports(spec.robots)

@@ -241,6 +241,25 @@ class World:
             self._state[i, ph.TL] = row[i, ph.TL] = tl
             self._state[i, ph.TR] = row[i, ph.TR] = tr
 
+    def compile_kernels(self) -> None:
+        """Compile the physics and ray-casting kernels without moving the world. numba
+        caches them on disk, but on a cold cache (a fresh checkout, a new Python) the first
+        call of each takes seconds: call this off the event loop before the devices run."""
+        with self._lock:
+            ph.advance(
+                self._state.copy(),
+                self._params,
+                self._consts,
+                np.zeros((0, len(self.names), ph.NOISE_FIELDS)),
+                self.geometry.solid_segments,
+                self.geometry.solid_circles,
+                self.geometry.solid_arcs,
+                self._robot_label0,
+                self._hist.copy(),
+                self._k,
+            )
+        self.revolution(0, self.time)
+
     def _advance(self, steps: int) -> None:
         chunk = len(self._hist) // 2
         while steps > 0:
