@@ -31,6 +31,7 @@ import numpy.typing as npt
 from numba import njit
 
 from robotd.config import MergeConfig
+from robotd.frames import wrap_angle
 from robotd.merge import hough
 from robotd.merge.evidence import Evidence, rival_margin, symmetry_order
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
@@ -74,11 +75,6 @@ def verified_pairs(n: int) -> list[tuple[int, int]]:
     if n <= 3:
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
     return [(0, k) for k in range(1, n)] + [(k, k + 1) for k in range(1, n - 1)]
-
-
-def wrap(angle: float) -> float:
-    """Wrap to [-π, π)."""
-    return (angle + math.pi) % TWO_PI - math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -422,7 +418,7 @@ class Merger:
 
     @staticmethod
     def fit_key(i: int, j: int, delta: float) -> tuple[int, int, int]:
-        return (i, j, round(math.degrees(wrap(delta)) * 10.0))
+        return (i, j, round(math.degrees(wrap_angle(delta)) * 10.0))
 
     def margins(self, i: int, j: int, delta: float) -> tuple[IntArray, IntArray]:
         """Evidence margins among the symmetric states of map j rotated into map i by
@@ -609,7 +605,7 @@ class Merger:
         for h in hyps:
             if not any(
                 all(
-                    abs(wrap(x - y)) <= 2.0 * self.p.fine_step
+                    abs(wrap_angle(x - y)) <= 2.0 * self.p.fine_step
                     for x, y in zip(h.thetas, o.thetas, strict=False)
                 )
                 for o in out
@@ -687,7 +683,7 @@ class Merger:
 
     def same(self, a: Hypothesis, b: Hypothesis, tol: float | None = None) -> bool:
         tol = self.p.same_tol if tol is None else tol
-        return all(abs(wrap(x - y)) <= tol for x, y in zip(a.thetas, b.thetas, strict=True))
+        return all(abs(wrap_angle(x - y)) <= tol for x, y in zip(a.thetas, b.thetas, strict=True))
 
     def refuse_worse_fits_of_ambiguous(self, hyps: list[Hypothesis]) -> None:
         """Refuse an accepted hypothesis when a better-fitting one of nearly the same merge
@@ -773,7 +769,7 @@ def verify_merge(
     t0 = time.perf_counter()
     merger = Merger(maps, params)
     yaw0 = maps[0].yaw
-    thetas = (0.0, *(wrap(rotations[m.name] - yaw0 + m.yaw) for m in maps[1:]))
+    thetas = (0.0, *(wrap_angle(rotations[m.name] - yaw0 + m.yaw) for m in maps[1:]))
     h = Hypothesis(thetas, "shared")
     if params.symmetry_vote:
         h = merger.resolve_flips(h)
@@ -796,7 +792,8 @@ def outcome(
     yaw0 = maps[0].yaw
     if rotations is None:
         rotations = {
-            m.name: wrap(th + yaw0 - m.yaw) for m, th in zip(maps[1:], best.thetas[1:], strict=True)
+            m.name: wrap_angle(th + yaw0 - m.yaw)
+            for m, th in zip(maps[1:], best.thetas[1:], strict=True)
         }
     if len(best.pairs) <= PAIR_SCORES:
         scores = {f"nu{i}{j}": round(v.nu, 4) for (i, j), v in best.pairs.items()}
