@@ -95,14 +95,35 @@ def own_box(robot: RobotConfig, grid: OccupancyGrid | None) -> Box:
     return slam_box(robot.slam) if grid is None else map_box(grid)
 
 
-def goal_reach(
-    robot: RobotConfig, center: tuple[float, float] | None, grid: OccupancyGrid | None
-) -> float | None:
-    """How far from the centre a goal's circle may reach: the robot's own map and its
-    margin (None while there is no centre: then only ``max_goal_d_m`` bounds it)."""
-    if center is None:
-        return None
-    return own_box(robot, grid).grown(robot.limits.center_margin_m).reach(*center)
+def check_operator_center(
+    robot: RobotConfig, x: float, y: float, grid: OccupancyGrid | None
+) -> None:
+    """An operator's centre (control socket, station) on this robot's own map ``grid``
+    (the latest SLAM published, or None) and its margin."""
+    check_center(robot.limits, "the centre", x, y, own_box(robot, grid))
+
+
+def check_operator_goal(
+    robot: RobotConfig,
+    d: float,
+    theta: float,
+    speed: float | None,
+    direction: int,
+    center: tuple[float, float] | None,
+    grid: OccupancyGrid | None,
+) -> None:
+    """An operator's goal for this robot: its radius, its base's speed, and a circle about
+    ``center`` that stays within the robot's own map and its margin (with no centre yet,
+    only ``max_goal_d_m`` bounds it)."""
+    reach = (
+        None
+        if center is None
+        else own_box(robot, grid).grown(robot.limits.center_margin_m).reach(*center)
+    )
+    check_goal(
+        robot.limits, d, theta, speed, direction,
+        min_d=robot.nav.guards.robot_radius, max_speed=robot.devices.base.max_v, reach=reach,
+    )  # fmt: skip
 
 
 # --- checks --------------------------------------------------------------------------------

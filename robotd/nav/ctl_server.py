@@ -30,7 +30,7 @@ from typing import Any
 
 from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, MAP, FrameError
-from robotd.limits import OutOfBounds, check_center, check_goal, goal_reach, own_box
+from robotd.limits import OutOfBounds, check_operator_center, check_operator_goal
 from robotd.log import Throttle
 from robotd.messages import (
     CENTER,
@@ -173,14 +173,12 @@ class ControlSocketPlugin(Plugin):
         cmd = req["cmd"]
         now = time.monotonic()
         bus = ctx.bus
-        limits = self.robot.limits
         if cmd == "status":
             return {"ok": True, **status_snapshot(ctx, now)}
         if cmd == "center":
             x, y = _required(req, "x"), _required(req, "y")
-            own = own_box(self.robot, bus.latest(MAP_TOPIC))
             try:
-                check_center(limits, "the centre", x, y, own)
+                check_operator_center(self.robot, x, y, bus.latest(MAP_TOPIC))
             except OutOfBounds as exc:
                 raise RequestError(str(exc)) from None
             bus.publish(CENTER, SceneCenter(now, x, y))
@@ -194,12 +192,10 @@ class ControlSocketPlugin(Plugin):
                 raise RequestError("'direction' must be -1, 0 or 1")
             center = bus.latest(CENTER)
             xy = None if center is None else (center.x, center.y)
-            reach = goal_reach(self.robot, xy, bus.latest(MAP_TOPIC))
             try:
-                check_goal(
-                    limits, d, math.radians(theta_deg), speed, direction,
-                    min_d=self.robot.nav.guards.robot_radius,
-                    max_speed=self.robot.devices.base.max_v, reach=reach,
+                check_operator_goal(
+                    self.robot, d, math.radians(theta_deg), speed, direction, xy,
+                    bus.latest(MAP_TOPIC),
                 )  # fmt: skip
             except OutOfBounds as exc:
                 raise RequestError(str(exc)) from None

@@ -39,7 +39,7 @@ import numpy as np
 from robotd.bus import Bus, Subscription, select
 from robotd.config import ConfigError, RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameError
-from robotd.limits import OutOfBounds, check_center, check_goal, goal_reach, own_box
+from robotd.limits import OutOfBounds, check_operator_center, check_operator_goal
 from robotd.log import Throttle
 from robotd.messages import CENTER as CENTER_TOPIC
 from robotd.messages import (
@@ -429,9 +429,8 @@ class OperatorPlugin(Plugin):
             self.view.teleop_since = None
             ctx.log.info("operator stop", operator=operator)
         elif isinstance(cmd, CenterCommand):
-            own = own_box(self.robot, bus.latest(MAP_TOPIC))
             try:
-                check_center(self.robot.limits, "the centre", cmd.x, cmd.y, own)
+                check_operator_center(self.robot, cmd.x, cmd.y, bus.latest(MAP_TOPIC))
             except OutOfBounds as exc:
                 raise CommandRefused(str(exc)) from None
             bus.publish(CENTER_TOPIC, SceneCenter(now, cmd.x, cmd.y))
@@ -440,11 +439,9 @@ class OperatorPlugin(Plugin):
             center = bus.latest(CENTER_TOPIC)
             xy = None if center is None else (center.x, center.y)
             try:
-                check_goal(
-                    self.robot.limits, cmd.d, cmd.theta, cmd.speed, cmd.direction,
-                    min_d=self.robot.nav.guards.robot_radius,
-                    max_speed=self.robot.devices.base.max_v,
-                    reach=goal_reach(self.robot, xy, bus.latest(MAP_TOPIC)),
+                check_operator_goal(
+                    self.robot, cmd.d, cmd.theta, cmd.speed, cmd.direction, xy,
+                    bus.latest(MAP_TOPIC),
                 )  # fmt: skip
             except OutOfBounds as exc:
                 raise CommandRefused(str(exc)) from None
