@@ -147,6 +147,7 @@ def test_merge_stats_count_false_accepts_and_first_correct_merge() -> None:
     assert stats["final_errors_deg"]["r1"] == pytest.approx(0.0, abs=1e-9)
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(600)
 def test_short_mission_end_to_end(tmp_path: Path) -> None:
     """Two robots for half a minute: daemons start on the emulated devices, SLAM, merge and
@@ -198,6 +199,7 @@ def test_short_mission_end_to_end(tmp_path: Path) -> None:
     assert up == {"lyon", "nevers"}
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(900)
 def test_killed_and_frozen_daemons_are_stopped_restarted_and_back_on_their_circles(
     tmp_path: Path,
@@ -242,6 +244,7 @@ def test_killed_and_frozen_daemons_are_stopped_restarted_and_back_on_their_circl
     assert "## Supervision and faults" in (out / "report.md").read_text()
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(600)
 def test_a_mission_not_completed_in_time_is_a_failure(tmp_path: Path) -> None:
     """Issue 15: the run ended on time with a circle unfinished and said nothing; without

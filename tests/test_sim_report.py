@@ -167,6 +167,7 @@ def test_suite_table_rows_and_half_totals() -> None:
     assert "holdout: " not in table  # no finished holdout case, no total
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(900)
 def test_suite_case_resumes_and_rescores(tmp_path: Path) -> None:
     """One library case through the real CLI, cut short: its folder holds everything the

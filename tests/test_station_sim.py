@@ -187,6 +187,7 @@ async def wait_still(robot: SimRobot) -> Pose2D:
         before = now
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(900)
 async def test_the_operator_clicks_drives_and_a_wrong_key_moves_nothing(
     sim_robot: SimRobot,
