@@ -13,6 +13,7 @@ import structlog
 from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose
+from robotd.messages import CENTER as CENTER_TOPIC
 from robotd.messages import (
     FRAMES,
     MISSION,
@@ -25,6 +26,7 @@ from robotd.messages import (
     NavState,
     NavStatus,
     NavStop,
+    SceneCenter,
 )
 from robotd.nav.planner import (
     OPERATOR_STOP,
@@ -312,10 +314,12 @@ def test_plans_from_config(robot_config: Callable[..., RobotConfig]) -> None:
 # -- the plugin on a bus ------------------------------------------------------------------
 
 
-def frames_at(d: float, theta: float, depart_at: float = 0.0) -> Frames:
-    """The tree with the robot at (d, θ) about a centre at map (0.5, 0.5), its depart point
-    on the circle at bearing ``depart_at``."""
-    center = Pose2D(0.5, 0.5, 0.0)
+def frames_at(
+    d: float, theta: float, depart_at: float = 0.0, center_at: tuple[float, float] = (0.5, 0.5)
+) -> Frames:
+    """The tree with the robot at (d, θ) about a centre at map ``center_at``, its depart
+    point on the circle at bearing ``depart_at``."""
+    center = Pose2D(*center_at, 0.0)
     depart = depart_pose(Pose2D(1.5 * math.cos(depart_at), 1.5 * math.sin(depart_at), 0.0))
     phi = depart_at + theta
     robot = Pose2D(d * math.cos(phi), d * math.sin(phi), phi + math.pi / 2)
@@ -399,6 +403,53 @@ async def test_plugin_sends_nothing_when_the_depart_point_is_adopted(
         # Half a turn from our start, measured from the adopted depart.
         assert second.theta == pytest.approx(math.pi / 2)
         assert second.depart_bearing == pytest.approx(math.pi / 2)
+    finally:
+        await cancel_and_wait(task)
+
+
+async def test_the_operators_centre_after_a_stop_or_elsewhere_starts_a_new_circle(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    """The station's bench: a re-click after an operator stop did not move the robot (the
+    planner started its circle on the first centre only). A centre clicked after the mission
+    ended, or one clicked elsewhere, starts a new circle about it; the same centre clicked
+    again while circling leaves the mission alone."""
+    robot = robot_config(nav={"circle_steps": 4})
+    ctx = make_ctx(robot, "planner")
+    goals = ctx.bus.subscribe(NAV_GOAL, "queue")
+    missions = ctx.bus.subscribe(MISSION, "queue")
+    task = asyncio.create_task(PlannerPlugin(robot).run(ctx), name="test.planner")
+    try:
+        ctx.bus.publish(FRAMES, frames_at(1.5, 0.0))
+        async with asyncio.timeout(5):
+            first = await goals.get()
+        ctx.bus.publish(CENTER_TOPIC, SceneCenter(0.0, 0.5, 0.5))  # clicked again, circling
+        ctx.bus.publish(FRAMES, frames_at(1.5, 0.2))
+        await asyncio.sleep(0.05)
+        assert goals.get_nowait() is None
+        ctx.bus.publish(NAV_STOP, NavStop(0.0))
+        async with asyncio.timeout(5):
+            while (await missions.get()).gave_up != OPERATOR_STOP:
+                pass
+        ctx.bus.publish(CENTER_TOPIC, SceneCenter(0.0, 0.5, 0.5))  # the same centre, stopped
+        ctx.bus.publish(FRAMES, frames_at(1.2, 0.3))
+        async with asyncio.timeout(5):
+            again = await goals.get()
+            while (m := await missions.get()).gave_up:
+                pass
+        assert again.goal_id != first.goal_id
+        assert again.d == pytest.approx(1.2)  # the radius where it stands now
+        assert (m.goals_reached, m.goals_total) == (0, 4)
+        # A centre elsewhere while circling: the frames still show the old one at first.
+        ctx.bus.publish(CENTER_TOPIC, SceneCenter(0.0, 2.0, 0.5))
+        ctx.bus.publish(FRAMES, frames_at(1.2, 0.4))
+        await asyncio.sleep(0.05)
+        assert goals.get_nowait() is None
+        ctx.bus.publish(FRAMES, frames_at(1.0, 0.0, center_at=(2.0, 0.5)))
+        async with asyncio.timeout(5):
+            moved = await goals.get()
+        assert moved.d == pytest.approx(1.0)
+        assert moved.theta == pytest.approx(math.pi / 2)
     finally:
         await cancel_and_wait(task)
 

@@ -4,7 +4,8 @@
 The plan is ``nav.goals`` ((d, θ°) in order) or, failing that, one full circle in
 ``nav.circle_steps`` steps at the radius where the robot stands when the centre becomes
 known. A goal from anyone else (``robotd ctl goal``) replaces the plan; ``robotd ctl stop``
-ends it.
+ends it. A centre the operator clicks once the mission is over (or one clicked elsewhere)
+starts a new circle about it.
 
 Places. Every waypoint is kept as a place: its distance and its bearing about the centre in
 the centre frame (θ plus the depart point's bearing when the plan was made), and each goal
@@ -47,6 +48,7 @@ from robotd.bus import Subscription, select
 from robotd.config import RobotConfig
 from robotd.frames import CENTER, DEPART, MAP, FrameError, FrameTree, wrap_angle
 from robotd.log import Throttle
+from robotd.messages import CENTER as CENTER_TOPIC
 from robotd.messages import (
     FRAMES,
     MISSION,
@@ -59,6 +61,7 @@ from robotd.messages import (
     NavState,
     NavStatus,
     NavStop,
+    SceneCenter,
 )
 from robotd.nav.controller import TWO_PI, remaining_angle
 from robotd.nav.plugin import observe_tree
@@ -445,6 +448,11 @@ class Planner:
         self.started, self.finished = started, finished
 
 
+def _near(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """The same centre, within what a saved mission tolerates."""
+    return math.hypot(a[0] - b[0], a[1] - b[1]) <= RESUME_CENTER_TOL
+
+
 def _number(value: Any, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{key}: not a finite number")
@@ -494,6 +502,8 @@ class PlannerPlugin(Plugin):
         self._published: MissionStatus | None = None
         self._saved_key: tuple[Any, ...] | None = None
         self._center: tuple[float, float] | None = None
+        self._new_center: tuple[float, float] | None = None
+        """The operator's centre a new mission waits for, until the frames show it."""
         self._gave_up_log = Throttle(GAVE_UP_LOG_S)
 
     async def run(self, ctx: PluginContext) -> None:
@@ -503,8 +513,9 @@ class PlannerPlugin(Plugin):
         status = bus.subscribe(NAV_STATUS, "queue", maxsize=64, name="planner.status")
         goals = bus.subscribe(NAV_GOAL, "queue", maxsize=16, name="planner.goal")
         stops = bus.subscribe(NAV_STOP, "queue", maxsize=16, name="planner.stop")
+        centers = bus.subscribe(CENTER_TOPIC, "queue", maxsize=8, name="planner.center")
         frames = bus.subscribe(FRAMES, "latest", name="planner.frames", replay_latest=True)
-        subs: tuple[Subscription[Any], ...] = (frames, goals, stops, status)
+        subs: tuple[Subscription[Any], ...] = (frames, goals, stops, centers, status)
         try:
             async for sub, msg in select(*subs):
                 if sub is frames:
@@ -513,6 +524,8 @@ class PlannerPlugin(Plugin):
                     self._on_goal(ctx, msg)
                 elif sub is stops:
                     self._on_stop(ctx, msg)
+                elif sub is centers:
+                    self._on_center(ctx, msg)
                 else:
                     self._send(ctx, self.planner.on_status(msg))
         finally:
@@ -537,9 +550,14 @@ class PlannerPlugin(Plugin):
             center = msg.tree.lookup(MAP, CENTER)
         except FrameError:  # pragma: no cover - observe_tree found it
             return
-        self._center = (center.x, center.y)
+        here = (center.x, center.y)
+        self._center = here
         if self.started:
             return
+        if self._new_center is not None:
+            if not _near(here, self._new_center):
+                return  # the centre broadcaster has not moved the centre yet
+            self._new_center = None
         self.started = True
         now = time.monotonic()
         if self._saved is not None and self._resume(ctx, self._saved, now):
@@ -559,7 +577,7 @@ class PlannerPlugin(Plugin):
             return False
         try:
             cx, cy = (_number(v, "center") for v in center)
-            if math.hypot(cx - here[0], cy - here[1]) > RESUME_CENTER_TOL:
+            if not _near((cx, cy), here):
                 ctx.log.info("saved mission is for another centre: starting afresh")
                 return False
             self.planner.load_state(saved, now, time.time())
@@ -577,6 +595,20 @@ class PlannerPlugin(Plugin):
         )
         self._send(ctx, p.resume(now))
         return True
+
+    def _on_center(self, ctx: PluginContext, center: SceneCenter) -> None:
+        """The operator clicked a centre: a new circle about it if the mission is over
+        (completed, stopped, given up) or was made for another centre; the same centre
+        clicked again while circling changes nothing."""
+        if not self.started:
+            return  # the first mission starts from the frames
+        here = (center.x, center.y)
+        p = self.planner
+        over = not p.plan or p.completed or bool(p.gave_up)
+        if not over and self._center is not None and _near(here, self._center):
+            return
+        ctx.log.info("new centre: a new mission", x=round(center.x, 3), y=round(center.y, 3))
+        self.started, self._saved, self._new_center = False, None, here
 
     def _on_goal(self, ctx: PluginContext, goal: NavGoal) -> None:
         if goal.goal_id in self.planner.issued:
