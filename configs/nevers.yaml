@@ -26,6 +26,8 @@ nav:
 net:
   listen_port: 47102
   key_file: /etc/robotd/fleet.key
+  operators:                  # stations this robot takes commands from (robotd station)
+    - {name: operator, key_file: /etc/robotd/operators/operator.key}
   peers:
     - {name: lyon, host: 192.168.1.11, port: 47101}
     - {name: auckland, host: 192.168.1.13, port: 47103}

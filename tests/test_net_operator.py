@@ -37,7 +37,12 @@ from robotd.messages import (
     VelocitySource,
 )
 from robotd.net import wire
-from robotd.net.operator import OperatorPlugin, scan_report
+from robotd.net.operator import (
+    OPERATOR_CREDENTIALS,
+    OperatorPlugin,
+    operator_key_path,
+    scan_report,
+)
 from robotd.net.wire import (
     Ack,
     BadMac,
@@ -354,3 +359,26 @@ def test_operators_are_unique(robot_config: Callable[..., RobotConfig], tmp_path
     entry = {"name": "op", "key_file": str(tmp_path / "k")}
     with pytest.raises(ConfigError, match="twice"):
         robot_config(net={"operators": [entry, entry]})
+
+
+def test_a_stations_key_comes_as_a_systemd_credential_under_a_dynamic_user(
+    tmp_path: Path, robot_config: Callable[..., RobotConfig], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The service's dynamic user cannot read root's /etc/robotd/operators/operator.key; the
+    unit hands the folder over (LoadCredential=operators:/etc/robotd/operators) and the
+    plugin takes ``operators_operator.key`` from $CREDENTIALS_DIRECTORY, whose ACL mask
+    shows group bits."""
+    unreadable = tmp_path / "etc" / "operator.key"
+    cfg = robot_config(net={"operators": [{"name": "op", "key_file": str(unreadable)}]})
+    op = cfg.net.operators[0]
+    assert operator_key_path(cfg, op, {}) == (unreadable, True)
+    creds = tmp_path / "credentials"
+    creds.mkdir()
+    env = {"CREDENTIALS_DIRECTORY": str(creds)}
+    assert operator_key_path(cfg, op, env) == (unreadable, True), "not handed over"
+    handed = creds / f"{OPERATOR_CREDENTIALS}_operator.key"
+    handed.write_bytes(KEY)
+    handed.chmod(0o440)
+    assert operator_key_path(cfg, op, env) == (handed, False)
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
+    assert OperatorPlugin(cfg).keys == {"op": KEY}

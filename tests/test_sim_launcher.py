@@ -65,6 +65,8 @@ def test_the_simulator_runs_the_shipped_configs(tmp_path: Path) -> None:
         assert cfg.net.listen_port == run.port
         assert "record" in cfg.pipeline
         ship = parse_config(shipped, environ={})
+        assert [o.name for o in ship.net.operators] == ["operator"]
+        assert cfg.net.operators == []  # the shipped station's key is not on this machine
         assert cfg.slam == ship.slam
         assert cfg.nav == ship.nav
         assert cfg.merge == ship.merge

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from robotd.aio import cancel_and_wait
-from robotd.config import RobotConfig
+from robotd.config import RobotConfig, load_config
 from robotd.frames import CENTER as CENTER_FRAME
 from robotd.frames import FrameTree, Pose2D
 from robotd.messages import (
@@ -36,6 +36,7 @@ from robotd.messages import (
 from robotd.net.wire import Mission, PeerLink, Report
 from robotd.plugins import PluginContext, get_logger
 from robotd.station import panels
+from robotd.station.config import load_station_config
 from robotd.station.fleet import (
     FLEET_FRAME,
     common_rotations,
@@ -52,6 +53,7 @@ from tests.foxglove_client import FoxgloveClient
 from tests.station_support import KEY, OTHER, Robot, grid, operator_robot, station_config
 
 ROOT = Path(__file__).resolve().parents[1]
+SHIPPED_ROBOTS = [ROOT / "configs" / f"{name}.yaml" for name in ("lyon", "nevers", "auckland")]
 
 
 def report(**changes: Any) -> Report:
@@ -336,3 +338,17 @@ async def test_a_station_with_a_wrong_key_gets_no_data_and_moves_nothing(
     assert centers.get_nowait() is None
     assert stops.get_nowait() is None
     assert robot.plugin.rejected["bad_mac"] >= 1
+
+
+def test_the_shipped_station_config_names_the_shipped_fleet() -> None:
+    """configs/station.yaml reaches every shipped robot at its operator port, under the name
+    each robot's net.operators admits."""
+    station = load_station_config(ROOT / "configs" / "station.yaml")
+    robots = {cfg.name: cfg for cfg in (load_config(path, environ={}) for path in SHIPPED_ROBOTS)}
+    assert [r.name for r in station.robots] == list(robots)
+    for address in station.robots:
+        robot = robots[address.name]
+        assert address.port == robot.net.operator.listen_port
+        assert station.name in [o.name for o in robot.net.operators]
+    assert station.resolve(station.key_file) == ROOT / "configs" / "operator.key"
+    assert station.foxglove.host == "127.0.0.1"

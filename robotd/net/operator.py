@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from robotd.bus import Bus, Subscription, select
-from robotd.config import ConfigError, RobotConfig
+from robotd.config import ConfigError, OperatorAccess, RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameError
 from robotd.limits import OutOfBounds, check_operator_center, check_operator_goal
 from robotd.log import Throttle
@@ -209,6 +209,27 @@ class _Station:
     sent_map: int | None = None
 
 
+OPERATOR_CREDENTIALS = "operators"
+"""The unit's credential for the stations' keys, a folder (deploy/robotd.service:
+``LoadCredential=operators:/etc/robotd/operators``): systemd hands each file of it over as
+``operators_<file name>``."""
+
+
+def operator_key_path(
+    robot: RobotConfig, operator: OperatorAccess, environ: Mapping[str, str]
+) -> tuple[Path, bool]:
+    """Where an operator's key is and whether it must be owner-only: its systemd credential
+    (:data:`OPERATOR_CREDENTIALS`, named after the key file) when ``$CREDENTIALS_DIRECTORY``
+    holds it — the service's dynamic user cannot read root's file itself — else
+    ``key_file``."""
+    creds = environ.get("CREDENTIALS_DIRECTORY")
+    if creds:
+        path = Path(creds) / f"{OPERATOR_CREDENTIALS}_{operator.key_file.name}"
+        if path.is_file():
+            return path, False
+    return robot.resolve(operator.key_file), True
+
+
 class OperatorPlugin(Plugin):
     """The robot's end of the operator link; see the module docstring."""
 
@@ -218,13 +239,13 @@ class OperatorPlugin(Plugin):
         super().__init__(robot)
         self.cfg = robot.net.operator
         self.limits = Limits.from_config(robot)
-        self.key_paths: dict[str, Path] = {
-            op.name: robot.resolve(op.key_file) for op in robot.net.operators
+        self.key_paths: dict[str, tuple[Path, bool]] = {
+            op.name: operator_key_path(robot, op, os.environ) for op in robot.net.operators
         }
         self.keys: dict[str, bytes] = {}
-        for name, path in self.key_paths.items():
+        for name, (path, owner_only) in self.key_paths.items():
             try:
-                self.keys[name] = load_key(path)
+                self.keys[name] = load_key(path, owner_only)
             except KeyFileError as exc:
                 # Not provisioned yet: looked for again; present but unusable: a config error.
                 if path.exists():
@@ -299,11 +320,11 @@ class OperatorPlugin(Plugin):
     async def _key_loop(self, ctx: PluginContext) -> None:
         """Operators whose key file is not there yet: say so once, look again every few s."""
         while len(self.keys) < len(self.key_paths):
-            for name, path in self.key_paths.items():
+            for name, (path, owner_only) in self.key_paths.items():
                 if name in self.keys:
                     continue
                 try:
-                    self.keys[name] = await ctx.in_thread(load_key, path)
+                    self.keys[name] = await ctx.in_thread(load_key, path, owner_only)
                 except KeyFileError as exc:
                     if name not in self._missing_logged:
                         self._missing_logged.add(name)

@@ -191,6 +191,7 @@ def robot_config(
         listen_port=run.port,
         key_file=str(key_file),
         peers=[{"name": n, "host": "127.0.0.1", "port": port} for n, port in peers],
+        operators=[],  # the shipped stations are not here; --station admits its own
     )
     nav = cfg.setdefault("nav", {})
     if Path(nav.get("control_socket", "robotd.sock")).is_absolute():
