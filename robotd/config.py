@@ -571,11 +571,16 @@ def _set_path(tree: dict[str, Any], path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
+NOT_FIELDS = frozenset({"ROBOTD_CONFIG", "ROBOTD_STATION_CONFIG"})
+"""``ROBOTD_`` variables that name a file, not a field: the robot's config (``robotd ctl``,
+``robotd base stop``) and the station's (``robotd station``)."""
+
+
 def env_overrides(environ: Mapping[str, str]) -> list[tuple[list[str], Any]]:
-    """``ROBOTD_A__B=v`` becomes (['a', 'b'], yaml(v)). ``ROBOTD_CONFIG`` is not a field."""
+    """``ROBOTD_A__B=v`` becomes (['a', 'b'], yaml(v)), but for :data:`NOT_FIELDS`."""
     out = []
     for key, raw in sorted(environ.items()):
-        if not key.startswith("ROBOTD_") or key == "ROBOTD_CONFIG":
+        if not key.startswith("ROBOTD_") or key in NOT_FIELDS:
             continue
         path = [p.lower() for p in key[len("ROBOTD_") :].split("__") if p]
         if not path:

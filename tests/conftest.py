@@ -18,7 +18,7 @@ from robotd.bus import Bus
 from robotd.config import RobotConfig, parse_config
 from robotd.plugins import PluginContext, get_logger
 
-E2E_LOCK_ENV = "ROBOTD_E2E_LOCK"
+E2E_LOCK_ENV = "E2E_LOCK_FILE"
 """A lock file's path: tests marked ``e2e`` take it, so suites run side by side (.ci/run runs
 one per Python version) never run two simulated fleets at once. A simulated fleet keeps the
 world in real time against its daemons; two of them on two cores, beside the other suites,

@@ -80,6 +80,8 @@ def test_environment_overrides() -> None:
             "ROBOTD_STATE_DIR": "/tmp/x",
             "ROBOTD_NAV__CENTER": "[1.0, 2.0]",
             "OTHER": "ignored",
+            "ROBOTD_CONFIG": "/etc/robotd/robotd.yaml",  # files, not fields: an operator's
+            "ROBOTD_STATION_CONFIG": "station.yaml",  # shell may hold both
         },
     )
     assert robot.slam.particles == 12
