@@ -624,7 +624,8 @@ def report_sim(runs: list[Path]) -> None:
     totals = {"robots": 0, "completed": 0, "collisions": 0}
     for run in runs:
         truth = read_truth(run / "truth.jsonl")
-        cx, cy = truth.header["center"]  # type: ignore[misc]
+        center: list[float] = truth.header["center"]  # type: ignore[assignment]
+        cx, cy = center
         names = [r["name"] for r in truth.header["robots"]]  # type: ignore[attr-defined]
         for i, name in enumerate(names):
             bearing = np.unwrap(np.arctan2(truth.poses[:, i, 1] - cy, truth.poses[:, i, 0] - cx))

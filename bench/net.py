@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import concurrent.futures
+import functools
 import math
 import os
 import resource
@@ -284,7 +285,9 @@ def main() -> int:
 
     print("zlib level | map frame B | ratio | encode ms | decode ms | encode+decode ms")
     for level in (1, 6, 9):
-        enc, dec, size = round_trips(limits, lambda lv=level: compress_map(grid, lv), args.repeats)
+        enc, dec, size = round_trips(
+            limits, functools.partial(compress_map, grid, level), args.repeats
+        )
         print(
             f"{level:10d} | {size:11d} | {grid.data.nbytes / size:5.1f} | {enc:9.2f} | "
             f"{dec:9.2f} | {enc + dec:8.2f}{'   (default)' if level == 6 else ''}"

@@ -12,8 +12,14 @@ an operator's Foxglove with the layout open would be. Prints:
   until the last acknowledgement (in process), and the CLI's wall time (Python start
   included);
 - the station's CPU (% of one core) for N circling robots with that client attached;
-- each robot's CPU with and without a station, measured in windows (on, off, off, on) of
-  one run while the robots circle; then the stops (the robots stop).
+- each robot's CPU with and without a station, in ``--blocks`` blocks of four windows
+  (on, off, off, on) of one run while the robots circle. A window counts only if every
+  robot moved (the world's truth) through at least ``MOVING_SHARE`` of it: a robot that
+  finished its circle or waits at a goal costs less CPU whatever the station does. A robot
+  that finished is sent round again at the next attach (a click after a mission starts a
+  new one). Per robot: the medians with and without, and the median of the paired
+  differences (each "on" window against the mean of its block's "off" ones);
+- the clicks: ``--clicks`` per robot, each from rest (a stop to the fleet in between).
 
 Run: ``flock /work/locks/cpu .venv/bin/python bench/station.py [--robots 3] [--window-s 8]``
 
@@ -28,12 +34,12 @@ import asyncio
 import contextlib
 import math
 import os
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,16 +53,19 @@ from robotd.sim.launcher import (
     RobotRun,
     admit_station,
     free_tcp_ports,
+    load_template,
+    make_unit,
     robot_config,
-    start_daemon,
     start_station,
     station_config,
-    stop_daemons,
     stop_station,
+    stop_units,
+    template_paths,
     write_fleet_key,
 )
 from robotd.sim.report import read_proc_usage
 from robotd.sim.scene import load_scene
+from robotd.sim.supervisor import EventLog, UnitSettings
 from robotd.sim.world import World, WorldParams
 from robotd.station.config import load_station_config
 from robotd.station.link import RobotLink
@@ -64,6 +73,9 @@ from tests.foxglove_client import FoxgloveClient
 
 MOVED_M = 1e-3
 MOVED_RAD = math.radians(0.1)
+MOVING_SHARE = 0.8
+"""A CPU window counts if every robot moved through this share of its 0.5 s steps."""
+STEP_S = 0.5
 
 
 def warm_world(scene: str, n: int, seed: int) -> World:
@@ -104,6 +116,31 @@ class Fleet:
         assert self.client is not None
         return (self.client.latest(f"/{name}/status") or {}).get("report") or {}
 
+    async def stop_all(self) -> None:
+        """A stop to every robot from the panel's button; back when all stand still."""
+        assert self.client is not None
+        chan = await self.client.advertise("/fleet/stop", "std_msgs/Empty")
+        await self.client.publish(chan, {})
+        async with asyncio.timeout(10):
+            while True:
+                await asyncio.sleep(STEP_S)
+                if not any(self.moved_in(i, STEP_S) for i in range(len(self.runs))):
+                    return
+
+    def moved_in(self, i: int, seconds: float) -> bool:
+        """Whether robot ``i`` moved over the last ``seconds`` (the world's truth)."""
+        now = time.monotonic()
+        a, b = self.world.pose_at(i, now - seconds), self.world.pose_at(i, now)
+        turned = abs(math.remainder(b.theta - a.theta, 2 * math.pi))
+        return math.hypot(b.x - a.x, b.y - a.y) > MOVED_M or turned > MOVED_RAD
+
+    async def keep_circling(self) -> None:
+        """Send round again each robot whose mission has ended (needs the client)."""
+        for i, run in enumerate(self.runs):
+            mission = self.report(run.name).get("mission") or {}
+            if mission.get("completed") or mission.get("gave_up"):
+                await self.click(i)
+
     async def click(self, i: int) -> float:
         """Seconds from a published centre to robot ``i`` moving in the world."""
         assert self.client is not None
@@ -125,11 +162,14 @@ class Fleet:
 
 
 async def wait_ready(runs: list[RobotRun]) -> None:
-    loop = asyncio.get_running_loop()
+    """Every unit's first READY=1."""
 
     async def one(run: RobotRun) -> None:
-        while b"READY=1" not in (await loop.sock_recv(run.notify, 4096)).split(b"\n"):
-            pass
+        unit = run.unit
+        assert unit is not None
+        await unit.changes.wait_until(lambda: unit.ready.is_set() or bool(unit.failed))
+        if unit.failed:
+            raise RuntimeError(f"{run.name}: {unit.failed} before READY; see {run.log_path}")
 
     async with asyncio.timeout(240):
         await asyncio.gather(*(one(r) for r in runs))
@@ -172,17 +212,36 @@ def cpu_s(pid: int) -> float:
     return 0.0 if usage is None else usage[0]
 
 
-async def window(fleet: Fleet, seconds: float) -> tuple[list[float], float | None]:
-    """Each daemon's CPU (% of a core) over ``seconds``, and the station's if attached."""
-    pids = [r.process.pid for r in fleet.runs if r.process is not None]
+@dataclass
+class Window:
+    attached: bool
+    robots: list[float]
+    """Each daemon's CPU, % of a core."""
+    station: float | None
+    moving: bool
+    """Every robot moved through MOVING_SHARE of the window's steps."""
+
+
+async def window(fleet: Fleet, seconds: float) -> Window:
+    """Each daemon's CPU (% of a core) over ``seconds``, the station's if attached, and
+    whether every robot kept moving meanwhile."""
+    pids = [pid for r in fleet.runs if r.unit is not None and (pid := r.unit.pid)]
     station = fleet.station.pid if fleet.station is not None else None
     before = [cpu_s(p) for p in pids]
     st0 = cpu_s(station) if station else 0.0
     t = time.monotonic()
-    await asyncio.sleep(seconds)
+    steps = [0] * len(fleet.runs)
+    n = 0
+    while (left := t + seconds - time.monotonic()) > 0:
+        await asyncio.sleep(min(STEP_S, left))
+        n += 1
+        for i in range(len(fleet.runs)):
+            steps[i] += fleet.moved_in(i, STEP_S)
     wall = time.monotonic() - t
     robots = [100 * (cpu_s(p) - b) / wall for p, b in zip(pids, before, strict=True)]
-    return robots, (100 * (cpu_s(station) - st0) / wall if station else None)
+    cpu = 100 * (cpu_s(station) - st0) / wall if station else None
+    moving = all(k >= MOVING_SHARE * n for k in steps)
+    return Window(station is not None, robots, cpu, moving)
 
 
 async def bench(args: argparse.Namespace, out: Path) -> None:
@@ -194,44 +253,54 @@ async def bench(args: argparse.Namespace, out: Path) -> None:
     for i, name in enumerate(world.names):
         directory = out / name
         directory.mkdir()
-        notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_NONBLOCK)
-        notify.bind(str(directory / "notify.sock"))
-        runs.append(RobotRun(i, name, directory, ports[i], notify))
+        runs.append(RobotRun(i, name, directory, ports[i]))
     operator_ports = ports[args.robots :]
     (out / "station.yaml").write_text(yaml.safe_dump(station_config(runs, operator_ports)))
+    templates = {n: load_template(p) for n, p in template_paths(world.names, None).items()}
     for run in runs:
-        cfg = robot_config(run, runs, out / "fleet.key", record=False)
+        peers = [(r.name, r.port) for r in runs if r is not run]
+        cfg = robot_config(templates[run.name], run, peers, out / "fleet.key", record=False)
         admit_station(cfg, out / "operator.key", operator_ports[run.index])
         run.config_path.write_text(yaml.safe_dump(cfg))
+    await asyncio.to_thread(world.compile_kernels)
     emulators = await start_emulators(world, [r.directory for r in runs])
+    events = EventLog(out / "events.jsonl")
+    settings = UnitSettings.shipped()
+    for run in runs:
+        run.unit = make_unit(run, settings, events)
+    tasks = [asyncio.create_task(r.unit.run(), name=f"unit:{r.name}") for r in runs if r.unit]
     fleet = Fleet(world, runs, out)
     try:
-        for run in runs:
-            await start_daemon(run)
         await wait_ready(runs)
         await fleet.attach()
-        clicks = [await fleet.click(i) for i in range(len(runs))]
-        with_station: list[list[float]] = []
-        without: list[list[float]] = []
-        station_cpu = []
-        for attached in (True, False, False, True):
-            if attached and fleet.station is None:
-                await fleet.attach()
-            elif not attached and fleet.station is not None:
-                await fleet.detach()
-            await asyncio.sleep(2.0)
-            robots, station = await window(fleet, args.window_s)
-            (with_station if attached else without).append(robots)
-            if station is not None:
-                station_cpu.append(station)
+        clicks = []
+        for _ in range(args.clicks):
+            clicks += [await fleet.click(i) for i in range(len(runs))]
+            await asyncio.sleep(1.0)
+            await fleet.stop_all()
+        for i in range(len(runs)):
+            await fleet.click(i)  # circling for the CPU windows
+        windows: list[list[Window]] = []
+        for b in range(args.blocks):
+            windows.append([])
+            for attached in (True, False, False, True):
+                if attached and fleet.station is None:
+                    await fleet.attach()
+                elif not attached and fleet.station is not None:
+                    await fleet.detach()
+                if attached:
+                    await fleet.keep_circling()
+                await asyncio.sleep(args.settle_s)
+                windows[-1].append(await window(fleet, args.window_s))
+            moving = sum(w.moving for w in windows[-1])
+            print(f"# block {b + 1}/{args.blocks}: {moving}/4 windows with every robot moving")
         acks, cli = await stop_all_acks(out, args.stops)
     finally:
         await fleet.detach()
-        await stop_daemons(runs, Progress())
+        await stop_units(runs, tasks, Progress())
+        events.close()
         await emulators.stop()
         world.close()
-        for run in runs:
-            run.notify.close()
 
     def med(xs: list[float]) -> str:
         mid, top = statistics.median(xs) * 1000, max(xs) * 1000
@@ -241,16 +310,30 @@ async def bench(args: argparse.Namespace, out: Path) -> None:
     print(f"click → moving               {med(clicks)}   target < 500 ms")
     print(f"stop --all acked (in process) {med(acks)}   target < 300 ms")
     print(f"stop --all CLI wall           {med(cli)}   (Python start included)")
+    kept = [w for block in windows for w in block if w.moving]
+    station_cpu = [w.station for w in kept if w.station is not None]
     print(
-        f"station CPU, {len(runs)} robots         "
-        f"{' '.join(f'{c:.1f}' for c in station_cpu)} % of a core   target < 10 %"
+        f"station CPU, {len(runs)} robots          median {statistics.median(station_cpu):.1f} % "
+        f"of a core (max {max(station_cpu):.1f}, n={len(station_cpu)})   target < 10 %"
+    )  # fmt: skip
+    print(
+        f"robot CPU, % of a core ({len(kept)} of {4 * len(windows)} windows with every robot "
+        "moving)\n  robot        with station   without   paired change (median)"
     )
-    print("robot CPU % of a core         with station (2 windows)   without (2 windows)   change")
     for i, run in enumerate(runs):
-        on = statistics.mean(w[i] for w in with_station)
-        off = statistics.mean(w[i] for w in without)
-        print(f"  {run.name:10s}                  {on:6.1f}                  {off:6.1f}"
-              f"          {100 * (on - off) / off:+5.1f} %")  # fmt: skip
+        on = [w.robots[i] for w in kept if w.attached]
+        off = [w.robots[i] for w in kept if not w.attached]
+        paired = []
+        for block in windows:
+            offs = [w.robots[i] for w in block if w.moving and not w.attached]
+            if offs:
+                base = statistics.mean(offs)
+                paired += [w.robots[i] - base for w in block if w.moving and w.attached]
+        change = statistics.median(paired) if paired else math.nan
+        ref = statistics.median(off) if off else math.nan
+        print(f"  {run.name:10s}   {statistics.median(on) if on else math.nan:8.1f}"
+              f"    {ref:8.1f}      {change:+5.2f} points ({100 * change / ref:+.1f} %,"
+              f" n={len(paired)})")  # fmt: skip
 
 
 def main() -> None:
@@ -259,7 +342,10 @@ def main() -> None:
     parser.add_argument("--scene", default="chair_and_box")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--stops", type=int, default=10)
-    parser.add_argument("--window-s", type=float, default=6.0)
+    parser.add_argument("--window-s", type=float, default=8.0)
+    parser.add_argument("--settle-s", type=float, default=3.0, help="after each attach/detach")
+    parser.add_argument("--blocks", type=int, default=4, help="blocks of on, off, off, on")
+    parser.add_argument("--clicks", type=int, default=3, help="clicks per robot, from rest")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     args.load = os.getloadavg()
