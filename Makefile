@@ -17,7 +17,7 @@ demo: $(STAMP)
 	$(VENV)/bin/robotd sim --out runs/demo
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check robotd tests bench

@@ -1,13 +1,10 @@
-"""Shared fixtures: a plugin context on a fresh bus, a guard against a blocked loop, and one
-simulated fleet at a time when several suites share a machine."""
+"""Shared fixtures: a plugin context on a fresh bus, and a guard against a blocked loop."""
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import fcntl
 import logging
-import os
 from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -17,12 +14,6 @@ import pytest
 from robotd.bus import Bus
 from robotd.config import RobotConfig, parse_config
 from robotd.plugins import PluginContext, get_logger
-
-E2E_LOCK_ENV = "E2E_LOCK_FILE"
-"""A lock file's path: tests marked ``e2e`` take it, so suites run side by side (.ci/run runs
-one per Python version) never run two simulated fleets at once. A simulated fleet keeps the
-world in real time against its daemons; two of them on two cores, beside the other suites,
-would measure the machine instead of the robots."""
 
 SLOW_CALLBACK_S = 0.5
 """Long enough that a worker thread holding the GIL on a cold start (first imports, first
@@ -38,18 +29,6 @@ class _SlowCallbacks(logging.Handler):
         msg = record.getMessage()
         if "took" in msg and "Executing" in msg:
             self.records.append(msg)
-
-
-@pytest.fixture(autouse=True)
-def one_simulated_fleet_at_a_time(request: pytest.FixtureRequest) -> Iterator[None]:
-    """Hold :data:`E2E_LOCK_ENV`'s lock for an ``e2e`` test's set-up, run and tear-down."""
-    path = os.environ.get(E2E_LOCK_ENV)
-    if not path or request.node.get_closest_marker("e2e") is None:
-        yield
-        return
-    with open(path, "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        yield
 
 
 @pytest.fixture(autouse=True)
