@@ -10,9 +10,13 @@ update: export the best particle's map and encode its state for a restart.
 
 At each checkpoint (robot hours, default 1 4 24) it prints the process's RSS, the tiles of
 the particles' maps, and the median CPU milliseconds per filter update and per map update
-over the hour before; at the end, each figure's ratio to its 1 h value (target: within
-10 %). With ``--lock FILE`` it takes that flock only for ``--segment-s`` of wall time at a
-time, so a long soak on a shared machine lets others' runs through in between.
+over the hour before, the map update split into its parts (export the best map, snapshot
+the state, encode it); at the end, each figure's ratio to its 1 h value (target: within
+10 %). Those medians come from different hours of a shared machine; so the state kept at
+each checkpoint is also encoded again at the end, the checkpoints taking turns, which
+compares their costs side by side under one load. With ``--lock FILE`` it takes that flock
+only for ``--segment-s`` of wall time at a time, so a long soak on a shared machine lets
+others' runs through in between.
 
     .venv/bin/python bench/soak.py --particles 30 --hours 1 4 24
 """
@@ -34,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from robotd.config import RobotConfig, SlamConfig  # noqa: E402
 from robotd.messages import Odometry  # noqa: E402
-from robotd.slam.frontend import PreparedScan, SlamFrontEnd  # noqa: E402
+from robotd.slam.frontend import PreparedScan, SavedSlam, SlamFrontEnd  # noqa: E402
 from tests.slam_world import WorldRobots  # noqa: E402
 
 SIM_SLAM = {
@@ -115,6 +119,28 @@ class Segments:
             self._fd = None
 
 
+def side_by_side(hours: list[float], kept: list[SavedSlam], repeats: int) -> None:
+    """Each checkpoint's state encoded again, the checkpoints taking turns: the encode's
+    cost and output by robot hour under one load (what the map is, not when it ran)."""
+    times: list[list[float]] = [[] for _ in kept]
+    sizes = [0] * len(kept)
+    for _ in range(repeats):
+        for k, saved in enumerate(kept):
+            c0 = time.process_time()
+            sizes[k] = len(saved.encode())
+            times[k].append(1000.0 * (time.process_time() - c0))
+    print(f"encode again, side by side ({repeats} turns, load {loadavg()}):")
+    first = statistics.median(times[0])
+    for h, saved, ts, size in zip(hours, kept, times, sizes, strict=False):
+        grid = saved.grid
+        raw_mb = (grid.counts.nbytes + grid.means.nbytes) / 1e6
+        print(
+            f"  {h:5.1f} h: {statistics.median(ts):6.1f} ms ({statistics.median(ts) / first:.3f}"
+            f" of {hours[0]:g} h), {size / 1e6:.2f} MB out of {raw_mb:.2f} MB, counts max"
+            f" {int(grid.counts.max())}"
+        )  # fmt: skip
+
+
 def loadavg() -> str:
     return " ".join(f"{v:.1f}" for v in os.getloadavg())
 
@@ -128,6 +154,7 @@ def main() -> int:
     parser.add_argument("--hours", type=float, nargs="+", default=[1.0, 4.0, 24.0])
     parser.add_argument("--lock", type=Path, default=None, help="e.g. /work/locks/cpu")
     parser.add_argument("--segment-s", type=float, default=120.0)
+    parser.add_argument("--repeats", type=int, default=20, help="turns of the side-by-side encode")
     args = parser.parse_args()
     hours = sorted(args.hours)
     cfg = SlamConfig(**SIM_SLAM, particles=args.particles, seed=args.seed)
@@ -143,6 +170,9 @@ def main() -> int:
     lock = Segments(args.lock, args.segment_s)
     update_ms: list[float] = []
     map_ms: list[float] = []
+    parts_ms: dict[str, list[float]] = {"export": [], "snapshot": [], "encode": []}
+    kept: list[SavedSlam] = []
+    saved: SavedSlam | None = None
     rows: list[tuple[float, float, int, int, float, float]] = []
     start = scans[0].stamp
     next_map = start + cfg.map_update_interval
@@ -159,10 +189,15 @@ def main() -> int:
                 next_map += cfg.map_update_interval
                 c0 = time.process_time()
                 front.grid_map()
+                c1 = time.process_time()
                 saved = front.saved()
                 assert saved is not None
+                c2 = time.process_time()
                 saved.encode()
-                map_ms.append(1000.0 * (time.process_time() - c0))
+                c3 = time.process_time()
+                map_ms.append(1000.0 * (c3 - c0))
+                for part, ms in zip(parts_ms, (c1 - c0, c2 - c1, c3 - c2), strict=True):
+                    parts_ms[part].append(1000.0 * ms)
             robot_h = (scan.stamp - start) / 3600.0
             if robot_h >= hours[len(rows)]:
                 rows.append(
@@ -176,14 +211,20 @@ def main() -> int:
                     )
                 )
                 h, rss, tiles, updates, ums, mms = rows[-1]
+                parts = ", ".join(f"{k} {statistics.median(v):.1f}" for k, v in parts_ms.items())
                 print(
                     f"robot {h:5.1f} h: RSS {rss:7.1f} MB, tiles {tiles:6d}, updates {updates:7d},"
-                    f" {ums:6.1f} ms/update, {mms:6.1f} ms/map update (medians over the last"
-                    f" hour), wall {time.perf_counter() - wall0:6.0f} s, load {loadavg()}",
+                    f" {ums:6.1f} ms/update, {mms:6.1f} ms/map update ({parts}; medians since"
+                    f" the last checkpoint), wall {time.perf_counter() - wall0:6.0f} s, load"
+                    f" {loadavg()}",
                     flush=True,
                 )  # fmt: skip
+                if saved is not None:
+                    kept.append(saved)
                 update_ms.clear()
                 map_ms.clear()
+                for v in parts_ms.values():
+                    v.clear()
                 if len(rows) == len(hours):
                     break
     first = rows[0]
@@ -194,6 +235,7 @@ def main() -> int:
             f"  {h:5.1f} h: RSS {rss / first[1]:.3f}, tiles {tiles / first[2]:.3f}, ms/update"
             f" {ums / first[4]:.3f}, ms/map update {mms / first[5]:.3f}"
         )
+    side_by_side(hours, kept, args.repeats)
     if args.lock is not None:
         print(f"(waited {lock.waited_s:.0f} s for the lock between segments)")
     return 0
