@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import logging
+import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -15,42 +15,42 @@ from robotd.bus import Bus
 from robotd.config import RobotConfig, parse_config
 from robotd.plugins import PluginContext, get_logger
 
-SLOW_CALLBACK_S = 0.5
-"""Long enough that a worker thread holding the GIL on a cold start (first imports, first
-compression) does not count; far shorter than any CPU job that belongs off the loop."""
-
-
-class _SlowCallbacks(logging.Handler):
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.records: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        msg = record.getMessage()
-        if "took" in msg and "Executing" in msg:
-            self.records.append(msg)
+SLOW_CALLBACK_CPU_S = 0.25
+"""A callback that computes this long on the loop's thread holds up the 10 Hz controller
+for two and a half periods: CPU work belongs in a thread or a process."""
+BLOCKED_S = 2.0
+"""A callback that holds the loop this long by the clock, computing or not (a blocking
+call). Shorter waits are not counted by the clock alone: on a loaded machine (CI runs two
+suites on two cores) a callback is preempted for half a second now and then, which says
+nothing about the code."""
 
 
 @pytest.fixture(autouse=True)
-async def no_blocking_loop() -> AsyncIterator[None]:
-    """Fail a test whose coroutines block the event loop for more than SLOW_CALLBACK_S.
+async def no_blocking_loop(monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[None]:
+    """Fail a test whose callbacks compute on the event loop's thread for more than
+    SLOW_CALLBACK_CPU_S, or hold the loop for more than BLOCKED_S by the clock.
 
-    CPU work belongs in a thread or a process; asyncio's debug mode reports any callback
-    that holds the loop longer than ``slow_callback_duration``, and this turns that into a
-    failure.
+    Every callback (task steps included) runs through ``Handle._run``; timing it with the
+    thread's CPU clock tells a loop that computes from one that was merely preempted, or
+    waited for the GIL behind a worker thread (neither costs this thread CPU time).
     """
     loop = asyncio.get_running_loop()
-    loop.set_debug(True)
-    loop.slow_callback_duration = SLOW_CALLBACK_S
-    handler = _SlowCallbacks()
-    logger = logging.getLogger("asyncio")
-    logger.addHandler(handler)
-    try:
-        yield
-    finally:
-        logger.removeHandler(handler)
-    if handler.records:
-        pytest.fail("event loop blocked:\n" + "\n".join(handler.records))
+    loop.set_debug(True)  # asyncio's other checks (e.g. calls from the wrong thread)
+    loop.slow_callback_duration = BLOCKED_S
+    blocked: list[str] = []
+    run = asyncio.events.Handle._run
+
+    def timed(handle: asyncio.Handle) -> None:
+        wall, cpu = time.monotonic(), time.thread_time()
+        run(handle)
+        wall, cpu = time.monotonic() - wall, time.thread_time() - cpu
+        if cpu > SLOW_CALLBACK_CPU_S or wall > BLOCKED_S:
+            blocked.append(f"{handle!r} took {wall:.3f} s ({cpu:.3f} s of CPU)")
+
+    monkeypatch.setattr(asyncio.events.Handle, "_run", timed)
+    yield
+    if blocked:
+        pytest.fail("event loop blocked:\n" + "\n".join(blocked))
 
 
 @pytest.fixture
