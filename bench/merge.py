@@ -33,8 +33,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from robotd.config import MergeConfig
 from robotd.merge.cases import ROOM_OBJECTS, Case, load_cases, room_cases
+from robotd.merge.config import MergeConfig
 from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.similarity import Candidate, Prepared
 from robotd.merge.verify import (

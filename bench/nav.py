@@ -329,8 +329,8 @@ class SlamLoad:
     a worker thread of the same process, as the SLAM plugin runs it on a robot."""
 
     def __init__(self, log: Path) -> None:
-        from robotd.config import SlamConfig
         from robotd.slam.carmen import CarmenLog, LaserReading
+        from robotd.slam.config import SlamConfig
 
         self.config = SlamConfig(
             particles=30, linearUpdate=0.0, angularUpdate=0.0, maxUrange=49.9, maxRange=49.9

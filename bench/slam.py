@@ -167,7 +167,8 @@ def run_sim(
     scene: str, seed: int, settings: dict[str, Any], robots: int, duration: float
 ) -> list[dict[str, float]]:
     """One simulated mission; per robot the SLAM pose errors and the filter's CPU time."""
-    from robotd.config import RobotConfig, SlamConfig
+    from robotd.config import RobotConfig
+    from robotd.slam.config import SlamConfig
     from robotd.slam.frontend import SlamFrontEnd
     from tests.slam_world import WorldRobots, run_slam
 

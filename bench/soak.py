@@ -32,8 +32,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from robotd.config import RobotConfig, SlamConfig  # noqa: E402
+from robotd.config import RobotConfig  # noqa: E402
 from robotd.messages import Odometry  # noqa: E402
+from robotd.slam.config import SlamConfig  # noqa: E402
 from robotd.slam.frontend import PreparedScan, SlamFrontEnd  # noqa: E402
 from tests.slam_world import WorldRobots  # noqa: E402
 

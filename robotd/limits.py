@@ -3,7 +3,7 @@
 Numbers reach a robot from four places: the operator's control socket, its peers' frames,
 its config file and the environment (which overrides the file). Each of them is checked
 here against one set of bounds, the config's ``limits`` section
-(:class:`robotd.config.LimitsConfig`), so that no entry point is looser than another:
+(:class:`LimitsConfig`), so that no entry point is looser than another:
 
 * a position (a centre, a pose, a map's corner) is finite and within ``max_coord_m`` of its
   frame's origin on each axis;
@@ -35,10 +35,39 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from pydantic import Field
+
+from robotd.section import Section
+
 if TYPE_CHECKING:
-    from robotd.config import LimitsConfig, RobotConfig, SlamConfig
+    from robotd.config import RobotConfig
     from robotd.frames import Pose2D
     from robotd.messages import OccupancyGrid
+    from robotd.slam.config import SlamConfig
+
+
+class LimitsConfig(Section):
+    """What is physically possible (robotd/limits.py): every number that enters the robot,
+    from the control socket, a peer, this file or the environment, is checked against these."""
+
+    max_coord_m: float = Field(100.0, gt=0.0)
+    """No position (a centre, a pose, a map's corner) lies farther than this from its frame's
+    origin on either axis: a robot circling a scene stays near where its map started."""
+    center_margin_m: float = Field(2.0, ge=0.0)
+    """A scene centre may lie this far outside the map of the robot that set it; a goal's
+    circle and a peer's pose reach this far beyond it."""
+    min_resolution_m: float = Field(0.02, gt=0.0)
+    """Finest map resolution accepted (ours and the peers')."""
+    max_resolution_m: float = Field(0.5, gt=0.0)
+    """Coarsest map resolution accepted."""
+    max_map_cells: int = Field(2000 * 2000, gt=0)
+    """Largest grid (width × height) accepted; a peer's is checked before decompressing."""
+    merge_reach_m: float = Field(20.0, gt=0.0)
+    """The merge sees each map within this of its centre (a square of this half side), so
+    that its rasters, memory and time are bounded whatever a peer sends (at most
+    ``limits.merge_raster_cells`` cells per map)."""
+    max_goal_d_m: float = Field(25.0, gt=0.0)
+    """Largest circle radius a goal may ask for (it must also reach into the map)."""
 
 
 class OutOfBounds(ValueError):

@@ -11,13 +11,20 @@ import os
 import sys
 import time
 from collections.abc import Callable, Hashable, MutableMapping
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO
 
 import structlog
+
+from robotd.section import Section
 
 SYSLOG_PRIORITY = {"critical": 2, "error": 3, "warning": 4, "info": 6, "debug": 7}
 
 Processor = Callable[[Any, str, MutableMapping[str, Any]], Any]
+
+
+class LogConfig(Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["auto", "console", "json"] = "auto"
 
 
 def under_journald(stream: TextIO) -> bool:

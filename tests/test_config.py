@@ -10,12 +10,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from robotd.config import EX_CONFIG, ConfigError, RobotConfig, load_config, parse_config
 from robotd.limits import config_problems
+from robotd.record.plugin import config_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = ["lyon", "nevers", "auckland"]
@@ -305,3 +307,15 @@ def test_any_config_is_a_robot_or_config_error_lines(
         return
     assert lines
     assert all(line.startswith("f.yaml: ") for line in lines)
+
+
+def test_slam_str_keeps_its_yaml_key() -> None:
+    # gmapping's ``str`` is the field ``rot_trans`` (not the builtin's name); the YAML key,
+    # the environment override and the config a recording carries still say ``str``
+    robot = parse_config({"name": "r", "slam": {"str": 0.3}}, environ={})
+    assert robot.slam.rot_trans == 0.3
+    env = parse_config({"name": "r"}, environ={"ROBOTD_SLAM__STR": "0.4"})
+    assert env.slam.rot_trans == 0.4
+    dumped = yaml.safe_load(config_yaml(robot))
+    assert dumped["slam"]["str"] == 0.3
+    assert parse_config(dumped, environ={}).slam.rot_trans == 0.3

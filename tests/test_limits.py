@@ -13,10 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robotd.aio import cancel_and_wait
-from robotd.config import LimitsConfig, RobotConfig
+from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.limits import (
     Box,
+    LimitsConfig,
     OutOfBounds,
     check_center,
     check_goal,

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robotd.config import MergeConfig
 from robotd.merge import hough
+from robotd.merge.config import MergeConfig
 from robotd.merge.evidence import (
     Evidence,
     rival_margin,
@@ -308,10 +308,22 @@ def test_a_pair_whose_evidence_dissents_refuses_the_merge() -> None:
     assert "pair 12 dissents by 2" in dissenting.reason
 
 
-def test_merge_params_defaults_are_the_config_defaults() -> None:
-    # MergeParams repeats the config's defaults in SI units for the kernels and the tests;
-    # this keeps the two from drifting apart
+def test_params_from_converts_each_config_field() -> None:
+    # MergeParams takes its defaults from MergeConfig; params_from must carry every field
+    # across, degrees to radians, whatever its value
+    cfg = MergeConfig(
+        nu_min=0.5, n_min=50, flip_min=3, pair_dissent=1, sum_margin=0.1, roi_size=4.0,
+        coarse_step_deg=2.0, fine_step_deg=0.2, fine_span_deg=2.0, translation_search=0.2,
+        translation_step=0.1, vote_cells=1, mirror_cells=2, symmetry_min=0.5,
+        precision_margin=0.01, method="hough",
+    )  # fmt: skip
     assert params_from(MergeConfig()) == MergeParams()
+    assert params_from(cfg) == MergeParams(
+        method="hough", roi_size=4.0, nu_min=0.5, n_min=50, flip_min=3, pair_dissent=1,
+        sum_margin=0.1, coarse_step=math.radians(2.0), fine_step=math.radians(0.2),
+        fine_span=math.radians(2.0), translation=0.2, translation_step=0.1, vote_cells=1,
+        mirror_cells=2, symmetry_min=0.5, precision_margin=0.01,
+    )  # fmt: skip
 
 
 def test_polish_climbs_back_from_a_few_degrees_off() -> None:

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from robotd.config import ControllerConfig
 from robotd.frames import Pose2D, depart_pose, wrap_angle
 from robotd.nav import controller as C
+from robotd.nav.config import ControllerConfig
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 
 CFG = ControllerConfig()

@@ -10,10 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from robotd.config import GuardsConfig
 from robotd.frames import Pose2D
 from robotd.messages import OccupancyGrid, Scan
 from robotd.nav import obstacles as O
+from robotd.nav.config import GuardsConfig
 
 G = GuardsConfig()
 RES = 0.05

@@ -14,7 +14,6 @@ import pytest
 
 from robotd.aio import cancel_and_wait
 from robotd.bus import Subscription
-from robotd.config import SafetyConfig
 from robotd.frames import Pose2D
 from robotd.messages import (
     BASE_CMD,
@@ -33,6 +32,7 @@ from robotd.messages import (
     VelocitySource,
     WheelDropBits,
 )
+from robotd.nav.config import SafetyConfig
 from robotd.nav.safety import Hazard, Mux, SafetyLatch, SafetyPlugin
 from robotd.plugins import PluginContext
 

@@ -60,7 +60,7 @@ def peer(name: str, d: float, phi: float, **kw: object) -> PeerFix:
 
 
 def test_params_come_from_the_guards() -> None:
-    from robotd.config import NavConfig
+    from robotd.nav.config import NavConfig
 
     params = TrafficParams.from_config(NavConfig())
     assert params.lane == pytest.approx(0.30 + 0.18 + 0.05)

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from robotd.aio import cancel_and_wait
-from robotd.config import ConfigError, LimitsConfig, RobotConfig
+from robotd.config import ConfigError, RobotConfig
 from robotd.frames import FrameTree, Pose2D
+from robotd.limits import LimitsConfig
 from robotd.messages import (
     CENTER,
     CMD_VEL,

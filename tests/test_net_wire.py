@@ -14,8 +14,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from robotd.config import LimitsConfig, parse_config
+from robotd.config import parse_config
 from robotd.frames import Pose2D
+from robotd.limits import LimitsConfig
 from robotd.messages import MergeResult, OccupancyGrid
 from robotd.net import wire
 from robotd.net.wire import (

@@ -7,7 +7,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from robotd.config import SlamConfig
+from robotd.slam.config import SlamConfig
 from robotd.slam.rbpf import Rbpf, map_along_path
 from tests.slam_world import cast, loop_error, loop_path, noisy_odometry, relative, scan_angles
 

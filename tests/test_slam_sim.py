@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import statistics
 
-from robotd.config import RobotConfig, SlamConfig
+from robotd.config import RobotConfig
+from robotd.slam.config import SlamConfig
 from robotd.slam.frontend import SlamFrontEnd
 from tests.slam_world import WorldRobots, run_slam
 

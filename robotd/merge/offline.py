@@ -30,7 +30,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from robotd.config import MergeConfig
+    from robotd.merge.config import MergeConfig
     from robotd.merge.mapfile import MapFileError, read_map
     from robotd.merge.verify import merge, params_from, warm_up
 

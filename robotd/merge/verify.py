@@ -30,9 +30,9 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from robotd.config import MergeConfig
 from robotd.frames import wrap_angle
 from robotd.merge import hough
+from robotd.merge.config import MergeConfig
 from robotd.merge.evidence import Evidence, rival_margin, symmetry_order
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.similarity import (
@@ -77,27 +77,32 @@ def verified_pairs(n: int) -> list[tuple[int, int]]:
     return [(0, k) for k in range(1, n)] + [(k, k + 1) for k in range(1, n - 1)]
 
 
+_DEFAULTS = MergeConfig()
+
+
 @dataclass(frozen=True, slots=True)
 class MergeParams:
-    """The knobs of a merge, SI units (built from ``MergeConfig`` by :func:`params_from`)."""
+    """The knobs of a merge, SI units (built from ``MergeConfig`` by :func:`params_from`);
+    the defaults are the config's, converted, so that there is one source of them."""
 
-    method: str = "similarity"
-    roi_size: float = 5.7
-    nu_min: float = 0.40
-    n_min: int = 100
-    flip_min: int = 8
-    pair_dissent: int = 2
-    sum_margin: float = 0.05
-    coarse_step: float = math.radians(1.0)
-    fine_step: float = math.radians(0.1)
-    fine_span: float = math.radians(1.0)
-    translation: float = 0.10
-    translation_step: float = 0.05
-    vote_cells: int = 2
-    mirror_cells: int = 3
-    symmetry_min: float = 0.65
-    precision_margin: float = 0.0
+    method: str = _DEFAULTS.method
+    roi_size: float = _DEFAULTS.roi_size
+    nu_min: float = _DEFAULTS.nu_min
+    n_min: int = _DEFAULTS.n_min
+    flip_min: int = _DEFAULTS.flip_min
+    pair_dissent: int = _DEFAULTS.pair_dissent
+    sum_margin: float = _DEFAULTS.sum_margin
+    coarse_step: float = math.radians(_DEFAULTS.coarse_step_deg)
+    fine_step: float = math.radians(_DEFAULTS.fine_step_deg)
+    fine_span: float = math.radians(_DEFAULTS.fine_span_deg)
+    translation: float = _DEFAULTS.translation_search
+    translation_step: float = _DEFAULTS.translation_step
+    vote_cells: int = _DEFAULTS.vote_cells
+    mirror_cells: int = _DEFAULTS.mirror_cells
+    symmetry_min: float = _DEFAULTS.symmetry_min
+    precision_margin: float = _DEFAULTS.precision_margin
     same_tol: float = math.radians(2.0)
+    """Two hypotheses closer than this on every map are one (not in the config)."""
     polish: bool = True
     coarse_subset: bool = True
     symmetry_vote: bool = True

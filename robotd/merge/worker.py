@@ -35,10 +35,11 @@ import time
 from dataclasses import dataclass
 
 from robotd.center import depart_owner
-from robotd.config import LimitsConfig, MergeConfig, RobotConfig
+from robotd.config import RobotConfig
 from robotd.frames import Pose2D, wrap_angle
-from robotd.limits import OutOfBounds, check_center, check_map, map_box
+from robotd.limits import LimitsConfig, OutOfBounds, check_center, check_map, map_box
 from robotd.log import Throttle
+from robotd.merge.config import MergeConfig
 from robotd.merge.grid import GridMap
 from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from, verify_merge
 from robotd.messages import (

@@ -36,8 +36,8 @@ import enum
 import math
 from dataclasses import dataclass, replace
 
-from robotd.config import ControllerConfig
 from robotd.frames import Pose2D, circle_coordinates, wrap_angle
+from robotd.nav.config import ControllerConfig
 
 TWO_PI = 2.0 * math.pi
 ARRIVE_CONFIRMATIONS = 2

@@ -23,9 +23,9 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from robotd.config import GuardsConfig
 from robotd.frames import Pose2D
 from robotd.messages import OccupancyGrid, Scan
+from robotd.nav.config import GuardsConfig
 
 BoolArray = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float32]

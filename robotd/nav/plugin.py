@@ -29,7 +29,7 @@ from collections.abc import Callable
 from typing import Any
 
 from robotd.bus import Subscription
-from robotd.config import ControllerConfig, GuardsConfig, RobotConfig
+from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameError, FrameTree
 from robotd.log import Throttle
 from robotd.messages import (
@@ -58,6 +58,7 @@ from robotd.messages import (
 )
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav import controller
+from robotd.nav.config import ControllerConfig, GuardsConfig
 from robotd.nav.controller import ControllerState, Observation, Phase, Target
 from robotd.nav.obstacles import (
     InflatedMap,

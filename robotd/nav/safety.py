@@ -28,7 +28,7 @@ import time
 from typing import Any
 
 from robotd.bus import Bus, Subscription
-from robotd.config import RobotConfig, SafetyConfig
+from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, MAP, FrameError, Pose2D
 from robotd.log import Throttle
 from robotd.messages import (
@@ -47,6 +47,7 @@ from robotd.messages import (
     VelocitySource,
 )
 from robotd.messages import MAP as MAP_TOPIC
+from robotd.nav.config import SafetyConfig
 from robotd.nav.obstacles import InflatedMap, motion_blocked, pretreat
 from robotd.plugins import Plugin, PluginContext
 

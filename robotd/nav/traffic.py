@@ -54,8 +54,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from robotd.config import NavConfig
 from robotd.frames import wrap_angle
+from robotd.nav.config import NavConfig
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any, cast
 
 from robotd import frames as fr
-from robotd.config import ConfigError, PeerAddress, RobotConfig
+from robotd.config import ConfigError, RobotConfig
 from robotd.limits import OutOfBounds, check_center, check_near_map, map_box
 from robotd.log import Throttle
 from robotd.messages import (
@@ -63,6 +63,7 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.net.admission import PendingSlots, source_of
+from robotd.net.config import PeerAddress
 from robotd.net.wire import (
     NONCE_BYTES,
     SESSION_BYTES,

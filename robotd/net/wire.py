@@ -57,9 +57,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from robotd.config import LimitsConfig, RobotConfig
+from robotd.config import RobotConfig
 from robotd.frames import Pose2D, wrap_angle
-from robotd.limits import OutOfBounds, check_map_header, check_pose, check_position
+from robotd.limits import LimitsConfig, OutOfBounds, check_map_header, check_pose, check_position
 from robotd.messages import Int8Array, MergeResult, OccupancyGrid
 
 PROTOCOL_VERSION = 1

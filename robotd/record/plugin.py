@@ -61,7 +61,7 @@ files retention removes."""
 
 
 def config_yaml(robot: RobotConfig) -> bytes:
-    return yaml.safe_dump(robot.model_dump(mode="json"), sort_keys=False).encode()
+    return yaml.safe_dump(robot.model_dump(mode="json", by_alias=True), sort_keys=False).encode()
 
 
 def approx_size(item: Item) -> int:

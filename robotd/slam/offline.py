@@ -44,7 +44,7 @@ def _slam_config(args: argparse.Namespace) -> Any:
     import yaml
     from pydantic import ValidationError
 
-    from robotd.config import SlamConfig
+    from robotd.slam.config import SlamConfig
 
     values: dict[str, Any] = {}
     for item in args.param:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from robotd.config import SlamConfig
+from robotd.slam.config import SlamConfig
 from robotd.slam.grid import TILE, GridSnapshot, TiledGrids
 from robotd.slam.likelihood import Beams
 from robotd.slam.mapio import GridMap
@@ -229,7 +229,7 @@ class Rbpf:
     def _propose(self, u: FloatArray, dt: float, angles: FloatArray, ranges: FloatArray) -> int:
         """Steps 1-5 for every particle; returns how many scan matches succeeded."""
         cfg = self.cfg
-        sigma = motion_sigmas(u, cfg.srr, cfg.srt, cfg.str, cfg.stt)
+        sigma = motion_sigmas(u, cfg.srr, cfg.srt, cfg.rot_trans, cfg.stt)
         if self.gyro_heading:
             sigma[2] = gyro_heading_sigma(u[2], dt, cfg.gyro_stt, cfg.gyro_drift)
         draws = self.rng.standard_normal((self.n, 3))

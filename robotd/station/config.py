@@ -17,7 +17,9 @@ from typing import Any
 
 from pydantic import Field, ValidationError, model_validator
 
-from robotd.config import ConfigError, LogConfig, Section, read_yaml, validation_lines
+from robotd.config import ConfigError, read_yaml, validation_lines
+from robotd.log import LogConfig
+from robotd.section import Section
 
 NAME_PATTERN = r"^[A-Za-z0-9_.-]+$"
 

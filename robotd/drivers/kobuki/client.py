@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from robotd.config import BaseConfig
+from robotd.drivers.kobuki.config import BaseConfig
 from robotd.drivers.kobuki.protocol import STOP_FRAME, FeedbackPacket, PacketFinder, decode_feedback
 from robotd.drivers.serial import Backoff, LinkStalled, PortClosed, SerialPort, open_when_present
 

@@ -31,8 +31,9 @@ from typing import Any
 import serial
 
 from robotd.aio import cancel_and_wait
-from robotd.config import BaseConfig, RobotConfig
+from robotd.config import RobotConfig
 from robotd.drivers.kobuki.client import KobukiClient, KobukiStats
+from robotd.drivers.kobuki.config import BaseConfig
 from robotd.drivers.kobuki.motion import (
     AccelerationLimiter,
     BaseClock,

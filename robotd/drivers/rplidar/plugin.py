@@ -14,8 +14,9 @@ from __future__ import annotations
 import asyncio
 import time
 
-from robotd.config import LidarConfig, RobotConfig
+from robotd.config import RobotConfig
 from robotd.drivers.rplidar.client import LidarError, Motor, RplidarClient, RplidarStats
+from robotd.drivers.rplidar.config import LidarConfig
 from robotd.drivers.rplidar.protocol import (
     CapsuleDecoder,
     DeviceInfo,

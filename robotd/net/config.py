@@ -1,0 +1,108 @@
+"""The ``net`` section: the peer links and the operator link."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, model_validator
+
+from robotd.section import Section
+
+
+class PeerAddress(Section):
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    host: str
+    port: int = Field(gt=0, lt=65536)
+
+
+class OperatorAccess(Section):
+    """An operator this robot takes commands from (``robotd station``) and its own key."""
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    key_file: Path
+    """The operator's key (at least 16 bytes; not the fleet key), relative to state_dir
+    unless absolute: whoever holds it can steer this robot."""
+
+
+class OperatorLinkConfig(Section):
+    """The robot's end of the operator link (robotd/net/operator.py)."""
+
+    listen_host: str = "0.0.0.0"
+    listen_port: int = Field(47200, gt=0, lt=65536)
+    status_period_s: float = Field(0.2, gt=0.0)
+    """How often a report (state, place on the circle, SLAM, merge, links, faults) goes out."""
+    scan_period_s: float = Field(0.2, gt=0.0)
+    """How often a scan goes to a station that asked for scans (the latest one only)."""
+    max_clients: int = Field(4, gt=0)
+    """Operator connections at once, authenticated or not."""
+    handshake_timeout_s: float = Field(2.0, gt=0.0)
+    write_timeout_s: float = Field(2.0, gt=0.0)
+    """A station that does not take our bytes within this time is dropped (it redials)."""
+    teleop_max_v: float = Field(0.3, gt=0.0)
+    """Teleop speeds are clamped to these (and to the base's limits)."""
+    teleop_max_omega: float = Field(1.0, gt=0.0)
+
+
+class NetConfig(Section):
+    """Peer exchange (§3.2.3): one authenticated TCP link per ordered pair of robots;
+    the operator link (``operators``, ``operator``)."""
+
+    listen_host: str = "0.0.0.0"
+    listen_port: int = Field(47100, gt=0, lt=65536)
+    peers: list[PeerAddress] = Field(default_factory=list)
+    key_file: Path | None = None
+    """Fleet key for HMAC-SHA256 (at least 16 bytes); kept out of the YAML itself, in a
+    file only its owner may read. Relative to state_dir unless absolute. Required as soon
+    as ``peers`` is not empty, unless systemd hands the key over (``key_credential``)."""
+    key_credential: str = Field("fleet.key", min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    """Name of the systemd credential holding the fleet key (``LoadCredential=NAME:PATH``);
+    when ``$CREDENTIALS_DIRECTORY`` holds it, it is used instead of ``key_file``."""
+    period_s: float = Field(2.0, gt=0.0)
+    """How often the map goes to each peer at most (only when it changed)."""
+    pose_period_s: float = Field(0.2, gt=0.0)
+    """How often our state (centre, pose, depart point) goes to each peer, with our merge
+    result when there is a new one: the controller's pace, so that peers' positions in the
+    common frame are current (issue 18; the report used tf for this)."""
+    max_frame_bytes: int = Field(4 * 1024 * 1024, gt=1024)
+    """Largest frame accepted or sent; checked on the length prefix, before buffering."""
+    max_entries: int = Field(64, gt=0)
+    """Largest array or map inside a message (merge rotations, scores...)."""
+    zlib_level: int = Field(6, ge=0, le=9)
+    reconnect_min_s: float = Field(0.5, gt=0.0)
+    reconnect_max_s: float = Field(10.0, gt=0.0)
+    connect_timeout_s: float = Field(5.0, gt=0.0)
+    handshake_timeout_s: float = Field(1.0, gt=0.0)
+    """Time a new connection has to complete the challenge/hello exchange (a peer answers
+    the challenge within a round trip; a client that does not is dropped)."""
+    frame_timeout_s: float = Field(10.0, gt=0.0)
+    """Once a frame's first byte arrived, the whole frame must follow within this time
+    (slow-loris guard)."""
+    silence_timeout_s: float = Field(10.0, gt=0.0)
+    """An inbound link with no frame for this long is closed (the peer redials)."""
+    write_timeout_s: float = Field(5.0, gt=0.0)
+    """A peer that does not take our bytes within this time is dropped and redialled."""
+    max_pending: int = Field(256, gt=0)
+    """Inbound connections that have not authenticated yet, from all sources together
+    (each costs a socket and a few kB while it has ``handshake_timeout_s``). Authenticated
+    links do not count: there is one per configured peer."""
+    max_pending_per_source: int = Field(128, gt=0)
+    """...and from one source address. Strangers on a peer's own address (the sim's
+    loopback fleet) cannot be told from it before its hello: slots enough for them all
+    are what keeps it from being starved. A source at its limit replaces its oldest
+    pending connection by its newest; when all are taken, a newcomer takes the oldest one
+    of the source holding the most (see robotd/net/admission.py)."""
+    listen_backlog: int = Field(1024, gt=0)
+    """The kernel's queue of connections not accepted yet: a flood must not fill it before
+    a peer's connection is looked at."""
+    operators: list[OperatorAccess] = Field(default_factory=list)
+    """Operators (stations) this robot accepts commands from; none: no operator link."""
+    operator: OperatorLinkConfig = OperatorLinkConfig()
+
+    @model_validator(mode="after")
+    def _backoff_order(self) -> NetConfig:
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ValueError("reconnect_max_s must be at least reconnect_min_s")
+        names = [o.name for o in self.operators]
+        if len(set(names)) != len(names):
+            raise ValueError("operators lists an operator twice")
+        return self
