@@ -51,6 +51,7 @@ from robotd.messages import (
     PoseStamped,
     SceneCenter,
 )
+from robotd.nav.config import NavConfig
 from robotd.plugins import Plugin, PluginContext
 from robotd.state import StateError, StateStore
 
@@ -193,8 +194,15 @@ class CenterState:
         return tree
 
 
-class CenterPlugin(Plugin):
+class CenterPlugin(Plugin[NavConfig]):
+    """The robot's frame tree: the scene centre, the merge's rotations, the depart point.
+
+    Reads ``center``, ``pose`` (latest), ``peer_state``, ``merge``. Publishes ``frames``,
+    ``center`` (the configured or saved centre at start).
+    """
+
     name = "center"
+    section = "nav"
 
     async def run(self, ctx: PluginContext) -> None:
         state = CenterState(self.robot.name)
@@ -210,7 +218,7 @@ class CenterPlugin(Plugin):
             merges: state.on_merge,
         }
         store = ctx.store
-        configured = None if self.robot.nav.center is None else list(self.robot.nav.center)
+        configured = None if self.config.center is None else list(self.config.center)
         saved = self._restore(ctx, store, state, configured)
         if bus.latest(CENTER_TOPIC) is None:
             if state.center is not None:

@@ -44,7 +44,7 @@ class Supervised:
     """One plugin under supervision."""
 
     name: str
-    plugin: Plugin
+    plugin: Plugin[Any]
     ctx: PluginContext
     critical: bool
     stage: int
@@ -86,7 +86,7 @@ class Health:
 @dataclass
 class Daemon:
     robot: RobotConfig
-    plugin_classes: Mapping[str, type[Plugin]]
+    plugin_classes: Mapping[str, type[Plugin[Any]]]
     timings: Timings = field(default_factory=Timings)
     notifier: Notifier = field(default_factory=Notifier)
     bus: Bus = field(default_factory=Bus)
@@ -122,7 +122,7 @@ class Daemon:
     @classmethod
     def from_config(cls, robot: RobotConfig, **kwargs: Any) -> Daemon:
         """Resolve the config's pipeline into plugin classes; unknown names are config errors."""
-        classes: dict[str, type[Plugin]] = {}
+        classes: dict[str, type[Plugin[Any]]] = {}
         errors: list[str] = []
         for i, name in enumerate(robot.pipeline):
             try:

@@ -1,9 +1,16 @@
 """Plugins: the unit of the pipeline. A plugin has a name, a config section and ``run(ctx)``.
 
+Every plugin is a ``Plugin[ConfigT]``: the base class hands it its own validated section
+as ``self.config`` (typed ``ConfigT``), so that a plugin reads its settings in one way
+whoever wrote it. A built-in's section is a model of :class:`~robotd.config.RobotConfig`
+at the dotted path ``section`` (the YAML key, e.g. ``devices.base``); a third-party
+plugin's is ``RobotConfig.plugins[name]``, validated by its ``ConfigT`` when the daemon is
+built. A plugin still sees the whole config as ``self.robot`` for the few settings of
+other sections it depends on (the base's speed limit, the guards' robot radius).
+
 Built-in plugins are named in :data:`BUILTIN` (imported lazily, so a robot that does not
 run the simulator never imports it); third-party ones register under the ``robotd.plugins``
-entry-point group and carry their own pydantic ``config_model``, validated from
-``RobotConfig.plugins[name]`` when the daemon is built.
+entry-point group. Each plugin's docstring lists the topics it reads and publishes.
 
 A plugin talks to the others only through the bus in its context.
 """
@@ -18,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Generic, TypeVar, get_args, get_origin
 
 import structlog
 from pydantic import BaseModel, ValidationError
@@ -29,6 +36,7 @@ from robotd.messages import DEVICE, DeviceStatus
 from robotd.state import StateStore
 
 R = TypeVar("R")
+ConfigT = TypeVar("ConfigT", bound=BaseModel)
 
 ENTRY_POINT_GROUP = "robotd.plugins"
 
@@ -40,7 +48,7 @@ BUILTIN: dict[str, str] = {
     "center": "robotd.center:CenterPlugin",
     "nav": "robotd.nav.plugin:NavPlugin",
     "planner": "robotd.nav.planner:PlannerPlugin",
-    "ctl": "robotd.nav.ctl:ControlSocketPlugin",
+    "ctl": "robotd.nav.ctl_server:ControlSocketPlugin",
     "peers": "robotd.net.peers:PeersPlugin",
     "operator": "robotd.net.operator:OperatorPlugin",
     "merge": "robotd.merge.worker:MergePlugin",
@@ -97,17 +105,21 @@ class PluginContext:
         return await asyncio.get_running_loop().run_in_executor(self.processes(), fn, *args)
 
 
-class Plugin:
-    """Base class of every plugin.
+class Plugin(Generic[ConfigT]):
+    """Base class of every plugin: ``class MyPlugin(Plugin[MyConfig])``.
 
-    Subclasses set ``name``, read their section of the robot config in ``__init__`` and
-    implement ``run``. ``run`` should loop until cancelled; if it raises, the daemon logs the
-    traceback and restarts it with backoff (or stops the robot if the plugin is critical).
+    Subclasses set ``name`` (and ``section``, for a built-in), and implement ``run``. ``run``
+    should loop until cancelled; if it raises, the daemon logs the traceback and restarts
+    it with backoff (or stops the robot if the plugin is critical).
     """
 
     name: ClassVar[str]
+    section: ClassVar[str] = ""
+    """Built-ins: the dotted path of the plugin's section in ``RobotConfig``; empty for a
+    third-party plugin, whose section is ``plugins.<name>``."""
     config_model: ClassVar[type[BaseModel] | None] = None
-    """Third-party plugins: the model of their section in ``RobotConfig.plugins``."""
+    """The model of the section: ``ConfigT``, read from ``Plugin[ConfigT]`` in the class's
+    bases (None: a plugin without settings, whose ``config`` is None)."""
     devices: ClassVar[tuple[str, ...]] = ()
     """Devices this plugin brings up; READY=1 waits for all of them."""
     heartbeat_s: ClassVar[float | None] = None
@@ -121,20 +133,16 @@ class Plugin:
     """Stage 0 stops first (consumers, controllers), then 1 (drivers), so the base's last
     command is a stop."""
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        for base in cls.__dict__.get("__orig_bases__", ()):
+            args = get_args(base)
+            if get_origin(base) is Plugin and args and isinstance(args[0], type):
+                cls.config_model = args[0]
+
     def __init__(self, robot: RobotConfig) -> None:
         self.robot = robot
-        self.config: BaseModel | None = None
-        if self.config_model is not None:
-            section = robot.plugins.get(self.name, {})
-            try:
-                self.config = self.config_model.model_validate(section)
-            except ValidationError as exc:
-                raise ConfigError(
-                    [
-                        f"plugins.{self.name}.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
-                        for e in exc.errors()
-                    ]
-                ) from None
+        self.config: ConfigT = section_of(type(self), robot)
 
     async def run(self, ctx: PluginContext) -> None:
         raise NotImplementedError
@@ -147,11 +155,36 @@ class Plugin:
         """
 
 
+def section_of(cls: type[Plugin[Any]], robot: RobotConfig) -> Any:
+    """A plugin's validated section: the model at ``cls.section`` in ``robot`` for a
+    built-in, ``robot.plugins[name]`` validated by ``cls.config_model`` otherwise (a
+    :class:`ConfigError` with ``plugins.<name>.<field>`` lines when it does not validate)."""
+    model = cls.config_model
+    if cls.section:
+        node: Any = robot
+        for key in cls.section.split("."):
+            node = getattr(node, key)
+        if model is None or not isinstance(node, model):
+            raise TypeError(f"{cls.__name__}: section {cls.section} is not a {model}")
+        return node
+    if model is None:
+        return None
+    try:
+        return model.model_validate(robot.plugins.get(cls.name, {}))
+    except ValidationError as exc:
+        raise ConfigError(
+            [
+                f"plugins.{cls.name}.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
+                for e in exc.errors()
+            ]
+        ) from None
+
+
 class UnknownPlugin(LookupError):
     pass
 
 
-def _import(path: str) -> type[Plugin]:
+def _import(path: str) -> type[Plugin[Any]]:
     module_name, _, attr = path.partition(":")
     module = importlib.import_module(module_name)
     cls = getattr(module, attr)
@@ -168,7 +201,7 @@ def available_plugins() -> dict[str, str]:
     return found
 
 
-def load_plugin(name: str) -> type[Plugin]:
+def load_plugin(name: str) -> type[Plugin[Any]]:
     """The plugin class for a pipeline name: a built-in first, then an entry point."""
     if name in BUILTIN:
         return _import(BUILTIN[name])

@@ -130,7 +130,7 @@ def reset_plugins() -> Iterator[None]:
     return
 
 
-def make_daemon(robot: RobotConfig, *plugins: type[Plugin], **kwargs: Any) -> Daemon:
+def make_daemon(robot: RobotConfig, *plugins: type[Plugin[Any]], **kwargs: Any) -> Daemon:
     return Daemon(robot, {p.name: p for p in plugins}, timings=FAST, **kwargs)
 
 

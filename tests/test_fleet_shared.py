@@ -199,7 +199,7 @@ class Member:
     def __init__(self, robot: RobotConfig, make_ctx: Callable[..., PluginContext]) -> None:
         self.robot, self.bus = robot, Bus()
         self.merge = MergePlugin(robot)
-        plugins: list[Plugin] = [PeersPlugin(robot), self.merge, CenterPlugin(robot)]
+        plugins: list[Plugin[Any]] = [PeersPlugin(robot), self.merge, CenterPlugin(robot)]
         self.tasks = [
             asyncio.create_task(p.run(make_ctx(robot, p.name, shared_bus=self.bus)))
             for p in plugins

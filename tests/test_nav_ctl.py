@@ -110,7 +110,6 @@ async def test_socket_is_owner_only_and_round_trips(
     stops = ctx.bus.subscribe(NAV_STOP, "queue")
     async with serving(robot, ctx) as (_, path), client(path) as c:
         assert path == robot.state_dir / "robotd.sock"
-        assert ctl.ControlSocketPlugin is ControlSocketPlugin  # the plugin table's path
         assert stat.S_IMODE(path.stat().st_mode) == 0o600
         assert await c.request({"cmd": "center", "x": 1.25, "y": -0.5}) == {
             "ok": True,

@@ -261,12 +261,18 @@ class MergeTracker:
         return self.current
 
 
-class MergePlugin(Plugin):
+class MergePlugin(Plugin[MergeConfig]):
+    """Merge cycles in the process pool; the merge in use, shared with the peers.
+
+    Reads ``map``, ``center``, ``peer_state``. Publishes ``merge``, ``merge_rejected``.
+    """
+
     name = "merge"
+    section = "merge"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg: MergeConfig = robot.merge
+        self.cfg = self.config
         self.limits = robot.limits
         self.params = params_from(self.cfg)
         self.tracker = (

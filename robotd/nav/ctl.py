@@ -4,7 +4,7 @@ The report's operator clicked the scene centre and goals in RViz; here ``robotd 
 one JSON line to the daemon's unix socket (owner-only) and prints the reply; the server is
 :class:`robotd.nav.ctl_server.ControlSocketPlugin` (the ``ctl`` plugin). This module is what
 the CLI imports, so it imports only the standard library (the config when ``--config`` is
-given); the plugin class is reachable here too, loaded on first use.
+given).
 """
 
 from __future__ import annotations
@@ -22,16 +22,6 @@ if TYPE_CHECKING:
     from robotd.config import RobotConfig
 
 EX_UNAVAILABLE = 69
-
-
-def __getattr__(name: str) -> Any:
-    """``robotd.nav.ctl:ControlSocketPlugin`` (the plugin table's path) without importing
-    the daemon side for the CLI."""
-    if name == "ControlSocketPlugin":
-        from robotd.nav.ctl_server import ControlSocketPlugin
-
-        return ControlSocketPlugin
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def socket_path(robot: RobotConfig) -> Path:

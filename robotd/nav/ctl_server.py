@@ -49,6 +49,7 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.messages import MAP as MAP_TOPIC
+from robotd.nav.config import NavConfig
 from robotd.nav.ctl import socket_path
 from robotd.plugins import Plugin, PluginContext
 
@@ -101,8 +102,15 @@ def parse_request(line: bytes) -> dict[str, Any]:
     return req
 
 
-class ControlSocketPlugin(Plugin):
+class ControlSocketPlugin(Plugin[NavConfig]):
+    """The operator's unix socket (``robotd ctl``) at ``nav.control_socket``.
+
+    Reads the latest of many topics (for ``status``). Publishes ``center``, ``nav_goal``,
+    ``nav_stop``.
+    """
+
     name = "ctl"
+    section = "nav"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)

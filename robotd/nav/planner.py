@@ -60,6 +60,7 @@ from robotd.messages import (
     NavStatus,
     NavStop,
 )
+from robotd.nav.config import NavConfig
 from robotd.nav.controller import TWO_PI, remaining_angle
 from robotd.nav.plugin import observe_tree
 from robotd.plugins import Plugin, PluginContext
@@ -475,12 +476,20 @@ def plan_from_config(
     return [Waypoint(d0, wrap_angle(phi0 + TWO_PI * k / n), 1) for k in range(1, n + 1)]
 
 
-class PlannerPlugin(Plugin):
+class PlannerPlugin(Plugin[NavConfig]):
+    """The mission: the configured or operator's goals in order, detours, resuming after a
+    restart.
+
+    Reads ``frames`` (latest), ``nav_goal``, ``nav_status``, ``nav_stop``. Publishes
+    ``nav_goal``, ``mission``.
+    """
+
     name = "planner"
+    section = "nav"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        nav = robot.nav
+        nav = self.config
         self.planner = Planner(
             nav.circumvent_offset,
             nav.circumvent_pass,

@@ -58,7 +58,7 @@ from robotd.messages import (
 )
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav import controller
-from robotd.nav.config import ControllerConfig, GuardsConfig
+from robotd.nav.config import ControllerConfig, GuardsConfig, NavConfig
 from robotd.nav.controller import ControllerState, Observation, Phase, Target
 from robotd.nav.obstacles import (
     InflatedMap,
@@ -159,16 +159,23 @@ def observe_tree(tree: FrameTree) -> Observation | None:
     return obs if obs.d > 1e-3 else None
 
 
-class NavPlugin(Plugin):
+class NavPlugin(Plugin[NavConfig]):
+    """The 10 Hz circular controller (eqs. 3.1-3.8) and its obstacle guards.
+
+    Reads ``frames``, ``map``, ``nav_goal``, ``nav_stop``, ``peer_state``, ``safety``; the
+    latest ``scan``, ``pose``, ``odom``, ``merge``. Publishes ``cmd_vel``, ``nav_status``.
+    """
+
     name = "nav"
+    section = "nav"
     heartbeat_s = 1.0
     """Ten control periods at the default rate: a stuck controller makes the daemon unhealthy."""
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg = robot.nav.controller
-        self.guards = robot.nav.guards
-        self.traffic = TrafficParams.from_config(robot.nav)
+        self.cfg = self.config.controller
+        self.guards = self.config.guards
+        self.traffic = TrafficParams.from_config(self.config)
         self.state: ControllerState = controller.stop()
         self.goal_id = 0
         self.pending: NavGoal | None = None

@@ -108,7 +108,7 @@ class SafetyLatch:
     """
 
     def __init__(self, cfg: SafetyConfig) -> None:
-        self.cfg = cfg
+        self.config = cfg
         self.state = Hazard.CLEAR
         self._since = 0.0
         self._start_pose: Pose2D | None = None
@@ -116,7 +116,7 @@ class SafetyLatch:
         self._pressed = False
 
     def _nominal_s(self) -> float:
-        return self.cfg.backoff_distance / self.cfg.backoff_speed
+        return self.config.backoff_distance / self.config.backoff_speed
 
     def on_bumper(self, msg: Bumper, now: float, odom: Pose2D | None) -> list[SafetyEvent]:
         """Update from one feedback packet; the events to publish."""
@@ -141,7 +141,7 @@ class SafetyLatch:
                 SafetyEvent(
                     now,
                     "bumper",
-                    f"{_describe(msg)}: stop, back off {self.cfg.backoff_distance:.2f} m",
+                    f"{_describe(msg)}: stop, back off {self.config.backoff_distance:.2f} m",
                 )
             )
         elif not msg.pressed and self.state is Hazard.HOLD:
@@ -163,12 +163,12 @@ class SafetyLatch:
         elapsed = now - self._since
         if self._start_pose is not None and odom is not None:
             moved = math.hypot(odom.x - self._start_pose.x, odom.y - self._start_pose.y)
-            done = moved >= self.cfg.backoff_distance or elapsed >= 3.0 * self._nominal_s()
+            done = moved >= self.config.backoff_distance or elapsed >= 3.0 * self._nominal_s()
         else:
-            moved = self.cfg.backoff_speed * elapsed
+            moved = self.config.backoff_speed * elapsed
             done = elapsed >= self._nominal_s()
         if not done:
-            return VelocityCommand(now, -self.cfg.backoff_speed, 0.0, VelocitySource.SAFETY), []
+            return VelocityCommand(now, -self.config.backoff_speed, 0.0, VelocitySource.SAFETY), []
         self.state = Hazard.HOLD if self._pressed else Hazard.CLEAR
         event = SafetyEvent(now, "bumper", f"backed off {moved:.2f} m, stopped", self._pressed)
         return VelocityCommand.stop(now), [event]
@@ -185,19 +185,23 @@ def _describe(msg: Bumper) -> str:
     return ", ".join(parts) or "none"
 
 
-class SafetyPlugin(Plugin):
-    """Bumper/cliff safety and the velocity mux; consumes CMD_VEL, BUMPER, ODOM, publishes
-    BASE_CMD and SAFETY. Critical: if it dies, the daemon stops the base."""
+class SafetyPlugin(Plugin[SafetyConfig]):
+    """Bumper/cliff safety and the velocity mux. Critical: if it dies, the daemon stops the
+    base.
+
+    Reads ``cmd_vel``, ``bumper``, ``odom`` (latest), ``map`` (latest). Publishes
+    ``base_cmd``, ``safety``.
+    """
 
     name = "safety"
+    section = "nav.safety"
     heartbeat_s = 1.0
     """Twenty mux periods at the default rate: a stuck mux makes the daemon unhealthy."""
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg = robot.nav.safety
-        self.mux = Mux.from_config(self.cfg)
-        self.latch = SafetyLatch(self.cfg)
+        self.mux = Mux.from_config(self.config)
+        self.latch = SafetyLatch(self.config)
         self.guards = robot.nav.guards
         self.inflated: InflatedMap | None = None
         self.guard_reason = ""
@@ -234,7 +238,7 @@ class SafetyPlugin(Plugin):
         """The odometry pose, if recent enough to measure a back-off on (else None: the
         back-off then reverses for its nominal time only, not blindly up to three times it)."""
         odom = self._odom
-        if odom is None or now - odom.stamp > self.cfg.odom_timeout_s:
+        if odom is None or now - odom.stamp > self.config.odom_timeout_s:
             return None
         return odom.pose
 
@@ -323,7 +327,7 @@ class SafetyPlugin(Plugin):
 
     async def _tick_loop(self, ctx: PluginContext) -> None:
         loop = asyncio.get_running_loop()
-        period = 1.0 / self.cfg.mux_rate_hz
+        period = 1.0 / self.config.mux_rate_hz
         deadline = loop.time()
         while True:
             ctx.beat()

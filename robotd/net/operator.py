@@ -67,6 +67,7 @@ from robotd.messages import (
     VelocitySource,
 )
 from robotd.messages import MAP as MAP_TOPIC
+from robotd.net.config import NetConfig
 from robotd.net.wire import (
     NONCE_BYTES,
     Ack,
@@ -209,14 +210,19 @@ class _Station:
     sent_map: int | None = None
 
 
-class OperatorPlugin(Plugin):
-    """The robot's end of the operator link; see the module docstring."""
+class OperatorPlugin(Plugin[NetConfig]):
+    """The robot's end of the operator link; see the module docstring.
+
+    Reads the latest of many topics (for its reports), ``scan``, ``map``. Publishes
+    ``center``, ``nav_goal``, ``nav_stop``, ``cmd_vel`` (teleop).
+    """
 
     name = "operator"
+    section = "net"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg = robot.net.operator
+        self.cfg = self.config.operator
         self.limits = Limits.from_config(robot)
         self.key_paths: dict[str, Path] = {
             op.name: robot.resolve(op.key_file) for op in robot.net.operators

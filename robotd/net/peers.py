@@ -63,7 +63,7 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.net.admission import PendingSlots, source_of
-from robotd.net.config import PeerAddress
+from robotd.net.config import NetConfig, PeerAddress
 from robotd.net.wire import (
     NONCE_BYTES,
     SESSION_BYTES,
@@ -161,14 +161,19 @@ class _Remote:
     """The inbound connection currently accepted for this peer."""
 
 
-class PeersPlugin(Plugin):
-    """Peer exchange over TCP with a fleet key (§3.2.3); see the module docstring."""
+class PeersPlugin(Plugin[NetConfig]):
+    """Peer exchange over TCP with a fleet key (§3.2.3); see the module docstring.
+
+    Reads the latest ``map``, ``merge``, ``center``, ``frames``. Publishes ``peer_state``,
+    ``peers_rejected``.
+    """
 
     name = "peers"
+    section = "net"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.net = robot.net
+        self.net = self.config
         self.limits = Limits.from_config(robot)
         self.key: bytes | None = None
         self.key_path, self.key_owner_only = fleet_key_path(robot, os.environ)

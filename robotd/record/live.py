@@ -22,6 +22,7 @@ import foxglove
 from robotd.config import RobotConfig
 from robotd.plugins import Plugin, PluginContext
 from robotd.record import logs
+from robotd.record.config import LiveConfig
 from robotd.record.convert import epoch_offset
 from robotd.record.plugin import check_topics
 from robotd.record.sink import KNOWN_TOPICS, ChannelWriter, LogItem, SinkWorker, drain, forward
@@ -29,13 +30,18 @@ from robotd.record.sink import KNOWN_TOPICS, ChannelWriter, LogItem, SinkWorker,
 STOP_TIMEOUT_S = 10.0
 
 
-class LivePlugin(Plugin):
+class LivePlugin(Plugin[LiveConfig]):
+    """The Foxglove WebSocket server, run in a thread of its own.
+
+    Reads every topic ``live.topics`` names. Publishes nothing.
+    """
+
     name = "live"
+    section = "live"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.settings = robot.live
-        check_topics(self.settings.topics)
+        check_topics(self.config.topics)
         self.server: Any = None
         self.listening = asyncio.Event()
 
@@ -49,15 +55,15 @@ class LivePlugin(Plugin):
     async def run(self, ctx: PluginContext) -> None:
         context = foxglove.Context()
         writer = ChannelWriter(context, epoch_offset(), exact=frozenset())
-        worker = SinkWorker(writer.write, self.settings.queue_size)
+        worker = SinkWorker(writer.write, self.config.queue_size)
         seq = itertools.count(1)
         executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="live")
         loop = asyncio.get_running_loop()
         self.server = await loop.run_in_executor(executor, self._start, context)
-        ctx.log.info("live view", url=f"ws://{self.settings.host}:{self.port}")
+        ctx.log.info("live view", url=f"ws://{self.config.host}:{self.port}")
         subs = [
             ctx.bus.subscribe(KNOWN_TOPICS[n], "queue", maxsize=64, name="live", replay_latest=True)
-            for n in self.settings.topics
+            for n in self.config.topics
         ]
         self.listening.set()
 
@@ -86,8 +92,8 @@ class LivePlugin(Plugin):
     def _start(self, context: foxglove.Context) -> Any:
         return foxglove.start_server(
             name=f"robotd {self.robot.name}",
-            host=self.settings.host,
-            port=self.settings.port,
+            host=self.config.host,
+            port=self.config.port,
             context=context,
         )
 

@@ -36,6 +36,7 @@ from robotd.log import Throttle
 from robotd.messages import OccupancyGrid
 from robotd.plugins import Plugin, PluginContext
 from robotd.record import logs
+from robotd.record.config import RecordConfig
 from robotd.record.convert import epoch_offset
 from robotd.record.sink import (
     KNOWN_TOPICS,
@@ -276,13 +277,18 @@ class Recorder:
             self.close()
 
 
-class RecordPlugin(Plugin):
+class RecordPlugin(Plugin[RecordConfig]):
+    """MCAP recording of the topics ``record.topics`` names, written in a thread.
+
+    Reads every topic it records. Publishes nothing.
+    """
+
     name = "record"
+    section = "record"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.settings = robot.record
-        check_topics(self.settings.topics)
+        check_topics(self.config.topics)
         self.recorder: Recorder | None = None
         self.worker: SinkWorker | None = None
         self.subscribed = asyncio.Event()
@@ -294,15 +300,15 @@ class RecordPlugin(Plugin):
         recorder = self.recorder = Recorder(self.robot, epoch_offset(), started, ctx.log)
         worker = self.worker = SinkWorker(
             recorder.handle,
-            self.settings.queue_size,
+            self.config.queue_size,
             idle=recorder.flush_if_due,
-            idle_s=self.settings.flush_s / 4,
+            idle_s=self.config.flush_s / 4,
         )
         subs = [
             ctx.bus.subscribe(
                 KNOWN_TOPICS[name], "queue", maxsize=256, name="record", replay_latest=True
             )
-            for name in self.settings.topics
+            for name in self.config.topics
         ]
         self.subscribed.set()
 
@@ -312,7 +318,7 @@ class RecordPlugin(Plugin):
         executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="record")
         job = asyncio.get_running_loop().run_in_executor(executor, recorder.work, worker)
         logs.attach(on_log)
-        ctx.log.info("recording", directory=str(recorder.directory), topics=self.settings.topics)
+        ctx.log.info("recording", directory=str(recorder.directory), topics=self.config.topics)
         try:
             async with asyncio.TaskGroup() as tg:
                 for sub in subs:

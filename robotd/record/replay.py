@@ -198,8 +198,8 @@ def _started_process_pool() -> concurrent.futures.ProcessPoolExecutor:
 async def replay(
     recording: Iterable[Any],
     robot: RobotConfig,
-    slam: type[Plugin] | None,
-    merge: type[Plugin] | None,
+    slam: type[Plugin[Any]] | None,
+    merge: type[Plugin[Any]] | None,
     *,
     answer_s: float = 60.0,
     progress: Callable[[int], None] | None = None,

@@ -30,6 +30,7 @@ from robotd.messages import (
     SlamStatus,
 )
 from robotd.plugins import Plugin, PluginContext
+from robotd.slam.config import SlamConfig
 from robotd.slam.frontend import PreparedScan, SavedSlam, SlamFrontEnd
 from robotd.slam.rbpf import StepInfo
 from robotd.state import StateError, StateStore
@@ -60,8 +61,14 @@ def load_saved(store: StateStore) -> tuple[SavedSlam | None, str]:
     return saved, ""
 
 
-class SlamPlugin(Plugin):
+class SlamPlugin(Plugin[SlamConfig]):
+    """gmapping: the filter updates in the thread pool, the map published on a period.
+
+    Reads ``scan``, ``odom``. Publishes ``pose``, ``map``, ``slam_status``.
+    """
+
     name = "slam"
+    section = "slam"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
@@ -191,7 +198,7 @@ class SlamPlugin(Plugin):
             )
 
     async def _map_loop(self, ctx: PluginContext) -> None:
-        period = self.robot.slam.map_update_interval
+        period = self.config.map_update_interval
         while True:
             await asyncio.sleep(period)
             if not self._changed:

@@ -142,10 +142,14 @@ class OdomSnapshot:
         )
 
 
-class KobukiPlugin(Plugin):
-    """Odometry and bumpers from the base; BASE_CMD velocities to it."""
+class KobukiPlugin(Plugin[BaseConfig]):
+    """The Kobuki base's link: velocities to the base, odometry and bumpers from it.
+
+    Reads ``base_cmd``. Publishes ``odom``, ``bumper``, ``device`` (``base``).
+    """
 
     name = "kobuki"
+    section = "devices.base"
     devices = ("base",)
     shutdown_stage = 1
     heartbeat_s = 1.0
@@ -157,15 +161,14 @@ class KobukiPlugin(Plugin):
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg: BaseConfig = robot.devices.base
         self.stats = KobukiStats()
-        self.odometry = DiffDriveOdometry(use_gyro_heading=self.cfg.use_gyro_heading)
+        self.odometry = DiffDriveOdometry(use_gyro_heading=self.config.use_gyro_heading)
         self.clock = BaseClock()
         self.limiter = AccelerationLimiter(
-            self.cfg.linear_accel,
-            self.cfg.linear_decel,
-            self.cfg.angular_accel,
-            self.cfg.angular_decel,
+            self.config.linear_accel,
+            self.config.linear_decel,
+            self.config.angular_accel,
+            self.config.angular_decel,
         )
         self.hardware: Version | None = None
         self.firmware: Version | None = None
@@ -197,7 +200,7 @@ class KobukiPlugin(Plugin):
         """What the base should do now: the last command within the base's limits and
         ramped, or a stop once it is older than deadman_s (or the firmware is not known
         to be compatible)."""
-        if now - self._command_at > self.cfg.deadman_s:
+        if now - self._command_at > self.config.deadman_s:
             if not self._deadman_tripped:
                 self._deadman_tripped = True
                 self.stats.deadman_stops += 1
@@ -207,9 +210,9 @@ class KobukiPlugin(Plugin):
         if not self.drivable or not (math.isfinite(cmd.v) and math.isfinite(cmd.omega)):
             self.limiter.reset(now)  # min/max would pass a NaN through as full speed
             return BaseControl(0, 0)
-        v = max(-self.cfg.max_v, min(self.cfg.max_v, cmd.v))
-        omega = max(-self.cfg.max_omega, min(self.cfg.max_omega, cmd.omega))
-        if self.cfg.limit_acceleration:
+        v = max(-self.config.max_v, min(self.config.max_v, cmd.v))
+        omega = max(-self.config.max_omega, min(self.config.max_omega, cmd.omega))
+        if self.config.limit_acceleration:
             v, omega = self.limiter.limit(v, omega, now, cmd.source == VelocitySource.SAFETY)
         return velocity_to_base_control(v, omega)
 
@@ -243,7 +246,7 @@ class KobukiPlugin(Plugin):
                 os.write(port.fd, STOP_FRAME)  # a bare syscall: safe from any thread
                 return
         with contextlib.suppress(OSError, ValueError):
-            ser = serial.Serial(self.cfg.port, self.cfg.baud, timeout=0, write_timeout=0)
+            ser = serial.Serial(self.config.port, self.config.baud, timeout=0, write_timeout=0)
             try:
                 ser.write(STOP_FRAME)
             finally:
@@ -254,7 +257,7 @@ class KobukiPlugin(Plugin):
     async def run(self, ctx: PluginContext) -> None:
         self._ctx = ctx
         self._restore(ctx)
-        client = KobukiClient(self.cfg, self.stats, self, ctx.beat, ctx.log)
+        client = KobukiClient(self.config, self.stats, self, ctx.beat, ctx.log)
         self._client = client
         commands = asyncio.create_task(self._follow_commands(ctx), name="kobuki-commands")
         try:
@@ -288,7 +291,7 @@ class KobukiPlugin(Plugin):
             self._report(True, f"firmware {self.firmware}")
 
     def port_missing(self, error: OSError) -> None:
-        self._report(False, f"cannot open {self.cfg.port}: {error}")
+        self._report(False, f"cannot open {self.config.port}: {error}")
 
     def feedback(self, now: float, packets: list[FeedbackPacket]) -> bytes:
         ctx = self._ctx

@@ -32,10 +32,14 @@ from robotd.messages import SCAN
 from robotd.plugins import Plugin, PluginContext
 
 
-class RplidarPlugin(Plugin):
-    """Publishes ``Scan`` on SCAN from the lidar at ``devices.lidar.port``."""
+class RplidarPlugin(Plugin[LidarConfig]):
+    """The RPLidar's link: one ``Scan`` per revolution from the lidar at ``devices.lidar.port``.
+
+    Reads nothing. Publishes ``scan``, ``device`` (``lidar``).
+    """
 
     name = "rplidar"
+    section = "devices.lidar"
     devices = ("lidar",)
     shutdown_stage = 1
 
@@ -43,7 +47,6 @@ class RplidarPlugin(Plugin):
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg: LidarConfig = robot.devices.lidar
         self.stats = RplidarStats()
         self.info: DeviceInfo | None = None
         self.health: Health | None = None
@@ -55,16 +58,16 @@ class RplidarPlugin(Plugin):
         self._timeouts = Throttle(60.0)
 
     async def run(self, ctx: PluginContext) -> None:
-        backoff = Backoff(self.BACKOFF_MIN_S, self.cfg.reconnect_max_s)
+        backoff = Backoff(self.BACKOFF_MIN_S, self.config.reconnect_max_s)
         announce = True
 
         def missing(exc: OSError) -> None:
-            self._report(ctx, False, f"cannot open {self.cfg.port}: {exc}")
-            ctx.log.warning("lidar port unavailable", port=self.cfg.port, error=str(exc))
+            self._report(ctx, False, f"cannot open {self.config.port}: {exc}")
+            ctx.log.warning("lidar port unavailable", port=self.config.port, error=str(exc))
 
         while True:
             port = await open_when_present(
-                self.cfg.port, self.cfg.baud, backoff, missing if announce else None
+                self.config.port, self.config.baud, backoff, missing if announce else None
             )
             self.stats.connects += 1
             self._streamed = False
@@ -108,15 +111,15 @@ class RplidarPlugin(Plugin):
                     pwm_capable = False
             if info.firmware >= (1, 17):
                 self.sample_rate = await client.get_samplerate()
-            self.express = self.cfg.scan_mode == "express" and info.firmware >= (1, 17)
-            motor = Motor(client.port, pwm_capable, self.cfg.motor_pwm)
+            self.express = self.config.scan_mode == "express" and info.firmware >= (1, 17)
+            motor = Motor(client.port, pwm_capable, self.config.motor_pwm)
         motor.start()
         await client.start_scan(express=self.express)
         return motor
 
     async def _session(self, ctx: PluginContext, port: SerialPort) -> None:
         """Start the lidar and publish its revolutions until the link fails."""
-        client = RplidarClient(port, self.stats, self.cfg.request_timeout_s)
+        client = RplidarClient(port, self.stats, self.config.request_timeout_s)
         assembler = RevolutionAssembler()
         motor: Motor | None = None
         try:
@@ -133,12 +136,12 @@ class RplidarPlugin(Plugin):
                 dtr=motor.dtr_supported,  # False on a pty: no modem lines
                 health=self.health,
             )
-            if self.cfg.scan_mode == "express" and not self.express:
+            if self.config.scan_mode == "express" and not self.express:
                 ctx.log.warning(
                     "lidar firmware has no EXPRESS_SCAN (needs 1.17): standard scan instead",
                     firmware=info.firmware,
                 )
-            if info.major != int(self.cfg.model[1]):
+            if info.major != int(self.config.model[1]):
                 ctx.log.warning("lidar model differs from config", found=info.model_name)
             if self.health is not None and self.health.status == HealthStatus.WARNING:
                 ctx.log.warning("lidar health warning", code=self.health.error_code)
@@ -150,7 +153,7 @@ class RplidarPlugin(Plugin):
                 # that only decodes to bogus samples is a stall too.
                 now = time.monotonic()
                 wait = min(
-                    self.cfg.sample_timeout_s, progress + 2 * self.cfg.sample_timeout_s - now
+                    self.config.sample_timeout_s, progress + 2 * self.config.sample_timeout_s - now
                 )
                 try:
                     if wait <= 0:
@@ -189,11 +192,11 @@ class RplidarPlugin(Plugin):
                     self.stats.samples_out_of_sequence += int((~plausible).sum())
                     scan = revolution_to_scan(
                         rev,
-                        self.cfg.mount_yaw_deg,
-                        self.cfg.range_min,
-                        self.cfg.range_max,
-                        self.cfg.mount_x,
-                        self.cfg.mount_y,
+                        self.config.mount_yaw_deg,
+                        self.config.range_min,
+                        self.config.range_max,
+                        self.config.mount_x,
+                        self.config.mount_y,
                         plausible,
                     )
                     ctx.bus.publish(SCAN, scan)
