@@ -83,7 +83,7 @@ from robotd.messages import (
 )
 from robotd.nav import controller as C
 from robotd.nav.plugin import NavPlugin
-from robotd.nav.safety import SafetyPlugin
+from robotd.nav.safety.plugin import SafetyPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext, get_logger
 from robotd.record.reader import RecordingError, read_messages

@@ -39,8 +39,9 @@ from robotd.config import RobotConfig, parse_config
 from robotd.frames import Pose2D
 from robotd.plugins import PluginContext, get_logger
 from robotd.record.convert import epoch_offset
-from robotd.record.plugin import Recorder, RecordPlugin
+from robotd.record.plugin import RecordPlugin
 from robotd.record.reader import read_messages
+from robotd.record.recorder import Recorder
 from robotd.record.sink import BusItem
 from tests._record_data import kill_mid_recording
 

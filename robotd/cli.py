@@ -24,7 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("robotd.sim.launcher", "run the simulated multi-robot mission"),
     "slam": ("robotd.slam.offline", "run SLAM on a CARMEN log"),
     "merge": ("robotd.merge.offline", "merge ROS map_server maps about their centres"),
-    "ctl": ("robotd.nav.ctl", "talk to a running daemon: status, center, goal, stop"),
+    "ctl": ("robotd.nav.ctl.cli", "talk to a running daemon: status, center, goal, stop"),
     "station": (
         "robotd.station.cli",
         "the operator's station: Foxglove view of the fleet, status, center, goal, stop",

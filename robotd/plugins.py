@@ -44,16 +44,16 @@ BUILTIN: dict[str, str] = {
     "kobuki": "robotd.drivers.kobuki.plugin:KobukiPlugin",
     "rplidar": "robotd.drivers.rplidar.plugin:RplidarPlugin",
     "slam": "robotd.slam.plugin:SlamPlugin",
-    "safety": "robotd.nav.safety:SafetyPlugin",
-    "center": "robotd.center:CenterPlugin",
+    "safety": "robotd.nav.safety.plugin:SafetyPlugin",
+    "center": "robotd.center.plugin:CenterPlugin",
     "nav": "robotd.nav.plugin:NavPlugin",
-    "planner": "robotd.nav.planner:PlannerPlugin",
-    "ctl": "robotd.nav.ctl_server:ControlSocketPlugin",
+    "planner": "robotd.nav.planner.plugin:PlannerPlugin",
+    "ctl": "robotd.nav.ctl.plugin:ControlSocketPlugin",
     "peers": "robotd.net.peers:PeersPlugin",
     "operator": "robotd.net.operator:OperatorPlugin",
     "merge": "robotd.merge.worker:MergePlugin",
     "record": "robotd.record.plugin:RecordPlugin",
-    "live": "robotd.record.live:LivePlugin",
+    "live": "robotd.record.plugin:LivePlugin",
 }
 
 

@@ -8,7 +8,8 @@ from collections.abc import Callable
 
 import pytest
 
-from robotd.center import CenterPlugin, CenterState
+from robotd.center.core import CenterState
+from robotd.center.plugin import CenterPlugin
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D, circle_coordinates
 from robotd.messages import (

@@ -17,7 +17,8 @@ import pytest
 
 from robotd.aio import cancel_and_wait
 from robotd.bus import Bus
-from robotd.center import ADOPT_TOL, CenterPlugin, depart_owner
+from robotd.center.core import ADOPT_TOL, depart_owner
+from robotd.center.plugin import CenterPlugin
 from robotd.config import RobotConfig
 from robotd.frames import CENTER as CENTER_FRAME
 from robotd.frames import DEPART, FrameError, Pose2D, wrap_angle

@@ -19,7 +19,7 @@ from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.messages import CMD_VEL, SAFETY, BumperBits, VelocityCommand
-from robotd.nav.safety import SafetyPlugin
+from robotd.nav.safety.plugin import SafetyPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext
 

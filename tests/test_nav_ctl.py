@@ -41,8 +41,9 @@ from robotd.messages import (
     OccupancyGrid,
     Rejections,
 )
-from robotd.nav import ctl, ctl_server
-from robotd.nav.ctl_server import ControlSocketPlugin
+from robotd.nav.ctl import cli as ctl
+from robotd.nav.ctl import plugin as ctl_server
+from robotd.nav.ctl.plugin import ControlSocketPlugin
 from robotd.plugins import PluginContext
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -26,14 +26,8 @@ from robotd.messages import (
     NavStatus,
     NavStop,
 )
-from robotd.nav.planner import (
-    OPERATOR_STOP,
-    STORE_NAME,
-    Planner,
-    PlannerPlugin,
-    Waypoint,
-    plan_from_config,
-)
+from robotd.nav.planner.core import OPERATOR_STOP, Planner, Waypoint, plan_from_config
+from robotd.nav.planner.plugin import STORE_NAME, PlannerPlugin
 from robotd.plugins import PluginContext
 from robotd.state import StateStore
 

@@ -41,7 +41,7 @@ from robotd.messages import (
 )
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav.plugin import NavPlugin
-from robotd.nav.safety import SafetyPlugin
+from robotd.nav.safety.plugin import SafetyPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext
 

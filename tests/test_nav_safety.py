@@ -33,7 +33,8 @@ from robotd.messages import (
     WheelDropBits,
 )
 from robotd.nav.config import SafetyConfig
-from robotd.nav.safety import Hazard, Mux, SafetyLatch, SafetyPlugin
+from robotd.nav.safety.core import Hazard, Mux, SafetyLatch
+from robotd.nav.safety.plugin import SafetyPlugin
 from robotd.plugins import PluginContext
 
 S = VelocitySource

@@ -18,7 +18,7 @@ from robotd.drivers.rplidar.protocol import Samples
 from robotd.drivers.rplidar.revolutions import Revolution, revolution_to_scan
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose, wrap_angle
 from robotd.messages import Frames, NavState, PeerState
-from robotd.nav.planner import Planner, plan_from_config
+from robotd.nav.planner.core import Planner, plan_from_config
 from robotd.nav.plugin import NavPlugin
 from robotd.nav.traffic import (
     FREE,

@@ -23,7 +23,7 @@ import pytest
 from robotd import messages as m
 from robotd.config import RobotConfig
 from robotd.plugins import PluginContext
-from robotd.record.live import LivePlugin
+from robotd.record.plugin import LivePlugin
 from tests._record_data import scan
 
 WS_GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"

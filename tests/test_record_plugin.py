@@ -24,16 +24,16 @@ from robotd.config import DEFAULT_PIPELINE, ConfigError, RobotConfig, load_confi
 from robotd.plugins import PluginContext, load_plugin
 from robotd.record.codec import to_jsonable
 from robotd.record.logs import forward_to_recorders
-from robotd.record.plugin import (
+from robotd.record.plugin import RecordPlugin
+from robotd.record.reader import read_config, read_messages
+from robotd.record.recorder import (
     CONFIG_ATTACHMENT,
     MB,
     METADATA_NAME,
     Recorder,
-    RecordPlugin,
     oldest_to_remove,
     stored_recordings,
 )
-from robotd.record.reader import read_config, read_messages
 from robotd.record.sink import KNOWN_TOPICS, BusItem, SinkWorker
 from tests._record_data import ROOT, drive, scan
 

@@ -11,7 +11,7 @@ import structlog
 
 from robotd.aio import cancel_and_wait
 from robotd.bus import Bus
-from robotd.center import CenterPlugin
+from robotd.center.plugin import CenterPlugin
 from robotd.config import RobotConfig
 from robotd.frames import CENTER as CENTER_FRAME
 from robotd.frames import DEPART, Pose2D

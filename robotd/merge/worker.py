@@ -34,7 +34,7 @@ import math
 import time
 from dataclasses import dataclass
 
-from robotd.center import depart_owner
+from robotd.center.core import depart_owner
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D, wrap_angle
 from robotd.limits import LimitsConfig, OutOfBounds, check_center, check_map, map_box
@@ -404,7 +404,7 @@ class MergePlugin(Plugin[MergeConfig]):
     def result(self, out: MergeOutcome, shared: Shared | None = None) -> MergeResult:
         """The message for one cycle (a search, or the verification of ``shared``, adopted if
         it passed); the lead of the common depart point follows from the merged set by
-        :func:`robotd.center.depart_owner`."""
+        :func:`robotd.center.core.depart_owner`."""
         if shared is None:
             margin = out.scores.get("flip_margin", 0.0)
             order = int(out.scores.get("symmetry_order", 2))

@@ -3,7 +3,7 @@ leaves high-level planning to future work).
 
 The robots exchange nothing for this but where they are: every ``net.period_s`` a peer's
 pose in its own centre frame (PEER_STATE), which the merge in use turns into ours (the same
-placement as ``center/<peer>`` in robotd/center.py). From that alone each robot decides for
+placement as ``center/<peer>`` in robotd/center/). From that alone each robot decides for
 itself, with these rules (all distances between robot centres):
 
 1. **Lanes.** Two robots share a lane when their distances to the centre differ by less

@@ -28,7 +28,7 @@ from mcap.stream_reader import StreamReader
 
 from robotd.config import RobotConfig, parse_config
 from robotd.record.codec import CodecError, decode
-from robotd.record.plugin import CONFIG_ATTACHMENT
+from robotd.record.recorder import CONFIG_ATTACHMENT
 from robotd.record.sink import EXACT_PREFIX, KNOWN_TOPICS
 
 MAGIC = b"\x89MCAP0\r\n"

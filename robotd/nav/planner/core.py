@@ -33,47 +33,33 @@ operator. Waypoints the detour
 went past count as reached. A WAITING robot (blind, or a robot ahead) is not blocked: no
 detour.
 
-:class:`Planner` is pure; :class:`PlannerPlugin` wires it to the bus and the store.
+:class:`Planner` is pure; :class:`~robotd.nav.planner.plugin.PlannerPlugin` wires it to the
+bus and the store.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
-from robotd.bus import Subscription, select
 from robotd.config import RobotConfig
-from robotd.frames import CENTER, DEPART, MAP, FrameError, FrameTree, wrap_angle
-from robotd.log import Throttle
+from robotd.frames import wrap_angle
 from robotd.messages import (
-    FRAMES,
-    MISSION,
-    NAV_GOAL,
-    NAV_STATUS,
-    NAV_STOP,
-    Frames,
     MissionStatus,
     NavGoal,
     NavState,
     NavStatus,
-    NavStop,
 )
-from robotd.nav.config import NavConfig
 from robotd.nav.controller import TWO_PI, remaining_angle
-from robotd.nav.plugin import observe_tree
-from robotd.plugins import Plugin, PluginContext
-from robotd.state import StateError
 
-STORE_NAME = "mission"
-RESUME_CENTER_TOL = 0.3
-"""A saved mission resumes only if the centre is within this of the one it was made for (m)."""
-GAVE_UP_LOG_S = 60.0
-"""The same give-up reason is logged at most once per this period."""
 OPERATOR_STOP = "stopped by the operator"
+
+
 MAX_EXTENSIONS = 2
 """Times a detour passes on further when coming back is blocked, before the other side."""
+
+
 MAX_WIDENINGS = 2
 """Times a detour steps out by half the offset more when passing is blocked."""
 
@@ -408,7 +394,7 @@ class Planner:
             for row in rows:
                 if not (isinstance(row, list) and len(row) == 3):
                     raise ValueError(f"{key}: not [d, phi, direction] rows")
-                d, phi, direction = (_number(v, key) for v in row)
+                d, phi, direction = (finite_number(v, key) for v in row)
                 if not (d > 0.0 and direction in (-1, 0, 1)):
                     raise ValueError(f"{key}: bad waypoint {row}")
                 out.append(Waypoint(d, phi, int(direction)))
@@ -416,28 +402,28 @@ class Planner:
 
         def mono_of(key: str) -> float | None:
             value = saved.get(key)
-            return None if value is None else mono - (wall - _number(value, key))
+            return None if value is None else mono - (wall - finite_number(value, key))
 
         plan, detour = waypoints("plan"), waypoints("detour")
-        index = int(_number(saved.get("index"), "index"))
+        index = int(finite_number(saved.get("index"), "index"))
         if not 0 <= index <= len(plan):
             raise ValueError(f"index: {index} outside the plan of {len(plan)}")
         tried = saved.get("tried")
         if not (isinstance(tried, list) and set(tried) <= {-1, 1}):
             raise ValueError("tried: not a list of sides")
-        side = int(_number(saved.get("side"), "side"))
+        side = int(finite_number(saved.get("side"), "side"))
         gave_up = saved.get("gave_up")
         if side not in (-1, 0, 1) or not isinstance(gave_up, str):
             raise ValueError("side or gave_up: malformed")
         started, finished = mono_of("started"), mono_of("finished")
-        base_d = _number(saved.get("base_d"), "base_d")
-        block_phi = _number(saved.get("block_phi"), "block_phi")
-        d_off = _number(saved.get("d_off"), "d_off")
-        swept = _number(saved.get("swept"), "swept")
-        extensions = int(_number(saved.get("extensions"), "extensions"))
-        widenings = int(_number(saved.get("widenings"), "widenings"))
-        retries = int(_number(saved.get("retries"), "retries"))
-        detours = int(_number(saved.get("detours"), "detours"))
+        base_d = finite_number(saved.get("base_d"), "base_d")
+        block_phi = finite_number(saved.get("block_phi"), "block_phi")
+        d_off = finite_number(saved.get("d_off"), "d_off")
+        swept = finite_number(saved.get("swept"), "swept")
+        extensions = int(finite_number(saved.get("extensions"), "extensions"))
+        widenings = int(finite_number(saved.get("widenings"), "widenings"))
+        retries = int(finite_number(saved.get("retries"), "retries"))
+        detours = int(finite_number(saved.get("detours"), "detours"))
         self.plan, self.index, self.detour = plan, index, detour
         self.side, self.tried, self.base_d = side, set(tried), base_d
         self.block_phi, self.d_off, self.swept = block_phi, d_off, swept
@@ -446,19 +432,11 @@ class Planner:
         self.started, self.finished = started, finished
 
 
-def _number(value: Any, key: str) -> float:
+def finite_number(value: Any, key: str) -> float:
+    """A saved number, or ValueError: the store is read back from disk, never trusted."""
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{key}: not a finite number")
     return float(value)
-
-
-def depart_bearing_of(tree: FrameTree) -> float | None:
-    """Bearing of the depart point about the centre (where θ = 0 lies)."""
-    try:
-        depart = tree.lookup(CENTER, DEPART)
-    except FrameError:
-        return None
-    return math.atan2(depart.y, depart.x)
 
 
 def plan_from_config(
@@ -474,183 +452,3 @@ def plan_from_config(
         ]
     n = nav.circle_steps
     return [Waypoint(d0, wrap_angle(phi0 + TWO_PI * k / n), 1) for k in range(1, n + 1)]
-
-
-class PlannerPlugin(Plugin[NavConfig]):
-    """The mission: the configured or operator's goals in order, detours, resuming after a
-    restart.
-
-    Reads ``frames`` (latest), ``nav_goal``, ``nav_status``, ``nav_stop``. Publishes
-    ``nav_goal``, ``mission``.
-    """
-
-    name = "planner"
-    section = "nav"
-
-    def __init__(self, robot: RobotConfig) -> None:
-        super().__init__(robot)
-        nav = self.config
-        self.planner = Planner(
-            nav.circumvent_offset,
-            nav.circumvent_pass,
-            2.0 * nav.guards.robot_radius,
-            math.radians(nav.controller.passed_tol_deg),
-            3.0 * nav.controller.d_tol,
-        )
-        self.started = False
-        """A mission began (configured, resumed, the operator's) or was stopped."""
-        self._saved: dict[str, Any] | None = None
-        self._published: MissionStatus | None = None
-        self._saved_key: tuple[Any, ...] | None = None
-        self._center: tuple[float, float] | None = None
-        self._gave_up_log = Throttle(GAVE_UP_LOG_S)
-
-    async def run(self, ctx: PluginContext) -> None:
-        bus = ctx.bus
-        if not self.started:
-            self._saved = self._load(ctx)
-        status = bus.subscribe(NAV_STATUS, "queue", maxsize=64, name="planner.status")
-        goals = bus.subscribe(NAV_GOAL, "queue", maxsize=16, name="planner.goal")
-        stops = bus.subscribe(NAV_STOP, "queue", maxsize=16, name="planner.stop")
-        frames = bus.subscribe(FRAMES, "latest", name="planner.frames", replay_latest=True)
-        subs: tuple[Subscription[Any], ...] = (frames, goals, stops, status)
-        try:
-            async for sub, msg in select(*subs):
-                if sub is frames:
-                    self._on_frames(ctx, msg)
-                elif sub is goals:
-                    self._on_goal(ctx, msg)
-                elif sub is stops:
-                    self._on_stop(ctx, msg)
-                else:
-                    self._send(ctx, self.planner.on_status(msg))
-        finally:
-            for sub in subs:
-                sub.close()
-
-    def _load(self, ctx: PluginContext) -> dict[str, Any] | None:
-        try:
-            saved = ctx.store.load_json(STORE_NAME)
-        except StateError as exc:
-            ctx.log.warning("saved mission unusable: starting afresh", error=str(exc))
-            return None
-        return saved
-
-    def _on_frames(self, ctx: PluginContext, msg: Frames) -> None:
-        """Follow the robot; start (or resume) the mission once the centre is known."""
-        obs = observe_tree(msg.tree)
-        if obs is None:
-            return
-        self.planner.locate(obs.d, obs.phi, obs.depart_bearing)
-        try:
-            center = msg.tree.lookup(MAP, CENTER)
-        except FrameError:  # pragma: no cover - observe_tree found it
-            return
-        self._center = (center.x, center.y)
-        if self.started:
-            return
-        self.started = True
-        now = time.monotonic()
-        if self._saved is not None and self._resume(ctx, self._saved, now):
-            return
-        nav = self.robot.nav
-        if nav.goals or nav.circle_steps:
-            plan = plan_from_config(self.robot, obs.d, obs.phi, obs.depart_bearing)
-            ctx.log.info("mission", goals=len(plan))
-            self._send(ctx, self.planner.set_plan(plan, now))
-
-    def _resume(self, ctx: PluginContext, saved: dict[str, Any], now: float) -> bool:
-        """Resume the saved mission if it was made for this centre."""
-        center = saved.get("center")
-        here = self._center
-        if not (isinstance(center, list) and len(center) == 2 and here is not None):
-            ctx.log.warning("saved mission has no centre: starting afresh")
-            return False
-        try:
-            cx, cy = (_number(v, "center") for v in center)
-            if math.hypot(cx - here[0], cy - here[1]) > RESUME_CENTER_TOL:
-                ctx.log.info("saved mission is for another centre: starting afresh")
-                return False
-            self.planner.load_state(saved, now, time.time())
-        except ValueError as exc:
-            ctx.log.warning("saved mission unusable: starting afresh", error=str(exc))
-            return False
-        p = self.planner
-        ctx.log.info(
-            "mission resumed",
-            reached=p.index,
-            total=len(p.plan),
-            detours=p.detours,
-            completed=p.completed,
-            gave_up=p.gave_up or None,
-        )
-        self._send(ctx, p.resume(now))
-        return True
-
-    def _on_goal(self, ctx: PluginContext, goal: NavGoal) -> None:
-        if goal.goal_id in self.planner.issued:
-            return
-        ctx.log.info("operator goal replaces the mission", goal_id=goal.goal_id)
-        self.started = True
-        self.planner.adopt(goal, time.monotonic())
-        self._send(ctx, None)
-
-    def _on_stop(self, ctx: PluginContext, _stop: NavStop) -> None:
-        self.started = True
-        self.planner.stop(time.monotonic())
-        self._send(ctx, None)
-
-    def _send(self, ctx: PluginContext, goal: NavGoal | None) -> None:
-        """Publish the next goal, and the mission if it changed (saved, and logged)."""
-        planner = self.planner
-        if goal is not None:
-            ctx.log.debug(
-                "next goal",
-                goal_id=goal.goal_id,
-                d=round(goal.d, 3),
-                theta_deg=round(math.degrees(goal.theta), 1),
-                detour=planner.side,
-            )
-            ctx.bus.publish(NAV_GOAL, goal)
-        now = time.monotonic()
-        mission = planner.mission(now)
-        before = self._published
-        if before is None or replace(before, stamp=now) != mission:
-            self._published = mission
-            ctx.bus.publish(MISSION, mission)
-            self._log_change(ctx, before, mission, now)
-        key = planner.progress_key()
-        if key == self._saved_key:
-            return
-        self._saved_key = key
-        state = planner.to_state(now, time.time())
-        state["center"] = list(self._center) if self._center is not None else None
-        try:
-            ctx.store.save_json(STORE_NAME, state)
-        except OSError as exc:
-            ctx.log.warning("cannot save the mission", error=str(exc))
-
-    def _log_change(
-        self, ctx: PluginContext, before: MissionStatus | None, now_: MissionStatus, now: float
-    ) -> None:
-        """One line per change that matters: a goal reached, a detour, the end."""
-        if before is None:
-            return
-        if now_.goals_reached > before.goals_reached and before.goals_total == now_.goals_total:
-            ctx.log.info("goal reached", reached=now_.goals_reached, total=now_.goals_total)
-        if now_.detours > before.detours:
-            ctx.log.info("detour", side=self.planner.side, detours=now_.detours)
-        if now_.completed and not before.completed:
-            time_s = now_.time_s(now)
-            ctx.log.info("mission completed", time_s=None if time_s is None else round(time_s, 1))
-        if before.gave_up and not now_.gave_up and now_.goals_total == before.goals_total:
-            ctx.log.info("trying again", after=before.gave_up, retry=self.planner.retries)
-        if now_.gave_up and now_.gave_up != before.gave_up:
-            if now_.gave_up == OPERATOR_STOP:
-                ctx.log.info("mission stopped", reached=now_.goals_reached)
-            else:
-                held = self._gave_up_log.allow(now_.gave_up)
-                if held is not None:
-                    ctx.log.warning(
-                        "cannot get around the obstacle", reason=now_.gave_up, suppressed=held
-                    )

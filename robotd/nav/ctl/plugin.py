@@ -1,4 +1,4 @@
-"""The daemon's end of ``robotd ctl``: the control socket plugin (see :mod:`robotd.nav.ctl`).
+"""The daemon's end of ``robotd ctl``: the control socket plugin (see :mod:`robotd.nav.ctl.cli`).
 
 The report's operator clicked the scene centre and goals in RViz; here a local unix socket
 (owner-only, mode 0600) takes one JSON object per line and answers one per line:
@@ -50,56 +50,25 @@ from robotd.messages import (
 )
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav.config import NavConfig
-from robotd.nav.ctl import socket_path
+from robotd.nav.ctl.cli import socket_path
+from robotd.nav.ctl.request import RequestError, number, parse_request, required
 from robotd.plugins import Plugin, PluginContext
 
 MAX_LINE = 4096
+
+
 MAX_CLIENTS = 8
+
+
 IDLE_TIMEOUT_S = 60.0
+
+
 ERROR_LOG_S = 60.0
 """A failure serving requests is logged once per this (with the count held back)."""
+
+
 CTL_GOAL_ID_BASE = 1 << 30
 """Goal ids of operator goals, far from the planner's (which count up from 1)."""
-
-
-class RequestError(ValueError):
-    """A request that cannot be served; its message goes back to the client."""
-
-
-def _number(req: dict[str, Any], key: str, *, optional: bool = False) -> float | None:
-    if key not in req or req[key] is None:
-        if optional:
-            return None
-        raise RequestError(f"missing number {key!r}")
-    value = req[key]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise RequestError(f"{key!r} must be a number")
-    try:
-        value = float(value)
-    except OverflowError:  # a 400-digit integer is valid JSON
-        raise RequestError(f"{key!r} is out of range") from None
-    if not math.isfinite(value):
-        raise RequestError(f"{key!r} must be finite")
-    return value
-
-
-def _required(req: dict[str, Any], key: str) -> float:
-    value = _number(req, key)
-    assert value is not None
-    return value
-
-
-def parse_request(line: bytes) -> dict[str, Any]:
-    """One request line as a dict with a string ``cmd``, or RequestError."""
-    try:
-        req = json.loads(line)
-    except (ValueError, RecursionError) as exc:  # JSONDecodeError, bad UTF-8, int digits
-        raise RequestError(f"not JSON: {exc}") from None
-    if not isinstance(req, dict):
-        raise RequestError("a request is a JSON object")
-    if not isinstance(req.get("cmd"), str):
-        raise RequestError("missing string 'cmd'")
-    return req
 
 
 class ControlSocketPlugin(Plugin[NavConfig]):
@@ -184,7 +153,7 @@ class ControlSocketPlugin(Plugin[NavConfig]):
         if cmd == "status":
             return {"ok": True, **status_snapshot(ctx, now)}
         if cmd == "center":
-            x, y = _required(req, "x"), _required(req, "y")
+            x, y = required(req, "x"), required(req, "y")
             try:
                 check_operator_center(self.robot, x, y, bus.latest(MAP_TOPIC))
             except OutOfBounds as exc:
@@ -193,8 +162,8 @@ class ControlSocketPlugin(Plugin[NavConfig]):
             ctx.log.info("operator centre", x=x, y=y)
             return {"ok": True, "center": [x, y]}
         if cmd == "goal":
-            d, theta_deg = _required(req, "d"), _required(req, "theta_deg")
-            speed = _number(req, "speed", optional=True)
+            d, theta_deg = required(req, "d"), required(req, "theta_deg")
+            speed = number(req, "speed", optional=True)
             direction = req.get("direction", 0)
             if isinstance(direction, bool) or not isinstance(direction, int):
                 raise RequestError("'direction' must be -1, 0 or 1")

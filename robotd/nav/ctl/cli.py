@@ -2,7 +2,7 @@
 
 The report's operator clicked the scene centre and goals in RViz; here ``robotd ctl`` sends
 one JSON line to the daemon's unix socket (owner-only) and prints the reply; the server is
-:class:`robotd.nav.ctl_server.ControlSocketPlugin` (the ``ctl`` plugin). This module is what
+:class:`robotd.nav.ctl.plugin.ControlSocketPlugin` (the ``ctl`` plugin). This module is what
 the CLI imports, so it imports only the standard library (the config when ``--config`` is
 given).
 """

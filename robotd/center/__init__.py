@@ -1,0 +1,2 @@
+"""The centre broadcaster: ``core`` (the frame tree and the depart rule, pure) and ``plugin``
+(the ``center`` plugin)."""

@@ -1,0 +1,2 @@
+"""The mission: ``core`` (goal sequencing and detours, pure) and ``plugin`` (the ``planner``
+plugin)."""
