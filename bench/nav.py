@@ -83,7 +83,7 @@ from robotd.messages import (
 )
 from robotd.nav import controller as C
 from robotd.nav.plugin import NavPlugin
-from robotd.nav.safety import SafetyPlugin
+from robotd.nav.safety.plugin import SafetyPlugin
 from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext, get_logger
 from robotd.record.reader import RecordingError, read_messages
@@ -329,8 +329,8 @@ class SlamLoad:
     a worker thread of the same process, as the SLAM plugin runs it on a robot."""
 
     def __init__(self, log: Path) -> None:
-        from robotd.config import SlamConfig
         from robotd.slam.carmen import CarmenLog, LaserReading
+        from robotd.slam.config import SlamConfig
 
         self.config = SlamConfig(
             particles=30, linearUpdate=0.0, angularUpdate=0.0, maxUrange=49.9, maxRange=49.9

@@ -17,7 +17,8 @@ import pytest
 
 from robotd.aio import cancel_and_wait
 from robotd.bus import Bus
-from robotd.center import ADOPT_TOL, CenterPlugin, depart_owner
+from robotd.center.core import ADOPT_TOL, depart_owner
+from robotd.center.plugin import CenterPlugin
 from robotd.config import RobotConfig
 from robotd.frames import CENTER as CENTER_FRAME
 from robotd.frames import DEPART, FrameError, Pose2D, wrap_angle
@@ -199,7 +200,7 @@ class Member:
     def __init__(self, robot: RobotConfig, make_ctx: Callable[..., PluginContext]) -> None:
         self.robot, self.bus = robot, Bus()
         self.merge = MergePlugin(robot)
-        plugins: list[Plugin] = [PeersPlugin(robot), self.merge, CenterPlugin(robot)]
+        plugins: list[Plugin[Any]] = [PeersPlugin(robot), self.merge, CenterPlugin(robot)]
         self.tasks = [
             asyncio.create_task(p.run(make_ctx(robot, p.name, shared_bus=self.bus)))
             for p in plugins

@@ -41,8 +41,9 @@ from robotd.messages import (
     OccupancyGrid,
     Rejections,
 )
-from robotd.nav import ctl, ctl_server
-from robotd.nav.ctl_server import ControlSocketPlugin
+from robotd.nav.ctl import cli as ctl
+from robotd.nav.ctl import plugin as ctl_server
+from robotd.nav.ctl.plugin import ControlSocketPlugin
 from robotd.plugins import PluginContext
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,7 +111,6 @@ async def test_socket_is_owner_only_and_round_trips(
     stops = ctx.bus.subscribe(NAV_STOP, "queue")
     async with serving(robot, ctx) as (_, path), client(path) as c:
         assert path == robot.state_dir / "robotd.sock"
-        assert ctl.ControlSocketPlugin is ControlSocketPlugin  # the plugin table's path
         assert stat.S_IMODE(path.stat().st_mode) == 0o600
         assert await c.request({"cmd": "center", "x": 1.25, "y": -0.5}) == {
             "ok": True,

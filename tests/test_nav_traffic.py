@@ -18,7 +18,7 @@ from robotd.drivers.rplidar.protocol import Samples
 from robotd.drivers.rplidar.revolutions import Revolution, revolution_to_scan
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, depart_pose, wrap_angle
 from robotd.messages import Frames, NavState, PeerState
-from robotd.nav.planner import Planner, plan_from_config
+from robotd.nav.planner.core import Planner, plan_from_config
 from robotd.nav.plugin import NavPlugin
 from robotd.nav.traffic import (
     FREE,
@@ -60,7 +60,7 @@ def peer(name: str, d: float, phi: float, **kw: object) -> PeerFix:
 
 
 def test_params_come_from_the_guards() -> None:
-    from robotd.config import NavConfig
+    from robotd.nav.config import NavConfig
 
     params = TrafficParams.from_config(NavConfig())
     assert params.lane == pytest.approx(0.30 + 0.18 + 0.05)

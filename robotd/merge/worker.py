@@ -34,11 +34,12 @@ import math
 import time
 from dataclasses import dataclass
 
-from robotd.center import depart_owner
-from robotd.config import LimitsConfig, MergeConfig, RobotConfig
+from robotd.center.core import depart_owner
+from robotd.config import RobotConfig
 from robotd.frames import Pose2D, wrap_angle
-from robotd.limits import OutOfBounds, check_center, check_map, map_box
+from robotd.limits import LimitsConfig, OutOfBounds, check_center, check_map, map_box
 from robotd.log import Throttle
+from robotd.merge.config import MergeConfig
 from robotd.merge.grid import GridMap
 from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from, verify_merge
 from robotd.messages import (
@@ -260,12 +261,18 @@ class MergeTracker:
         return self.current
 
 
-class MergePlugin(Plugin):
+class MergePlugin(Plugin[MergeConfig]):
+    """Merge cycles in the process pool; the merge in use, shared with the peers.
+
+    Reads ``map``, ``center``, ``peer_state``. Publishes ``merge``, ``merge_rejected``.
+    """
+
     name = "merge"
+    section = "merge"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg: MergeConfig = robot.merge
+        self.cfg = self.config
         self.limits = robot.limits
         self.params = params_from(self.cfg)
         self.tracker = (
@@ -397,7 +404,7 @@ class MergePlugin(Plugin):
     def result(self, out: MergeOutcome, shared: Shared | None = None) -> MergeResult:
         """The message for one cycle (a search, or the verification of ``shared``, adopted if
         it passed); the lead of the common depart point follows from the merged set by
-        :func:`robotd.center.depart_owner`."""
+        :func:`robotd.center.core.depart_owner`."""
         if shared is None:
             margin = out.scores.get("flip_margin", 0.0)
             order = int(out.scores.get("symmetry_order", 2))

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from robotd.bus import Bus, Subscription, select
-from robotd.config import ConfigError, OperatorAccess, RobotConfig
+from robotd.config import ConfigError, RobotConfig
 from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameError
 from robotd.limits import OutOfBounds, check_operator_center, check_operator_goal
 from robotd.log import Throttle
@@ -67,6 +67,7 @@ from robotd.messages import (
     VelocitySource,
 )
 from robotd.messages import MAP as MAP_TOPIC
+from robotd.net.config import NetConfig, OperatorAccess
 from robotd.net.wire import (
     NONCE_BYTES,
     Ack,
@@ -230,17 +231,22 @@ def operator_key_path(
     return robot.resolve(operator.key_file), True
 
 
-class OperatorPlugin(Plugin):
-    """The robot's end of the operator link; see the module docstring."""
+class OperatorPlugin(Plugin[NetConfig]):
+    """The robot's end of the operator link; see the module docstring.
+
+    Reads the latest of many topics (for its reports), ``scan``, ``map``. Publishes
+    ``center``, ``nav_goal``, ``nav_stop``, ``cmd_vel`` (teleop).
+    """
 
     name = "operator"
+    section = "net"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg = robot.net.operator
+        self.cfg = self.config.operator
         self.limits = Limits.from_config(robot)
         self.key_paths: dict[str, tuple[Path, bool]] = {
-            op.name: operator_key_path(robot, op, os.environ) for op in robot.net.operators
+            op.name: operator_key_path(robot, op, os.environ) for op in self.config.operators
         }
         self.keys: dict[str, bytes] = {}
         for name, (path, owner_only) in self.key_paths.items():

@@ -16,19 +16,18 @@ every teleop command passes; turning in place stays allowed. The controller's co
 guarded by the nav plugin with the same function, since its verdict there also decides
 detours. A held teleop command is reported once on ``safety`` (kind ``guard``).
 
-:class:`Mux` and :class:`SafetyLatch` are pure; :class:`SafetyPlugin` wires them to the bus.
+:class:`~robotd.nav.safety.core.Mux` and :class:`~robotd.nav.safety.core.SafetyLatch` are
+pure; :class:`SafetyPlugin` wires them to the bus.
 """
 
 from __future__ import annotations
 
 import asyncio
-import enum
-import math
 import time
 from typing import Any
 
 from robotd.bus import Bus, Subscription
-from robotd.config import RobotConfig, SafetyConfig
+from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, MAP, FrameError, Pose2D
 from robotd.log import Throttle
 from robotd.messages import (
@@ -47,156 +46,32 @@ from robotd.messages import (
     VelocitySource,
 )
 from robotd.messages import MAP as MAP_TOPIC
+from robotd.nav.config import SafetyConfig
 from robotd.nav.obstacles import InflatedMap, motion_blocked, pretreat
+from robotd.nav.safety.core import Hazard, Mux, SafetyLatch
 from robotd.plugins import Plugin, PluginContext
 
 GUARD_LOG_S = 60.0
 """A teleop command held by the guards is logged once per this (with the count)."""
 
 
-class Mux:
-    """Priority mux: the freshest command of the highest-priority source not timed out."""
+class SafetyPlugin(Plugin[SafetyConfig]):
+    """Bumper/cliff safety and the velocity mux. Critical: if it dies, the daemon stops the
+    base.
 
-    def __init__(self, timeouts: dict[VelocitySource, float]) -> None:
-        self.timeouts = timeouts
-        self._last: dict[VelocitySource, tuple[float, VelocityCommand]] = {}
-
-    @classmethod
-    def from_config(cls, cfg: SafetyConfig) -> Mux:
-        return cls(
-            {
-                VelocitySource.SAFETY: cfg.safety_timeout_s,
-                VelocitySource.TELEOP: cfg.teleop_timeout_s,
-                VelocitySource.CONTROLLER: cfg.controller_timeout_s,
-            }
-        )
-
-    def offer(self, cmd: VelocityCommand, now: float) -> None:
-        """Record ``cmd``, received at ``now`` (arrival time: stamps of other clocks lie)."""
-        if math.isfinite(cmd.v) and math.isfinite(cmd.omega):
-            self._last[cmd.source] = (now, cmd)
-
-    def clear(self) -> None:
-        """Forget every command (a hazard began: nothing from before it may resume)."""
-        self._last.clear()
-
-    def winner(self, now: float) -> VelocityCommand | None:
-        for source in sorted(self._last, reverse=True):
-            received, cmd = self._last[source]
-            if now - received <= self.timeouts.get(source, 0.0):
-                return cmd
-        return None
-
-
-class Hazard(enum.Enum):
-    CLEAR = "clear"
-    BACKOFF = "backoff"
-    """Bumper pressed: stopped, then reversing."""
-    HOLD = "hold"
-    """Bumper still pressed after the back-off: stay stopped."""
-    FLOOR = "floor"
-    """Cliff or wheel drop: stopped while it lasts."""
-
-
-class SafetyLatch:
-    """The bumper/cliff/wheel-drop state machine. Pure: times and poses come in as arguments.
-
-    Back-off: one stop at the press, then ``−backoff_speed`` until odometry shows
-    ``backoff_distance`` travelled (or, without odometry, the time it takes at that speed;
-    with odometry, at most three times that, for a base that does not move).
+    Reads ``cmd_vel``, ``bumper``, ``odom`` (latest), ``map`` (latest). Publishes
+    ``base_cmd``, ``safety``.
     """
 
-    def __init__(self, cfg: SafetyConfig) -> None:
-        self.cfg = cfg
-        self.state = Hazard.CLEAR
-        self._since = 0.0
-        self._start_pose: Pose2D | None = None
-        self._stopped_once = False
-        self._pressed = False
-
-    def _nominal_s(self) -> float:
-        return self.cfg.backoff_distance / self.cfg.backoff_speed
-
-    def on_bumper(self, msg: Bumper, now: float, odom: Pose2D | None) -> list[SafetyEvent]:
-        """Update from one feedback packet; the events to publish."""
-        events: list[SafetyEvent] = []
-        self._pressed = msg.pressed
-        floor = bool(msg.cliff or msg.wheel_drop)
-        if floor and self.state is not Hazard.FLOOR:
-            self.state = Hazard.FLOOR
-            detail = _describe(msg)
-            events.append(SafetyEvent(now, "cliff" if msg.cliff else "wheel_drop", detail))
-        elif not floor and self.state is Hazard.FLOOR:
-            self.state = Hazard.CLEAR
-            events.append(SafetyEvent(now, "floor", "cliff and wheel drop cleared", False))
-        if self.state is Hazard.FLOOR:
-            return events
-        if msg.pressed and self.state is Hazard.CLEAR:
-            self.state = Hazard.BACKOFF
-            self._since = now
-            self._start_pose = odom
-            self._stopped_once = False
-            events.append(
-                SafetyEvent(
-                    now,
-                    "bumper",
-                    f"{_describe(msg)}: stop, back off {self.cfg.backoff_distance:.2f} m",
-                )
-            )
-        elif not msg.pressed and self.state is Hazard.HOLD:
-            self.state = Hazard.CLEAR
-            events.append(SafetyEvent(now, "bumper", "released", False))
-        return events
-
-    def command(
-        self, now: float, odom: Pose2D | None
-    ) -> tuple[VelocityCommand | None, list[SafetyEvent]]:
-        """The override for this instant (None: let the mux decide) and any events."""
-        if self.state in (Hazard.FLOOR, Hazard.HOLD):
-            return VelocityCommand.stop(now), []
-        if self.state is not Hazard.BACKOFF:
-            return None, []
-        if not self._stopped_once:
-            self._stopped_once = True
-            return VelocityCommand.stop(now), []
-        elapsed = now - self._since
-        if self._start_pose is not None and odom is not None:
-            moved = math.hypot(odom.x - self._start_pose.x, odom.y - self._start_pose.y)
-            done = moved >= self.cfg.backoff_distance or elapsed >= 3.0 * self._nominal_s()
-        else:
-            moved = self.cfg.backoff_speed * elapsed
-            done = elapsed >= self._nominal_s()
-        if not done:
-            return VelocityCommand(now, -self.cfg.backoff_speed, 0.0, VelocitySource.SAFETY), []
-        self.state = Hazard.HOLD if self._pressed else Hazard.CLEAR
-        event = SafetyEvent(now, "bumper", f"backed off {moved:.2f} m, stopped", self._pressed)
-        return VelocityCommand.stop(now), [event]
-
-
-def _describe(msg: Bumper) -> str:
-    parts = []
-    if msg.bumper:
-        parts.append(f"bumper {msg.bumper!r}")
-    if msg.cliff:
-        parts.append(f"cliff {msg.cliff!r}")
-    if msg.wheel_drop:
-        parts.append(f"wheel drop {msg.wheel_drop!r}")
-    return ", ".join(parts) or "none"
-
-
-class SafetyPlugin(Plugin):
-    """Bumper/cliff safety and the velocity mux; consumes CMD_VEL, BUMPER, ODOM, publishes
-    BASE_CMD and SAFETY. Critical: if it dies, the daemon stops the base."""
-
     name = "safety"
+    section = "nav.safety"
     heartbeat_s = 1.0
     """Twenty mux periods at the default rate: a stuck mux makes the daemon unhealthy."""
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.cfg = robot.nav.safety
-        self.mux = Mux.from_config(self.cfg)
-        self.latch = SafetyLatch(self.cfg)
+        self.mux = Mux.from_config(self.config)
+        self.latch = SafetyLatch(self.config)
         self.guards = robot.nav.guards
         self.inflated: InflatedMap | None = None
         self.guard_reason = ""
@@ -233,7 +108,7 @@ class SafetyPlugin(Plugin):
         """The odometry pose, if recent enough to measure a back-off on (else None: the
         back-off then reverses for its nominal time only, not blindly up to three times it)."""
         odom = self._odom
-        if odom is None or now - odom.stamp > self.cfg.odom_timeout_s:
+        if odom is None or now - odom.stamp > self.config.odom_timeout_s:
             return None
         return odom.pose
 
@@ -322,7 +197,7 @@ class SafetyPlugin(Plugin):
 
     async def _tick_loop(self, ctx: PluginContext) -> None:
         loop = asyncio.get_running_loop()
-        period = 1.0 / self.cfg.mux_rate_hz
+        period = 1.0 / self.config.mux_rate_hz
         deadline = loop.time()
         while True:
             ctx.beat()
