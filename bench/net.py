@@ -34,14 +34,9 @@ from robotd.config import parse_config
 from robotd.frames import Pose2D
 from robotd.messages import PEER_STATE, Int8Array, MergeResult, OccupancyGrid
 from robotd.net.peers import PeersPlugin
-from robotd.net.wire import (
-    CompressedMap,
-    InboundSession,
-    Limits,
-    OutboundSession,
-    State,
-    compress_map,
-)
+from robotd.net.wire.base import Limits
+from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map
+from robotd.net.wire.sessions import InboundSession, OutboundSession
 from robotd.plugins import PluginContext
 
 ROOT = Path(__file__).resolve().parents[1]

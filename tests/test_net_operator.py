@@ -36,28 +36,33 @@ from robotd.messages import (
     Scan,
     VelocitySource,
 )
-from robotd.net import wire
 from robotd.net.operator import OperatorPlugin, scan_report
-from robotd.net.wire import (
-    Ack,
+from robotd.net.wire.base import (
+    PROTOCOL_VERSION,
+    TAG_BYTES,
     BadMac,
-    CenterCommand,
-    GoalCommand,
-    Hello,
     InvalidMessage,
     Limits,
-    Mission,
-    OperatorInbound,
-    OperatorOutbound,
-    PeerLink,
+    MsgType,
     ProtocolError,
     ReplayError,
+)
+from robotd.net.wire.framing import _tag, encode_frame
+from robotd.net.wire.operator_bodies import (
+    Ack,
+    CenterCommand,
+    GoalCommand,
+    Mission,
+    PeerLink,
     Report,
+    ScanReport,
     StopCommand,
     Subscribe,
     TeleopCommand,
     Welcome,
 )
+from robotd.net.wire.peer_bodies import Hello
+from robotd.net.wire.sessions import OperatorInbound, OperatorOutbound, operator_link_key
 from robotd.plugins import PluginContext
 from robotd.station.link import LinkDown
 from tests.station_support import KEY, OTHER, Robot, grid, open_link, operator_robot
@@ -153,7 +158,7 @@ def test_a_station_with_another_key_gets_no_welcome() -> None:
     with pytest.raises(BadMac):
         robot.feed(hello)
     assert robot.operator is None
-    with pytest.raises(wire.ProtocolError):
+    with pytest.raises(ProtocolError):
         robot.seal(report())
 
 
@@ -207,7 +212,7 @@ def test_replayed_and_reflected_frames_are_refused() -> None:
 
 def test_the_fleet_protocol_does_not_open_the_operator_link() -> None:
     robot = OperatorInbound({"op": KEY}, "lyon", R_NONCE, LIMITS)
-    fleet_hello = wire.encode_frame(KEY, "op", "lyon", 0, Hello(S_NONCE, R_NONCE), LIMITS)
+    fleet_hello = encode_frame(KEY, "op", "lyon", 0, Hello(S_NONCE, R_NONCE), LIMITS)
     with pytest.raises(BadMac):
         robot.feed(fleet_hello)
 
@@ -215,22 +220,22 @@ def test_the_fleet_protocol_does_not_open_the_operator_link() -> None:
 @pytest.mark.parametrize(
     ("mtype", "body"),
     [
-        (wire.MsgType.CENTER_CMD, [1, float("nan"), 0.0]),
-        (wire.MsgType.CENTER_CMD, [1, 1e9, 0.0]),
-        (wire.MsgType.GOAL_CMD, [1, 1.0, 0.0, None, 2]),
-        (wire.MsgType.GOAL_CMD, [1, 1.0, 0.0, 99.0, 0]),
-        (wire.MsgType.TELEOP_CMD, [1, True, 0.0]),
-        (wire.MsgType.TELEOP_CMD, [1, 0.1]),
-        (wire.MsgType.SUBSCRIBE, [1, 1, 0]),
-        (wire.MsgType.STOP_CMD, [-1]),
+        (MsgType.CENTER_CMD, [1, float("nan"), 0.0]),
+        (MsgType.CENTER_CMD, [1, 1e9, 0.0]),
+        (MsgType.GOAL_CMD, [1, 1.0, 0.0, None, 2]),
+        (MsgType.GOAL_CMD, [1, 1.0, 0.0, 99.0, 0]),
+        (MsgType.TELEOP_CMD, [1, True, 0.0]),
+        (MsgType.TELEOP_CMD, [1, 0.1]),
+        (MsgType.SUBSCRIBE, [1, 1, 0]),
+        (MsgType.STOP_CMD, [-1]),
     ],
 )
-def test_bad_commands_are_invalid(mtype: wire.MsgType, body: list[Any]) -> None:
+def test_bad_commands_are_invalid(mtype: MsgType, body: list[Any]) -> None:
     robot, _ = handshake()
-    payload = [wire.PROTOCOL_VERSION, int(mtype), "op", "lyon", 1, body]
+    payload = [PROTOCOL_VERSION, int(mtype), "op", "lyon", 1, body]
     raw = msgpack.packb(payload, use_bin_type=True)
-    link_key = wire.operator_link_key(KEY, R_NONCE, S_NONCE)
-    frame = struct.pack(">I", len(raw) + wire.TAG_BYTES) + raw + wire._tag(link_key, raw)
+    link_key = operator_link_key(KEY, R_NONCE, S_NONCE)
+    frame = struct.pack(">I", len(raw) + TAG_BYTES) + raw + _tag(link_key, raw)
     with pytest.raises(InvalidMessage):
         robot.feed(frame)
 
@@ -292,7 +297,7 @@ async def test_a_station_gets_reports_maps_and_scans_and_its_commands_act(
         scan = Scan(time.monotonic(), *scan_arrays(), 0.15, 12.0, 0.2)
         m = await received.first(OccupancyGrid)
         bus.publish(SCAN, scan)
-        await received.first(wire.ScanReport)
+        await received.first(ScanReport)
         assert m.version == 3
         assert np.array_equal(m.data, grid(3).data)
         assert (await link.center(1.0, -0.5)).ok

@@ -38,8 +38,11 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.net import peers as peers_module
-from robotd.net import wire
 from robotd.net.peers import OFFLOAD_BYTES, PeersPlugin, backoff_delay, local_state
+from robotd.net.wire.base import Limits, MsgType
+from robotd.net.wire.framing import FrameDecoder, _body_wire, _tag, encode_frame, open_frame
+from robotd.net.wire.peer_bodies import Challenge, Hello, compress_map
+from robotd.net.wire.sessions import InboundSession
 from robotd.plugins import PluginContext
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -301,7 +304,7 @@ async def test_states_flow_between_three_robots(fleet: Fleet) -> None:
     first = await nevers.state_of("lyon")
     later = [await nevers.state_of("lyon") for _ in range(4)]
     steps = np.diff([first.bytes_in, *(s.bytes_in for s in later)])
-    compressed = len(wire.compress_map(world(0)[0]).zdata)
+    compressed = len(compress_map(world(0)[0]).zdata)
     assert steps.max() < compressed, (steps, compressed)
 
     # A new version goes out at the next cycle.
@@ -395,28 +398,28 @@ class Client:
     async def connect(cls, port: int) -> Client:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         client = cls(reader, writer)
-        decoder = wire.FrameDecoder(wire.Limits())
+        decoder = FrameDecoder(Limits())
         frames: list[bytes] = []
         while not frames:
             chunk = await reader.read(4096)
             assert chunk, "closed before the challenge"
             frames = decoder.feed(chunk)
-        env = wire.open_frame(KEY, frames[0], wire.Limits())
-        assert isinstance(env.body, wire.Challenge)
+        env = open_frame(KEY, frames[0], Limits())
+        assert isinstance(env.body, Challenge)
         client.nonce = env.body.nonce
         return client
 
     def hello(self, key: bytes = KEY, name: str = GHOST) -> bytes:
-        body = wire.Hello(os.urandom(16), self.nonce)
-        return wire.encode_frame(key, name, "lyon", 0, body, wire.Limits())
+        body = Hello(os.urandom(16), self.nonce)
+        return encode_frame(key, name, "lyon", 0, body, Limits())
 
-    def frame(self, counter: int, body: Any, mtype: wire.MsgType = wire.MsgType.STATE) -> bytes:
+    def frame(self, counter: int, body: Any, mtype: MsgType = MsgType.STATE) -> bytes:
         """A frame with a valid tag around any body (what a buggy fleet member could send)."""
         return self.signed(msgpack.packb([1, int(mtype), GHOST, "lyon", counter, body]))
 
     @staticmethod
     def signed(payload: bytes) -> bytes:
-        return struct.pack(">I", len(payload) + 32) + payload + wire._tag(KEY, payload)
+        return struct.pack(">I", len(payload) + 32) + payload + _tag(KEY, payload)
 
     async def send(self, data: bytes) -> None:
         self.writer.write(data)
@@ -669,8 +672,8 @@ async def test_a_peer_that_stops_reading_is_dropped_on_write_timeout(
     writers: list[asyncio.StreamWriter] = []
 
     def stall(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        session = wire.InboundSession(KEY, GHOST, frozenset({"lyon"}), os.urandom(16),
-                                      wire.Limits())  # fmt: skip
+        session = InboundSession(KEY, GHOST, frozenset({"lyon"}), os.urandom(16),
+                                      Limits())  # fmt: skip
         writer.write(session.challenge())
         writer.transport.pause_reading()  # and never read again
         writers.append(writer)
@@ -800,10 +803,10 @@ async def test_a_state_off_the_peers_own_map_is_dropped_and_counted(fleet: Fleet
     grid = OccupancyGrid(0.0, 0.05, Pose2D(-2.0, -2.0, 0.0), np.zeros((80, 80), np.int8), 1)
     client = await Client.connect(port)
     try:
-        map_body = wire._body_wire(wire.compress_map(grid))
+        map_body = _body_wire(compress_map(grid))
         off_map = [2, [1.0, 1.0], [40.0, 0.0, 0.0], None, 1]  # 39 m beyond a 4 m map
         on_map = [3, [1.0, 1.0], [0.5, 0.0, 0.0], None, 1]
-        await client.send(client.hello() + client.frame(1, map_body, wire.MsgType.MAP)
+        await client.send(client.hello() + client.frame(1, map_body, MsgType.MAP)
                           + client.frame(2, off_map) + client.frame(3, on_map))  # fmt: skip
         state = await lyon.state_of(GHOST)
         assert state.seq == 3, "the state off the map never came out"

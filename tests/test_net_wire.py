@@ -17,25 +17,27 @@ from hypothesis import strategies as st
 from robotd.config import LimitsConfig, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, OccupancyGrid
-from robotd.net import wire
-from robotd.net.wire import (
+from robotd.net.wire.base import (
+    HANDSHAKE_FRAME_BYTES,
     TAG_BYTES,
     BadMac,
-    CompressedMap,
-    FrameDecoder,
+    BeyondLimits,
     FrameTooLarge,
-    InboundSession,
     InvalidMessage,
     KeyFileError,
     Limits,
     MalformedFrame,
-    OutboundSession,
+    MsgType,
     ProtocolError,
     ReplayError,
-    State,
     UnsupportedVersion,
     WireError,
+    fleet_key_path,
+    load_key,
 )
+from robotd.net.wire.framing import FrameDecoder, _tag
+from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map
+from robotd.net.wire.sessions import InboundSession, OutboundSession
 
 KEY = b"0123456789abcdef0123456789abcdef"
 LIMITS = Limits(
@@ -79,24 +81,21 @@ def pair(me: str = "lyon", peer: str = "nevers") -> tuple[InboundSession, Outbou
 def signed(payload: Any, key: bytes = KEY) -> bytes:
     """A correctly authenticated frame around an arbitrary msgpack object."""
     body = msgpack.packb(payload, use_bin_type=True)
-    return struct.pack(">I", len(body) + TAG_BYTES) + body + wire._tag(key, body)
+    return struct.pack(">I", len(body) + TAG_BYTES) + body + _tag(key, body)
 
 
 def test_a_cycle_round_trips_in_any_chunking() -> None:
     inbound, outbound, hello = pair()
     state = State(7, (1.5, -2.0), Pose2D(1.0, 2.0, 0.5), Pose2D(2.0, 0.0, math.pi), 3)
     stream = (
-        hello
-        + outbound.seal(wire.compress_map(grid()))
-        + outbound.seal(merge())
-        + outbound.seal(state)
+        hello + outbound.seal(compress_map(grid())) + outbound.seal(merge()) + outbound.seal(state)
     )
     envs = [env for i in range(0, len(stream), 5) for env in inbound.feed(stream[i : i + 5])]
     assert [e.type for e in envs] == [
-        wire.MsgType.HELLO,
-        wire.MsgType.MAP,
-        wire.MsgType.MERGE,
-        wire.MsgType.STATE,
+        MsgType.HELLO,
+        MsgType.MAP,
+        MsgType.MERGE,
+        MsgType.STATE,
     ]
     assert inbound.peer == "nevers"
     assert inbound.session == SESSION
@@ -228,7 +227,7 @@ def test_state_of_the_wrong_shape(body: Any) -> None:
     inbound, _, hello = pair()
     inbound.feed(hello)
     with pytest.raises(InvalidMessage):
-        inbound.feed(signed([1, int(wire.MsgType.STATE), "nevers", "lyon", 1, body]))
+        inbound.feed(signed([1, int(MsgType.STATE), "nevers", "lyon", 1, body]))
 
 
 def _map_body(**over: Any) -> list[Any]:
@@ -271,7 +270,7 @@ def test_map_of_the_wrong_shape(over: dict[str, Any]) -> None:
     inbound, _, hello = pair()
     inbound.feed(hello)
     with pytest.raises(InvalidMessage):
-        inbound.feed(signed([1, int(wire.MsgType.MAP), "nevers", "lyon", 1, _map_body(**over)]))
+        inbound.feed(signed([1, int(MsgType.MAP), "nevers", "lyon", 1, _map_body(**over)]))
 
 
 def test_merge_of_the_wrong_shape() -> None:
@@ -280,12 +279,12 @@ def test_merge_of_the_wrong_shape() -> None:
     many = {f"r{i}": 0.0 for i in range(LIMITS.max_entries + 1)}
     body = [True, many, {}, "similarity", "a", 1.0, None, None]
     with pytest.raises(MalformedFrame):  # msgpack's own map limit stops it
-        inbound.feed(signed([1, int(wire.MsgType.MERGE), "nevers", "lyon", 1, body]))
+        inbound.feed(signed([1, int(MsgType.MERGE), "nevers", "lyon", 1, body]))
     inbound, _, hello = pair()
     inbound.feed(hello)
     body = [True, {"bad name!": 0.0}, {}, "similarity", "a", 1.0, None, None]
     with pytest.raises(InvalidMessage):
-        inbound.feed(signed([1, int(wire.MsgType.MERGE), "nevers", "lyon", 1, body]))
+        inbound.feed(signed([1, int(MsgType.MERGE), "nevers", "lyon", 1, body]))
 
 
 def test_sender_refuses_what_the_receiver_would() -> None:
@@ -301,11 +300,11 @@ def test_sender_refuses_what_the_receiver_would() -> None:
     sender = OutboundSession(KEY, "nevers", "lyon", SESSION, small)
     sender.feed(inbound.challenge())
     with pytest.raises(FrameTooLarge):
-        sender.seal(wire.compress_map(noisy, 1))
+        sender.seal(compress_map(noisy, 1))
 
 
 def test_compressed_map_is_small_for_a_map_like_grid() -> None:
-    cm: CompressedMap = wire.compress_map(grid(300, 300))
+    cm: CompressedMap = compress_map(grid(300, 300))
     assert len(cm.zdata) < 300 * 300 // 10
 
 
@@ -313,12 +312,12 @@ def test_load_key(tmp_path: Path) -> None:
     path = tmp_path / "fleet.key"
     path.write_bytes(b"  " + KEY + b"\n")
     path.chmod(0o600)
-    assert wire.load_key(path) == KEY
+    assert load_key(path) == KEY
     path.write_bytes(b"short\n")
     with pytest.raises(KeyFileError):
-        wire.load_key(path)
+        load_key(path)
     with pytest.raises(KeyFileError):
-        wire.load_key(tmp_path / "missing.key")
+        load_key(tmp_path / "missing.key")
 
 
 # --- properties ------------------------------------------------------------------------------
@@ -345,7 +344,7 @@ def test_round_trip_property(states: list[State], cells: list[int], cuts: list[i
     inbound, outbound, hello = pair()
     data = np.array(cells, dtype=np.int8).reshape(1, -1)
     g = OccupancyGrid(0.0, 0.1, Pose2D(1.0, 2.0, 0.0), data, 9)
-    stream = hello + outbound.seal(wire.compress_map(g)) + b"".join(map(outbound.seal, states))
+    stream = hello + outbound.seal(compress_map(g)) + b"".join(map(outbound.seal, states))
     envs = []
     pos, i = 0, 0
     while pos < len(stream):
@@ -418,15 +417,15 @@ def test_signed_garbage_only_raises_wire_errors(mtype: int, body: Any, counter: 
 def test_before_the_hello_only_small_frames_are_buffered() -> None:
     inbound = InboundSession(KEY, "lyon", frozenset({"nevers"}), NONCE, LIMITS)
     with pytest.raises(FrameTooLarge):
-        inbound.feed(struct.pack(">I", wire.HANDSHAKE_FRAME_BYTES + 1))
+        inbound.feed(struct.pack(">I", HANDSHAKE_FRAME_BYTES + 1))
     # after it, in the very same chunk, a frame of the full size passes
     inbound, outbound, hello = pair()
     rng = np.random.default_rng(0)
     noisy = OccupancyGrid(0.0, 0.05, Pose2D(), rng.integers(-1, 101, (100, 100), dtype=np.int8))
-    frame = outbound.seal(wire.compress_map(noisy))
-    assert len(frame) > 10 * wire.HANDSHAKE_FRAME_BYTES
+    frame = outbound.seal(compress_map(noisy))
+    assert len(frame) > 10 * HANDSHAKE_FRAME_BYTES
     envs = inbound.feed(hello + frame)
-    assert [e.type for e in envs] == [wire.MsgType.HELLO, wire.MsgType.MAP]
+    assert [e.type for e in envs] == [MsgType.HELLO, MsgType.MAP]
 
 
 def test_a_bare_length_prefix_counts_as_a_partial_frame() -> None:
@@ -438,8 +437,8 @@ def test_a_bare_length_prefix_counts_as_a_partial_frame() -> None:
 def test_values_beyond_the_limits_are_counted_as_such() -> None:
     inbound, _, hello = pair()
     inbound.feed(hello)
-    with pytest.raises(wire.BeyondLimits) as info:
-        inbound.feed(signed([1, int(wire.MsgType.STATE), "nevers", "lyon", 1,
+    with pytest.raises(BeyondLimits) as info:
+        inbound.feed(signed([1, int(MsgType.STATE), "nevers", "lyon", 1,
                              [1, [9999.0, 0.0], None, None, None]]))  # fmt: skip
     assert info.value.reason == "out_of_bounds"
     assert "100 m" in str(info.value)
@@ -451,8 +450,8 @@ def test_a_key_others_may_read_is_refused_naming_its_mode(tmp_path: Path, mode: 
     path.write_bytes(KEY)
     path.chmod(mode)
     with pytest.raises(KeyFileError, match=f"{path} has mode {mode:04o}"):
-        wire.load_key(path)
-    assert wire.load_key(path, owner_only=False) == KEY
+        load_key(path)
+    assert load_key(path, owner_only=False) == KEY
 
 
 def test_a_systemd_credential_replaces_the_key_file(tmp_path: Path) -> None:
@@ -460,13 +459,13 @@ def test_a_systemd_credential_replaces_the_key_file(tmp_path: Path) -> None:
         {"name": "lyon", "state_dir": str(tmp_path), "net": {"key_file": "fleet.key"}},
         environ={},
     )
-    assert wire.fleet_key_path(robot, {}) == (tmp_path / "fleet.key", True)
+    assert fleet_key_path(robot, {}) == (tmp_path / "fleet.key", True)
     creds = tmp_path / "credentials"
     creds.mkdir()
     env = {"CREDENTIALS_DIRECTORY": str(creds)}
-    assert wire.fleet_key_path(robot, env) == (tmp_path / "fleet.key", True), "not handed over"
+    assert fleet_key_path(robot, env) == (tmp_path / "fleet.key", True), "not handed over"
     (creds / "fleet.key").write_bytes(KEY)
     (creds / "fleet.key").chmod(0o440)  # what an ACL's mask looks like
-    path, owner_only = wire.fleet_key_path(robot, env)
+    path, owner_only = fleet_key_path(robot, env)
     assert (path, owner_only) == (creds / "fleet.key", False)
-    assert wire.load_key(path, owner_only=owner_only) == KEY
+    assert load_key(path, owner_only=owner_only) == KEY

@@ -33,7 +33,7 @@ from robotd.messages import (
     OccupancyGrid,
     VelocitySource,
 )
-from robotd.net.wire import Mission, PeerLink, Report
+from robotd.net.wire.operator_bodies import Mission, PeerLink, Report
 from robotd.plugins import PluginContext, get_logger
 from robotd.station import panels
 from robotd.station.fleet import (

@@ -67,26 +67,21 @@ from robotd.messages import (
     VelocitySource,
 )
 from robotd.messages import MAP as MAP_TOPIC
-from robotd.net.wire import (
-    NONCE_BYTES,
+from robotd.net.wire.base import NONCE_BYTES, KeyFileError, Limits, WireError, load_key
+from robotd.net.wire.operator_bodies import (
     Ack,
     CenterCommand,
-    CompressedMap,
     GoalCommand,
-    KeyFileError,
-    Limits,
     Mission,
-    OperatorInbound,
     PeerLink,
     Report,
     ScanReport,
     StopCommand,
     Subscribe,
     TeleopCommand,
-    WireError,
-    compress_map,
-    load_key,
 )
+from robotd.net.wire.peer_bodies import CompressedMap, compress_map
+from robotd.net.wire.sessions import OperatorInbound
 from robotd.plugins import Plugin, PluginContext
 
 READ_CHUNK = 64 * 1024

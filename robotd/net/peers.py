@@ -63,20 +63,17 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.net.admission import PendingSlots, source_of
-from robotd.net.wire import (
+from robotd.net.wire.base import (
     NONCE_BYTES,
     SESSION_BYTES,
-    CompressedMap,
-    InboundSession,
     KeyFileError,
     Limits,
-    OutboundSession,
-    State,
     WireError,
-    compress_map,
     fleet_key_path,
     load_key,
 )
+from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map
+from robotd.net.wire.sessions import InboundSession, OutboundSession
 from robotd.plugins import Plugin, PluginContext
 
 READ_CHUNK = 64 * 1024

@@ -27,7 +27,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from robotd.config import EX_CONFIG, ConfigError
-from robotd.net.wire import Ack, KeyFileError, load_key
+from robotd.net.wire.base import KeyFileError, load_key
+from robotd.net.wire.operator_bodies import Ack
 from robotd.station.config import StationConfig, load_station_config
 from robotd.station.fleet import format_table, status_row
 from robotd.station.link import LinkDown, RobotLink

@@ -27,7 +27,7 @@ from robotd.frames import (
     Pose2D,
     circle_coordinates,
 )
-from robotd.net.wire import Report
+from robotd.net.wire.operator_bodies import Report
 
 FLEET_FRAME = "fleet"
 

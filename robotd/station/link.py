@@ -24,21 +24,19 @@ from collections.abc import Callable
 from typing import Any
 
 from robotd.net.peers import backoff_delay
-from robotd.net.wire import (
-    SESSION_BYTES,
+from robotd.net.wire.base import SESSION_BYTES, Limits, WireError
+from robotd.net.wire.framing import Envelope
+from robotd.net.wire.operator_bodies import (
     Ack,
     CenterCommand,
     Command,
-    Envelope,
     GoalCommand,
-    Limits,
-    OperatorOutbound,
     Report,
     StopCommand,
     Subscribe,
     TeleopCommand,
-    WireError,
 )
+from robotd.net.wire.sessions import OperatorOutbound
 from robotd.station.config import RobotAddress, StationConfig
 
 READ_CHUNK = 64 * 1024

@@ -58,7 +58,7 @@ from foxglove.websocket import Capability, ChannelView, Client, ClientChannel, S
 from robotd.frames import CENTER, MAP, FrameError, Pose2D
 from robotd.log import Throttle
 from robotd.messages import Frames, OccupancyGrid, PoseStamped, Scan
-from robotd.net.wire import Ack, Report, ScanReport
+from robotd.net.wire.operator_bodies import Ack, Report, ScanReport
 from robotd.record import convert
 from robotd.record.codec import to_jsonable
 from robotd.record.sink import BusItem, ChannelWriter, SinkWorker
