@@ -286,10 +286,40 @@ class OperatorLinkConfig(Section):
     teleop_max_omega: float = Field(1.0, gt=0.0)
 
 
-class NetConfig(Section):
-    """Peer exchange (§3.2.3): one authenticated TCP link per ordered pair of robots;
-    the operator link (``operators``, ``operator``)."""
+class ZenohConfig(Section):
+    """The Zenoh transport (``net.transport: zenoh``, robotd/net/zenoh.py, docs/fleet.md)."""
 
+    mode: Literal["peer", "client"] = "peer"
+    """``peer``: robots on one LAN find each other (multicast scouting) and talk directly;
+    ``client``: each robot talks through the routers in ``connect`` (fleets across subnets)."""
+    allow: list[str] = Field(default_factory=list)
+    """Names (shell patterns, e.g. ``tb-*``) of the robots whose data we take: a robot that
+    joins under a matching name needs no change on the others. Empty: no peers."""
+    connect: list[str] = Field(default_factory=list)
+    """Zenoh endpoints to dial (``tcp/10.0.0.1:7447``): the routers in client mode, or
+    peers beyond multicast's reach in peer mode."""
+    listen: list[str] = Field(default_factory=list)
+    """Endpoints to listen on (peer mode; empty: Zenoh's default)."""
+    scouting: bool = True
+    """Multicast scouting in peer mode (off: only ``connect`` and gossip find peers)."""
+    prefix: str = Field("robotd", pattern=r"^[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*$")
+    """Key expression prefix: fleets sharing a network keep to their own prefix."""
+
+    @model_validator(mode="after")
+    def _client_needs_a_router(self) -> ZenohConfig:
+        if self.mode == "client" and not self.connect:
+            raise ValueError("client mode needs at least one router in connect")
+        return self
+
+
+class NetConfig(Section):
+    """Peer exchange (§3.2.3): over TCP, one authenticated link per ordered pair of robots;
+    over Zenoh, pub/sub (``zenoh``); the operator link (``operators``, ``operator``)."""
+
+    transport: Literal["tcp", "zenoh"] = "tcp"
+    """``tcp``: the configured ``peers`` by address; ``zenoh``: the names in ``zenoh.allow``,
+    found on the LAN or through routers (docs/fleet.md)."""
+    zenoh: ZenohConfig = ZenohConfig()
     listen_host: str = "0.0.0.0"
     listen_port: int = Field(47100, gt=0, lt=65536)
     peers: list[PeerAddress] = Field(default_factory=list)

@@ -129,6 +129,7 @@ class Fleet:
         make_ctx: Callable[..., PluginContext],
         ports: dict[str, int],
         key_file: Path,
+        transport: str = "tcp",
         **net: Any,
     ) -> None:
         self.robot_config, self.make_ctx, self.ports, self.key_file = (
@@ -137,6 +138,7 @@ class Fleet:
             ports,
             key_file,
         )
+        self.transport = transport
         self.net = {
             "period_s": 0.1,
             "reconnect_min_s": 0.05,
@@ -151,6 +153,8 @@ class Fleet:
         self.robots: dict[str, Robot] = {}
 
     def config(self, name: str) -> RobotConfig:
+        if self.transport == "zenoh":
+            return self.robot_config(name=name, net=self.zenoh_net(name))
         peers = [
             {"name": other, "host": "127.0.0.1", "port": port}
             for other, port in self.ports.items()
@@ -164,6 +168,16 @@ class Fleet:
             **self.net,
         }
         return self.robot_config(name=name, net=net)
+
+    def zenoh_net(self, name: str) -> dict[str, Any]:
+        """Zenoh on loopback: each robot listens on its port and dials the others' (no
+        multicast: the sandbox need not have it); the names allowed are the fleet's."""
+        return {
+            "transport": "zenoh",
+            "zenoh": zenoh_endpoints(name, self.ports),
+            "key_file": str(self.key_file),
+            **self.net,
+        }
 
     def start(self, name: str, i: int, log: Any = None) -> Robot:
         bus = Bus()
@@ -182,13 +196,51 @@ class Fleet:
             await robot.stop()
 
 
+def zenoh_endpoints(name: str, ports: dict[str, int]) -> dict[str, Any]:
+    """``net.zenoh`` of ``name`` on loopback: it listens on its port and dials every other
+    robot's but the ghost's (nobody listens there); every name in ``ports`` is allowed."""
+    return {
+        "mode": "peer",
+        "allow": sorted(ports),
+        "listen": [f"tcp/127.0.0.1:{ports[name]}"],
+        "connect": [
+            f"tcp/127.0.0.1:{port}" for other, port in ports.items() if other not in {name, GHOST}
+        ],
+        "scouting": False,
+    }
+
+
+@pytest.fixture(params=["tcp", "zenoh"])
+def transport(request: pytest.FixtureRequest) -> str:
+    """The peer tests that do not speak TCP themselves run on both transports."""
+    return str(request.param)
+
+
 @pytest.fixture
 async def fleet(
     robot_config: Callable[..., RobotConfig],
     make_ctx: Callable[..., PluginContext],
     ports: dict[str, int],
     key_file: Path,
+    transport: str,
 ) -> AsyncIterator[Fleet]:
+    f = Fleet(robot_config, make_ctx, ports, key_file, transport)
+    for i, name in enumerate(NAMES):
+        f.start(name, i)
+    try:
+        yield f
+    finally:
+        await f.stop()
+
+
+@pytest.fixture
+async def tcp_fleet(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> AsyncIterator[Fleet]:
+    """Three robots over TCP, for the tests that attack its sockets."""
     f = Fleet(robot_config, make_ctx, ports, key_file)
     for i, name in enumerate(NAMES):
         f.start(name, i)
@@ -249,11 +301,16 @@ async def test_a_key_not_provisioned_yet_is_waited_for(
     make_ctx: Callable[..., PluginContext],
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
+    transport: str,
 ) -> None:
     monkeypatch.setattr(peers_module, "KEY_RETRY_S", 0.01)
     key = tmp_path / "later.key"
     peers = [{"name": "nevers", "host": "127.0.0.1", "port": 1}]
-    robot = robot_config(net={"peers": peers, "key_file": str(key), "listen_port": free_port()})
+    net: dict[str, Any] = {"peers": peers, "listen_port": free_port()}
+    if transport == "zenoh":
+        ports = {"lyon": free_port(), "nevers": free_port()}
+        net = {"transport": "zenoh", "zenoh": zenoh_endpoints("lyon", ports)}
+    robot = robot_config(name="lyon", net={**net, "key_file": str(key)})
     plugin = PeersPlugin(robot)
     assert plugin.key is None
     task = asyncio.create_task(plugin.run(make_ctx(robot, "peers")))
@@ -319,10 +376,11 @@ async def test_poses_go_at_the_controllers_pace_and_maps_only_when_changed(
     make_ctx: Callable[..., PluginContext],
     ports: dict[str, int],
     key_file: Path,
+    transport: str,
 ) -> None:
     """A map that changes at every state goes out once per ``period_s``; the pose at every
     ``pose_period_s`` (issue 18: peers' positions in the common frame are current)."""
-    f = Fleet(robot_config, make_ctx, ports, key_file, period_s=1.0, pose_period_s=0.05)
+    f = Fleet(robot_config, make_ctx, ports, key_file, transport, period_s=1.0, pose_period_s=0.05)
     lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
     try:
         await nevers.state_of("lyon", lambda s: s.map is not None)
@@ -468,8 +526,9 @@ ATTACKS: dict[str, tuple[str, Callable[[Client], bytes]]] = {
 
 
 async def test_hostile_input_is_rejected_counted_and_harmless(
-    fleet: Fleet, caplog: pytest.LogCaptureFixture
+    tcp_fleet: Fleet, caplog: pytest.LogCaptureFixture
 ) -> None:
+    fleet = tcp_fleet
     lyon = fleet.robots["lyon"]
     port = fleet.ports["lyon"]
     for peer in ("nevers", "auckland"):
@@ -564,10 +623,11 @@ async def test_big_map_is_decoded_off_the_loop(
     make_ctx: Callable[..., PluginContext],
     ports: dict[str, int],
     key_file: Path,
+    transport: str,
 ) -> None:
     """A map whose frame exceeds OFFLOAD_BYTES (noisy, so it compresses badly) is read in
     many chunks and decoded in a worker thread; it arrives intact."""
-    f = Fleet(robot_config, make_ctx, ports, key_file)
+    f = Fleet(robot_config, make_ctx, ports, key_file, transport)
     lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
     try:
         rng = np.random.default_rng(3)
@@ -777,7 +837,7 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
               f"{dict(lyon.plugin.unauthenticated)}")  # fmt: skip
         assert back.connected
         assert lyon.plugin.links["nevers"].accepts_in >= 1
-        assert len(lyon.plugin.pending) <= lyon.plugin.net.max_pending
+        assert len(lyon.plugin.transport.pending) <= lyon.plugin.net.max_pending
         # Hundreds of refusals, a handful of lines: one per reason and address at most.
         warnings = [fields for level, _, fields in log.lines if level == "warning"]
         keys = {(w.get("reason"), w.get("origin")) for w in warnings}
@@ -793,9 +853,10 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
         await f.stop()
 
 
-async def test_a_state_off_the_peers_own_map_is_dropped_and_counted(fleet: Fleet) -> None:
+async def test_a_state_off_the_peers_own_map_is_dropped_and_counted(tcp_fleet: Fleet) -> None:
     """A centre or pose far from the map its robot sent is not physically possible: that
     state is dropped (the link stays), counted for that peer and published for ctl status."""
+    fleet = tcp_fleet
     lyon = fleet.robots["lyon"]
     port = fleet.ports["lyon"]
     await lyon.state_of("nevers")
