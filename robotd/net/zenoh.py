@@ -200,7 +200,7 @@ class ZenohTransport:
             return
         size = len(sample.payload)
         if size > SESSION_BYTES + self.net.max_frame_bytes:
-            self._from_thread(self._refuse, "too_large", name, f"sample of {size} bytes")
+            self._from_thread(self._refuse, "too_large", "", f"{size} bytes on {name!r}")
             return
         self._from_thread(self._enqueue, name, sample.payload.to_bytes())
 
@@ -236,7 +236,8 @@ class ZenohTransport:
     # --- the event loop --------------------------------------------------------------------
 
     def _refuse(self, reason: str, name: str, detail: str) -> None:
-        """Count a refusal: charged to ``name`` if it is a believed peer, else unauthenticated."""
+        """Count a refusal: charged to ``name`` if it is a believed peer, else unauthenticated
+        (a sample's size is refused before anyone could be told from anyone)."""
         assert self._ctx is not None
         sender = self.senders.get(name)
         peer = name if sender is not None and sender.session is not None else None
@@ -263,10 +264,15 @@ class ZenohTransport:
             raise MalformedFrame("sample too short")
         session, frame = data[:SESSION_BYTES], data[SESSION_BYTES:]
         key, limits = session_key(self.key, session), self.plugin.limits
-        if len(frame) > OFFLOAD_BYTES:
-            env = await ctx.in_thread(open_frame, key, frame, limits)
-        else:
-            env = open_frame(key, frame, limits)
+        try:
+            if len(frame) > OFFLOAD_BYTES:
+                env = await ctx.in_thread(open_frame, key, frame, limits)
+            else:
+                env = open_frame(key, frame, limits)
+        except WireError as exc:  # whoever sent it, it is not the fleet's: unauthenticated
+            self.plugin._reject(ctx, exc.reason, None, f"zenoh:{name}", str(exc))
+            self.plugin.unauthenticated_bytes_in += len(data)
+            return
         if env.sender != name or env.recipient:
             raise ProtocolError(f"frame from {env.sender!r} to {env.recipient!r} on {name!r}")
         if not isinstance(env.body, State | OccupancyGrid | MergeResult):
