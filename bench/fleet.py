@@ -1,20 +1,25 @@
 """Fleet benchmark (issue 18): N robots on this machine, each a real daemon in its own
-process with the peers, merge and centre plugins over loopback TCP, and a feeder standing
-in for SLAM and the drivers (its map of the report's room, a new version every second; its
-pose on its circle at 5 Hz). Maps: :func:`robotd.merge.synthetic.fleet_maps`.
+process with the peers, merge and centre plugins over loopback (TCP, or Zenoh in peer or
+client mode), and a feeder standing in for SLAM and the drivers (its map of the report's
+room, a new version every second; its pose on its circle at 5 Hz). Maps:
+:func:`robotd.merge.synthetic.fleet_maps`.
 
 Run: ``flock /work/locks/cpu .venv/bin/python bench/fleet.py [--sizes 3 8 16]
-[--duration 40] [--compare 8] [--out /tmp/fleet-bench]`` (``--sizes`` with no
-value: the merge's own cost only)
+[--transports tcp zenoh] [--zenoh-mode peer|client] [--duration 40] [--compare 8]
+[--out /tmp/fleet-bench]`` (``--sizes`` with no value: the merge's own cost only)
 
-For each N it prints, per robot (medians over the robots, and the worst): CPU (% of one
-core, daemon plus its merge process, over the measured window), bytes/s sent and received,
-TCP connections; the merge: median search cycle and verification (ms, as computed in the
-merge process), cycles that searched and that verified; the time from the start to the
-first robot with a merge in use covering everyone, and from there to fleet-wide agreement
-(every robot using the same merge: each one's rotations, brought into r00's frame, within
-2° of r00's), also in r00's cycles. ``--compare N`` runs that size again with
-``merge.share: false`` (every robot searches alone) for the CPU saved.
+For each N and transport it prints, per robot (medians over the robots, and the worst): CPU
+(% of one core, daemon plus its merge process, over the measured window), bytes/s sent and
+received as the peers plugin counts them (frames handed to TCP, or published once on Zenoh:
+in peer mode Zenoh sends each publication to every subscriber, to the router in client
+mode), connections (TCP: established links both ways; Zenoh: its sessions to peers and
+routers); in client mode the router's CPU (it runs in a process of its own); the merge:
+median search cycle and verification (ms, as computed in the merge process), cycles that
+searched and that verified; the time from the start to the first robot with a merge in use
+covering everyone, and from there to fleet-wide agreement (every robot using the same merge:
+each one's rotations, brought into r00's frame, within 2° of r00's), also in r00's cycles.
+``--compare N`` runs that size again with ``merge.share: false`` (every robot searches
+alone) for the CPU saved.
 
 Every robot is a separate process: on 2 cores, 16 or 32 robots starve each other, and the
 figures then show this machine's limit, not the software's (see docs/fleet.md).
@@ -170,18 +175,22 @@ async def run_member(robot: RobotConfig, m: GridMap, ready: Path, go: Path) -> d
         children = [] if pool is None else list(getattr(pool, "_processes", {}) or {})
         return own.ru_utime + own.ru_stime + sum(proc_cpu_s(pid) for pid in children)
 
+    peers: Any = plugins["peers"]
+
     def traffic() -> tuple[int, int]:
-        links = plugins["peers"].links  # type: ignore[attr-defined]
-        return sum(s.bytes_in for s in links.values()), sum(s.bytes_out for s in links.values())
+        got = sum(s.bytes_in for s in peers.links.values())
+        if robot.net.transport == "zenoh":
+            return got, peers.transport.bytes_out
+        return got, sum(s.bytes_out for s in peers.links.values())
 
     cpu0, (in0, out0), t0 = cpu(), traffic(), time.time()
     await asyncio.sleep(max(0.0, end_at - time.time()))
     cpu1, (in1, out1), t1 = cpu(), traffic(), time.time()
     merge = plugins["merge"]
-    links = plugins["peers"].links  # type: ignore[attr-defined]
-    connections = sum(
-        (s.connects_out > 0) + (s.accepts_in > 0) for s in links.values()
-    )  # established links, both directions
+    if robot.net.transport == "zenoh":
+        connections = peers.transport.connections()
+    else:  # established links, both directions
+        connections = sum((s.connects_out > 0) + (s.accepts_in > 0) for s in peers.links.values())
     daemon.request_stop("bench over")
     await task
     return {
@@ -248,34 +257,86 @@ def same_merge(
     )
 
 
-def run_fleet(n: int, duration: float, out: Path, share: bool) -> dict[str, Any]:
+def router_main(args: argparse.Namespace) -> int:
+    """A Zenoh router for client mode, in its own process: its CPU over the window."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([args.listen]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    Path(args.ready).touch()
+    start_at, end_at = window_of(Path(args.go))
+    time.sleep(max(0.0, start_at - time.time()))
+    own0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.time()
+    time.sleep(max(0.0, end_at - time.time()))
+    own1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.time()
+    cpu = (own1.ru_utime + own1.ru_stime) - (own0.ru_utime + own0.ru_stime)
+    clients = len(list(session.info.peers_zid()))
+    Path(args.report).write_text(json.dumps({"cpu_pct": 100.0 * cpu / (t1 - t0), "zids": clients}))
+    session.close()
+    return 0
+
+
+def net_section(
+    transport: str, mode: str, names: list[str], ports: list[int], k: int, key: Path, router: str
+) -> dict[str, Any]:
+    """Robot ``k``'s ``net``: TCP with every peer's address; Zenoh in peer mode listening on
+    its port and dialling r00's (gossip finds the rest), or in client mode on the router."""
+    name = names[k]
+    if transport == "tcp":
+        addresses = zip(names, ports[: len(names)], strict=True)
+        peers = [{"name": o, "host": "127.0.0.1", "port": p} for o, p in addresses if o != name]
+        return {
+            "listen_host": "127.0.0.1",
+            "listen_port": ports[k],
+            "peers": peers,
+            "key_file": str(key),
+        }
+    zenoh: dict[str, Any] = {"mode": mode, "allow": ["r*"], "scouting": False}
+    if mode == "client":
+        zenoh["connect"] = [router]
+    else:
+        zenoh["listen"] = [f"tcp/127.0.0.1:{ports[k]}"]
+        zenoh["connect"] = [] if k == 0 else [f"tcp/127.0.0.1:{ports[0]}"]
+    return {"transport": "zenoh", "zenoh": zenoh, "key_file": str(key)}
+
+
+def run_fleet(
+    n: int, duration: float, out: Path, share: bool, transport: str = "tcp", mode: str = "peer"
+) -> dict[str, Any]:
     from robotd.merge.synthetic import fleet_maps
 
     shutil.rmtree(out, ignore_errors=True)  # fresh state dirs: no merge restored
     out.mkdir(parents=True)
     maps, _ = fleet_maps(n, seed=n)
     names = [m.name for m in maps]
-    ports = free_ports(n)
+    ports = free_ports(n + 1)
+    router = f"tcp/127.0.0.1:{ports[n]}"
     key = out / "fleet.key"
     key.write_bytes(os.urandom(32))
     key.chmod(0o600)
     go = out / "go.json"
     go.unlink(missing_ok=True)
     procs = []
+    routed = transport == "zenoh" and mode == "client"
+    if routed:
+        argv = [sys.executable, __file__, "router", "--listen", router, "--go", str(go)]
+        argv += ["--ready", str(out / "router.ready"), "--report", str(out / "router.json")]
+        (out / "router.ready").unlink(missing_ok=True)
+        router_proc = subprocess.Popen(argv)
+        while not (out / "router.ready").exists():
+            if router_proc.poll() is not None:
+                raise SystemExit("the router did not come up")
+            time.sleep(0.1)
     for k, m in enumerate(maps):
         name = names[k]
-        addresses = zip(names, ports, strict=True)
-        peers = [{"name": o, "host": "127.0.0.1", "port": p} for o, p in addresses if o != name]
         config = {
             "name": name,
             "state_dir": str(out / name),
             "pipeline": [],
-            "net": {
-                "listen_host": "127.0.0.1",
-                "listen_port": ports[k],
-                "peers": peers,
-                "key_file": str(key),
-            },
+            "net": net_section(transport, mode, names, ports, k, key, router),
             "merge": {"share": share},
         }
         (out / f"{name}.json").write_text(json.dumps(config))
@@ -302,7 +363,12 @@ def run_fleet(n: int, duration: float, out: Path, share: bool) -> dict[str, Any]
     if any(codes):
         raise SystemExit(f"members failed: {codes} (logs in {out})")
     reports = [json.loads((out / f"{name}.report.json").read_text()) for name in names]
-    return {**summarize(n, reports, start_at, share), "boot_s": boot_s}
+    s = {**summarize(n, reports, start_at, share), "boot_s": boot_s}
+    s["transport"] = transport if transport == "tcp" else f"zenoh-{mode}"
+    if routed:
+        router_proc.wait()
+        s["router"] = json.loads((out / "router.json").read_text())
+    return s
 
 
 def summarize(
@@ -342,11 +408,13 @@ def show(s: dict[str, Any]) -> str:
 
     agreed = s["agreed_after_s"]
     cycles = None if agreed is None else agreed / s["r00_cycle_s"]
+    router = s.get("router")
+    routed = "" if router is None else f" router cpu {router['cpu_pct']:.1f}%"
     return (
-        f"N={s['n']:>2} share={'on ' if s['share'] else 'off'} "
+        f"{s['transport']:>12} N={s['n']:>2} share={'on ' if s['share'] else 'off'} "
         f"cpu/robot {s['cpu_pct'][0]:5.1f}% (max {s['cpu_pct'][1]:5.1f}) "
         f"sent {s['sent_Bps'][0] / 1000:6.1f} kB/s (max {s['sent_Bps'][1] / 1000:6.1f}) "
-        f"recv {s['received_Bps'][0] / 1000:6.1f} kB/s conns {s['connections']:.0f} | "
+        f"recv {s['received_Bps'][0] / 1000:6.1f} kB/s conns {s['connections']:.0f}{routed} | "
         f"search {s['search_ms']:6.1f} ms verify {s['verify_ms']:5.1f} ms "
         f"cycles searched {s['searched']} verified {s['verified']} | "
         f"full merge at {f(s['first_full_s'])} s, all agree {f(agreed)} s later "
@@ -384,26 +452,33 @@ def main() -> int:
     member = sub.add_parser("member")
     for opt in ("--config", "--map", "--report", "--log", "--ready", "--go"):
         member.add_argument(opt, required=True)
+    router = sub.add_parser("router")
+    for opt in ("--listen", "--report", "--ready", "--go"):
+        router.add_argument(opt, required=True)
     parser.add_argument("--sizes", type=int, nargs="*", default=[3, 8, 16])
     parser.add_argument("--duration", type=float, default=40.0)
     parser.add_argument("--compare", type=int, nargs="*", default=[8])
+    parser.add_argument("--transports", nargs="+", default=["tcp", "zenoh"])
+    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
     parser.add_argument("--out", type=Path, default=Path("/tmp/fleet-bench"))
     parser.add_argument("--merge-sizes", type=int, nargs="*", default=[3, 4, 8, 16, 32])
     parser.add_argument("--merge-repeats", type=int, default=7)
     args = parser.parse_args()
     if args.cmd == "member":
         return member_main(args)
+    if args.cmd == "router":
+        return router_main(args)
     print(f"load before: {os.getloadavg()}", flush=True)
     merge_costs(args.merge_sizes, args.merge_repeats)
     results = []
     for n in args.sizes:
-        for share in (True, False) if n in args.compare else (True,):
-            s = run_fleet(
-                n, args.duration, args.out / f"n{n}-{'share' if share else 'alone'}", share
-            )
-            results.append(s)
-            up = f"(up in {s['boot_s']:.0f} s)"
-            print(show(s), up, f"load {os.getloadavg()[0]:.2f}", flush=True)
+        for transport in args.transports:
+            for share in (True, False) if n in args.compare else (True,):
+                tag = f"{transport}-n{n}-{'share' if share else 'alone'}"
+                s = run_fleet(n, args.duration, args.out / tag, share, transport, args.zenoh_mode)
+                results.append(s)
+                up = f"(up in {s['boot_s']:.0f} s)"
+                print(show(s), up, f"load {os.getloadavg()[0]:.2f}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.json").write_text(json.dumps(results, indent=1))
     return 0

@@ -181,6 +181,11 @@ class ZenohTransport:
             self.session, self._tg, self._declared = None, None, []
             await asyncio.to_thread(session.close)
 
+    def connections(self) -> int:
+        """Zenoh sessions this robot holds open (to peers and routers)."""
+        s = self.session
+        return 0 if s is None else len(list(s.info.peers_zid())) + len(list(s.info.routers_zid()))
+
     def _seal(self, body: Outgoing) -> bytes:
         frame = encode_frame(self.our_key, self.me, "", self.counter + 1, body, self.plugin.limits)
         self.counter += 1
