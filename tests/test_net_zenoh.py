@@ -241,3 +241,30 @@ async def test_a_robot_with_another_key_is_refused_both_ways(
     finally:
         await g.stop()
         await f.stop()
+
+
+def test_client_mode_needs_a_router(robot_config: Callable[..., RobotConfig]) -> None:
+    with pytest.raises(Exception, match="router"):
+        robot_config(net={"transport": "zenoh", "zenoh": {"mode": "client", "allow": ["*"]}})
+
+
+def test_the_names_allowed_are_patterns_and_never_ourselves(
+    robot_config: Callable[..., RobotConfig], key_file: Path
+) -> None:
+    from robotd.net.peers import PeersPlugin
+
+    net = {"transport": "zenoh", "key_file": str(key_file), "zenoh": {"allow": ["tb-*", "base"]}}
+    plugin = PeersPlugin(robot_config(name="tb-01", net=net))
+    transport = ZenohTransport(plugin, KEY)
+    assert transport.allowed("tb-02")
+    assert transport.allowed("base")
+    assert not transport.allowed("tb-01")  # our own name
+    assert not transport.allowed("lyon")
+    assert not transport.allowed("tb-x/../y")  # not a robot name, whatever the pattern
+
+
+def test_a_session_key_is_bound_to_its_session() -> None:
+    a, b = os.urandom(SESSION_BYTES), os.urandom(SESSION_BYTES)
+    assert session_key(KEY, a) != session_key(KEY, b)
+    assert session_key(KEY, a) != session_key(b"another fleet key, 32 bytes long", a)
+    assert session_key(KEY, a) == session_key(KEY, a)

@@ -36,6 +36,7 @@ beyond it).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import fnmatch
 import hashlib
 import hmac
@@ -195,8 +196,9 @@ class ZenohTransport:
 
     def _from_thread(self, fn: Any, *args: Any) -> None:
         loop = self._loop
-        if loop is not None and not loop.is_closed():
-            loop.call_soon_threadsafe(fn, *args)
+        if loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop closed: we are shutting down
+                loop.call_soon_threadsafe(fn, *args)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """A peer's sample (Zenoh's thread): its size before its bytes, then the loop."""
