@@ -38,8 +38,11 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.net import peers as peers_module
-from robotd.net import wire
 from robotd.net.peers import OFFLOAD_BYTES, PeersPlugin, backoff_delay, local_state
+from robotd.net.wire.base import Limits, MsgType
+from robotd.net.wire.framing import FrameDecoder, _body_wire, _tag, encode_frame, open_frame
+from robotd.net.wire.peer_bodies import Challenge, Hello, compress_map
+from robotd.net.wire.sessions import InboundSession
 from robotd.plugins import PluginContext
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -126,6 +129,7 @@ class Fleet:
         make_ctx: Callable[..., PluginContext],
         ports: dict[str, int],
         key_file: Path,
+        transport: str = "tcp",
         **net: Any,
     ) -> None:
         self.robot_config, self.make_ctx, self.ports, self.key_file = (
@@ -134,6 +138,7 @@ class Fleet:
             ports,
             key_file,
         )
+        self.transport = transport
         self.net = {
             "period_s": 0.1,
             "reconnect_min_s": 0.05,
@@ -148,6 +153,8 @@ class Fleet:
         self.robots: dict[str, Robot] = {}
 
     def config(self, name: str) -> RobotConfig:
+        if self.transport == "zenoh":
+            return self.robot_config(name=name, net=self.zenoh_net(name))
         peers = [
             {"name": other, "host": "127.0.0.1", "port": port}
             for other, port in self.ports.items()
@@ -161,6 +168,16 @@ class Fleet:
             **self.net,
         }
         return self.robot_config(name=name, net=net)
+
+    def zenoh_net(self, name: str) -> dict[str, Any]:
+        """Zenoh on loopback: each robot listens on its port and dials the others' (no
+        multicast: the sandbox need not have it); the names allowed are the fleet's."""
+        return {
+            "transport": "zenoh",
+            "zenoh": zenoh_endpoints(name, self.ports),
+            "key_file": str(self.key_file),
+            **self.net,
+        }
 
     def start(self, name: str, i: int, log: Any = None) -> Robot:
         bus = Bus()
@@ -179,13 +196,51 @@ class Fleet:
             await robot.stop()
 
 
+def zenoh_endpoints(name: str, ports: dict[str, int]) -> dict[str, Any]:
+    """``net.zenoh`` of ``name`` on loopback: it listens on its port and dials every other
+    robot's but the ghost's (nobody listens there); every name in ``ports`` is allowed."""
+    return {
+        "mode": "peer",
+        "allow": sorted(ports),
+        "listen": [f"tcp/127.0.0.1:{ports[name]}"],
+        "connect": [
+            f"tcp/127.0.0.1:{port}" for other, port in ports.items() if other not in {name, GHOST}
+        ],
+        "scouting": False,
+    }
+
+
+@pytest.fixture(params=["tcp", "zenoh"])
+def transport(request: pytest.FixtureRequest) -> str:
+    """The peer tests that do not speak TCP themselves run on both transports."""
+    return str(request.param)
+
+
 @pytest.fixture
 async def fleet(
     robot_config: Callable[..., RobotConfig],
     make_ctx: Callable[..., PluginContext],
     ports: dict[str, int],
     key_file: Path,
+    transport: str,
 ) -> AsyncIterator[Fleet]:
+    f = Fleet(robot_config, make_ctx, ports, key_file, transport)
+    for i, name in enumerate(NAMES):
+        f.start(name, i)
+    try:
+        yield f
+    finally:
+        await f.stop()
+
+
+@pytest.fixture
+async def tcp_fleet(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> AsyncIterator[Fleet]:
+    """Three robots over TCP, for the tests that attack its sockets."""
     f = Fleet(robot_config, make_ctx, ports, key_file)
     for i, name in enumerate(NAMES):
         f.start(name, i)
@@ -246,11 +301,16 @@ async def test_a_key_not_provisioned_yet_is_waited_for(
     make_ctx: Callable[..., PluginContext],
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
+    transport: str,
 ) -> None:
     monkeypatch.setattr(peers_module, "KEY_RETRY_S", 0.01)
     key = tmp_path / "later.key"
     peers = [{"name": "nevers", "host": "127.0.0.1", "port": 1}]
-    robot = robot_config(net={"peers": peers, "key_file": str(key), "listen_port": free_port()})
+    net: dict[str, Any] = {"peers": peers, "listen_port": free_port()}
+    if transport == "zenoh":
+        ports = {"lyon": free_port(), "nevers": free_port()}
+        net = {"transport": "zenoh", "zenoh": zenoh_endpoints("lyon", ports)}
+    robot = robot_config(name="lyon", net={**net, "key_file": str(key)})
     plugin = PeersPlugin(robot)
     assert plugin.key is None
     task = asyncio.create_task(plugin.run(make_ctx(robot, "peers")))
@@ -301,7 +361,7 @@ async def test_states_flow_between_three_robots(fleet: Fleet) -> None:
     first = await nevers.state_of("lyon")
     later = [await nevers.state_of("lyon") for _ in range(4)]
     steps = np.diff([first.bytes_in, *(s.bytes_in for s in later)])
-    compressed = len(wire.compress_map(world(0)[0]).zdata)
+    compressed = len(compress_map(world(0)[0]).zdata)
     assert steps.max() < compressed, (steps, compressed)
 
     # A new version goes out at the next cycle.
@@ -316,10 +376,11 @@ async def test_poses_go_at_the_controllers_pace_and_maps_only_when_changed(
     make_ctx: Callable[..., PluginContext],
     ports: dict[str, int],
     key_file: Path,
+    transport: str,
 ) -> None:
     """A map that changes at every state goes out once per ``period_s``; the pose at every
     ``pose_period_s`` (issue 18: peers' positions in the common frame are current)."""
-    f = Fleet(robot_config, make_ctx, ports, key_file, period_s=1.0, pose_period_s=0.05)
+    f = Fleet(robot_config, make_ctx, ports, key_file, transport, period_s=1.0, pose_period_s=0.05)
     lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
     try:
         await nevers.state_of("lyon", lambda s: s.map is not None)
@@ -395,28 +456,28 @@ class Client:
     async def connect(cls, port: int) -> Client:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         client = cls(reader, writer)
-        decoder = wire.FrameDecoder(wire.Limits())
+        decoder = FrameDecoder(Limits())
         frames: list[bytes] = []
         while not frames:
             chunk = await reader.read(4096)
             assert chunk, "closed before the challenge"
             frames = decoder.feed(chunk)
-        env = wire.open_frame(KEY, frames[0], wire.Limits())
-        assert isinstance(env.body, wire.Challenge)
+        env = open_frame(KEY, frames[0], Limits())
+        assert isinstance(env.body, Challenge)
         client.nonce = env.body.nonce
         return client
 
     def hello(self, key: bytes = KEY, name: str = GHOST) -> bytes:
-        body = wire.Hello(os.urandom(16), self.nonce)
-        return wire.encode_frame(key, name, "lyon", 0, body, wire.Limits())
+        body = Hello(os.urandom(16), self.nonce)
+        return encode_frame(key, name, "lyon", 0, body, Limits())
 
-    def frame(self, counter: int, body: Any, mtype: wire.MsgType = wire.MsgType.STATE) -> bytes:
+    def frame(self, counter: int, body: Any, mtype: MsgType = MsgType.STATE) -> bytes:
         """A frame with a valid tag around any body (what a buggy fleet member could send)."""
         return self.signed(msgpack.packb([1, int(mtype), GHOST, "lyon", counter, body]))
 
     @staticmethod
     def signed(payload: bytes) -> bytes:
-        return struct.pack(">I", len(payload) + 32) + payload + wire._tag(KEY, payload)
+        return struct.pack(">I", len(payload) + 32) + payload + _tag(KEY, payload)
 
     async def send(self, data: bytes) -> None:
         self.writer.write(data)
@@ -465,8 +526,9 @@ ATTACKS: dict[str, tuple[str, Callable[[Client], bytes]]] = {
 
 
 async def test_hostile_input_is_rejected_counted_and_harmless(
-    fleet: Fleet, caplog: pytest.LogCaptureFixture
+    tcp_fleet: Fleet, caplog: pytest.LogCaptureFixture
 ) -> None:
+    fleet = tcp_fleet
     lyon = fleet.robots["lyon"]
     port = fleet.ports["lyon"]
     for peer in ("nevers", "auckland"):
@@ -561,10 +623,11 @@ async def test_big_map_is_decoded_off_the_loop(
     make_ctx: Callable[..., PluginContext],
     ports: dict[str, int],
     key_file: Path,
+    transport: str,
 ) -> None:
     """A map whose frame exceeds OFFLOAD_BYTES (noisy, so it compresses badly) is read in
     many chunks and decoded in a worker thread; it arrives intact."""
-    f = Fleet(robot_config, make_ctx, ports, key_file)
+    f = Fleet(robot_config, make_ctx, ports, key_file, transport)
     lyon, nevers = f.start("lyon", 0), f.start("nevers", 1)
     try:
         rng = np.random.default_rng(3)
@@ -669,8 +732,8 @@ async def test_a_peer_that_stops_reading_is_dropped_on_write_timeout(
     writers: list[asyncio.StreamWriter] = []
 
     def stall(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        session = wire.InboundSession(KEY, GHOST, frozenset({"lyon"}), os.urandom(16),
-                                      wire.Limits())  # fmt: skip
+        session = InboundSession(KEY, GHOST, frozenset({"lyon"}), os.urandom(16),
+                                      Limits())  # fmt: skip
         writer.write(session.challenge())
         writer.transport.pause_reading()  # and never read again
         writers.append(writer)
@@ -774,7 +837,7 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
               f"{dict(lyon.plugin.unauthenticated)}")  # fmt: skip
         assert back.connected
         assert lyon.plugin.links["nevers"].accepts_in >= 1
-        assert len(lyon.plugin.pending) <= lyon.plugin.net.max_pending
+        assert len(lyon.plugin.transport.pending) <= lyon.plugin.net.max_pending
         # Hundreds of refusals, a handful of lines: one per reason and address at most.
         warnings = [fields for level, _, fields in log.lines if level == "warning"]
         keys = {(w.get("reason"), w.get("origin")) for w in warnings}
@@ -790,9 +853,10 @@ async def test_a_peer_reconnects_while_100_hostile_clients_hammer_its_port(
         await f.stop()
 
 
-async def test_a_state_off_the_peers_own_map_is_dropped_and_counted(fleet: Fleet) -> None:
+async def test_a_state_off_the_peers_own_map_is_dropped_and_counted(tcp_fleet: Fleet) -> None:
     """A centre or pose far from the map its robot sent is not physically possible: that
     state is dropped (the link stays), counted for that peer and published for ctl status."""
+    fleet = tcp_fleet
     lyon = fleet.robots["lyon"]
     port = fleet.ports["lyon"]
     await lyon.state_of("nevers")
@@ -800,10 +864,10 @@ async def test_a_state_off_the_peers_own_map_is_dropped_and_counted(fleet: Fleet
     grid = OccupancyGrid(0.0, 0.05, Pose2D(-2.0, -2.0, 0.0), np.zeros((80, 80), np.int8), 1)
     client = await Client.connect(port)
     try:
-        map_body = wire._body_wire(wire.compress_map(grid))
+        map_body = _body_wire(compress_map(grid))
         off_map = [2, [1.0, 1.0], [40.0, 0.0, 0.0], None, 1]  # 39 m beyond a 4 m map
         on_map = [3, [1.0, 1.0], [0.5, 0.0, 0.0], None, 1]
-        await client.send(client.hello() + client.frame(1, map_body, wire.MsgType.MAP)
+        await client.send(client.hello() + client.frame(1, map_body, MsgType.MAP)
                           + client.frame(2, off_map) + client.frame(3, on_map))  # fmt: skip
         state = await lyon.state_of(GHOST)
         assert state.seq == 3, "the state off the map never came out"
