@@ -185,7 +185,7 @@ async def flood_shape(
     flood = None
     if clients:
         flood = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "tests.net_flood", str(pair.ports["lyon"]),
+            sys.executable, "-m", "tests.net.support_flood", str(pair.ports["lyon"]),
             "--clients", str(clients), "--sources", str(sources), "--first", str(first),
             cwd=ROOT, stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
@@ -226,7 +226,7 @@ async def flood_shape(
 
 def reconnect_under_flood(repeats: int) -> None:
     print(f"\nreconnect under a flood: nevers dials lyon {repeats} times; 100 hostile clients")
-    print("(tests/net_flood.py, own process) connect, say nothing, reconnect when closed;")
+    print("(tests/net/support_flood.py, own process) connect, say nothing, reconnect when closed;")
     print("lyon and nevers share one process and loop (a real peer runs on its own machine);")
     print(f"lyon's CPU and refusals over {WINDOW_S:g} s of flood; inf: not back in {GIVE_UP_S:g} s")
     print("  flood                             median s    max s  refused/s  lyon CPU  warnings")

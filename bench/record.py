@@ -7,7 +7,7 @@ event loop, measured side by side with the same traffic and no recorder, and wit
 recorder flushing its chunk every ``record.flush_s`` (0.5 s, the default) and practically
 never (10 s): process CPU seconds per wall second, the event loop's worst lag and the
 file's growth; (3) what a SIGKILL loses: a real daemon recording traffic at those rates
-(``tests/_record_data.py``) is killed after a random 3-10 s, ``--kills`` times, and the
+(``tests/record/support.py``) is killed after a random 3-10 s, ``--kills`` times, and the
 file it leaves is read back: kill time minus the delivery time of the last message
 recovered (median and worst). The machine is shared and noisy: figures vary from run to run.
 
@@ -43,7 +43,7 @@ from robotd.record.plugin import RecordPlugin
 from robotd.record.reader import read_messages
 from robotd.record.recorder import Recorder
 from robotd.record.sink import BusItem
-from tests._record_data import kill_mid_recording
+from tests.record.support import kill_mid_recording
 
 SCAN_HZ, ODOM_HZ, MAP_PERIOD_S = 5.5, 50.0, 5.0
 

@@ -15,7 +15,7 @@ timings under load are inflated.
     .venv/bin/python bench/slam.py --datasets intel --seeds 1
 
 Simulated rooms (``--sim``): robotd.sim's world with its lidar, Kobuki and gyro noise, read
-through the drivers' byte codecs and driven round the circle (tests/slam_world.py), each
+through the drivers' byte codecs and driven round the circle (tests/slam/support_world.py), each
 robot's SLAM fed exactly as the plugin feeds it (:class:`~robotd.slam.frontend.SlamFrontEnd`),
 faster than real time. Per robot: the error of the pose SLAM published at every scan
 against the truth (mean and max, translation and heading, as ``robotd sim``'s report),
@@ -170,7 +170,7 @@ def run_sim(
     from robotd.config import RobotConfig
     from robotd.slam.config import SlamConfig
     from robotd.slam.frontend import SlamFrontEnd
-    from tests.slam_world import WorldRobots, run_slam
+    from tests.slam.support_world import WorldRobots, run_slam
 
     world = WorldRobots(scene, robots, seed=seed)
     fronts = [

@@ -1,6 +1,6 @@
 """Soak: one robot's SLAM over a day of robot time, faster than real time.
 
-A simulated robot (robotd.sim's world read through the drivers' codecs, tests/slam_world.py)
+A simulated robot (robotd.sim's world read through the drivers' codecs, tests/slam/support_world.py)
 drives ``--laps`` circles of a room once; every scan, prepared as the SLAM plugin prepares
 it (odometry pose, motion-compensated beams), is kept: that is the recording. The
 recording is then looped, its stamps and odometry carried on from pass to pass (odometry
@@ -40,7 +40,7 @@ from robotd.config import RobotConfig  # noqa: E402
 from robotd.messages import Odometry  # noqa: E402
 from robotd.slam.config import SlamConfig  # noqa: E402
 from robotd.slam.frontend import PreparedScan, SavedSlam, SlamFrontEnd  # noqa: E402
-from tests.slam_world import WorldRobots  # noqa: E402
+from tests.slam.support_world import WorldRobots  # noqa: E402
 
 SIM_SLAM = {
     "maxUrange": 5.5,

@@ -2,7 +2,7 @@
 
 A world with N robots (emulators on ptys in this process), N unchanged ``robotd --config``
 daemons and ``robotd station`` (the configs ``robotd sim --station`` writes), and a client
-speaking the Foxglove protocol (tests/foxglove_client.py) subscribed to every channel, as
+speaking the Foxglove protocol (tests/station/support_foxglove.py) subscribed to every channel, as
 an operator's Foxglove with the layout open would be. Prints:
 
 - click → moving: a centre published on ``/<robot>/clicked_point`` until the world's truth
@@ -69,7 +69,7 @@ from robotd.sim.supervisor import EventLog, UnitSettings
 from robotd.sim.world import World, WorldParams
 from robotd.station.config import load_station_config
 from robotd.station.link import RobotLink
-from tests.foxglove_client import FoxgloveClient
+from tests.station.support_foxglove import FoxgloveClient
 
 MOVED_M = 1e-3
 MOVED_RAD = math.radians(0.1)

@@ -18,8 +18,8 @@ from pydantic import BaseModel
 from robotd.config import EX_CONFIG, ConfigError, RobotConfig, load_config, parse_config
 from robotd.limits import config_problems
 from robotd.record.recorder import config_yaml
+from tests.support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = ["lyon", "nevers", "auckland"]
 
 

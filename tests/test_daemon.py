@@ -26,8 +26,8 @@ from robotd.messages import BASE_CMD, VelocityCommand
 from robotd.plugins import ENTRY_POINT_GROUP, Plugin, PluginContext
 from robotd.sim.supervisor import group_members
 from robotd.systemd import Notifier
+from tests.support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 FAST = Timings(
     backoff_initial_s=0.01,
     backoff_max_s=0.05,

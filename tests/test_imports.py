@@ -14,11 +14,11 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.support import ROOT
+
 PACKAGE = ROOT / "robotd"
 
 CODECS = ("robotd.drivers.rplidar.protocol", "robotd.drivers.kobuki.protocol")

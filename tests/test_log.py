@@ -12,8 +12,7 @@ from pathlib import Path
 import structlog
 
 from robotd.log import Throttle, configure_logging
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support import ROOT
 
 
 def test_due_reports_what_was_held_back_once_the_period_is_over() -> None:
