@@ -33,7 +33,8 @@ class OperatorLinkConfig(Section):
     status_period_s: float = Field(0.2, gt=0.0)
     """How often a report (state, place on the circle, SLAM, merge, links, faults) goes out."""
     scan_period_s: float = Field(0.2, gt=0.0)
-    """How often a scan goes to a station that asked for scans (the latest one only)."""
+    """How often a scan goes to a station that asked for scans (the latest one only, with a
+    report: at most once per ``status_period_s``)."""
     max_clients: int = Field(4, gt=0)
     """Operator connections at once, authenticated or not."""
     handshake_timeout_s: float = Field(2.0, gt=0.0)

@@ -18,8 +18,8 @@ its own key: a robot takes commands only from the operators its config names
 * out: a REPORT every ``status_period_s`` (state, (d, θ), centre, pose and depart point,
   SLAM updates, the merge in use, the mission, each peer's link age, faults); if
   subscribed, each new map version (compressed once for all stations, off the loop) and the
-  latest scan every ``scan_period_s``. A station that stops reading is dropped after
-  ``write_timeout_s``; nothing queues up behind it.
+  latest scan every ``scan_period_s``, in the same write as a report. A station that stops
+  reading is dropped after ``write_timeout_s``; nothing queues up behind it.
 """
 
 from __future__ import annotations
@@ -284,7 +284,6 @@ class OperatorPlugin(Plugin[NetConfig]):
         bus = ctx.bus
         peers = bus.subscribe(PEER_STATE, "queue", maxsize=64, name="operator.peers")
         devices = bus.subscribe(DEVICE, "queue", maxsize=64, name="operator.devices")
-        scans = bus.subscribe(SCAN, "latest", name="operator.scan")
         maps = bus.subscribe(MAP_TOPIC, "latest", name="operator.map")
         server = await asyncio.start_server(
             lambda r, w: self._spawn(ctx, r, w),
@@ -304,7 +303,6 @@ class OperatorPlugin(Plugin[NetConfig]):
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._watch(peers, devices), name="operator.watch")
                 tg.create_task(self._report_loop(ctx), name="operator.report")
-                tg.create_task(self._scan_loop(ctx, scans), name="operator.scan")
                 tg.create_task(self._map_loop(ctx, maps), name="operator.map")
                 if len(self.keys) < len(self.key_paths):
                     tg.create_task(self._key_loop(ctx), name="operator.keys")
@@ -314,7 +312,7 @@ class OperatorPlugin(Plugin[NetConfig]):
                 task.cancel()
             if self._tasks:
                 await asyncio.wait(self._tasks)
-            for sub in (peers, devices, scans, maps):
+            for sub in (peers, devices, maps):
                 sub.close()
             await server.wait_closed()
 
@@ -519,10 +517,14 @@ class OperatorPlugin(Plugin[NetConfig]):
             await asyncio.gather(*(one(s, f) for s, f in stations.items()))
 
     async def _report_loop(self, ctx: PluginContext) -> None:
+        """A report to every station each ``status_period_s``; to those that asked for
+        scans, the latest scan with it, at most each ``scan_period_s``. One write per
+        station and period: on a robot's CPU, the link costs mostly its socket writes."""
         loop = asyncio.get_running_loop()
         period = self.cfg.status_period_s
         timeout = self.robot.nav.safety.teleop_timeout_s
         deadline = loop.time()
+        scan_seq, scan_due, last_scan = 0, 0.0, None
         while True:
             now = time.monotonic()
             if self.view.teleop_since is not None and now - self._teleop_last > timeout:
@@ -531,21 +533,20 @@ class OperatorPlugin(Plugin[NetConfig]):
             if self._stations:
                 self._seq += 1
                 report = robot_report(self._seq, ctx.bus, self.view, now)
-                await self._drain({s: [s.sess.seal(report)] for s in list(self._stations)})
+                scan: Scan | None = ctx.bus.latest(SCAN)
+                extra = None
+                wanted = any(s.scans for s in self._stations)
+                if wanted and scan is not None and scan is not last_scan and now >= scan_due:
+                    scan_seq += 1
+                    extra, last_scan = scan_report(scan_seq, scan), scan
+                    scan_due = now + self.cfg.scan_period_s - 0.5 * period  # tick jitter
+                frames = {s: [s.sess.seal(report)] for s in list(self._stations)}
+                for station, out in frames.items():
+                    if extra is not None and station.scans:
+                        out.append(station.sess.seal(extra))
+                await self._drain(frames)
             deadline = max(deadline + period, loop.time())
             await asyncio.sleep(deadline - loop.time())
-
-    async def _scan_loop(self, ctx: PluginContext, scans: Subscription[Scan]) -> None:
-        period = self.cfg.scan_period_s
-        seq = 0
-        while True:
-            scan = await scans.get()
-            wanted = [s for s in self._stations if s.scans]
-            if wanted:
-                seq += 1
-                report = scan_report(seq, scan)
-                await self._drain({s: [s.sess.seal(report)] for s in wanted})
-            await asyncio.sleep(period)
 
     async def _map_loop(self, ctx: PluginContext, maps: Subscription[OccupancyGrid]) -> None:
         """Each new map version to every station that asked for maps; a station that just
