@@ -84,10 +84,10 @@ from robotd.messages import (
 from robotd.nav import controller as C
 from robotd.nav.plugin import NavPlugin
 from robotd.nav.safety.plugin import SafetyPlugin
-from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext, get_logger
 from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.sources import BaseFeedback
+from robotd.sim.unicycle import Unicycle, UnicycleNoise
 from robotd.sim.world import read_truth
 
 RADIUS = 1.5

@@ -10,6 +10,7 @@ after every death of the daemon).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -27,7 +28,7 @@ LIGHT_COMMANDS = (["--help"], ["base", "--help"], ["ctl", "--help"], ["config", 
 PROBE_MODULES = """
 import importlib, json, sys
 importlib.import_module(sys.argv[1])
-print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))
+print(json.dumps(sorted(sys.modules)))
 """
 
 PROBE_CLI = """
@@ -67,11 +68,21 @@ def run_probe(code: str, *args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def loaded_modules(module: str) -> set[str]:
-    """Top-level names in ``sys.modules`` of a fresh interpreter after importing ``module``."""
+def is_sim(module: str) -> bool:
+    return module == "robotd.sim" or module.startswith("robotd.sim.")
+
+
+@functools.cache
+def imported_by(module: str) -> frozenset[str]:
+    """Every name in ``sys.modules`` of a fresh interpreter after importing ``module``."""
     result = run_probe(PROBE_MODULES, module)
     assert result.returncode == 0, f"import {module} failed:\n{result.stderr}"
-    return set(json.loads(result.stdout.splitlines()[-1]))
+    return frozenset(json.loads(result.stdout.splitlines()[-1]))
+
+
+def loaded_modules(module: str) -> set[str]:
+    """Top-level names in ``sys.modules`` of a fresh interpreter after importing ``module``."""
+    return {m.split(".")[0] for m in imported_by(module)}
 
 
 def test_the_module_list_is_the_tree() -> None:
@@ -84,6 +95,12 @@ def test_the_module_list_is_the_tree() -> None:
 @pytest.mark.parametrize("module", all_modules())
 def test_module_imports_in_a_fresh_interpreter(module: str) -> None:
     assert module.split(".")[0] in loaded_modules(module)
+
+
+@pytest.mark.parametrize("module", [m for m in all_modules() if not is_sim(m)])
+def test_no_daemon_module_imports_the_simulator(module: str) -> None:
+    sim = sorted(m for m in imported_by(module) if is_sim(m))
+    assert not sim, f"{module} imports the simulator: {sim}"
 
 
 @pytest.mark.parametrize("module", CODECS)

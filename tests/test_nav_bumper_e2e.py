@@ -20,8 +20,8 @@ from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.messages import CMD_VEL, SAFETY, BumperBits, VelocityCommand
 from robotd.nav.safety.plugin import SafetyPlugin
-from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext
+from robotd.sim.unicycle import Unicycle, UnicycleNoise
 
 kobuki_emu = pytest.importorskip("robotd.sim.kobuki_emu", reason="needs the drivers branch")
 pty = pytest.importorskip("robotd.sim.pty", reason="needs the drivers branch")

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from robotd.frames import Pose2D, depart_pose, wrap_angle
 from robotd.nav import controller as C
 from robotd.nav.config import ControllerConfig
-from robotd.nav.unicycle import Unicycle, UnicycleNoise
+from robotd.sim.unicycle import Unicycle, UnicycleNoise
 
 CFG = ControllerConfig()
 DT = 1.0 / CFG.rate_hz

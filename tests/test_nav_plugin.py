@@ -42,8 +42,8 @@ from robotd.messages import (
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.nav.plugin import NavPlugin
 from robotd.nav.safety.plugin import SafetyPlugin
-from robotd.nav.unicycle import Unicycle, UnicycleNoise
 from robotd.plugins import PluginContext
+from robotd.sim.unicycle import Unicycle, UnicycleNoise
 
 CENTER_IN_MAP = (1.0, 0.5)
 START = Pose2D(CENTER_IN_MAP[0] + 1.5, CENTER_IN_MAP[1], math.pi / 2)  # on the circle, tangential

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from robotd.drivers.kobuki.protocol import TICK_TO_RAD, WHEEL_BASE_M, WHEEL_RADIUS_M
+from robotd.drivers.kobuki.protocol import METRES_PER_TICK, WHEEL_BASE_M
 from robotd.sim.sources import BaseFeedback, LidarRevolution
 
 F64Array = npt.NDArray[np.float64]
@@ -58,9 +58,6 @@ class RoomLidar:
         return LidarRevolution(
             angles_deg, dist_mm, np.full(self.samples, self.quality, dtype=np.uint8)
         )
-
-
-METRES_PER_TICK = TICK_TO_RAD * WHEEL_RADIUS_M
 
 
 @dataclass

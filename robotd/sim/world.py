@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, PositiveFloat
 
+from robotd.drivers.kobuki.protocol import MAX_SPEED_M_S, METRES_PER_TICK, WHEEL_BASE_M
 from robotd.frames import Pose2D, wrap_angle
 from robotd.sim import physics as ph
 from robotd.sim.raycast import cast_rays
@@ -85,9 +86,9 @@ class BodyModel(_Model):
 class DriveModel(_Model):
     """Kobuki drive, encoders and gyro (protocols.md §2.7) and their errors."""
 
-    wheel_base_m: PositiveFloat = 0.230
-    ticks_per_m: PositiveFloat = 11724.41658
-    max_wheel_speed_m_s: PositiveFloat = 0.7
+    wheel_base_m: PositiveFloat = WHEEL_BASE_M
+    ticks_per_m: PositiveFloat = 1.0 / METRES_PER_TICK
+    max_wheel_speed_m_s: PositiveFloat = MAX_SPEED_M_S
     acc_lin_m_s2: PositiveFloat = 1.0
     """Mechanical limits; above kobuki_core's software limiter (0.3 m/s², 3.5 rad/s²)."""
     acc_ang_rad_s2: PositiveFloat = 6.0

@@ -24,6 +24,9 @@ WHEEL_BASE_M = 0.230
 WHEEL_RADIUS_M = 0.035
 TICK_TO_RAD: float = struct.unpack("<f", struct.pack("<f", 0.002436916871363930187454))[0]
 """kobuki_core writes it as a float literal, so it is float32 (§2.7)."""
+METRES_PER_TICK = TICK_TO_RAD * WHEEL_RADIUS_M
+"""Wheel travel per encoder tick: the one figure the driver, the emulator's worlds and the
+tests' unicycles count ticks with."""
 MAX_SPEED_M_S = 0.7
 """The base's top speed (§2.7); no wheel runs faster."""
 COMPATIBLE_FIRMWARE_MAJOR = 1

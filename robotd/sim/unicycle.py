@@ -1,6 +1,6 @@
 """A noisy kinematic unicycle: the world behind the navigation tests and bench.
 
-It implements :class:`robotd.sim.sources.BaseSource` (wheel speeds in, encoder and gyro
+It implements :class:`~robotd.sim.sources.BaseSource` (wheel speeds in, encoder and gyro
 feedback out), so the Kobuki emulator can drive it unchanged; the tests and the bench
 without the emulator drive it directly with body velocities (:meth:`Unicycle.drive`).
 
@@ -16,12 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from robotd.drivers.kobuki.protocol import METRES_PER_TICK, WHEEL_BASE_M
 from robotd.frames import Pose2D
 from robotd.sim.sources import BaseFeedback
-
-WHEEL_BASE = 0.230
-"""Kobuki wheel separation, metres (docs/protocols.md §2.7)."""
-TICKS_PER_M = 11724.41658
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,8 +59,8 @@ class Unicycle:
     # -- body-velocity interface (tests, bench without the emulator) ----------------------
     def drive(self, v: float, omega: float) -> None:
         """Set wheel speeds from body velocities (m/s, rad/s)."""
-        self.left = v - omega * WHEEL_BASE / 2.0
-        self.right = v + omega * WHEEL_BASE / 2.0
+        self.left = v - omega * WHEEL_BASE_M / 2.0
+        self.right = v + omega * WHEEL_BASE_M / 2.0
 
     def advance(self, t: float) -> None:
         """Integrate the motion up to time ``t`` (exact arcs between slip redraws)."""
@@ -79,7 +76,7 @@ class Unicycle:
             vl, vr = self.left * self._gain[0], self.right * self._gain[1]
             self._dist_l += vl * dt
             self._dist_r += vr * dt
-            self.pose = self.pose @ _arc((vl + vr) / 2.0, (vr - vl) / WHEEL_BASE, dt)
+            self.pose = self.pose @ _arc((vl + vr) / 2.0, (vr - vl) / WHEEL_BASE_M, dt)
             self.t += dt
 
     def observed_pose(self) -> Pose2D:
@@ -100,10 +97,10 @@ class Unicycle:
     def feedback(self, t: float) -> BaseFeedback:
         self.advance(t)
         return BaseFeedback(
-            left_ticks=round(self._dist_l * TICKS_PER_M),
-            right_ticks=round(self._dist_r * TICKS_PER_M),
+            left_ticks=round(self._dist_l / METRES_PER_TICK),
+            right_ticks=round(self._dist_r / METRES_PER_TICK),
             heading_rad=self.pose.theta,
-            rate_rad_s=(self.right - self.left) / WHEEL_BASE,
+            rate_rad_s=(self.right - self.left) / WHEEL_BASE_M,
             bumper=self.bumper,
             cliff=self.cliff,
             wheel_drop=self.wheel_drop,
