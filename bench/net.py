@@ -29,10 +29,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from robotd.arrays import Int8Array
 from robotd.bus import Bus
 from robotd.config import parse_config
 from robotd.frames import Pose2D
-from robotd.messages import PEER_STATE, Int8Array, MergeResult, OccupancyGrid
+from robotd.messages import PEER_STATE, MergeResult, OccupancyGrid
 from robotd.net.peers import PeersPlugin
 from robotd.net.wire import (
     CompressedMap,

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
+from robotd.arrays import FloatArray
 
 
 def wrap_angle(angle: float) -> float:

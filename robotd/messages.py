@@ -15,15 +15,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import numpy.typing as npt
 
+from robotd.arrays import BoolArray, FloatArray, Int8Array, UInt8Array
 from robotd.bus import Topic
 from robotd.frames import FrameTree, Pose2D
-
-FloatArray = npt.NDArray[np.float64]
-BoolArray = npt.NDArray[np.bool_]
-Int8Array = npt.NDArray[np.int8]
-UInt8Array = npt.NDArray[np.uint8]
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import FloatArray, Int32Array, UInt8Array
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.mapfile import read_map, write_map
 from robotd.merge.similarity import Prepared, coarse_angles, omega, scan
@@ -46,10 +46,6 @@ from robotd.merge.synthetic import (
     world_codes,
 )
 from robotd.slam.carmen import CarmenLog
-
-FloatArray = npt.NDArray[np.float64]
-UInt8Array = npt.NDArray[np.uint8]
-Int32Array = npt.NDArray[np.int32]
 
 ARC_LEVELS_DEG = (5, 10, 20, 30, 45, 60)
 """Half arcs each robot has covered about its start, as in the dev cases."""

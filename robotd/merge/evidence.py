@@ -26,13 +26,11 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import BoolArray, FloatArray, UInt8Array
 from robotd.merge.grid import FREE, OCC, GridMap
 
-FloatArray = npt.NDArray[np.float64]
 Points = npt.NDArray[np.floating[Any]]
 """Centre-relative points, metres (float32 or float64)."""
-BoolArray = npt.NDArray[np.bool_]
-UInt8Array = npt.NDArray[np.uint8]
 
 NEAR, CLEAR = 1, 2
 """Bits of :attr:`Evidence.marks`: occupied within the tolerance; free all around."""

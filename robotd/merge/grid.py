@@ -11,15 +11,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
+from robotd.arrays import FloatArray, UInt8Array
 from robotd.messages import OccupancyGrid
 
 UNKNOWN, FREE, OCC = 0, 1, 2
 """Cell codes of :attr:`GridMap.codes`."""
 
-UInt8Array = npt.NDArray[np.uint8]
-FloatArray = npt.NDArray[np.float64]
 
 OCCUPIED_MIN = 65
 """ROS occupancy (0..100) above which a cell counts as occupied (map_server's 0.65)."""

@@ -18,9 +18,9 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import FloatArray
 from robotd.merge.similarity import Candidate, Prepared, circular_peaks, omega, refine
 
-FloatArray = npt.NDArray[np.float64]
 Points = npt.NDArray[np.floating[Any]]
 """Centre-relative points, metres (float32 or float64)."""
 

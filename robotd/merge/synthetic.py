@@ -18,12 +18,11 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import FloatArray, UInt8Array
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 
 RES = 0.05
 BoolGrid = npt.NDArray[np.bool_]
-UInt8Array = npt.NDArray[np.uint8]
-FloatArray = npt.NDArray[np.float64]
 Point = tuple[float, float]
 
 

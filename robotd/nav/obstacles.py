@@ -23,12 +23,10 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import BoolArray, Float32Array
 from robotd.frames import Pose2D
 from robotd.messages import OccupancyGrid, Scan
 from robotd.nav.config import GuardsConfig
-
-BoolArray = npt.NDArray[np.bool_]
-FloatArray = npt.NDArray[np.float32]
 
 
 @njit(cache=True, nogil=True)
@@ -69,7 +67,7 @@ def erode_square_reference(mask: BoolArray, size: int) -> BoolArray:
 
 
 @njit(cache=True, nogil=True)
-def obstacle_distance(mask: BoolArray, radius_cells: float) -> FloatArray:
+def obstacle_distance(mask: BoolArray, radius_cells: float) -> Float32Array:
     """Distance (cells) from each cell to the nearest set cell of ``mask``, exact within
     ``radius_cells``; farther cells hold ``radius_cells + 1``."""
     h, w = mask.shape
@@ -94,7 +92,7 @@ def obstacle_distance(mask: BoolArray, radius_cells: float) -> FloatArray:
     return out
 
 
-def obstacle_distance_reference(mask: BoolArray, radius_cells: float) -> FloatArray:
+def obstacle_distance_reference(mask: BoolArray, radius_cells: float) -> Float32Array:
     h, w = mask.shape
     out = np.full((h, w), radius_cells + 1.0, dtype=np.float32)
     rows, cols = np.nonzero(mask)
@@ -115,7 +113,7 @@ class InflatedMap:
     version: int
     resolution: float
     origin: Pose2D
-    clearance: FloatArray
+    clearance: Float32Array
     """Distance from each cell centre to the nearest kept obstacle cell, metres (capped)."""
     radius: float
     """Inflation radius: robot radius + margin, metres."""

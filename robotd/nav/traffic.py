@@ -52,12 +52,10 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
+from robotd.arrays import FloatArray
 from robotd.frames import wrap_angle
 from robotd.nav.config import NavConfig
-
-FloatArray = npt.NDArray[np.float64]
 
 SHARE_OF_CIRCLE = 0.75
 """The spacing on a lane of N robots is at most this share of 2πd/N (no ring of waits)."""

@@ -57,10 +57,11 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from robotd.arrays import Int8Array
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D, wrap_angle
 from robotd.limits import LimitsConfig, OutOfBounds, check_map_header, check_pose, check_position
-from robotd.messages import Int8Array, MergeResult, OccupancyGrid
+from robotd.messages import MergeResult, OccupancyGrid
 
 PROTOCOL_VERSION = 1
 LEN_BYTES = 4

@@ -35,16 +35,15 @@ from foxglove.messages import (
 )
 from foxglove.messages import Odometry as FoxOdometry
 
+from robotd.arrays import Int8Array, UInt8Array
 from robotd.frames import BASE_LINK, CENTER, MAP, Pose2D, peer_frame
 from robotd.messages import (
     Frames,
-    Int8Array,
     OccupancyGrid,
     Odometry,
     PeerState,
     PoseStamped,
     Scan,
-    UInt8Array,
 )
 from robotd.record.codec import to_jsonable
 

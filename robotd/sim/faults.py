@@ -43,14 +43,13 @@ import numpy.typing as npt
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from robotd.arrays import FloatArray
 from robotd.config import ConfigError
 from robotd.messages import MergeResult, PoseStamped
 from robotd.sim.pty import PtyPort
 from robotd.sim.report import MERGE_TOL_DEG, merge_errors_deg, slam_errors
 from robotd.sim.supervisor import DaemonUnit, EventLog
 from robotd.sim.world import Truth
-
-FloatArray = npt.NDArray[np.float64]
 
 FaultKind = Literal["kill", "stop", "lidar_unplug", "base_unplug", "peers_cut", "noise"]
 PROCESS_FAULTS = ("kill", "stop")

@@ -21,12 +21,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import FloatArray
 from robotd.sim.raycast import disc_clearance
-
-FloatArray = npt.NDArray[np.float64]
 
 # State fields (columns of the (n_robots, STATE_FIELDS) state array).
 X, Y, TH = 0, 1, 2

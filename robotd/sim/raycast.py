@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-FloatArray = npt.NDArray[np.float64]
+from robotd.arrays import FloatArray
 
 _PARALLEL_EPS = 1e-12
 _TWO_PI = 2.0 * math.pi

@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import numpy.typing as npt
 
 from robotd.config import ConfigError, load_config
 from robotd.frames import wrap_angle
@@ -48,7 +47,6 @@ if TYPE_CHECKING:
     from robotd.sim.scene import Scene
     from robotd.sim.world import World
 
-FloatArray = npt.NDArray[np.float64]
 MERGE_TOL_DEG = 2.0
 RUN_FILE = "run.json"
 """What the launcher measured live, beside truth.jsonl (module docstring)."""

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-import numpy.typing as npt
 import yaml
 from pydantic import (
     BaseModel,
@@ -34,9 +33,9 @@ from pydantic import (
     model_validator,
 )
 
+from robotd.arrays import FloatArray
 from robotd.frames import Pose2D
 
-FloatArray = npt.NDArray[np.float64]
 Point = tuple[float, float]
 
 WORLDS_DIR = Path(__file__).resolve().parents[2] / "configs" / "worlds"

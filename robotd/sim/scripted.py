@@ -9,10 +9,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from robotd.arrays import FloatArray
 from robotd.drivers.kobuki.protocol import METRES_PER_TICK, WHEEL_BASE_M
 from robotd.sim.sources import BaseFeedback, LidarRevolution
-
-F64Array = npt.NDArray[np.float64]
 
 
 @dataclass
@@ -36,7 +35,7 @@ class RoomLidar:
     quality: int = 47
     revolutions: int = 0
 
-    def ray_distance(self, phi: npt.ArrayLike) -> F64Array:
+    def ray_distance(self, phi: npt.ArrayLike) -> FloatArray:
         """Distance (m) from the lidar to the wall along room-frame directions ``phi``."""
         p = np.asarray(phi, dtype=np.float64)
         c, s = np.cos(p), np.sin(p)

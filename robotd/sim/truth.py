@@ -18,12 +18,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from robotd.arrays import FloatArray, Int8Array
 from robotd.frames import Pose2D
 from robotd.messages import OccupancyGrid
 from robotd.sim.scene import Scene, compile_scene, start_poses
-
-FloatArray = npt.NDArray[np.float64]
-Int8Array = npt.NDArray[np.int8]
 
 OCCUPIED, FREE, UNKNOWN = 100, 0, -1
 ROBOT_COLOURS = ((0, 170, 0), (210, 0, 0), (0, 0, 220))

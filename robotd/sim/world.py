@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, PositiveFloat
 
+from robotd.arrays import FloatArray
 from robotd.drivers.kobuki.protocol import MAX_SPEED_M_S, METRES_PER_TICK, WHEEL_BASE_M
 from robotd.frames import Pose2D, wrap_angle
 from robotd.sim import physics as ph
@@ -45,8 +46,6 @@ from robotd.sim.raycast import cast_rays
 from robotd.sim.scene import Geometry, Scene, clicked_centers, compile_scene, robot_names
 from robotd.sim.scene import start_poses as circle_start_poses
 from robotd.sim.sources import BaseFeedback, LidarRevolution
-
-FloatArray = npt.NDArray[np.float64]
 
 
 class _Model(BaseModel):

@@ -18,9 +18,8 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
-import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
+from robotd.arrays import FloatArray
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,9 +16,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
+from robotd.arrays import FloatArray
 
 
 @dataclass(frozen=True, slots=True)

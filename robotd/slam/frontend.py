@@ -39,8 +39,8 @@ import zipfile
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
+from robotd.arrays import FloatArray
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.messages import Odometry, Scan
@@ -50,8 +50,6 @@ from robotd.slam.likelihood import Beams
 from robotd.slam.mapio import GridMap
 from robotd.slam.rbpf import Rbpf, StepInfo
 from robotd.slam.scanmatch import relocalise
-
-FloatArray = npt.NDArray[np.float64]
 
 ODOM_HISTORY = 512
 """Odometry messages kept (about 10 s at the Kobuki's 50 Hz)."""

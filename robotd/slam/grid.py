@@ -27,6 +27,8 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import Float32Array, FloatArray, IndexArray, Int8Array, Int32Array
+
 TILE_SHIFT = 3
 TILE = 1 << TILE_SHIFT
 TILE_MASK = TILE - 1
@@ -40,19 +42,13 @@ VISITS_LIMIT = 1 << 30
 TILE_VALUES = TILE * TILE * 2
 """Values per tile in the raveled pool: (n, visits) or the mean hit (x, y) of 64 cells."""
 
-FloatArray = npt.NDArray[np.float64]
-Float32Array = npt.NDArray[np.float32]
-Int8Array = npt.NDArray[np.int8]
-IntArray = npt.NDArray[np.int32]
-IndexArray = npt.NDArray[np.intp]
-
 
 @njit(cache=True, nogil=True, inline="always")
 def _alloc_tile(
-    cnt: IntArray,
+    cnt: Int32Array,
     mean: Float32Array,
-    refcount: IntArray,
-    free: IntArray,
+    refcount: Int32Array,
+    free: Int32Array,
     state: npt.NDArray[np.int64],
     source: int,
 ) -> int:
@@ -75,11 +71,11 @@ def _alloc_tile(
 
 @njit(cache=True, nogil=True)
 def _take_tile(
-    table: IntArray,
-    cnt: IntArray,
+    table: Int32Array,
+    cnt: Int32Array,
     mean: Float32Array,
-    refcount: IntArray,
-    free: IntArray,
+    refcount: Int32Array,
+    free: Int32Array,
     state: npt.NDArray[np.int64],
     ty: int,
     tx: int,
@@ -96,7 +92,7 @@ def _take_tile(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _visit(cnt: IntArray, at: int) -> None:
+def _visit(cnt: Int32Array, at: int) -> None:
     """One more beam through the cell whose (n, visits) pair starts at ``at``."""
     if cnt[at + 1] >= VISITS_LIMIT:
         cnt[at + 1] >>= 1
@@ -105,7 +101,7 @@ def _visit(cnt: IntArray, at: int) -> None:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _hit(cnt: IntArray, mean: Float32Array, at: int, hx: float, hy: float) -> None:
+def _hit(cnt: Int32Array, mean: Float32Array, at: int, hx: float, hy: float) -> None:
     """One more hit at (hx, hy): the running mean of the hit points."""
     n = cnt[at] + 1
     cnt[at] = n
@@ -120,11 +116,11 @@ def _hit(cnt: IntArray, mean: Float32Array, at: int, hx: float, hy: float) -> No
 
 @njit(cache=True, nogil=True)
 def register_scan(
-    table: IntArray,
-    cnt: IntArray,
+    table: Int32Array,
+    cnt: Int32Array,
     mean: Float32Array,
-    refcount: IntArray,
-    free: IntArray,
+    refcount: Int32Array,
+    free: Int32Array,
     state: npt.NDArray[np.int64],
     ox: float,
     oy: float,
@@ -200,7 +196,7 @@ def register_scan(
 
 
 @njit(cache=True, nogil=True)
-def occupancy_int8(table: IntArray, cnt: IntArray, occ_thresh: float, out: Int8Array) -> None:
+def occupancy_int8(table: Int32Array, cnt: Int32Array, occ_thresh: float, out: Int8Array) -> None:
     """ROS int8 cells: -1 never visited, 100 when n / visits > occ_thresh, else 0."""
     for ty in range(table.shape[0]):
         for tx in range(table.shape[1]):
@@ -224,7 +220,7 @@ class GridSnapshot:
     delta: float
     ox: float
     oy: float
-    counts: IntArray
+    counts: Int32Array
     means: Float32Array
 
     def check(self) -> None:

@@ -32,11 +32,9 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import Float32Array, FloatArray, Int32Array
 from robotd.slam.grid import NO_HIT, TILE, TILE_MASK, TILE_SHIFT, TILE_VALUES
 
-FloatArray = npt.NDArray[np.float64]
-Float32Array = npt.NDArray[np.float32]
-IntArray = npt.NDArray[np.int32]
 NULL_LIKELIHOOD = -0.5
 """gmapping's log likelihood of a beam with no match, before dividing by lsigma."""
 NO_MATCH_D2 = NO_HIT * NO_HIT / 4.0
@@ -71,7 +69,7 @@ class Beams:
 
 @njit(cache=True, nogil=True, inline="always")
 def _nearest_hit_d2(
-    table: IntArray,
+    table: Int32Array,
     flat_mean: Float32Array,
     ox: float,
     oy: float,
@@ -105,7 +103,7 @@ def _nearest_hit_d2(
 
 @njit(cache=True, nogil=True)
 def beam_errors(
-    table: IntArray,
+    table: Int32Array,
     mean: Float32Array,
     ox: float,
     oy: float,
@@ -135,7 +133,7 @@ def beam_errors(
 
 @njit(cache=True, nogil=True)
 def evaluate_poses(
-    table: IntArray,
+    table: Int32Array,
     mean: Float32Array,
     ox: float,
     oy: float,

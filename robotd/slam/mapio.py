@@ -15,8 +15,7 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
-Int8Array = npt.NDArray[np.int8]
-FloatArray = npt.NDArray[np.float64]
+from robotd.arrays import FloatArray, Int8Array
 
 OCCUPIED_PGM, FREE_PGM, UNKNOWN_PGM = 0, 254, 205
 

@@ -17,10 +17,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import numpy.typing as npt
 from numba import njit
 
-FloatArray = npt.NDArray[np.float64]
+from robotd.arrays import FloatArray
 
 MIN_SIGMA = (1e-3, 1e-3, 1e-3)
 """Floor of the motion stds (m, m, rad): a robot at rest still has a proper density."""

@@ -26,17 +26,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import numpy.typing as npt
 
+from robotd.arrays import FloatArray, IndexArray
 from robotd.slam.config import SlamConfig
 from robotd.slam.grid import TILE, GridSnapshot, TiledGrids
 from robotd.slam.likelihood import Beams
 from robotd.slam.mapio import GridMap
 from robotd.slam.motion import compose, gyro_heading_sigma, motion_sigmas, relative
 from robotd.slam.scanmatch import propose, sample_offsets
-
-FloatArray = npt.NDArray[np.float64]
-IndexArray = npt.NDArray[np.intp]
 
 
 def effective_sample_size(weights: FloatArray) -> float:

@@ -32,13 +32,9 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import Float32Array, FloatArray, IndexArray, Int32Array
 from robotd.slam.likelihood import Beams, beam_errors, evaluate_poses
 from robotd.slam.motion import compose, motion_log_density, sample_motion
-
-FloatArray = npt.NDArray[np.float64]
-Float32Array = npt.NDArray[np.float32]
-IntArray = npt.NDArray[np.int32]
-IndexArray = npt.NDArray[np.intp]
 
 RELOCALISE_STEP_XY = 0.1
 RELOCALISE_STEP_THETA = math.radians(2.0)
@@ -62,7 +58,7 @@ def _odometry_gain(
 
 @njit(cache=True, nogil=True)
 def hill_climb(
-    table: IntArray,
+    table: Int32Array,
     mean: Float32Array,
     ox: float,
     oy: float,
@@ -148,7 +144,7 @@ def hill_climb(
 
 @njit(cache=True, nogil=True)
 def fit_proposal(
-    table: IntArray,
+    table: Int32Array,
     mean: Float32Array,
     ox: float,
     oy: float,
@@ -221,7 +217,7 @@ def gaussian_draw(mu: FloatArray, cov: FloatArray, normals: FloatArray, out: Flo
 
 @njit(cache=True, nogil=True)
 def propose(
-    tables: IntArray,
+    tables: Int32Array,
     mean: Float32Array,
     ox: float,
     oy: float,
@@ -301,7 +297,7 @@ def propose(
 
 
 def relocalise(
-    table: IntArray,
+    table: Int32Array,
     mean: Float32Array,
     ox: float,
     oy: float,

@@ -14,10 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-U8Array = npt.NDArray[np.uint8]
-F64Array = npt.NDArray[np.float64]
-BoolArray = npt.NDArray[np.bool_]
-IntArray = npt.NDArray[np.intp]
+from robotd.arrays import BoolArray, FloatArray, IndexArray, UInt8Array
 
 SYNC = 0xA5
 SYNC2 = 0x5A
@@ -284,9 +281,9 @@ class Samples:
     """Decoded SCAN samples: start flag, quality 0..63, clockwise angle (deg), distance (mm)."""
 
     start: BoolArray
-    quality: U8Array
-    angle_deg: F64Array
-    distance_mm: F64Array
+    quality: UInt8Array
+    angle_deg: FloatArray
+    distance_mm: FloatArray
 
     def __len__(self) -> int:
         return int(self.start.shape[0])
@@ -325,7 +322,7 @@ def encode_samples(
     return out.tobytes()
 
 
-def frame_offsets(buf: U8Array) -> tuple[IntArray, int, int]:
+def frame_offsets(buf: UInt8Array) -> tuple[IndexArray, int, int]:
     """Where the SDK's resync rule finds 5-byte samples in ``buf`` (§1.8).
 
     Returns (offsets of accepted samples, bytes consumed, bytes skipped). Byte 0 must have
@@ -338,7 +335,7 @@ def frame_offsets(buf: U8Array) -> tuple[IntArray, int, int]:
     n = int(buf.shape[0])
     pos = 0
     skipped = 0
-    runs: list[IntArray] = []
+    runs: list[IndexArray] = []
     while pos < n:
         k = min((n - pos) // SAMPLE_LEN, 256)
         m = 0
@@ -394,7 +391,7 @@ def frame_offsets_reference(data: bytes) -> tuple[list[int], int, int]:
     return offsets, consumed, skipped
 
 
-def decode_frames(buf: U8Array, offsets: IntArray) -> Samples:
+def decode_frames(buf: UInt8Array, offsets: IndexArray) -> Samples:
     rows = buf[offsets[:, None] + np.arange(SAMPLE_LEN)].astype(np.uint32)
     angle_q6 = ((rows[:, 1] | (rows[:, 2] << 8)) >> 1).astype(np.float64)
     dist_q2 = (rows[:, 3] | (rows[:, 4] << 8)).astype(np.float64)
@@ -492,7 +489,9 @@ class Capsule:
         return cls(word & 0x7FFF, bool(word & 0x8000), dist, dth)
 
 
-def capsule_samples(capsule: Capsule, next_start_q6: int) -> tuple[F64Array, F64Array, F64Array]:
+def capsule_samples(
+    capsule: Capsule, next_start_q6: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """(angle_deg, raw_angle_deg, distance_mm) of a capsule's 32 samples.
 
     raw = start + k·Δ/32 and angle = raw − dθ_k, where Δ is the angle to the next capsule's
@@ -528,9 +527,9 @@ class CapsuleDecoder:
     def feed(self, data: bytes) -> Samples:
         self._buf += data
         buf = self._buf
-        angles: list[F64Array] = []
-        raws: list[F64Array] = []
-        dists: list[F64Array] = []
+        angles: list[FloatArray] = []
+        raws: list[FloatArray] = []
+        dists: list[FloatArray] = []
         pos = 0
         while len(buf) - pos >= CAPSULE_LEN:
             if buf[pos] >> 4 != 0xA or buf[pos + 1] >> 4 != 0x5:

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robotd.drivers.rplidar.protocol import BoolArray, F64Array, Samples
+from robotd.arrays import BoolArray, FloatArray
+from robotd.drivers.rplidar.protocol import Samples
 from robotd.messages import Scan
 
 
@@ -39,7 +40,7 @@ def concat(parts: list[Samples]) -> Samples:
     )
 
 
-def turn_starts(angle_deg: F64Array, min_turn_deg: float = 180.0) -> list[int]:
+def turn_starts(angle_deg: FloatArray, min_turn_deg: float = 180.0) -> list[int]:
     """Where the angle crosses 0° going forward after at least ``min_turn_deg`` of sweep
     since the start (or the last crossing): the starts of further turns in samples that
     should hold one. Only samples in sequence with a neighbour count (:func:`in_sequence`),
@@ -154,7 +155,7 @@ class RevolutionAssembler:
         self._stamp, self._parts, self._count = None, [], 0
 
 
-def in_sequence(angle_deg: F64Array, max_step_deg: float = 10.0) -> BoolArray:
+def in_sequence(angle_deg: FloatArray, max_step_deg: float = 10.0) -> BoolArray:
     """True for samples whose angle follows on from a neighbour's in measurement order.
 
     The SDK's resync rule checks only 3 bits per sample, so a misaligned read after line
