@@ -194,6 +194,7 @@ async def test_a_replayed_session_is_refused_whether_its_robot_is_down_or_back(
         lambda: plugin.unauthenticated["unverified"] >= 1, "an unanswered challenge", replay
     )
     assert transport.senders["nevers"].session is None
+    assert plugin.snapshot()["transport"]["unverified"] > 0  # the recording, never delivered
 
     # nevers back with a new session: it answers for that one, the recording is a replay.
     nevers = fleet.start("nevers", 5)

@@ -164,6 +164,10 @@ class Progress:
 class Transport(Protocol):
     async def run(self, ctx: PluginContext) -> None: ...
 
+    def counters(self) -> dict[str, int]:
+        """The transport's own counts, for status reports."""
+        ...
+
 
 class PeersPlugin(Plugin):
     """Peer exchange with a fleet key (§3.2.3); see the module docstring."""
@@ -203,7 +207,7 @@ class PeersPlugin(Plugin):
         """The TCP port we listen on, once bound (then ``listening`` is set)."""
         self.listening = asyncio.Event()
         """Set once the transport is up."""
-        self.transport: Any = None
+        self.transport: Transport | None = None
         """The transport in use (robotd.net.tcp or robotd.net.zenoh), once running."""
         self._remotes: dict[str, _Remote] = {p.name: _Remote() for p in self.net.peers}
         self._map_lock = asyncio.Lock()
@@ -228,6 +232,7 @@ class PeersPlugin(Plugin):
             "rejected": dict(self.rejected),
             "unauthenticated_bytes_in": self.unauthenticated_bytes_in,
             "send_skipped": dict(self.send_skipped),
+            "transport": {} if self.transport is None else self.transport.counters(),
         }
 
     def rejection_counts(self) -> dict[str, dict[str, int]]:
@@ -244,17 +249,19 @@ class PeersPlugin(Plugin):
             return
         while self.key is None:
             await self._wait_for_key(ctx)
+        transport: Transport
         if self.zenoh:
             from robotd.net.zenoh import ZenohTransport
 
-            self.transport = ZenohTransport(self, self.key)
+            transport = ZenohTransport(self, self.key)
         else:
             from robotd.net.tcp import TcpTransport
 
-            self.transport = TcpTransport(self, self.key)
+            transport = TcpTransport(self, self.key)
+        self.transport = transport
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._report(ctx), name="peers.report")
-            tg.create_task(self.transport.run(ctx), name="peers.transport")
+            tg.create_task(transport.run(ctx), name="peers.transport")
 
     async def _wait_for_key(self, ctx: PluginContext) -> None:
         """No fleet key file yet: say so, work alone, and look again every few seconds."""

@@ -57,6 +57,9 @@ class TcpTransport:
         )
         self._inbound: set[asyncio.Task[Any]] = set()
 
+    def counters(self) -> dict[str, int]:
+        return {"pending": len(self.pending)}
+
     async def run(self, ctx: PluginContext) -> None:
         plugin = self.plugin
         self.pending.protected = await self._peer_addresses()

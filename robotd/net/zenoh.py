@@ -182,6 +182,15 @@ class ZenohTransport:
             self.session, self._tg, self._declared = None, None, []
             await asyncio.to_thread(session.close)
 
+    def counters(self) -> dict[str, int]:
+        return {
+            "bytes_out": self.bytes_out,
+            "frames_out": self.frames_out,
+            "stale": self.stale,
+            "unverified": self.unverified,
+            "connections": self.connections(),
+        }
+
     def connections(self) -> int:
         """Zenoh sessions this robot holds open (to peers and routers)."""
         s = self.session
