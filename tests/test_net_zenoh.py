@@ -41,7 +41,6 @@ class Tap:
         conf.insert_json5("mode", '"peer"')
         endpoints = [f"tcp/127.0.0.1:{p}" for name, p in ports.items() if name != GHOST]
         conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-        conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')  # loopback only
         conf.insert_json5("scouting/multicast/enabled", "false")
         return cls(await asyncio.to_thread(zenoh.open, conf))
 
