@@ -164,6 +164,8 @@ class TcpTransport:
                         self.plugin._reject(ctx, "truncated", peer, source, "closed inside a frame")
                     return
                 was_partial = sess.decoder.partial > 0
+                if peer is not None:  # its bytes count before what they carry is delivered
+                    self.plugin.links[peer].bytes_in += len(data)
                 sess.decoder.push(data)
                 completed = 0
                 while (frame := sess.decoder.pop()) is not None:
@@ -178,13 +180,12 @@ class TcpTransport:
                         old = self.plugin._claim(ctx, peer, writer, sess.session, remote)
                         if isinstance(old, asyncio.StreamWriter):
                             old.close()
+                        self.plugin.links[peer].bytes_in += len(data)  # the hello's chunk
                     else:
                         self.plugin._deliver(ctx, peer, env.body)
                     self.plugin.links[peer].frames_in += 1
                 if peer is None:
                     self.plugin.unauthenticated_bytes_in += len(data)
-                else:
-                    self.plugin.links[peer].bytes_in += len(data)
                 if sess.decoder.partial == 0:
                     frame_started = None
                 elif completed or not was_partial:

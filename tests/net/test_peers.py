@@ -337,7 +337,10 @@ async def test_states_flow_between_three_robots(fleet: Fleet) -> None:
         for i, peer in enumerate(NAMES):
             if peer == me:
                 continue
-            state = await robot.state_of(peer, lambda s: s.map is not None and s.merge is not None)
+            # Our own link to the peer may not have written yet when its first state comes.
+            state = await robot.state_of(
+                peer, lambda s: s.map is not None and s.merge is not None and s.bytes_out > 0
+            )
             c, pose, depart = expected(i)
             grid, _, _, merge = world(i)
             assert state.connected
