@@ -83,11 +83,11 @@ from robotd.messages import (
 )
 from robotd.nav import controller as C
 from robotd.nav.plugin import NavPlugin
-from robotd.nav.safety import SafetyPlugin
-from robotd.nav.unicycle import Unicycle, UnicycleNoise
+from robotd.nav.safety.plugin import SafetyPlugin
 from robotd.plugins import PluginContext, get_logger
 from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.sources import BaseFeedback
+from robotd.sim.unicycle import Unicycle, UnicycleNoise
 from robotd.sim.world import read_truth
 
 RADIUS = 1.5
@@ -329,8 +329,8 @@ class SlamLoad:
     a worker thread of the same process, as the SLAM plugin runs it on a robot."""
 
     def __init__(self, log: Path) -> None:
-        from robotd.config import SlamConfig
         from robotd.slam.carmen import CarmenLog, LaserReading
+        from robotd.slam.config import SlamConfig
 
         self.config = SlamConfig(
             particles=30, linearUpdate=0.0, angularUpdate=0.0, maxUrange=49.9, maxRange=49.9
@@ -624,7 +624,8 @@ def report_sim(runs: list[Path]) -> None:
     totals = {"robots": 0, "completed": 0, "collisions": 0}
     for run in runs:
         truth = read_truth(run / "truth.jsonl")
-        cx, cy = truth.header["center"]  # type: ignore[misc]
+        center: list[float] = truth.header["center"]  # type: ignore[assignment]
+        cx, cy = center
         names = [r["name"] for r in truth.header["robots"]]  # type: ignore[attr-defined]
         for i, name in enumerate(names):
             bearing = np.unwrap(np.arctan2(truth.poses[:, i, 1] - cy, truth.poses[:, i, 0] - cx))

@@ -15,7 +15,7 @@ timings under load are inflated.
     .venv/bin/python bench/slam.py --datasets intel --seeds 1
 
 Simulated rooms (``--sim``): robotd.sim's world with its lidar, Kobuki and gyro noise, read
-through the drivers' byte codecs and driven round the circle (tests/slam_world.py), each
+through the drivers' byte codecs and driven round the circle (tests/slam/support_world.py), each
 robot's SLAM fed exactly as the plugin feeds it (:class:`~robotd.slam.frontend.SlamFrontEnd`),
 faster than real time. Per robot: the error of the pose SLAM published at every scan
 against the truth (mean and max, translation and heading, as ``robotd sim``'s report),
@@ -167,9 +167,10 @@ def run_sim(
     scene: str, seed: int, settings: dict[str, Any], robots: int, duration: float
 ) -> list[dict[str, float]]:
     """One simulated mission; per robot the SLAM pose errors and the filter's CPU time."""
-    from robotd.config import RobotConfig, SlamConfig
+    from robotd.config import RobotConfig
+    from robotd.slam.config import SlamConfig
     from robotd.slam.frontend import SlamFrontEnd
-    from tests.slam_world import WorldRobots, run_slam
+    from tests.slam.support_world import WorldRobots, run_slam
 
     world = WorldRobots(scene, robots, seed=seed)
     fronts = [

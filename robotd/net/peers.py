@@ -55,6 +55,7 @@ from robotd.messages import (
     Rejections,
     SceneCenter,
 )
+from robotd.net.config import NetConfig
 from robotd.net.wire.base import (
     SESSION_BYTES,
     KeyFileError,
@@ -169,14 +170,19 @@ class Transport(Protocol):
         ...
 
 
-class PeersPlugin(Plugin):
-    """Peer exchange with a fleet key (§3.2.3); see the module docstring."""
+class PeersPlugin(Plugin[NetConfig]):
+    """Peer exchange with a fleet key (§3.2.3), over TCP or Zenoh; see the module docstring.
+
+    Reads the latest ``map``, ``merge``, ``center``, ``frames``. Publishes ``peer_state``,
+    ``peers_rejected``.
+    """
 
     name = "peers"
+    section = "net"
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
-        self.net = robot.net
+        self.net = self.config
         self.limits = Limits.from_config(robot)
         self.key: bytes | None = None
         self.key_path, self.key_owner_only = fleet_key_path(robot, os.environ)

@@ -31,8 +31,8 @@ import socket
 import time
 from typing import Any
 
-from robotd.config import PeerAddress
 from robotd.net.admission import PendingSlots, source_of
+from robotd.net.config import PeerAddress
 from robotd.net.peers import OFFLOAD_BYTES, LinkStats, PeersPlugin, Progress, backoff_delay
 from robotd.net.wire.base import NONCE_BYTES, WireError
 from robotd.net.wire.sessions import InboundSession, OutboundSession

@@ -26,17 +26,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import numpy.typing as npt
 
-from robotd.config import SlamConfig
+from robotd.arrays import FloatArray, IndexArray
+from robotd.slam.config import SlamConfig
 from robotd.slam.grid import TILE, GridSnapshot, TiledGrids
 from robotd.slam.likelihood import Beams
 from robotd.slam.mapio import GridMap
 from robotd.slam.motion import compose, gyro_heading_sigma, motion_sigmas, relative
 from robotd.slam.scanmatch import propose, sample_offsets
-
-FloatArray = npt.NDArray[np.float64]
-IndexArray = npt.NDArray[np.intp]
 
 
 def effective_sample_size(weights: FloatArray) -> float:
@@ -229,7 +226,7 @@ class Rbpf:
     def _propose(self, u: FloatArray, dt: float, angles: FloatArray, ranges: FloatArray) -> int:
         """Steps 1-5 for every particle; returns how many scan matches succeeded."""
         cfg = self.cfg
-        sigma = motion_sigmas(u, cfg.srr, cfg.srt, cfg.str, cfg.stt)
+        sigma = motion_sigmas(u, cfg.srr, cfg.srt, cfg.rot_trans, cfg.stt)
         if self.gyro_heading:
             sigma[2] = gyro_heading_sigma(u[2], dt, cfg.gyro_stt, cfg.gyro_drift)
         draws = self.rng.standard_normal((self.n, 3))

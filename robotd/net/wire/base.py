@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robotd.config import LimitsConfig, RobotConfig
+from robotd.config import RobotConfig
 from robotd.frames import Pose2D, wrap_angle
-from robotd.limits import OutOfBounds, check_pose, check_position
+from robotd.limits import LimitsConfig, OutOfBounds, check_pose, check_position
 
 PROTOCOL_VERSION = 1
 LEN_BYTES = 4

@@ -9,9 +9,10 @@ from typing import Any
 
 import numpy as np
 
+from robotd.arrays import Int8Array
 from robotd.frames import Pose2D
 from robotd.limits import check_map_header, check_position
-from robotd.messages import Int8Array, MergeResult, OccupancyGrid
+from robotd.messages import MergeResult, OccupancyGrid
 from robotd.net.wire.base import (
     MAX_SCORE,
     InvalidMessage,
