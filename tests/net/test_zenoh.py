@@ -1,7 +1,7 @@
 """The Zenoh transport's own defences on loopback: forgery, a replayed old session, oversize
 samples and challenges, strangers. A tap (a Zenoh session of the test's, dialled into the
 robots' endpoints: no multicast) records and injects samples as an attacker on the LAN
-would; the robots are real PeersPlugins (the shared peer tests are in test_net_peers.py)."""
+would; the robots are real PeersPlugins (the shared peer tests are in test_peers.py)."""
 
 from __future__ import annotations
 
