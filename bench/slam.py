@@ -1,18 +1,22 @@
 """Benchmark robotd's SLAM: real-scan logs against the C++ gmapping, and simulated rooms.
 
-Logs (default): for each dataset, ``shared/tools/slam_bench.py make <log> --seed 1`` (once,
-cached), then ``python -m robotd.slam.offline`` with 30 particles, maxUrange = maxRange = 49.9,
+Logs (default): every log of the anchor table of shared/datasets/README.md (intel, aces,
+csail, infinite-corridor, seattle, fr079 last: 4791 scans). For each log and odometry variant
+``--odom PROFILE:SEED`` (default ``default:1``; the anchor also has ``hard:7`` for intel and
+aces), ``shared/tools/slam_bench.py make <log> --seed SEED --profile PROFILE`` (once, cached),
+then ``python -m robotd.slam.offline`` with 30 particles, maxUrange = maxRange = 49.9,
 linearUpdate = angularUpdate = 0 (as the C++ run) for each filter seed, then
-``slam_bench.py eval --json``. Prints per dataset the median over seeds of the relation
-errors (mean +- std, local / loop / all), the wall time of the whole process per processed
-scan, the filter's own time per scan, and the child's peak RSS, next to the C++ figures of
-shared/datasets/README.md (same benchmark, same machine, 30 particles, seeds 1-3).
+``slam_bench.py eval --json``. One table: per log and variant the median over filter seeds of
+the all/loop translation error and the whole process's wall time per scan, beside the C++
+figures (copied from that README as data, see ``CPP``) and a verdict. A variant without C++
+figures (e.g. ``default:2``) is judged against C++ on the same log's ``default:1``.
 
 The machine is shared: the load average before and after each run is printed with it, and
-timings under load are inflated.
+timings under load are inflated. Each run is saved under ``--work``; ``--reuse`` reads saved
+runs, so the table can be assembled from several short runs (each names its commit).
 
-    .venv/bin/python bench/slam.py                       # intel, aces, fr079 x seeds 1-3
-    .venv/bin/python bench/slam.py --datasets intel --seeds 1
+    .venv/bin/python bench/slam.py --odom default:1 default:2 --where-cpp hard:7  # all
+    .venv/bin/python bench/slam.py --logs intel aces --odom hard:7 --seeds 1 2
 
 Simulated rooms (``--sim``): robotd.sim's world with its lidar, Kobuki and gyro noise, read
 through the drivers' byte codecs and driven round the circle (tests/slam_world.py), each
@@ -36,7 +40,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import yaml
 
@@ -48,28 +52,53 @@ DATASETS = {
     "intel": "intel-corrected.log.gz",
     "aces": "aces-corrected.log.gz",
     "fr079": "freiburg-079-corrected.log.gz",
+    "csail": "csail-corrected.log.gz",
+    "infinite-corridor": "infinite-corridor-corrected.log.gz",
+    "seattle": "seattle-corrected.log.gz",
 }
+# fr079 (4791 scans) last: the long one.
+DEFAULT_LOGS = ["intel", "aces", "csail", "infinite-corridor", "seattle", "fr079"]
 
-# shared/datasets/README.md, "The anchor": C++ gmapping, 30 particles, median over seeds 1-3.
-CPP: dict[str, dict[str, Any]] = {
-    "intel": {
-        "trans": ((0.042, 0.032), (0.048, 0.037), (0.045, 0.033)),
-        "rot": (0.70, 0.60, 0.66),
-        "ms": 67,
-        "rss": 71,
-    },
-    "aces": {
-        "trans": ((0.066, 0.056), (0.525, 0.385), (0.139, 0.233)),
-        "rot": (0.62, 0.99, 0.65),
-        "ms": 69,
-        "rss": 86,
-    },
-    "fr079": {
-        "trans": ((0.032, 0.024), (0.043, 0.031), (0.034, 0.026)),
-        "rot": (0.58, 0.57, 0.58),
-        "ms": 126,
-        "rss": 120,
-    },
+
+class Cpp(NamedTuple):
+    """One row of the C++ gmapping figures: (mean, std) of local / loop / all trans error."""
+
+    odom_loop: float
+    trans: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+    rot: tuple[float, float, float]
+    ms: float
+    rss: float
+
+
+# Copied as data from shared/datasets/README.md, "The anchor": OpenSLAM gmapping at -O3,
+# slam_gmapping defaults, 30 particles, every scan, maxrange = maxUrange = 49.9 m, median over
+# its seeds 1-3 of each mean +- std; ms/scan is the whole process's wall time on one core of
+# this machine. Keyed by (log, odometry variant "profile:seed" of ``slam_bench.py make``).
+CPP: dict[tuple[str, str], Cpp] = {
+    ("intel", "default:1"): Cpp(
+        9.15, ((0.042, 0.032), (0.048, 0.037), (0.045, 0.033)), (0.70, 0.60, 0.66), 67, 71
+    ),
+    ("aces", "default:1"): Cpp(
+        3.18, ((0.066, 0.056), (0.525, 0.385), (0.139, 0.233)), (0.62, 0.99, 0.65), 69, 86
+    ),
+    ("fr079", "default:1"): Cpp(
+        5.41, ((0.032, 0.024), (0.043, 0.031), (0.034, 0.026)), (0.58, 0.57, 0.58), 126, 120
+    ),
+    ("csail", "default:1"): Cpp(
+        14.6, ((0.040, 0.054), (0.068, 0.046), (0.042, 0.054)), (0.71, 2.58, 0.81), 125, 78
+    ),
+    ("infinite-corridor", "default:1"): Cpp(
+        114, ((0.068, 0.062), (11.8, 11.6), (2.80, 7.47)), (0.60, 16.0, 4.16), 75, 186
+    ),
+    ("seattle", "default:1"): Cpp(
+        2.52, ((0.027, 0.020), (0.029, 0.019), (0.027, 0.020)), (0.33, 0.24, 0.30), 123, 68
+    ),
+    ("intel", "hard:7"): Cpp(
+        37.5, ((0.045, 0.041), (0.055, 0.048), (0.050, 0.044)), (0.69, 0.61, 0.66), 70, 67
+    ),
+    ("aces", "hard:7"): Cpp(
+        9.83, ((0.068, 0.058), (1.59, 1.15), (0.310, 0.728)), (0.63, 1.41, 0.76), 70, 81
+    ),
 }
 
 PARAMS = ["maxUrange=49.9", "maxRange=49.9", "linearUpdate=0", "angularUpdate=0"]
@@ -82,15 +111,24 @@ def find_shared(arg: str | None) -> Path:
     raise SystemExit("cannot find shared/ (pass --shared)")
 
 
-def make_bench(shared: Path, name: str, work: Path) -> Path:
-    """The benchmark log of a dataset (odometry seed 1, default profile), made once."""
-    src = shared / "datasets" / "carmen" / DATASETS[name]
-    stem = DATASETS[name].replace("-corrected.log.gz", "") + "-default-s1"
+def parse_odom(text: str) -> tuple[str, int]:
+    """``profile:seed`` (``default:1``, ``hard:7``) of a ``slam_bench.py make`` log."""
+    profile, sep, seed = text.partition(":")
+    if not sep or profile not in ("default", "hard") or not seed.isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected default:SEED or hard:SEED")
+    return profile, int(seed)
+
+
+def make_bench(shared: Path, name: str, odom: str, work: Path) -> Path:
+    """The benchmark log of a dataset with one odometry variant, made once (cached)."""
+    profile, seed = parse_odom(odom)
+    stem = f"{name}-{profile}-s{seed}"
     clf = work / f"{stem}.clf"
     if not clf.is_file():
+        src = shared / "datasets" / "carmen" / DATASETS[name]
         subprocess.run(
             [sys.executable, str(shared / "tools" / "slam_bench.py"), "make", str(src), str(work),
-             "--seed", "1"],
+             "--seed", str(seed), "--profile", profile, "--name", stem],
             check=True,
             stdout=subprocess.DEVNULL,
         )  # fmt: skip
@@ -226,10 +264,154 @@ def main_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def git_state() -> str:
+    """The commit the runs were made with (``+dirty`` when the tree has changes)."""
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                          text=True).stdout.strip()  # fmt: skip
+    if not head:  # an exported tree (git archive): its ROOT names the commit
+        return f"none ({ROOT.name})"
+    dirty = subprocess.run(["git", "status", "--porcelain", "robotd"], cwd=ROOT,
+                           capture_output=True, text=True).stdout.strip()  # fmt: skip
+    return head + ("+dirty" if dirty else "")
+
+
+def odom_loop_error(shared: Path, clf: Path) -> float:
+    """The odometry-only loop error of a benchmark log (how hard its odometry is), cached."""
+    cache = clf.with_suffix(".odom.json")
+    if not cache.is_file():
+        cache.write_text(json.dumps(evaluate(shared, clf, clf.with_suffix(".relations"))))
+    return float(json.loads(cache.read_text())["loop"]["trans_m"]["mean"])
+
+
+def log_run(
+    shared: Path, clf: Path, particles: int, seed: int, work: Path, reuse: bool
+) -> dict[str, Any]:
+    """One filter run on a benchmark log, scored; saved as run.json beside its outputs.
+
+    With ``reuse`` a saved run is read instead, so a long table can be made in several short
+    runs (one per log) on a shared machine; each run says which commit it was made with.
+    """
+    out = work / f"{clf.stem}-p{particles}-f{seed}"
+    saved = out / "run.json"
+    if reuse and saved.is_file():
+        run: dict[str, Any] = json.loads(saved.read_text())
+        run["reused"] = True
+        return run
+    before = loadavg()
+    summary = run_slam(clf, out, particles, seed)
+    scores = evaluate(shared, out / "trajectory.txt", clf.with_suffix(".relations"))
+    run = {
+        "summary": summary,
+        "scores": scores,
+        "ms": 1000.0 * summary["process_wall_s"] / summary["processed"],
+        "cpu_ms": 1000.0 * summary["process_cpu_s"] / summary["processed"],
+        "load": [before, loadavg()],
+        "commit": git_state(),
+    }
+    saved.write_text(json.dumps(run, indent=1) + "\n")
+    run["reused"] = False
+    return run
+
+
+def trans(run: dict[str, Any], kind: str) -> float:
+    return float(run["scores"][kind]["trans_m"]["mean"])
+
+
+def verdict(all_m: float, loop_m: float, ms: float, cpp: Cpp) -> str:
+    """Error target: all and loop error <= C++; time target: ms/scan <= C++."""
+    worse = [k for k, ours, ref in (("all", all_m, cpp.trans[2][0]), ("loop", loop_m,
+             cpp.trans[1][0])) if ours > ref]  # fmt: skip
+    err = "err ok" if not worse else "err WORSE " + "+".join(worse)
+    tim = "time ok" if ms <= cpp.ms else f"time x{ms / cpp.ms:.2f}"
+    return f"{err}, {tim}"
+
+
+def main_logs(args: argparse.Namespace) -> int:
+    shared = find_shared(args.shared)
+    args.work.mkdir(parents=True, exist_ok=True)
+    odoms = [f"{p}:{s}" for p, s in args.odom + args.where_cpp]
+    where_cpp = {f"{p}:{s}" for p, s in args.where_cpp}
+    print(f"# robotd slam bench, {args.particles} particles, params {' '.join(PARAMS)}")
+    print(f"# logs {' '.join(args.logs)}; odometry {' '.join(odoms)}; filter seeds "
+          f"{' '.join(map(str, args.seeds))}; commit {git_state()}")  # fmt: skip
+    print(f"# {os.cpu_count()} CPUs shared with other users; load average (1/5/15 min) per run")
+    rows = []
+    for name in args.logs:
+        for odom in odoms:
+            if odom in where_cpp and (name, odom) not in CPP:
+                continue
+            clf = make_bench(shared, name, odom, args.work)
+            runs = []
+            for seed in args.seeds:
+                run = log_run(shared, clf, args.particles, seed, args.work, args.reuse)
+                s = run["summary"]
+                print(
+                    f"{name} {odom} filter seed {seed}: trans local/loop/all"
+                    f" {trans(run, 'local'):.3f}/{trans(run, 'loop'):.3f}/{trans(run, 'all'):.3f}"
+                    f" m, {run['ms']:.0f} ms/scan (process wall), {run['cpu_ms']:.0f} (CPU),"
+                    f" {s['ms_per_processed_scan']:.0f} (filter), {s['child_peak_rss_mb']:.0f} MB,"
+                    f" load {run['load'][0]} -> {run['load'][1]}, commit {run['commit']}"
+                    + (" (saved run)" if run["reused"] else ""),
+                    flush=True,
+                )
+                runs.append(run)
+            rows.append((name, odom, odom_loop_error(shared, clf), runs))
+    print()
+    print("median over filter seeds; C++ gmapping: shared/datasets/README.md, 'The anchor'")
+    print("(median over its seeds 1-3). Rows without a C++ figure are judged against C++ on the")
+    print("same log with odometry default:1 (marked 'vs d:1'). Targets: all and loop error <= C++,")
+    print("process wall ms/scan <= C++.")
+    print(
+        f"{'log':<17} {'odom':<9} {'odo loop':>8} {'all m':>6} {'C++':>6} {'loop m':>6} {'C++':>6}"
+        f" {'rot°':>5} {'C++':>5} {'ms':>4} {'C++':>4} {'filt':>4} {'MB':>4} {'C++':>4}"
+        f"  verdict; per seed all m"
+    )
+    med = statistics.median
+    for name, odom, odo_loop, runs in rows:
+        all_m = med(trans(r, "all") for r in runs)
+        loop_m = med(trans(r, "loop") for r in runs)
+        rot = med(r["scores"]["all"]["rot_deg"]["mean"] for r in runs)
+        ms = med(r["ms"] for r in runs)
+        filt = med(r["summary"]["ms_per_processed_scan"] for r in runs)
+        rss = max(r["summary"]["child_peak_rss_mb"] for r in runs)
+        cpp = CPP.get((name, odom))
+        ref = cpp or CPP.get((name, "default:1"))
+        if cpp is not None:
+            c = f"{cpp.trans[2][0]:>6.3f} {loop_m:>6.3f} {cpp.trans[1][0]:>6.3f} {rot:>5.2f}"
+            c += f" {cpp.rot[2]:>5.2f} {ms:>4.0f} {cpp.ms:>4.0f} {filt:>4.0f} {rss:>4.0f}"
+            c += f" {cpp.rss:>4.0f}"
+        else:
+            c = f"{'-':>6} {loop_m:>6.3f} {'-':>6} {rot:>5.2f} {'-':>5} {ms:>4.0f} {'-':>4}"
+            c += f" {filt:>4.0f} {rss:>4.0f} {'-':>4}"
+        v = "no C++ figure" if ref is None else verdict(all_m, loop_m, ms, ref)
+        if cpp is None and ref is not None:
+            v = "vs d:1 " + v
+        seeds = ",".join(f"{trans(r, 'all'):.3f}" for r in runs)
+        print(f"{name:<17} {odom:<9} {odo_loop:>8.2f} {all_m:>6.3f} {c}  {v}; {seeds}")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--datasets", nargs="+", choices=sorted(DATASETS), default=list(DATASETS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
+    parser.add_argument("--logs", nargs="+", choices=sorted(DATASETS), default=DEFAULT_LOGS)
+    parser.add_argument(
+        "--odom",
+        nargs="+",
+        type=parse_odom,
+        default=[("default", 1)],
+        metavar="PROFILE:SEED",
+        help="odometry variants (slam_bench.py make --profile P --seed S), e.g. default:1 hard:7",
+    )
+    parser.add_argument(
+        "--where-cpp",
+        nargs="+",
+        type=parse_odom,
+        default=[],
+        metavar="PROFILE:SEED",
+        help="odometry variants run only on the logs with C++ figures for them (hard:7)",
+    )
+    parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2], help="filter seeds")
+    parser.add_argument("--reuse", action="store_true", help="read saved runs of --work")
     parser.add_argument("--particles", type=int, default=None, help="default 30")
     parser.add_argument("--shared", default=None, help="path of shared/ (auto-detected)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/robotd-slam-bench"))
@@ -244,74 +426,7 @@ def main() -> int:
         return main_sim(args)
     if args.particles is None:
         args.particles = 30
-    shared = find_shared(args.shared)
-    args.work.mkdir(parents=True, exist_ok=True)
-    print(f"# robotd slam bench, {args.particles} particles, params {' '.join(PARAMS)}")
-    print(f"# {os.cpu_count()} CPUs shared with other users; load average shown per run")
-    rows = []
-    for name in args.datasets:
-        clf = make_bench(shared, name, args.work)
-        relations = clf.with_suffix(".relations")
-        runs = []
-        for seed in args.seeds:
-            before = loadavg()
-            out = args.work / f"{name}-p{args.particles}-s{seed}"
-            summary = run_slam(clf, out, args.particles, seed)
-            scores = evaluate(shared, out / "trajectory.txt", relations)
-            after = loadavg()
-            ms_proc = 1000.0 * summary["process_wall_s"] / summary["processed"]
-            cpu_proc = 1000.0 * summary["process_cpu_s"] / summary["processed"]
-            runs.append((summary, scores, ms_proc, cpu_proc))
-            t = [scores[k]["trans_m"]["mean"] for k in ("local", "loop", "all")]
-            print(
-                f"{name} seed {seed}: trans local/loop/all {t[0]:.3f}/{t[1]:.3f}/{t[2]:.3f} m,"
-                f" {ms_proc:.0f} ms/scan (process wall), {cpu_proc:.0f} ms/scan (process CPU),"
-                f" {summary['ms_per_processed_scan']:.0f} ms/scan (filter),"
-                f" {summary['child_peak_rss_mb']:.0f} MB, load {before} -> {after}",
-                flush=True,
-            )
-        rows.append((name, runs))
-    print()
-    print("median over seeds of each figure; C++ gmapping from shared/datasets/README.md")
-    header = (
-        f"{'bench':<6} {'who':<8} {'trans local':>12} {'trans loop':>12} {'trans all':>12}"
-        f" {'rot l/lp/all deg':>17} {'ms/scan':>8} {'cpu ms':>7} {'filter':>7} {'RSS MB':>7}"
-    )
-    print(header)
-    for name, runs in rows:
-        med = statistics.median
-        trans = [
-            fmt_pair(
-                med(r[1][k]["trans_m"]["mean"] for r in runs),
-                med(r[1][k]["trans_m"]["std"] for r in runs),
-            )
-            for k in ("local", "loop", "all")
-        ]
-        rot = "/".join(f"{med(r[1][k]['rot_deg']['mean'] for r in runs):.2f}"
-                       for k in ("local", "loop", "all"))  # fmt: skip
-        ms = med(r[2] for r in runs)
-        cpu = med(r[3] for r in runs)
-        filt = med(r[0]["ms_per_processed_scan"] for r in runs)
-        rss = max(r[0]["child_peak_rss_mb"] for r in runs)
-        print(
-            f"{name:<6} {'robotd':<8} {trans[0]:>12} {trans[1]:>12} {trans[2]:>12} {rot:>17}"
-            f" {ms:>8.0f} {cpu:>7.0f} {filt:>7.0f} {rss:>7.0f}"
-        )
-        c = CPP[name]
-        ct = [fmt_pair(*p) for p in c["trans"]]
-        crot = "/".join(f"{v:.2f}" for v in c["rot"])
-        print(
-            f"{'':<6} {'C++':<8} {ct[0]:>12} {ct[1]:>12} {ct[2]:>12} {crot:>17}"
-            f" {c['ms']:>8.0f} {'':>7} {'':>7} {c['rss']:>7.0f}"
-        )
-        all_ratio = med(r[1]["all"]["trans_m"]["mean"] for r in runs) / c["trans"][2][0]
-        per_seed = ", ".join(f"{r[1]['all']['trans_m']['mean']:.3f}" for r in runs)
-        print(
-            f"{'':<6} {'ratio':<8} all-relations trans error {all_ratio:.2f}x C++ (target <= 1),"
-            f" time {ms / c['ms']:.2f}x (target <= 1.5), per seed all:"
-            f" {per_seed}"
-        )
-    return 0
+    return main_logs(args)
 
 
 if __name__ == "__main__":
