@@ -94,7 +94,8 @@ def feeder(m: GridMap, ready: Path, go: Path, records: list[dict[str, Any]]) -> 
         name = "feed"
 
         async def run(self, ctx: PluginContext) -> None:
-            from robotd.merge.verify import params_from, warm_up
+            from robotd.merge.params import params_from
+            from robotd.merge.verify import warm_up
 
             await ctx.in_process(warm_up, params_from(self.robot.merge))  # pool up, numba in
             await asyncio.to_thread(ready.touch)
@@ -357,8 +358,9 @@ def show(s: dict[str, Any]) -> str:
 def merge_costs(sizes: list[int], repeats: int) -> None:
     """The merge alone, in this process (no fleet around it): search and verification of
     n maps, medians over ``repeats``, with the pairs searched and verified."""
+    from robotd.merge.params import MergeParams
     from robotd.merge.synthetic import fleet_maps
-    from robotd.merge.verify import MergeParams, merge, verify_merge, warm_up
+    from robotd.merge.verify import merge, verify_merge, warm_up
 
     params = MergeParams()
     warm_up(params)

@@ -34,18 +34,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robotd.config import MergeConfig
+from robotd.frames import wrap_angle
 from robotd.merge.cases import ROOM_OBJECTS, Case, load_cases, room_cases
 from robotd.merge.grid import FREE, OCC, GridMap
+from robotd.merge.merger import Merger
+from robotd.merge.params import MergeParams, params_from
+from robotd.merge.raster import on_canvas
 from robotd.merge.similarity import Candidate, Prepared
-from robotd.merge.verify import (
-    MergeParams,
-    Merger,
-    merge,
-    on_canvas,
-    params_from,
-    warm_up,
-    wrap,
-)
+from robotd.merge.verify import merge, warm_up
 from robotd.messages import OccupancyGrid, SceneCenter
 from robotd.record.reader import read_messages
 from robotd.sim.world import read_truth
@@ -122,7 +118,7 @@ def sim_cases(run: Path, every: int) -> list[Case]:
 def judge(truth: dict[str, Any], accepted: bool, rotations: dict[str, float]) -> tuple[str, float]:
     rot = truth["rotations_deg"]
     assert isinstance(rot, dict)
-    err = max(abs(math.degrees(wrap(math.radians(rotations[k] - v)))) for k, v in rot.items())
+    err = max(abs(math.degrees(wrap_angle(math.radians(rotations[k] - v)))) for k, v in rot.items())
     label = truth["label"]
     if not accepted:
         return {"positive": "MISS", "negative": "CR"}.get(str(label), "REJ"), err

@@ -238,7 +238,7 @@ def merge_raster_cells(limits: LimitsConfig, roi_size: float, translation: float
     A windowed map reaches at most √2·(reach + a cell) from its centre; the merge's rasters
     cover the farthest of all maps (or the ROI's circumcircle and a margin, if farther),
     moved by the translation search, plus two cells, at each map's own resolution, the
-    finest being ``min_resolution_m`` (robotd/merge/verify.py ``Merger.radius``).
+    finest being ``min_resolution_m`` (robotd/merge/merger.py ``Merger.radius``).
     """
     sqrt2, res = math.sqrt(2.0), limits.max_resolution_m
     extent = max(sqrt2 * (limits.merge_reach_m + res), 0.5 * sqrt2 * roi_size + 3.0 * res)

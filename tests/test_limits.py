@@ -25,8 +25,9 @@ from robotd.limits import (
     merge_raster_cells,
 )
 from robotd.merge.grid import FREE, OCC, GridMap
+from robotd.merge.merger import Merger
+from robotd.merge.params import params_from
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.verify import Merger, params_from
 from robotd.merge.worker import MergePlugin, intake, merge_window
 from robotd.messages import (
     CENTER,

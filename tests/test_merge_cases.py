@@ -19,8 +19,9 @@ from robotd.merge.cases import (
 )
 from robotd.merge.evidence import rotation_images, rotation_images_py
 from robotd.merge.grid import FREE, OCC
+from robotd.merge.params import MergeParams
 from robotd.merge.synthetic import hall, observe, observe_py, robot_map, room, symmetric_room
-from robotd.merge.verify import MergeParams, merge
+from robotd.merge.verify import merge
 
 
 @pytest.mark.parametrize("world", ["room", "square"])

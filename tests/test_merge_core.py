@@ -19,19 +19,12 @@ from robotd.merge.evidence import (
     tolerance_marks_py,
 )
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
+from robotd.merge.merger import Hypothesis, Merger, Pair
+from robotd.merge.params import MergeParams, params_from
+from robotd.merge.raster import on_canvas, superpose, superpose_codes
 from robotd.merge.similarity import Prepared, agreement_counts_py, counts, omega, scan
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.verify import (
-    Hypothesis,
-    MergeParams,
-    Merger,
-    Pair,
-    merge,
-    on_canvas,
-    params_from,
-    superpose,
-    superpose_codes,
-)
+from robotd.merge.verify import merge
 
 
 def random_map(seed: int, shape: tuple[int, int] = (60, 70)) -> GridMap:

@@ -8,15 +8,10 @@ import math
 import pytest
 
 from robotd.merge.grid import GridMap
+from robotd.merge.merger import EXHAUSTIVE_VARIANTS, Merger, verified_pairs
+from robotd.merge.params import MergeParams
 from robotd.merge.synthetic import fleet_maps
-from robotd.merge.verify import (
-    EXHAUSTIVE_VARIANTS,
-    MergeParams,
-    Merger,
-    merge,
-    verified_pairs,
-    verify_merge,
-)
+from robotd.merge.verify import merge, verify_merge
 
 
 def error_deg(rotations: dict[str, float], frames: list[float]) -> float:

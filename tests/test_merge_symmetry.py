@@ -9,8 +9,9 @@ import pytest
 
 from robotd.merge.cases import Case, room_cases
 from robotd.merge.evidence import Evidence, symmetry_order
+from robotd.merge.params import MergeParams
 from robotd.merge.similarity import Prepared
-from robotd.merge.verify import MergeParams, merge
+from robotd.merge.verify import merge
 
 
 def case(kind: str, objects: str, robots: int, seed: int, arc_deg: int) -> Case:

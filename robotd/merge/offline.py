@@ -32,7 +32,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from robotd.config import MergeConfig
     from robotd.merge.mapfile import MapFileError, read_map
-    from robotd.merge.verify import merge, params_from, warm_up
+    from robotd.merge.params import params_from
+    from robotd.merge.verify import merge, warm_up
 
     if len(args.maps) < 2:
         print("robotd merge: need at least two maps", file=sys.stderr)

@@ -9,7 +9,7 @@ import numpy as np
 from PIL import Image
 
 from robotd.merge.grid import FREE, OCC, GridMap
-from robotd.merge.verify import on_canvas
+from robotd.merge.raster import on_canvas
 
 
 def merged_png(maps: list[GridMap], rotations: list[float], path: Path, scale: int = 1) -> None:

@@ -40,7 +40,8 @@ from robotd.frames import Pose2D, wrap_angle
 from robotd.limits import OutOfBounds, check_center, check_map, map_box
 from robotd.log import Throttle
 from robotd.merge.grid import GridMap
-from robotd.merge.verify import MergeOutcome, MergeParams, merge, params_from, verify_merge
+from robotd.merge.params import MergeParams, params_from
+from robotd.merge.verify import MergeOutcome, merge, verify_merge
 from robotd.messages import (
     CENTER,
     MAP,

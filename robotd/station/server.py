@@ -108,7 +108,7 @@ def fleet_grid(
     about its centre into the common frame (§3.3), occupied where any map says so, free
     where one does and none says occupied. CPU work: run it off the event loop."""
     from robotd.merge.grid import FREE, OCC, GridMap
-    from robotd.merge.verify import on_canvas
+    from robotd.merge.raster import on_canvas
 
     maps = [GridMap.from_occupancy(g, c, name) for name, g, c, _ in entries]
     res = min(m.resolution for m in maps)
