@@ -251,15 +251,22 @@ def test_superposition_kernel_matches_canvas_reference() -> None:
     ty=st.floats(-0.1, 0.1),
     fx=st.floats(-0.1, 0.1),
     fy=st.floats(-0.1, 0.1),
+    band=st.sampled_from([None, (0.8, 1.4), (1.7, 2.6)]),
 )
 def test_rival_margin_kernel_matches_reference(
-    theta: float, phi: float, tx: float, ty: float, fx: float, fy: float
+    theta: float,
+    phi: float,
+    tx: float,
+    ty: float,
+    fx: float,
+    fy: float,
+    band: tuple[float, float] | None,
 ) -> None:
     a, b = maps(True, 2)
-    ev = [evidence(m) for m in (a, b)]
+    ev = [Evidence(m, Prepared.of(m, 5.7).occ, 2, 3, band) for m in (a, b)]
     rival = theta + math.radians(phi)
     got = rival_margin(ev[0], ev[1], theta, (tx, ty), rival, (fx, fy))
-    ref = rival_margin_py(a, b, theta, (tx, ty), rival, (fx, fy), 2, 3)
+    ref = rival_margin_py(a, b, theta, (tx, ty), rival, (fx, fy), 2, 3, band)
     # float32 cell offsets in the kernel: a point on a cell border may fall either way
     assert abs(got[0] - ref[0]) <= 3
     assert abs(got[1] - ref[1]) <= 3

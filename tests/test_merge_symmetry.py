@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from robotd.merge.cases import Case, room_cases
-from robotd.merge.evidence import Evidence, symmetry_order
+from robotd.merge.evidence import ROBOT_BODY_M, Evidence, outside_band, symmetry_order, widen_band
 from robotd.merge.params import MergeParams
 from robotd.merge.similarity import Prepared
+from robotd.merge.synthetic import fleet_in_view, regular_polygon, symmetric_room
 from robotd.merge.verify import merge
 
 
@@ -59,3 +61,52 @@ def test_n_fold_room_merges_with_objects_and_never_without(kind: str, robots: in
     out = merge(bare.maps, MergeParams())
     assert not out.accepted
     assert "ambiguity" in out.reason
+
+
+HEXAGON = regular_polygon(6, 4.0)
+"""The walls of a hexagonal room (with three pillars: 120° symmetric, as the sim's
+hexagon_120 scene)."""
+
+
+def fleet_error_deg(rotations: dict[str, float], frames: list[float]) -> float:
+    return max(
+        abs((math.degrees(rotations[f"r{k}"]) - (frames[k] - frames[0]) + 180.0) % 360.0 - 180.0)
+        for k in range(1, len(frames))
+    )
+
+
+@pytest.mark.parametrize(("order", "robots"), [(3, 3), (4, 4), (2, 2)])
+def test_robots_seen_on_the_circle_break_no_symmetry(order: int, robots: int) -> None:
+    # each robot's map shows the others on the circle and its own place free: the rotation
+    # laying one robot's place on another's explains them best (sim: hexagon_120-3r had
+    # 12 of 12 accepts wrong); in the robot band they are no evidence
+    walls = HEXAGON if order == 3 else None
+    world = symmetric_room(order, walls=walls, pillar=(2.25, 1.3))
+    frames = [float(f) for f in np.random.default_rng(order).uniform(-180.0, 180.0, robots)]
+    maps = fleet_in_view(world, frames)
+    blind = merge(maps, MergeParams())
+    assert blind.accepted  # the fault
+    assert fleet_error_deg(blind.rotations, frames) > 2.0
+    out = merge(maps, MergeParams(), widen_band(None, 1.5))
+    assert not out.accepted
+    assert "ambiguity" in out.reason
+
+
+@pytest.mark.parametrize("robots", [2, 3])
+def test_a_static_object_off_the_band_still_breaks_the_symmetry(robots: int) -> None:
+    world = symmetric_room(3, [(0.5, -0.45, 0.4, 0.3)], walls=HEXAGON, pillar=(2.25, 1.3))
+    frames = [float(f) for f in np.random.default_rng(robots).uniform(-180.0, 180.0, robots)]
+    out = merge(fleet_in_view(world, frames), MergeParams(), widen_band(None, 1.5))
+    assert out.accepted, out.reason
+    assert fleet_error_deg(out.rotations, frames) <= 0.5
+
+
+def test_robot_band_holds_every_robot_and_its_body() -> None:
+    band = None
+    for d in (1.5, 1.4, 1.9):
+        band = widen_band(band, d)
+    assert band == pytest.approx((1.4 - ROBOT_BODY_M, 1.9 + ROBOT_BODY_M))
+    assert widen_band(None, 0.1) == pytest.approx((0.0, 0.1 + ROBOT_BODY_M))
+    pts = np.array([[1.0, 0.0], [0.0, 1.6], [-2.0, -1.8], [2.0, 0.0]])
+    assert outside_band(pts, band).tolist() == [True, False, True, False]
+    assert outside_band(pts, None).all()

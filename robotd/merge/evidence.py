@@ -15,6 +15,14 @@ A map's breaking cells for φ then vote between a hypothesis and its rival θ + 
 looked up in the other map under both, occupied nearby supports, free all around
 contradicts. The margin (support - contradiction) under θ minus that under the rival is
 counted in cells, each hypothesis at its own best shift.
+
+The robots themselves are in the maps: each robot's lidar sees the others on the circle,
+and in a symmetric room they are the one thing that is not symmetric. They are not evidence:
+a robot's map shows its peers where they were and its own place free, the same view from
+every robot, so the rotation that lays one robot's place on another's explains the robots
+best, whatever the truth. Occupied cells in the *robot band* (the distances from the
+centre at which any robot has been, widened by a body: :func:`widen_band`) break no
+symmetry; static objects elsewhere still do.
 """
 
 from __future__ import annotations
@@ -36,6 +44,26 @@ UInt8Array = npt.NDArray[np.uint8]
 
 NEAR, CLEAR = 1, 2
 """Bits of :attr:`Evidence.marks`: occupied within the tolerance; free all around."""
+
+Band = tuple[float, float]
+"""Distances from the centre (metres, least and greatest) at which robots have been seen."""
+ROBOT_BODY_M = 0.3
+"""How far from a robot's centre another robot's lidar sees it in a map: the Kobuki's
+body (0.18 m) and SLAM's pose error of the robot that saw it."""
+
+
+def widen_band(band: Band | None, distance: float, body: float = ROBOT_BODY_M) -> Band:
+    """The robot band that also holds a robot ``distance`` from the centre."""
+    lo, hi = max(distance - body, 0.0), distance + body
+    return (lo, hi) if band is None else (min(band[0], lo), max(band[1], hi))
+
+
+def outside_band(pts: Points, band: Band | None) -> BoolArray:
+    """Which centre-relative points lie outside the robot band (all without one)."""
+    if band is None:
+        return np.ones(len(pts), np.bool_)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    return np.asarray((r < band[0]) | (r > band[1]), np.bool_)
 
 
 def window_count(mask: BoolArray, r: int) -> npt.NDArray[np.int64]:
@@ -248,12 +276,16 @@ class Evidence:
     about the centre, for the symmetry test and the breaking cells (both memoised).
 
     ``r_vote`` is the tolerance (cells) of a vote; ``r_mirror`` that of the symmetry test,
-    larger because a centre error e moves a wall's image under φ by 2 e sin(φ/2).
+    larger because a centre error e moves a wall's image under φ by 2 e sin(φ/2); no cell
+    in the robot ``band`` breaks a symmetry.
     """
 
-    def __init__(self, m: GridMap, occ: Points, r_vote: int, r_mirror: int) -> None:
+    def __init__(
+        self, m: GridMap, occ: Points, r_vote: int, r_mirror: int, band: Band | None = None
+    ) -> None:
         self.map = m
         self.occ = np.ascontiguousarray(occ, np.float64)
+        self.static = outside_band(self.occ, band)
         self.marks = tolerance_marks(m.codes, r_vote)
         self.cx, self.cy = m.center_cells()
         self.inv_res = 1.0 / m.resolution
@@ -276,11 +308,11 @@ class Evidence:
     def breaking(self, angle: float) -> FloatArray:
         """Occupied cells whose image under +angle or -angle is clear: those that break a
         symmetry by angle, and for either sign of it, so that the margin of θ over θ + φ
-        is minus that of θ + φ over θ."""
+        is minus that of θ + φ over θ; outside the robot band."""
         key = min(angle_key(angle), angle_key(-angle))
         got = self._breaking.get(key)
         if got is None:
-            mask = ((self.images(angle) | self.images(-angle)) & CLEAR) != 0
+            mask = (((self.images(angle) | self.images(-angle)) & CLEAR) != 0) & self.static
             got = np.ascontiguousarray(self.occ[mask])
             self._breaking[key] = got
         return got
@@ -353,9 +385,11 @@ def rival_margin_py(
     t_rival: tuple[float, float],
     r_vote: int,
     r_mirror: int,
+    band: Band | None = None,
 ) -> tuple[int, int]:
     """Plain-Python reference of :func:`rival_margin`, written from the definitions: the
-    breaking cells by window counts, both hypotheses applied explicitly to each of them."""
+    breaking cells by window counts, none in the robot band, both hypotheses applied
+    explicitly to each of them."""
 
     def cell(m: GridMap, x: float, y: float) -> tuple[int, int]:
         cx, cy = m.center_cells()
@@ -386,6 +420,8 @@ def rival_margin_py(
             images = [(math.cos(f) * x0 - math.sin(f) * y0, math.sin(f) * x0 + math.cos(f) * y0)
                       for f in (phi, -phi)]  # fmt: skip
             if not any(clear_at(src, x, y) for x, y in images):
+                continue
+            if band is not None and band[0] <= math.hypot(x0, y0) <= band[1]:
                 continue
             votes = []
             for th, sh in ((theta, t), (theta_rival, t_rival)):

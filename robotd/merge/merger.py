@@ -30,7 +30,7 @@ import numpy.typing as npt
 
 from robotd.frames import wrap_angle
 from robotd.merge import hough
-from robotd.merge.evidence import Evidence, rival_margin, symmetry_order
+from robotd.merge.evidence import Band, Evidence, rival_margin, symmetry_order
 from robotd.merge.grid import GridMap
 from robotd.merge.params import MergeParams
 from robotd.merge.raster import superpose
@@ -105,7 +105,8 @@ class Hypothesis:
 class Merger:
     """Prepared maps plus the memoised pairwise work of one merge cycle."""
 
-    def __init__(self, maps: list[GridMap], params: MergeParams) -> None:
+    def __init__(self, maps: list[GridMap], params: MergeParams, band: Band | None = None) -> None:
+        """``band``: where robots have been (:mod:`robotd.merge.evidence`), if known."""
         if len(maps) < 2:
             raise ValueError("merging needs at least two maps")
         maps = [m.cropped() for m in maps]
@@ -123,7 +124,7 @@ class Merger:
         self.prep = [Prepared.of(m, params.roi_size, self.radius) for m in maps]
         self.evidence = (
             [
-                Evidence(m, pr.occ, params.vote_cells, params.mirror_cells)
+                Evidence(m, pr.occ, params.vote_cells, params.mirror_cells, band)
                 for m, pr in zip(maps, self.prep, strict=True)
             ]
             if params.symmetry_vote

@@ -310,3 +310,31 @@ def fleet_maps(n: int, seed: int, arc_deg: float = 30.0) -> tuple[list[GridMap],
     w = room(True)
     maps = [robot_map(w, 360.0 * k / n, arc_deg, 2.0, frames[k], f"r{k:02d}") for k in range(n)]
     return maps, frames
+
+
+def fleet_in_view(
+    world: BoolGrid,
+    frames: Sequence[float],
+    radius: float = 1.5,
+    arc_deg: float = 10.0,
+    first_deg: float = 90.0,
+    body: float = 0.12,
+) -> list[GridMap]:
+    """Maps of robots spread evenly on one circle, each seeing the *others* as it drives
+    ±arc_deg about its start (as a real lidar does: their bodies, here ``body`` square at
+    a few places along their arcs) and its own place free; map k in frame ``frames[k]``
+    (degrees, into the world), centres exact. In a symmetric room the robots are then the
+    only asymmetric cells, and every map shows them the same way round."""
+    n = len(frames)
+    maps = []
+    for k in range(n):
+        seen_world = world.copy()
+        for j in range(n):
+            if j != k:
+                for p in arc_positions(first_deg + 360.0 * j / n, arc_deg, radius, 3):
+                    draw_box(seen_world, p, (body, body))
+        seen = observe(seen_world, arc_positions(first_deg + 360.0 * k / n, arc_deg, radius, 5))
+        half = seen.shape[0] / 2 * RES
+        m = GridMap(in_frame(seen, frames[k]), RES, (-half, -half), (0.0, 0.0), 0.0, f"r{k}")
+        maps.append(m.cropped())
+    return maps

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robotd.frames import wrap_angle
+from robotd.merge.evidence import Band
 from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.merger import Hypothesis, Merger
 from robotd.merge.params import MergeParams
@@ -34,24 +35,30 @@ class MergeOutcome:
     compute_ms: float
 
 
-def merge(maps: list[GridMap], params: MergeParams) -> MergeOutcome:
-    """Merge maps about their centres; rotations keyed by map name (map 0 excluded)."""
+def merge(maps: list[GridMap], params: MergeParams, band: Band | None = None) -> MergeOutcome:
+    """Merge maps about their centres; rotations keyed by map name (map 0 excluded).
+    ``band``: the distances from the centre where robots have been, whose cells are no
+    symmetry-breaking evidence (:mod:`robotd.merge.evidence`)."""
     t0 = time.perf_counter()
-    merger = Merger(maps, params)
+    merger = Merger(maps, params, band)
     best, _ = merger.run()
     return outcome(merger, best, maps, t0)
 
 
 def verify_merge(
-    maps: list[GridMap], rotations: dict[str, float], params: MergeParams
+    maps: list[GridMap],
+    rotations: dict[str, float],
+    params: MergeParams,
+    band: Band | None = None,
 ) -> MergeOutcome:
     """Verification only of a merge found elsewhere (a peer's, §3.3.1 eq. 3.12): the
     rotations (map frame, into map 0's frame, keyed by map name) scored on our own maps by
     the checks of :meth:`Merger.check`, with no alignment search and no polish; a
     symmetric variant better supported than it (:meth:`Merger.resolve_flips`) refuses it.
-    Every map but map 0 must have a rotation (KeyError otherwise)."""
+    Every map but map 0 must have a rotation (KeyError otherwise); ``band`` as for
+    :func:`merge`."""
     t0 = time.perf_counter()
-    merger = Merger(maps, params)
+    merger = Merger(maps, params, band)
     yaw0 = maps[0].yaw
     thetas = (0.0, *(wrap_angle(rotations[m.name] - yaw0 + m.yaw) for m in maps[1:]))
     h = Hypothesis(thetas, "shared")

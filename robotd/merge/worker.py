@@ -39,6 +39,7 @@ from robotd.config import LimitsConfig, MergeConfig, RobotConfig
 from robotd.frames import Pose2D, wrap_angle
 from robotd.limits import OutOfBounds, check_center, check_map, map_box
 from robotd.log import Throttle
+from robotd.merge.evidence import Band, widen_band
 from robotd.merge.grid import GridMap
 from robotd.merge.params import MergeParams, params_from
 from robotd.merge.verify import MergeOutcome, merge, verify_merge
@@ -48,6 +49,7 @@ from robotd.messages import (
     MERGE,
     MERGE_REJECTED,
     PEER_STATE,
+    POSE,
     MergeResult,
     OccupancyGrid,
     PeerState,
@@ -107,20 +109,26 @@ def intake(
     return merge_window(grid, center, limits.merge_reach_m)
 
 
-def compute_merge(own: MapInput, peers: list[MapInput], params: MergeParams) -> MergeOutcome:
+def compute_merge(
+    own: MapInput, peers: list[MapInput], params: MergeParams, band: Band | None = None
+) -> MergeOutcome:
     """One merge cycle (runs in the process pool): our map first, so rotations bring each
-    peer into our frame."""
+    peer into our frame; ``band``: where the robots have been (robotd/merge/evidence.py)."""
     maps = [GridMap.from_occupancy(grid, center, name) for name, grid, center in [own, *peers]]
-    return merge(maps, params)
+    return merge(maps, params, band)
 
 
 def verify_shared(
-    own: MapInput, peers: list[MapInput], rotations: dict[str, float], params: MergeParams
+    own: MapInput,
+    peers: list[MapInput],
+    rotations: dict[str, float],
+    params: MergeParams,
+    band: Band | None = None,
 ) -> MergeOutcome:
     """Verification of a shared merge (runs in the process pool): ``rotations`` bring the
     peers of ``peers`` into our frame."""
     maps = [GridMap.from_occupancy(grid, center, name) for name, grid, center in [own, *peers]]
-    return verify_merge(maps, rotations, params)
+    return verify_merge(maps, rotations, params, band)
 
 
 def in_our_frame(me: str, peer: str, theirs: dict[str, float]) -> dict[str, float] | None:
@@ -303,6 +311,9 @@ class MergePlugin(Plugin):
         """The last results published, with the input revision each was computed from."""
         self._saved: dict[str, float] | None = None
         """The merge in use as last saved (or restored)."""
+        self.band: Band | None = None
+        """Distances from the centre at which we or a peer have been: the other robots are
+        in every map there, and no symmetry evidence (robotd/merge/evidence.py)."""
 
     def _changed(self) -> None:
         self._revision += 1
@@ -314,6 +325,18 @@ class MergePlugin(Plugin):
                 if grid is not self._own:
                     self._own = grid
                     self._changed()
+
+    async def _watch_pose(self, ctx: PluginContext) -> None:
+        with ctx.bus.subscribe(POSE, mode="latest") as sub:
+            async for p in sub:
+                if self._center is not None:
+                    d = math.hypot(p.pose.x - self._center[0], p.pose.y - self._center[1])
+                    self._widen(d)
+
+    def _widen(self, distance: float) -> None:
+        """Take a robot's distance from the centre into the robot band (a finite one)."""
+        if math.isfinite(distance):
+            self.band = widen_band(self.band, distance)
 
     async def _watch_center(self, ctx: PluginContext) -> None:
         with ctx.bus.subscribe(CENTER, mode="latest", replay_latest=True) as sub:
@@ -327,6 +350,8 @@ class MergePlugin(Plugin):
         with ctx.bus.subscribe(PEER_STATE, mode="queue", maxsize=256, replay_latest=True) as sub:
             async for st in sub:
                 self._take_shared(st)
+                if st.pose is not None:  # the peer's centre frame
+                    self._widen(math.hypot(st.pose.x, st.pose.y))
                 old = self._peers.get(st.name)
                 if st.map is None or st.center is None:
                     continue
@@ -496,7 +521,9 @@ class MergePlugin(Plugin):
         maps = [p for p in peers if p[0] in pick.rotations]
         self.verified += 1
         try:
-            out = await ctx.in_process(verify_shared, own, maps, pick.rotations, self.params)
+            out = await ctx.in_process(
+                verify_shared, own, maps, pick.rotations, self.params, self.band
+            )
         except ValueError as exc:
             out = MergeOutcome(False, {}, {}, "unusable map", str(exc), 0.0)
         out = dataclasses.replace(out, order=f"shared:{pick.peer}")
@@ -511,7 +538,7 @@ class MergePlugin(Plugin):
         self, ctx: PluginContext, own: MapInput, peers: list[MapInput]
     ) -> MergeResult:
         try:
-            out = await ctx.in_process(compute_merge, own, peers, self.params)
+            out = await ctx.in_process(compute_merge, own, peers, self.params, self.band)
         except ValueError as exc:  # an unusable map: a rejection, the merge in use stays
             if (held := self._warnings.allow("unusable")) is not None:
                 ctx.log.warning("merge impossible", error=str(exc), suppressed=held)
@@ -553,5 +580,6 @@ class MergePlugin(Plugin):
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._watch_map(ctx), name="merge-map")
             tg.create_task(self._watch_center(ctx), name="merge-center")
+            tg.create_task(self._watch_pose(ctx), name="merge-pose")
             tg.create_task(self._watch_peers(ctx), name="merge-peers")
             tg.create_task(self._compute(ctx), name="merge-compute")
