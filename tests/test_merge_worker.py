@@ -13,6 +13,7 @@ import structlog
 from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
+from robotd.merge.evidence import ROBOT_BODY_M
 from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.synthetic import robot_map, room
 from robotd.merge.worker import MergePlugin, MergeTracker, change_of, turns
@@ -22,9 +23,11 @@ from robotd.messages import (
     MERGE,
     MERGE_REJECTED,
     PEER_STATE,
+    POSE,
     MergeResult,
     OccupancyGrid,
     PeerState,
+    PoseStamped,
     SceneCenter,
 )
 from robotd.plugins import PluginContext
@@ -202,3 +205,32 @@ async def test_worker_skips_an_unusable_peer_map(
     finally:
         await cancel_and_wait(task)
         results.close()
+
+
+async def test_worker_bands_the_robots_from_our_pose_and_the_peers(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    # the robots are in the maps where they drove: their distances from the centre
+    robot = robot_config()
+    ctx = make_ctx(robot, "merge")
+    plugin = MergePlugin(robot)
+    task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
+
+    async def turns() -> None:
+        for _ in range(10):
+            await asyncio.sleep(0)
+
+    try:
+        await turns()
+        ctx.bus.publish(CENTER, SceneCenter(0.0, 1.0, 2.0))
+        await turns()
+        assert plugin.band is None
+        ctx.bus.publish(POSE, PoseStamped(0.0, Pose2D(2.5, 2.0, 0.3)))  # 1.5 m from it
+        await turns()
+        assert plugin.band == pytest.approx((1.5 - ROBOT_BODY_M, 1.5 + ROBOT_BODY_M))
+        peer_pose = Pose2D(0.0, -1.9, 0.0)  # in the peer's centre frame
+        ctx.bus.publish(PEER_STATE, PeerState("nevers", 0.0, 1, (0.0, 0.0), peer_pose, None, None))
+        await turns()
+        assert plugin.band == pytest.approx((1.5 - ROBOT_BODY_M, 1.9 + ROBOT_BODY_M))
+    finally:
+        await cancel_and_wait(task)
