@@ -19,19 +19,12 @@ from robotd.merge.evidence import (
     tolerance_marks_py,
 )
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
+from robotd.merge.merger import Hypothesis, Merger, Pair
+from robotd.merge.params import MergeParams, params_from
+from robotd.merge.raster import on_canvas, superpose, superpose_codes
 from robotd.merge.similarity import Prepared, agreement_counts_py, counts, omega, scan
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.verify import (
-    Hypothesis,
-    MergeParams,
-    Merger,
-    Pair,
-    merge,
-    on_canvas,
-    params_from,
-    superpose,
-    superpose_codes,
-)
+from robotd.merge.verify import merge
 
 
 def random_map(seed: int, shape: tuple[int, int] = (60, 70)) -> GridMap:
@@ -258,15 +251,22 @@ def test_superposition_kernel_matches_canvas_reference() -> None:
     ty=st.floats(-0.1, 0.1),
     fx=st.floats(-0.1, 0.1),
     fy=st.floats(-0.1, 0.1),
+    band=st.sampled_from([None, (0.8, 1.4), (1.7, 2.6)]),
 )
 def test_rival_margin_kernel_matches_reference(
-    theta: float, phi: float, tx: float, ty: float, fx: float, fy: float
+    theta: float,
+    phi: float,
+    tx: float,
+    ty: float,
+    fx: float,
+    fy: float,
+    band: tuple[float, float] | None,
 ) -> None:
     a, b = maps(True, 2)
-    ev = [evidence(m) for m in (a, b)]
+    ev = [Evidence(m, Prepared.of(m, 5.7).occ, 2, 3, band) for m in (a, b)]
     rival = theta + math.radians(phi)
     got = rival_margin(ev[0], ev[1], theta, (tx, ty), rival, (fx, fy))
-    ref = rival_margin_py(a, b, theta, (tx, ty), rival, (fx, fy), 2, 3)
+    ref = rival_margin_py(a, b, theta, (tx, ty), rival, (fx, fy), 2, 3, band)
     # float32 cell offsets in the kernel: a point on a cell border may fall either way
     assert abs(got[0] - ref[0]) <= 3
     assert abs(got[1] - ref[1]) <= 3
