@@ -28,6 +28,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from robotd.backoff import backoff_s
 from robotd.bus import Bus
 from robotd.config import ConfigError, RobotConfig
 from robotd.log import Throttle
@@ -222,7 +223,7 @@ class Daemon:
                 return
             if time.monotonic() - started >= self.timings.healthy_after_s:
                 attempt = 0
-            delay = min(self.timings.backoff_max_s, self.timings.backoff_initial_s * 2**attempt)
+            delay = backoff_s(attempt, self.timings.backoff_initial_s, self.timings.backoff_max_s)
             delay *= random.uniform(0.8, 1.2)
             attempt += 1
             sup.state = "backoff"

@@ -21,6 +21,8 @@ from collections.abc import Callable
 
 import serial
 
+from robotd.backoff import backoff_s
+
 MODEM_LINE_UNSUPPORTED = (errno.ENOTTY, errno.EINVAL)
 
 
@@ -257,16 +259,16 @@ class Backoff:
     ) -> None:
         self.initial_s = initial_s
         self.maximum_s = maximum_s
-        self.delay_s = initial_s
+        self.attempt = 0
         self.tick = tick
 
     def reset(self) -> None:
-        self.delay_s = self.initial_s
+        self.attempt = 0
 
     async def wait(self) -> None:
         loop = asyncio.get_running_loop()
-        until = loop.time() + self.delay_s
-        self.delay_s = min(2.0 * self.delay_s, self.maximum_s)
+        until = loop.time() + backoff_s(self.attempt, self.initial_s, self.maximum_s)
+        self.attempt += 1
         while (left := until - loop.time()) > 0:
             if self.tick is None:
                 await asyncio.sleep(left)

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any, cast
 
 from robotd import frames as fr
+from robotd.backoff import backoff_s
 from robotd.config import ConfigError, RobotConfig
 from robotd.limits import OutOfBounds, check_center, check_near_map, map_box
 from robotd.log import Throttle
@@ -101,7 +102,7 @@ def backoff_delay(attempt: int, lo: float, hi: float, u: float) -> float:
     """Redial delay after ``attempt`` consecutive failures: ``min(hi, lo·2^attempt)`` with
     its upper half jittered by ``u`` ∈ [0, 1), so robots restarted together do not redial
     in lockstep."""
-    cap = min(hi, lo * 2.0 ** min(attempt, 32))
+    cap = backoff_s(attempt, lo, hi)
     return cap * (0.5 + 0.5 * u)
 
 
