@@ -42,9 +42,12 @@ def cast_rays(
 ) -> FloatArray:
     """Distance along each ray (origin ``ox, oy``, world angle ``angle``) to the first hit.
 
-    ``inf`` where the ray hits nothing. A ray starting inside a circle ignores that circle,
-    an arc is hit from either side at its nearer crossing within the span, and hits with
-    t <= 0 are behind the origin.
+    ``ox``, ``oy``, ``angle``: float64 ``(n,)``, metres and radians (counter-clockwise, world
+    frame); ``segs`` float64 ``(S, 5)``, ``circles`` ``(C, 4)``, ``arcs`` ``(A, 6)`` in the
+    module's layouts (metres, radians). Returns float64 ``(n,)`` metres. ``inf`` where the
+    ray hits nothing. A ray starting inside a circle ignores that circle, an arc is hit
+    from either side at its nearer crossing within the span, and hits with t <= 0 are
+    behind the origin.
     """
     n = ox.shape[0]
     out = np.empty(n)
@@ -155,6 +158,9 @@ def disc_clearance(
     x: float, y: float, radius: float, segs: FloatArray, circles: FloatArray, arcs: FloatArray
 ) -> tuple[float, int, float, float]:
     """Gap between a disc and the nearest primitive: (gap, label, contact x, contact y).
+
+    ``x``, ``y``, ``radius`` in metres; the primitive tables as for :func:`cast_rays`. The
+    gap and the contact point are metres, the label the primitive's (its last column).
 
     The gap is negative when the disc overlaps; the contact point is the nearest point of
     the obstacle (its direction from the disc centre decides the bumper). Label -1 and an

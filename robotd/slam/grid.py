@@ -197,7 +197,13 @@ def register_scan(
 
 @njit(cache=True, nogil=True)
 def occupancy_int8(table: Int32Array, cnt: Int32Array, occ_thresh: float, out: Int8Array) -> None:
-    """ROS int8 cells: -1 never visited, 100 when n / visits > occ_thresh, else 0."""
+    """ROS int8 cells: -1 never visited, 100 when n / visits > occ_thresh, else 0.
+
+    ``table`` int32 ``(tiles_y, tiles_x)``: one particle's tile slots in ``cnt`` (-1: none);
+    ``cnt`` int32 ``(slots, TILE, TILE, 2)``: (hits, visits) per cell; ``out`` int8
+    ``(tiles_y*TILE, tiles_x*TILE)``, row ``y``, column ``x`` from the grid's corner, filled
+    in place. ``occ_thresh`` is a fraction in [0, 1].
+    """
     for ty in range(table.shape[0]):
         for tx in range(table.shape[1]):
             t = table[ty, tx]
