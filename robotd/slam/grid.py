@@ -140,6 +140,15 @@ def register_scan(
     point) unless the beam was cut at ``max_urange``; beams of 0 or beyond ``max_range``
     are skipped. Without it (an endpoint map, as slam_gmapping runs the filter) only
     endpoints within ``max_urange`` are recorded, as hits.
+
+    Arrays: ``table`` int32 ``(tiles_y, tiles_x)`` this particle's tile slots (-1: none;
+    a shared tile is copied before it is written); the pool ``cnt`` int32
+    ``(slots, TILE, TILE, 2)`` (hits, visits), ``mean`` float32 ``(slots, TILE, TILE, 2)``
+    (mean hit point, metres), ``refcount`` and ``free`` int32 ``(slots,)``, ``state`` int64
+    ``(2,)`` (free-list length, high-water mark); ``pose`` float64 ``(3,)`` (x, y metres,
+    θ radians) of base_link in the map, ``laser`` float64 (x, y, ...) the lidar in base_link;
+    ``angles`` (radians, counter-clockwise in base_link) and ``ranges`` (metres) float64
+    ``(n,)``. ``ox, oy`` is the grid's corner and ``delta`` its cell side, metres.
     """
     c, s = math.cos(pose[2]), math.sin(pose[2])
     lx = pose[0] + c * laser[0] - s * laser[1]

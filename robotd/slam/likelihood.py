@@ -117,7 +117,16 @@ def beam_errors(
     kernel: int,
     out: FloatArray,
 ) -> None:
-    """Squared endpoint error of each beam into ``out`` (-1 where no cell matched)."""
+    """Squared endpoint error of each beam into ``out`` (-1 where no cell matched).
+
+    ``table`` int32 ``(tiles_y, tiles_x)`` and ``mean`` float32 ``(slots, TILE, TILE, 2)``:
+    one particle's grid (:func:`robotd.slam.grid.register_scan`); ``ox, oy, delta``: its
+    corner and cell side, metres; ``pose`` float64 ``(3,)`` (metres, radians) of base_link
+    in the map; ``laser`` float64, the lidar's (x, y) in base_link; ``ca``, ``sa``,
+    ``ranges`` float64 ``(n,)``: each beam's cos and sin of its bearing in base_link, its
+    range in metres; ``use`` bool ``(n,)``; ``kernel``: the search half-width in cells;
+    ``out`` float64 ``(n,)``, square metres.
+    """
     c, s = math.cos(pose[2]), math.sin(pose[2])
     lx = pose[0] + c * laser[0] - s * laser[1]
     ly = pose[1] + s * laser[0] + c * laser[1]
@@ -151,7 +160,13 @@ def evaluate_poses(
     out: FloatArray,
 ) -> None:
     """The score (or, with ``likelihood``, the log likelihood) of the first ``count`` rows
-    of ``poses`` into ``out``, in one pass over the beams."""
+    of ``poses`` into ``out``, in one pass over the beams.
+
+    ``poses`` float64 ``(>= count, 3)`` (metres, radians) and ``out`` float64
+    ``(>= count,)``; ``sigma``: what divides each beam's squared error (m²), gmapping's
+    ``sigma`` for the score, ``lsigma`` for the likelihood; the other arguments as for
+    :func:`beam_errors`.
+    """
     lx = np.empty(count)
     ly = np.empty(count)
     c = np.empty(count)

@@ -78,7 +78,13 @@ def hill_climb(
     linear_reliability: float,
     out: FloatArray,
 ) -> float:
-    """Best pose into ``out``; returns its score (0 when no beam matched anything)."""
+    """Best pose into ``out``; returns its score (0 when no beam matched anything).
+
+    ``init`` and ``out`` float64 ``(3,)`` (x, y metres, θ radians in the map); ``lstep``
+    (metres) and ``astep`` (radians) the first step sizes, halved whenever no move improves
+    until ``iterations`` halvings are done; the grid, beam and ``sigma`` arguments as for
+    :func:`robotd.slam.likelihood.evaluate_poses`.
+    """
     trials = np.empty((6, 3))
     moves = np.empty(6, np.int64)
     scores = np.empty(6)
