@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import concurrent.futures
+import functools
 import math
 import os
 import resource
@@ -35,14 +36,9 @@ from robotd.config import parse_config
 from robotd.frames import Pose2D
 from robotd.messages import PEER_STATE, MergeResult, OccupancyGrid
 from robotd.net.peers import PeersPlugin
-from robotd.net.wire import (
-    CompressedMap,
-    InboundSession,
-    Limits,
-    OutboundSession,
-    State,
-    compress_map,
-)
+from robotd.net.wire.base import Limits
+from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map
+from robotd.net.wire.sessions import InboundSession, OutboundSession
 from robotd.plugins import PluginContext
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -190,7 +186,7 @@ async def flood_shape(
     flood = None
     if clients:
         flood = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "tests.net_flood", str(pair.ports["lyon"]),
+            sys.executable, "-m", "tests.net.support_flood", str(pair.ports["lyon"]),
             "--clients", str(clients), "--sources", str(sources), "--first", str(first),
             cwd=ROOT, stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
@@ -231,7 +227,7 @@ async def flood_shape(
 
 def reconnect_under_flood(repeats: int) -> None:
     print(f"\nreconnect under a flood: nevers dials lyon {repeats} times; 100 hostile clients")
-    print("(tests/net_flood.py, own process) connect, say nothing, reconnect when closed;")
+    print("(tests/net/support_flood.py, own process) connect, say nothing, reconnect when closed;")
     print("lyon and nevers share one process and loop (a real peer runs on its own machine);")
     print(f"lyon's CPU and refusals over {WINDOW_S:g} s of flood; inf: not back in {GIVE_UP_S:g} s")
     print("  flood                             median s    max s  refused/s  lyon CPU  warnings")
@@ -285,7 +281,9 @@ def main() -> int:
 
     print("zlib level | map frame B | ratio | encode ms | decode ms | encode+decode ms")
     for level in (1, 6, 9):
-        enc, dec, size = round_trips(limits, lambda lv=level: compress_map(grid, lv), args.repeats)
+        enc, dec, size = round_trips(
+            limits, functools.partial(compress_map, grid, level), args.repeats
+        )
         print(
             f"{level:10d} | {size:11d} | {grid.data.nbytes / size:5.1f} | {enc:9.2f} | "
             f"{dec:9.2f} | {enc + dec:8.2f}{'   (default)' if level == 6 else ''}"

@@ -18,8 +18,8 @@ from pydantic import BaseModel
 from robotd.config import EX_CONFIG, ConfigError, RobotConfig, load_config, parse_config
 from robotd.limits import config_problems
 from robotd.record.recorder import config_yaml
+from tests.support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = ["lyon", "nevers", "auckland"]
 
 
@@ -82,6 +82,8 @@ def test_environment_overrides() -> None:
             "ROBOTD_STATE_DIR": "/tmp/x",
             "ROBOTD_NAV__CENTER": "[1.0, 2.0]",
             "OTHER": "ignored",
+            "ROBOTD_CONFIG": "/etc/robotd/robotd.yaml",  # files, not fields: an operator's
+            "ROBOTD_STATION_CONFIG": "station.yaml",  # shell may hold both
         },
     )
     assert robot.slam.particles == 12

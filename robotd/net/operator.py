@@ -18,8 +18,8 @@ its own key: a robot takes commands only from the operators its config names
 * out: a REPORT every ``status_period_s`` (state, (d, θ), centre, pose and depart point,
   SLAM updates, the merge in use, the mission, each peer's link age, faults); if
   subscribed, each new map version (compressed once for all stations, off the loop) and the
-  latest scan every ``scan_period_s``. A station that stops reading is dropped after
-  ``write_timeout_s``; nothing queues up behind it.
+  latest scan every ``scan_period_s``, in the same write as a report. A station that stops
+  reading is dropped after ``write_timeout_s``; nothing queues up behind it.
 """
 
 from __future__ import annotations
@@ -67,27 +67,22 @@ from robotd.messages import (
     VelocitySource,
 )
 from robotd.messages import MAP as MAP_TOPIC
-from robotd.net.config import NetConfig
-from robotd.net.wire import (
-    NONCE_BYTES,
+from robotd.net.config import NetConfig, OperatorAccess
+from robotd.net.wire.base import NONCE_BYTES, KeyFileError, Limits, WireError, load_key
+from robotd.net.wire.operator_bodies import (
     Ack,
     CenterCommand,
-    CompressedMap,
     GoalCommand,
-    KeyFileError,
-    Limits,
     Mission,
-    OperatorInbound,
     PeerLink,
     Report,
     ScanReport,
     StopCommand,
     Subscribe,
     TeleopCommand,
-    WireError,
-    compress_map,
-    load_key,
 )
+from robotd.net.wire.peer_bodies import CompressedMap, compress_map
+from robotd.net.wire.sessions import OperatorInbound
 from robotd.plugins import Plugin, PluginContext
 
 READ_CHUNK = 64 * 1024
@@ -210,6 +205,27 @@ class _Station:
     sent_map: int | None = None
 
 
+OPERATOR_CREDENTIALS = "operators"
+"""The unit's credential for the stations' keys, a folder (deploy/robotd.service:
+``LoadCredential=operators:/etc/robotd/operators``): systemd hands each file of it over as
+``operators_<file name>``."""
+
+
+def operator_key_path(
+    robot: RobotConfig, operator: OperatorAccess, environ: Mapping[str, str]
+) -> tuple[Path, bool]:
+    """Where an operator's key is and whether it must be owner-only: its systemd credential
+    (:data:`OPERATOR_CREDENTIALS`, named after the key file) when ``$CREDENTIALS_DIRECTORY``
+    holds it — the service's dynamic user cannot read root's file itself — else
+    ``key_file``."""
+    creds = environ.get("CREDENTIALS_DIRECTORY")
+    if creds:
+        path = Path(creds) / f"{OPERATOR_CREDENTIALS}_{operator.key_file.name}"
+        if path.is_file():
+            return path, False
+    return robot.resolve(operator.key_file), True
+
+
 class OperatorPlugin(Plugin[NetConfig]):
     """The robot's end of the operator link; see the module docstring.
 
@@ -224,13 +240,13 @@ class OperatorPlugin(Plugin[NetConfig]):
         super().__init__(robot)
         self.cfg = self.config.operator
         self.limits = Limits.from_config(robot)
-        self.key_paths: dict[str, Path] = {
-            op.name: robot.resolve(op.key_file) for op in robot.net.operators
+        self.key_paths: dict[str, tuple[Path, bool]] = {
+            op.name: operator_key_path(robot, op, os.environ) for op in self.config.operators
         }
         self.keys: dict[str, bytes] = {}
-        for name, path in self.key_paths.items():
+        for name, (path, owner_only) in self.key_paths.items():
             try:
-                self.keys[name] = load_key(path)
+                self.keys[name] = load_key(path, owner_only)
             except KeyFileError as exc:
                 # Not provisioned yet: looked for again; present but unusable: a config error.
                 if path.exists():
@@ -268,7 +284,6 @@ class OperatorPlugin(Plugin[NetConfig]):
         bus = ctx.bus
         peers = bus.subscribe(PEER_STATE, "queue", maxsize=64, name="operator.peers")
         devices = bus.subscribe(DEVICE, "queue", maxsize=64, name="operator.devices")
-        scans = bus.subscribe(SCAN, "latest", name="operator.scan")
         maps = bus.subscribe(MAP_TOPIC, "latest", name="operator.map")
         server = await asyncio.start_server(
             lambda r, w: self._spawn(ctx, r, w),
@@ -288,7 +303,6 @@ class OperatorPlugin(Plugin[NetConfig]):
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._watch(peers, devices), name="operator.watch")
                 tg.create_task(self._report_loop(ctx), name="operator.report")
-                tg.create_task(self._scan_loop(ctx, scans), name="operator.scan")
                 tg.create_task(self._map_loop(ctx, maps), name="operator.map")
                 if len(self.keys) < len(self.key_paths):
                     tg.create_task(self._key_loop(ctx), name="operator.keys")
@@ -298,18 +312,18 @@ class OperatorPlugin(Plugin[NetConfig]):
                 task.cancel()
             if self._tasks:
                 await asyncio.wait(self._tasks)
-            for sub in (peers, devices, scans, maps):
+            for sub in (peers, devices, maps):
                 sub.close()
             await server.wait_closed()
 
     async def _key_loop(self, ctx: PluginContext) -> None:
         """Operators whose key file is not there yet: say so once, look again every few s."""
         while len(self.keys) < len(self.key_paths):
-            for name, path in self.key_paths.items():
+            for name, (path, owner_only) in self.key_paths.items():
                 if name in self.keys:
                     continue
                 try:
-                    self.keys[name] = await ctx.in_thread(load_key, path)
+                    self.keys[name] = await ctx.in_thread(load_key, path, owner_only)
                 except KeyFileError as exc:
                     if name not in self._missing_logged:
                         self._missing_logged.add(name)
@@ -503,10 +517,14 @@ class OperatorPlugin(Plugin[NetConfig]):
             await asyncio.gather(*(one(s, f) for s, f in stations.items()))
 
     async def _report_loop(self, ctx: PluginContext) -> None:
+        """A report to every station each ``status_period_s``; to those that asked for
+        scans, the latest scan with it, at most each ``scan_period_s``. One write per
+        station and period: on a robot's CPU, the link costs mostly its socket writes."""
         loop = asyncio.get_running_loop()
         period = self.cfg.status_period_s
         timeout = self.robot.nav.safety.teleop_timeout_s
         deadline = loop.time()
+        scan_seq, scan_due, last_scan = 0, 0.0, None
         while True:
             now = time.monotonic()
             if self.view.teleop_since is not None and now - self._teleop_last > timeout:
@@ -515,21 +533,20 @@ class OperatorPlugin(Plugin[NetConfig]):
             if self._stations:
                 self._seq += 1
                 report = robot_report(self._seq, ctx.bus, self.view, now)
-                await self._drain({s: [s.sess.seal(report)] for s in list(self._stations)})
+                scan: Scan | None = ctx.bus.latest(SCAN)
+                extra = None
+                wanted = any(s.scans for s in self._stations)
+                if wanted and scan is not None and scan is not last_scan and now >= scan_due:
+                    scan_seq += 1
+                    extra, last_scan = scan_report(scan_seq, scan), scan
+                    scan_due = now + self.cfg.scan_period_s - 0.5 * period  # tick jitter
+                frames = {s: [s.sess.seal(report)] for s in list(self._stations)}
+                for station, out in frames.items():
+                    if extra is not None and station.scans:
+                        out.append(station.sess.seal(extra))
+                await self._drain(frames)
             deadline = max(deadline + period, loop.time())
             await asyncio.sleep(deadline - loop.time())
-
-    async def _scan_loop(self, ctx: PluginContext, scans: Subscription[Scan]) -> None:
-        period = self.cfg.scan_period_s
-        seq = 0
-        while True:
-            scan = await scans.get()
-            wanted = [s for s in self._stations if s.scans]
-            if wanted:
-                seq += 1
-                report = scan_report(seq, scan)
-                await self._drain({s: [s.sess.seal(report)] for s in wanted})
-            await asyncio.sleep(period)
 
     async def _map_loop(self, ctx: PluginContext, maps: Subscription[OccupancyGrid]) -> None:
         """Each new map version to every station that asked for maps; a station that just

@@ -4,7 +4,8 @@
 The plan is ``nav.goals`` ((d, θ°) in order) or, failing that, one full circle in
 ``nav.circle_steps`` steps at the radius where the robot stands when the centre becomes
 known. A goal from anyone else (``robotd ctl goal``) replaces the plan; ``robotd ctl stop``
-ends it.
+ends it. A centre the operator clicks once the mission is over (or one clicked elsewhere)
+starts a new circle about it.
 
 Places. Every waypoint is kept as a place: its distance and its bearing about the centre in
 the centre frame (θ plus the depart point's bearing when the plan was made), and each goal
