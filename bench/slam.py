@@ -140,7 +140,7 @@ def fmt_pair(mean: float, std: float) -> str:
     return f"{mean:.3f}±{std:.3f}"
 
 
-# What ``robotd sim`` writes into its robots' configs (robotd/sim/launcher.py).
+# What ``robotd sim`` writes into its robots' configs (robotd/sim/fleet_files.py).
 SIM_SETTINGS: dict[str, Any] = {
     "particles": 30,
     "maxUrange": 5.5,

@@ -53,7 +53,7 @@ SIM_SLAM = {
     "xmax": 6.0,
     "ymax": 6.0,
 }
-"""What ``robotd sim`` writes into its robots' configs (robotd/sim/launcher.py)."""
+"""What ``robotd sim`` writes into its robots' configs (robotd/sim/fleet_files.py)."""
 
 
 def record(scene: str, laps: int, seed: int) -> list[PreparedScan]:

@@ -48,20 +48,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import yaml
 
 from robotd.sim.emulators import start_emulators
-from robotd.sim.launcher import (
-    Progress,
-    RobotRun,
+from robotd.sim.fleet_files import (
     admit_station,
     free_tcp_ports,
     load_template,
-    make_unit,
     robot_config,
-    start_station,
     station_config,
-    stop_station,
-    stop_units,
     template_paths,
     write_fleet_key,
+)
+from robotd.sim.launcher import (
+    Progress,
+    RobotRun,
+    make_unit,
+    start_station,
+    stop_station,
+    stop_units,
 )
 from robotd.sim.report import read_proc_usage
 from robotd.sim.scene import load_scene

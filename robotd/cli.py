@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "config": ("", "check a config file: robotd config check FILE"),
-    "sim": ("robotd.sim.launcher", "run the simulated multi-robot mission"),
+    "sim": ("robotd.sim.cli", "run the simulated multi-robot mission"),
     "slam": ("robotd.slam.offline", "run SLAM on a CARMEN log"),
     "merge": ("robotd.merge.offline", "merge ROS map_server maps about their centres"),
     "ctl": ("robotd.nav.ctl.cli", "talk to a running daemon: status, center, goal, stop"),

@@ -25,17 +25,13 @@ SIGTERM, and :mod:`robotd.sim.report` scores the recordings against the world's 
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import copy
 import json
-import math
 import os
-import secrets
 import shutil
 import signal
-import socket
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -43,22 +39,34 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robotd.config import DEFAULT_PIPELINE, EX_CONFIG, ConfigError, parse_config
+from robotd.config import parse_config
+from robotd.sim.fleet_files import (
+    admit_station,
+    default_duration,
+    free_tcp_ports,
+    load_template,
+    robot_config,
+    station_config,
+    template_paths,
+    write_fleet_key,
+)
 from robotd.sim.report import read_proc_usage
 from robotd.sim.supervisor import DaemonUnit, EventLog, UnitSettings, leftover_processes
 
-DEFAULT_WORLD = "chair_and_box"
-SHIPPED_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 READY_TIMEOUT_S = 120.0
 """First start compiles numba kernels; allow for it on a loaded 2-core machine."""
+
+
 TIMEOUT_FACTOR = 2.0
 """A mission not completed within this many times its nominal duration has failed."""
+
+
 FAULT_RECOVERY_S = 10.0
 """After a fault schedule that outlasts the missions: how long its last robots get to come
 back before the run ends (a restart takes about 7 s here)."""
+
+
 STATION_STOP_TIMEOUT_S = 20.0
-OPERATOR = "operator"
-"""The station's name in the robots' ``net.operators`` (``--station``)."""
 
 
 @dataclass
@@ -128,109 +136,6 @@ def mission_of(status: Mapping[str, Any]) -> dict[str, Any] | None:
     }
 
 
-def free_tcp_ports(n: int) -> list[int]:
-    """Loopback ports free right now (bound once, released, then handed to the daemons)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def template_paths(names: Sequence[str], template: Path | None) -> dict[str, Path]:
-    """The config each simulated robot derives from: ``template`` for all, else the
-    shipped ``configs/<robot>.yaml``, and for a robot with no shipped config the first
-    robot's (robot4 runs what lyon runs, under its own name)."""
-    if template is not None:
-        return dict.fromkeys(names, template)
-    fallback = SHIPPED_CONFIGS / f"{names[0]}.yaml"
-    return {
-        n: SHIPPED_CONFIGS / f"{n}.yaml" if (SHIPPED_CONFIGS / f"{n}.yaml").exists() else fallback
-        for n in names
-    }
-
-
-def load_template(path: Path) -> dict[str, Any]:
-    """A config file as a mapping, validated as it stands (a broken template is named)."""
-    import yaml
-
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
-    parse_config(copy.deepcopy(data), str(path), environ={})
-    if not isinstance(data, dict):
-        raise ConfigError([f"{path}: (top level): expected a mapping"])
-    return data
-
-
-def robot_config(
-    template: Mapping[str, Any],
-    run: RobotRun,
-    peers: Sequence[tuple[str, int]],
-    key_file: Path,
-    record: bool,
-) -> dict[str, Any]:
-    """What a simulated robot runs: ``template`` (a shipped config) with only its name,
-    ports, hosts, key and paths replaced, and the recorder on (or off). ``peers`` are
-    (name, port) on loopback, as this robot dials them."""
-    cfg = copy.deepcopy(dict(template))
-    cfg["name"] = run.name
-    cfg["state_dir"] = str(run.state_dir)
-    devices = cfg.setdefault("devices", {})
-    devices.setdefault("lidar", {})["port"] = str(run.directory / "rplidar")
-    devices.setdefault("base", {})["port"] = str(run.directory / "kobuki")
-    net = cfg.setdefault("net", {})
-    net.update(
-        listen_host="127.0.0.1",
-        listen_port=run.port,
-        key_file=str(key_file),
-        peers=[{"name": n, "host": "127.0.0.1", "port": port} for n, port in peers],
-        operators=[],  # the shipped stations are not here; --station admits its own
-    )
-    nav = cfg.setdefault("nav", {})
-    if Path(nav.get("control_socket", "robotd.sock")).is_absolute():
-        nav["control_socket"] = "robotd.sock"  # in this robot's own state_dir
-    rec = cfg.get("record")
-    if isinstance(rec, dict) and Path(rec.get("directory", "recordings")).is_absolute():
-        rec["directory"] = "recordings"
-    pipeline = list(cfg.get("pipeline", DEFAULT_PIPELINE))
-    if record and "record" not in pipeline:
-        pipeline.append("record")
-    elif not record and "record" in pipeline:
-        pipeline.remove("record")
-    cfg["pipeline"] = pipeline
-    if "live" in pipeline:
-        cfg.setdefault("live", {})["port"] = free_tcp_ports(1)[0]
-    return cfg
-
-
-def admit_station(cfg: dict[str, Any], key_file: Path, port: int) -> None:
-    """Let the ``--station`` operator in: its key in ``net.operators``, a loopback port."""
-    cfg["net"]["operators"] = [{"name": OPERATOR, "key_file": str(key_file)}]
-    cfg["net"]["operator"] = {"listen_host": "127.0.0.1", "listen_port": port}
-
-
-def station_config(runs: list[RobotRun], operator_ports: list[int]) -> dict[str, Any]:
-    """``station.yaml`` for ``--station``: every robot's operator port, Foxglove on a free
-    loopback port."""
-    return {
-        "name": OPERATOR,
-        "key_file": "operator.key",
-        "robots": [
-            {"name": r.name, "host": "127.0.0.1", "port": port}
-            for r, port in zip(runs, operator_ports, strict=True)
-        ],
-        "foxglove": {"host": "127.0.0.1", "port": 0},
-        "log": {"level": "info", "format": "json"},
-    }
-
-
 async def start_station(out: Path) -> tuple[asyncio.subprocess.Process, str]:
     """``robotd station`` on ``out/station.yaml`` and the ``ws://`` address it printed."""
     log = (out / "station.log").open("wb")
@@ -275,12 +180,6 @@ async def stop_station(proc: asyncio.subprocess.Process, progress: Progress) -> 
         with contextlib.suppress(ProcessLookupError):
             proc.kill()
         await proc.wait()
-
-
-def write_fleet_key(path: Path) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(secrets.token_hex(32) + "\n")
 
 
 class Progress:
@@ -377,11 +276,6 @@ class MissionSpec:
     (default: TIMEOUT_FACTOR × its nominal duration)."""
     template: Path | None = None
     faults: Path | None = None
-
-
-def default_duration(circle_radius_m: float, speed: float) -> float:
-    """Time for one full circle at the controller's speed, plus turns and a margin."""
-    return 2.0 * math.pi * circle_radius_m / speed * 1.25 + 30.0
 
 
 @dataclass
@@ -738,128 +632,3 @@ async def stop_units(
             progress.line(f"{run.name}: supervisor failed: {result!r}")
         if run.unit is not None:
             run.exit_code = run.unit.exit_code
-
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--world",
-        default=DEFAULT_WORLD,
-        help=f"scene name in configs/worlds, or 'all' (default {DEFAULT_WORLD})",
-    )
-    parser.add_argument("--robots", type=int, default=3)
-    parser.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        help="run for this many seconds of motion and do not judge the mission "
-        "(default: until every robot completed its mission)",
-    )
-    parser.add_argument(
-        "--timeout",
-        type=float,
-        default=None,
-        help=f"a mission not completed within this many seconds has failed "
-        f"(default {TIMEOUT_FACTOR:g}× one circle's time plus a margin)",
-    )
-    parser.add_argument(
-        "--out", type=Path, default=None, help="output folder (default runs/<time>-<world>)"
-    )
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument(
-        "--center-error",
-        type=float,
-        default=0.03,
-        help="σ per axis of the operator's centre click, metres",
-    )
-    parser.add_argument("--no-record", action="store_true", help="do not record MCAP files")
-    parser.add_argument(
-        "--station",
-        action="store_true",
-        help="start a robotd station beside the fleet and print its ws:// address",
-    )
-    parser.add_argument(
-        "--suite",
-        nargs="?",
-        const="smoke",
-        metavar="NAME",
-        help="run the scene library's cases (all, tune, holdout, smoke, a scene; NAME:K/N a "
-        "part) into --out (default runs/suite-NAME), resuming; prints one table",
-    )
-    parser.add_argument("--rescore", type=Path, metavar="DIR", help="score a run folder again")
-    parser.add_argument(
-        "--config-template",
-        type=Path,
-        default=None,
-        help="the config every robot runs (default: the shipped configs/<robot>.yaml); only "
-        "its name, ports, hosts, key and paths are replaced",
-    )
-    parser.add_argument(
-        "--faults",
-        type=Path,
-        default=None,
-        help="a fault schedule (YAML, e.g. configs/faults/standard.yaml): SIGKILL, SIGSTOP, "
-        "unplugged devices, cut peer links, line noise",
-    )
-
-
-def main(args: argparse.Namespace) -> int:
-    from robotd.sim.report import write_table
-    from robotd.sim.scene import load_scene, scene_names
-
-    if args.robots < 1:
-        print("robotd sim: --robots must be at least 1", file=sys.stderr)
-        return 2
-    if args.rescore is not None or args.suite is not None:
-        from robotd.sim import suite
-
-        if args.rescore is not None:
-            return suite.rescore(args.rescore, Progress())
-        out = (args.out or Path("runs") / f"suite-{args.suite}").resolve()
-        try:
-            return suite.run_suite(args.suite, out, args.duration, args.center_error, Progress())
-        except ValueError as exc:
-            print(f"robotd sim: {exc}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            return 130
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    if args.world == "all":
-        worlds = [n for n in scene_names() if load_scene(n).table_scene is not None]
-    else:
-        worlds = [args.world]
-    # Absolute: the generated configs name files that each daemon resolves on its own.
-    out = (args.out or Path("runs") / f"{stamp}-{args.world}").resolve()
-    progress = Progress()
-    reports = []
-    try:
-        for world in worlds:
-            spec = MissionSpec(
-                world=world,
-                robots=args.robots,
-                duration_s=args.duration,
-                out=out / world if len(worlds) > 1 else out,
-                seed=args.seed,
-                click_sigma_m=args.center_error,
-                record=not args.no_record,
-                station=args.station,
-                timeout_s=args.timeout,
-                template=args.config_template,
-                faults=args.faults,
-            )
-            reports.append(asyncio.run(run_mission(spec, progress)))
-            progress.line(f"report: {spec.out / 'report.md'}")
-    except KeyboardInterrupt:
-        progress.line("interrupted")
-        return 130
-    except ConfigError as err:
-        for line in err.lines:
-            print(f"robotd sim: {line}", file=sys.stderr)
-        return EX_CONFIG
-    except RuntimeError as exc:
-        progress.line(f"robotd sim: {exc}")
-        return 1
-    if len(worlds) > 1:
-        write_table(out, reports)
-        progress.line(f"table: {out / 'table.md'}")
-    failed = [r for r in reports if not r["supervision"]["outcome"]["ok"]]
-    return 1 if failed else 0

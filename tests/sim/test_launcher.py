@@ -15,17 +15,15 @@ import pytest
 from robotd.config import ConfigError, parse_config
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, PoseStamped
-from robotd.sim.launcher import (
-    FAULT_RECOVERY_S,
+from robotd.sim.fleet_files import (
     SHIPPED_CONFIGS,
-    RobotRun,
     default_duration,
     free_tcp_ports,
     load_template,
     robot_config,
-    run_over,
     template_paths,
 )
+from robotd.sim.launcher import FAULT_RECOVERY_S, RobotRun, run_over
 from robotd.sim.report import merge_stats, slam_errors
 from robotd.sim.world import Truth
 from tests.support import ROOT
