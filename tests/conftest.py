@@ -15,9 +15,11 @@ from robotd.bus import Bus
 from robotd.config import RobotConfig, parse_config
 from robotd.plugins import PluginContext, get_logger
 
-SLOW_CALLBACK_CPU_S = 0.25
+SLOW_CALLBACK_CPU_S = 0.5
 """A callback that computes this long on the loop's thread holds up the 10 Hz controller
-for two and a half periods: CPU work belongs in a thread or a process."""
+for five periods: CPU work belongs in a thread or a process. (Never stricter than the
+clock's half second this guard used before; a numba kernel compiled on a cold cache in a
+fresh checkout costs some tenths of a second.)"""
 BLOCKED_S = 2.0
 """A callback that holds the loop this long by the clock, computing or not (a blocking
 call). Shorter waits are not counted by the clock alone: on a loaded machine (CI runs two

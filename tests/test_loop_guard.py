@@ -22,7 +22,7 @@ def spin(seconds):
 
 
 async def test_computes_on_the_loop():
-    spin(0.4)
+    spin(0.7)
 
 
 async def test_blocks_the_loop_by_the_clock():

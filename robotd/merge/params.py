@@ -7,7 +7,6 @@ from dataclasses import dataclass, replace
 
 from robotd.merge.config import MergeConfig
 
-
 _DEFAULTS = MergeConfig()
 
 
