@@ -49,7 +49,7 @@ from typing import Any
 import zenoh
 
 from robotd.messages import MergeResult, OccupancyGrid
-from robotd.net.peers import OFFLOAD_BYTES, Outgoing, PeersPlugin, Progress
+from robotd.net.peers import OFFLOAD_BYTES, LinkStats, Outgoing, PeersPlugin, Progress
 from robotd.net.wire.base import (
     _NAME,
     HANDSHAKE_FRAME_BYTES,
@@ -169,6 +169,9 @@ class ZenohTransport:
                         publisher.put(frame)
                     self.bytes_out += len(frame)
                     self.frames_out += 1
+                    for stats in self.plugin.links.values():  # each publication reaches all
+                        stats.bytes_out += len(frame)
+                        stats.frames_out += 1
 
             async with asyncio.TaskGroup() as tg:
                 self._tg = tg
@@ -259,9 +262,18 @@ class ZenohTransport:
         peer = name if sender is not None and sender.session is not None else None
         self.plugin._reject(self._ctx, reason, peer, f"zenoh:{name}", detail)
 
+    def _link(self, peer: str) -> LinkStats:
+        """``peer``'s counters; a new one starts with what we published so far, which every
+        subscriber could hear."""
+        new = peer not in self.plugin.links
+        stats = self.plugin.link(peer)
+        if new:
+            stats.bytes_out, stats.frames_out = self.bytes_out, self.frames_out
+        return stats
+
     def _answered(self, peer: str) -> None:
         """A peer believes our session now: it gets our map and merge again."""
-        self.plugin.link(peer).connects_out += 1
+        self._link(peer).connects_out += 1
         self.progress.restart()
 
     async def _receive(self, ctx: PluginContext) -> None:
@@ -308,7 +320,6 @@ class ZenohTransport:
         stats = self.plugin.links[name]
         stats.bytes_in += len(data)
         stats.frames_in += 1
-        stats.bytes_out, stats.frames_out = self.bytes_out, self.frames_out
         self.plugin._deliver(ctx, name, env.body)
 
     def _ask(self, name: str, session: bytes) -> None:
@@ -334,7 +345,7 @@ class ZenohTransport:
             self._refuse("unverified", name, "no answer to the challenge")
             return
         env, hello = answer
-        self.plugin.link(name)
+        self._link(name)
         if sender.session != hello.session:
             previous = sender.session
             sender.session, sender.baseline = hello.session, env.counter
