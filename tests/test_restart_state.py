@@ -30,7 +30,7 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.plugins import PluginContext
-from tests.merge.test_worker import grid_of, next_merge, peer
+from tests.merge.support import grid_of, next_merge, peer
 
 
 async def frames_with_depart(sub: object) -> Frames:

@@ -14,7 +14,7 @@ from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.merge.evidence import ROBOT_BODY_M
-from robotd.merge.grid import FREE, OCC, GridMap
+from robotd.merge.grid import GridMap
 from robotd.merge.synthetic import robot_map, room
 from robotd.merge.worker import MergePlugin, MergeTracker, change_of, turns
 from robotd.messages import (
@@ -24,24 +24,13 @@ from robotd.messages import (
     MERGE_REJECTED,
     PEER_STATE,
     POSE,
-    MergeResult,
     OccupancyGrid,
     PeerState,
     PoseStamped,
     SceneCenter,
 )
 from robotd.plugins import PluginContext
-
-
-def grid_of(m: GridMap, version: int) -> OccupancyGrid:
-    data = np.full(m.codes.shape, -1, np.int8)
-    data[m.codes == FREE] = 0
-    data[m.codes == OCC] = 100
-    return OccupancyGrid(0.0, m.resolution, Pose2D(m.origin[0], m.origin[1], 0.0), data, version)
-
-
-def peer(name: str, m: GridMap, seq: int) -> PeerState:
-    return PeerState(name, 0.0, seq, m.center, None, None, grid_of(m, seq))
+from tests.merge.support import grid_of, next_merge, peer
 
 
 def test_tracker_keeps_good_merge_and_confirms_every_change() -> None:
@@ -104,15 +93,6 @@ def test_only_changes_that_matter_are_news() -> None:
     assert change_of({"b": 1.0}, {"b": 1.1}) == "rotation"
     assert change_of({"b": 1.0}, {"b": 1.0, "c": 2.0}) == "peers"
     assert change_of({"b": 1.0}, None) is None
-
-
-async def next_merge(sub: object, plugin: MergePlugin, revision: int) -> MergeResult:
-    """Results until one computed from input revision >= revision."""
-    async with asyncio.timeout(60):
-        while True:
-            res: MergeResult = await sub.get()  # type: ignore[attr-defined]
-            if any(r is res and rev >= revision for rev, r in plugin.history):
-                return res
 
 
 @pytest.fixture(scope="module")

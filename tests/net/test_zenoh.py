@@ -21,7 +21,7 @@ from robotd.net.wire.framing import encode_frame
 from robotd.net.wire.peer_bodies import Challenge, State
 from robotd.net.zenoh import ZenohTransport, session_key
 from robotd.plugins import PluginContext
-from tests.net.test_peers import GHOST, KEY, NAMES, Fleet, Robot, expected, free_port
+from tests.net.support import GHOST, KEY, NAMES, Fleet, Robot, expected, free_port
 
 WAIT_S = 30.0
 

@@ -204,3 +204,28 @@ def kill_mid_recording(directory: Path, after_scans: int, **record: Any) -> Kill
         raise RuntimeError(f"the daemon ended with {proc.returncode}, not by SIGKILL")
     files = sorted((directory / "state" / "recordings").glob("*.mcap"))
     return Killed(directory / "state", files, published, killed_at)
+
+
+class SeededSlam(Plugin):
+    """Stands in for SlamPlugin: pose = last odometry ∘ a seeded, scan-dependent nudge."""
+
+    name = "slam"
+
+    async def run(self, ctx: PluginContext) -> None:
+        rng = np.random.default_rng(self.robot.slam.seed)
+        scans = ctx.bus.subscribe(m.SCAN, "queue", maxsize=8)
+        odoms = ctx.bus.subscribe(m.ODOM, "queue", maxsize=1000)
+        last = Pose2D()
+        count = 0
+        async for s in scans:
+            while (o := odoms.get_nowait()) is not None:
+                last = o.pose
+            noise = rng.normal(0.0, 0.01, 3)
+            mean_range = float(np.mean(s.ranges[s.valid]))
+            nudge = Pose2D(noise[0] + 1e-3 * mean_range, noise[1], noise[2])
+            pose = await ctx.in_thread(last.compose, nudge)
+            ctx.bus.publish(m.POSE, m.PoseStamped(s.stamp, pose))
+            count += 1
+            ctx.bus.publish(m.SLAM_STATUS, m.SlamStatus(s.stamp, pose, True, count, 0))
+            if count % 10 == 0:
+                ctx.bus.publish(m.MAP, grid(s.stamp, count, np.random.default_rng(count)))

@@ -16,8 +16,7 @@ import pytest
 from robotd.record import replay as replay_mod
 from robotd.record.reader import count_messages, read_config, read_messages
 from robotd.sim.report import read_recording
-from tests.record.support import Killed, kill_mid_recording, traffic_scan
-from tests.record.test_replay import SeededSlam
+from tests.record.support import Killed, SeededSlam, kill_mid_recording, traffic_scan
 
 KILL_AFTER_SCANS = 20
 """About 3.6 s of traffic at 5.5 scans/s: less than fills one chunk (1 MiB before
