@@ -35,9 +35,11 @@ TILE_MASK = TILE - 1
 NO_HIT = 1e10
 """The mean hit point of a cell without hits (far from anything, so the matcher's nearest-hit
 search needs no test for it)."""
-VISITS_LIMIT = 1 << 30
-"""A cell's visits and hits are halved there: counts never overflow in a robot's lifetime
-(the cells round the laser gain a visit per beam, 360 per scan), and the ratio stays."""
+VISITS_LIMIT = 1 << 12
+"""A cell's visits and hits are halved there, and the ratio (the occupancy) stays. Without
+a bound the counts of the cells a robot passes again and again grew all day, and the map
+update's encode grew with them (bench/soak.py: +47 % from 1 h to 4 h, side by side); 4096
+visits still weigh a cell's occupancy and mean hit point to a fraction of a percent."""
 
 TILE_VALUES = TILE * TILE * 2
 """Values per tile in the raveled pool: (n, visits) or the mean hit (x, y) of 64 cells."""

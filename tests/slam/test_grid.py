@@ -6,7 +6,7 @@ import itertools
 
 import numpy as np
 
-from robotd.slam.grid import TILE, TiledGrids, bresenham
+from robotd.slam.grid import TILE, VISITS_LIMIT, TiledGrids, bresenham
 
 ANGLES = np.linspace(-np.pi / 2, np.pi / 2, 31)
 LASER = np.zeros(3)
@@ -92,3 +92,23 @@ def test_occupancy_int8_convention() -> None:
     y = lambda v: int((v - g.oy) / g.delta)  # noqa: E731
     assert np.all(occ[y(0.1) : y(0.55) + 1, col] == 0)
     assert occ[y(0.8), col] == -1
+
+
+def test_counts_stay_bounded_over_a_long_mission_and_keep_their_ratio() -> None:
+    """Issue 14's soak: the map update's encode grew by half from 1 h to 4 h of robot time
+    (side by side, 14.6 → 21.5 ms), because a cell's (hits, visits) grow without bound and
+    compress worse. Past VISITS_LIMIT both are halved, so they stay bounded and the
+    occupancy ratio, and the map, stay as they were."""
+    g = TiledGrids(1, 0.1, -1.0, -1.0, 3.0, 1.0)
+    angles, ranges = np.array([0.0]), np.array([2.0])
+    pose = np.array([0.05, 0.05, 0.0])
+    _register(g, 0, pose, angles, ranges, 10.0, 10.0, True)
+    first = g.occupancy(0, 0.25).copy()
+    for _ in range(10_000):  # a few hours of one cell next to a robot
+        _register(g, 0, pose, angles, ranges, 10.0, 10.0, True)
+    cnt, _ = g.counts(0)
+    assert cnt.max() <= VISITS_LIMIT < 10_000
+    row, x_end = int((0.05 - g.oy) / g.delta), int((2.05 - g.ox) / g.delta)
+    hits, visits = cnt[row, x_end]
+    assert hits == visits  # the end cell: hit by every beam, before and after halving
+    np.testing.assert_array_equal(g.occupancy(0, 0.25), first)
