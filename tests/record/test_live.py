@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from robotd import messages as m
+from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.plugins import PluginContext
 from robotd.record.plugin import LivePlugin
@@ -101,40 +102,59 @@ async def test_live_server_serves_scans_on_loopback(
     plugin = LivePlugin(robot)
     ctx = make_ctx(robot, "live")
     task = asyncio.create_task(plugin.run(ctx), name="live")
-    async with asyncio.timeout(20):
+    async with asyncio.timeout(60):
         ready = asyncio.create_task(plugin.listening.wait())
         await asyncio.wait([ready, task], return_when=asyncio.FIRST_COMPLETED)
         if task.done():
             task.result()  # the plugin failed: show why
         assert plugin.port == robot.live.port
         client, headers = await WsClient.connect(plugin.port)
-        assert " 101 " in headers["status"]
-        assert headers["sec-websocket-protocol"] in ("foxglove.sdk.v1", "foxglove.websocket.v1")
-        info = await client.json_op("serverInfo")
-        assert info["name"] == "robotd lyon"
+        try:
+            await _scans_come_through(ctx, client, headers)
+        finally:
+            await client.close()
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
 
-        first = scan(0, np.random.default_rng(0))
-        ctx.bus.publish(m.SCAN, first)
-        advertised = await client.json_op("advertise")
-        by_topic = {c["topic"]: c for c in advertised["channels"]}
-        assert by_topic["/scan"]["schemaName"] == "foxglove.LaserScan"
-        client.send_json(
-            {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": by_topic["/scan"]["id"]}]}
-        )
-        # keep publishing until the subscription is in place and a scan comes through
-        shown = np.where(first.valid, first.ranges, np.nan).tobytes()
+
+async def _scans_come_through(
+    ctx: PluginContext, client: WsClient, headers: dict[str, str]
+) -> None:
+    """The handshake, the advertisement, then scans published every 0.1 s (the server's
+    writer thread may be slow on a loaded machine) until one reaches our subscription."""
+    assert " 101 " in headers["status"]
+    assert headers["sec-websocket-protocol"] in ("foxglove.sdk.v1", "foxglove.websocket.v1")
+    info = await client.json_op("serverInfo")
+    assert info["name"] == "robotd lyon"
+
+    first = scan(0, np.random.default_rng(0))
+    ctx.bus.publish(m.SCAN, first)
+    advertised = await client.json_op("advertise")
+    by_topic = {c["topic"]: c for c in advertised["channels"]}
+    assert by_topic["/scan"]["schemaName"] == "foxglove.LaserScan"
+    client.send_json(
+        {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": by_topic["/scan"]["id"]}]}
+    )
+    # keep publishing until the subscription is in place and a scan comes through
+    shown = np.where(first.valid, first.ranges, np.nan).tobytes()
+
+    async def keep_publishing() -> None:
         while True:
             ctx.bus.publish(m.SCAN, first)
-            code, data = await asyncio.wait_for(client.frame(), 5)
+            await asyncio.sleep(0.1)
+
+    publisher = asyncio.create_task(keep_publishing(), name="test.publisher")
+    try:
+        while True:
+            code, data = await client.frame()
             if code == 2 and data[0] == 1:
                 (sub_id,) = struct.unpack("<I", data[1:5])
                 assert sub_id == 7
                 assert shown in data[13:]
                 break
-        await client.close()
-    task.cancel()
-    with pytest.raises(asyncio.CancelledError):
-        await task
+    finally:
+        await cancel_and_wait(publisher)
 
 
 async def test_port_in_use_is_reported(
