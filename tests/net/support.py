@@ -34,6 +34,8 @@ from robotd.net.peers import PeersPlugin
 from robotd.plugins import PluginContext
 
 KEY = b"fleet key for the loopback tests, 40 bytes"
+WAIT_S = 30.0
+"""How long a test waits for what the fleet should do (a loaded machine is slow)."""
 NAMES = ("lyon", "nevers", "auckland")
 GHOST = "ghost"
 """A configured peer that never runs: hostile clients authenticate as it."""
@@ -191,3 +193,16 @@ def expected(i: int) -> tuple[tuple[float, float], Pose2D, Pose2D]:
 
 
 # --- pure helpers ------------------------------------------------------------------------------
+
+
+async def until(
+    pred: Callable[[], bool], what: str, poke: Callable[[], None] = lambda: None
+) -> None:
+    """Wait for ``pred`` (polled; ``poke`` is called each time, e.g. to send again)."""
+    try:
+        async with asyncio.timeout(WAIT_S):
+            while not pred():
+                poke()
+                await asyncio.sleep(0.05)
+    except TimeoutError:
+        raise AssertionError(f"never: {what}") from None

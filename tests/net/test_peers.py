@@ -47,6 +47,7 @@ from tests.net.support import (
     Fleet,
     expected,
     free_port,
+    until,
     world,
     zenoh_endpoints,
 )
@@ -214,10 +215,11 @@ async def test_killed_peer_is_kept_then_reconnected(fleet: Fleet) -> None:
     back = await lyon.state_of("nevers", lambda s: s.connected)
     assert back.center == expected(5)[0]
     assert nevers.plugin.session != fleet.robots["lyon"].plugin.session
-    # and lyon's outbound link to nevers was redialled:
+    # and lyon's outbound link to nevers was redialled (its backoff may still be running
+    # when nevers has heard from lyon already):
     from_lyon = await nevers.state_of("lyon")
     assert from_lyon.center == expected(0)[0]
-    assert lyon.plugin.links["nevers"].connects_out >= 2
+    await until(lambda: lyon.plugin.links["nevers"].connects_out >= 2, "lyon redialled nevers")
     assert lyon.plugin.links["nevers"].accepts_in >= 2
 
 

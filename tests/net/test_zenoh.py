@@ -21,9 +21,7 @@ from robotd.net.wire.framing import encode_frame
 from robotd.net.wire.peer_bodies import Challenge, State
 from robotd.net.zenoh import ZenohTransport, session_key
 from robotd.plugins import PluginContext
-from tests.net.support import GHOST, KEY, NAMES, Fleet, Robot, expected, free_port
-
-WAIT_S = 30.0
+from tests.net.support import GHOST, KEY, NAMES, Fleet, Robot, expected, free_port, until
 
 
 class Tap:
@@ -65,19 +63,6 @@ class Tap:
 
     async def close(self) -> None:
         await asyncio.to_thread(self.session.close)
-
-
-async def until(
-    pred: Callable[[], bool], what: str, poke: Callable[[], None] = lambda: None
-) -> None:
-    """Wait for ``pred`` (polled; ``poke`` is called each time, e.g. to send again)."""
-    try:
-        async with asyncio.timeout(WAIT_S):
-            while not pred():
-                poke()
-                await asyncio.sleep(0.05)
-    except TimeoutError:
-        raise AssertionError(f"never: {what}") from None
 
 
 def transport_of(robot: Robot) -> ZenohTransport:
