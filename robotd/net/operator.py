@@ -68,7 +68,14 @@ from robotd.messages import (
 )
 from robotd.messages import MAP as MAP_TOPIC
 from robotd.net.config import NetConfig, OperatorAccess
-from robotd.net.wire.base import NONCE_BYTES, KeyFileError, Limits, WireError, load_key
+from robotd.net.wire.base import (
+    NONCE_BYTES,
+    KeyFileError,
+    Limits,
+    WireError,
+    load_key,
+    systemd_credential,
+)
 from robotd.net.wire.operator_bodies import (
     Ack,
     CenterCommand,
@@ -218,11 +225,9 @@ def operator_key_path(
     (:data:`OPERATOR_CREDENTIALS`, named after the key file) when ``$CREDENTIALS_DIRECTORY``
     holds it — the service's dynamic user cannot read root's file itself — else
     ``key_file``."""
-    creds = environ.get("CREDENTIALS_DIRECTORY")
-    if creds:
-        path = Path(creds) / f"{OPERATOR_CREDENTIALS}_{operator.key_file.name}"
-        if path.is_file():
-            return path, False
+    credential = systemd_credential(environ, f"{OPERATOR_CREDENTIALS}_{operator.key_file.name}")
+    if credential is not None:
+        return credential, False
     return robot.resolve(operator.key_file), True
 
 

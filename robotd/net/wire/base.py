@@ -122,14 +122,23 @@ def load_key(path: Path, owner_only: bool = True) -> bytes:
     return key
 
 
+def systemd_credential(environ: Mapping[str, str], name: str) -> Path | None:
+    """The systemd credential ``name`` (``LoadCredential=``) if ``$CREDENTIALS_DIRECTORY``
+    holds it. A credential is exempt from the owner-only check (see :func:`load_key`)."""
+    creds = environ.get("CREDENTIALS_DIRECTORY")
+    if creds:
+        path = Path(creds) / name
+        if path.is_file():
+            return path
+    return None
+
+
 def fleet_key_path(robot: RobotConfig, environ: Mapping[str, str]) -> tuple[Path | None, bool]:
     """Where the fleet key is and whether it must be owner-only: the systemd credential
     ``net.key_credential`` when ``$CREDENTIALS_DIRECTORY`` holds it, else ``net.key_file``."""
-    creds = environ.get("CREDENTIALS_DIRECTORY")
-    if creds:
-        path = Path(creds) / robot.net.key_credential
-        if path.is_file():
-            return path, False
+    credential = systemd_credential(environ, robot.net.key_credential)
+    if credential is not None:
+        return credential, False
     if robot.net.key_file is None:
         return None, True
     return robot.resolve(robot.net.key_file), True
