@@ -60,6 +60,7 @@ from robotd.sim.fleet_files import (
 from robotd.sim.launcher import (
     Progress,
     RobotRun,
+    first_ready,
     make_unit,
     start_station,
     stop_station,
@@ -165,16 +166,8 @@ class Fleet:
 
 async def wait_ready(runs: list[RobotRun]) -> None:
     """Every unit's first READY=1."""
-
-    async def one(run: RobotRun) -> None:
-        unit = run.unit
-        assert unit is not None
-        await unit.changes.wait_until(lambda: unit.ready.is_set() or bool(unit.failed))
-        if unit.failed:
-            raise RuntimeError(f"{run.name}: {unit.failed} before READY; see {run.log_path}")
-
     async with asyncio.timeout(240):
-        await asyncio.gather(*(one(r) for r in runs))
+        await asyncio.gather(*(first_ready(r) for r in runs))
 
 
 async def stop_all_acks(out: Path, repeats: int) -> tuple[list[float], list[float]]:

@@ -470,6 +470,15 @@ def make_unit(run: RobotRun, settings: UnitSettings, events: EventLog) -> Daemon
     )
 
 
+async def first_ready(run: RobotRun) -> None:
+    """The daemon's first READY=1; RuntimeError if its unit failed before it."""
+    unit = run.unit
+    assert unit is not None
+    await unit.changes.wait_until(lambda: unit.ready.is_set() or bool(unit.failed))
+    if unit.failed:
+        raise RuntimeError(f"{run.name}: {unit.failed} before READY; see {run.log_path}")
+
+
 async def wait_ready_and_click(
     runs: list[RobotRun], world: Any, progress: Progress, stop: asyncio.Event
 ) -> None:
@@ -477,11 +486,7 @@ async def wait_ready_and_click(
     (a daemon restarted later finds it in its state directory)."""
 
     async def one(run: RobotRun) -> None:
-        unit = run.unit
-        assert unit is not None
-        await unit.changes.wait_until(lambda: unit.ready.is_set() or bool(unit.failed))
-        if unit.failed:
-            raise RuntimeError(f"{run.name}: {unit.failed} before READY; see {run.log_path}")
+        await first_ready(run)
         x, y = world.center_in_map(run.index)
         for _ in range(50):
             with contextlib.suppress(OSError):
