@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import AfterValidator, Field, model_validator
 
 from robotd.section import Section
 
@@ -45,6 +46,31 @@ class OperatorLinkConfig(Section):
     teleop_max_omega: float = Field(1.0, gt=0.0)
 
 
+_IP_LINK = re.compile(
+    r"(?:tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(?P<port>[0-9]{1,5})"
+    r"(?:\?[^#]*)?(?:#.*)?"
+)
+_SOCKET_LINK = re.compile(r"unixsock-stream/[^?#]+(?:\?[^#]*)?(?:#.*)?")
+
+
+def zenoh_endpoint(endpoint: str) -> str:
+    """A Zenoh endpoint (``tcp/10.0.0.1:7447``, ``udp/[::1]:7447#iface=wlan0``, or
+    ``unixsock-stream/<path>``), checked here because Zenoh parses endpoints only when the
+    session opens: a typo would pass ``config check`` and crash the plugin at every start."""
+    match = _IP_LINK.fullmatch(endpoint)
+    if match is not None and int(match["port"]) <= 65535:
+        return endpoint
+    if _SOCKET_LINK.fullmatch(endpoint):
+        return endpoint
+    raise ValueError(
+        f"{endpoint!r} is not an endpoint: <tcp|udp|tls|quic|ws>/<host>:<port 0-65535>"
+        "[?<metadata>][#<config>], or unixsock-stream/<path>"
+    )
+
+
+Endpoint = Annotated[str, AfterValidator(zenoh_endpoint)]
+
+
 class ZenohConfig(Section):
     """The Zenoh transport (``net.transport: zenoh``, robotd/net/zenoh.py, docs/fleet.md)."""
 
@@ -54,10 +80,10 @@ class ZenohConfig(Section):
     allow: list[str] = Field(default_factory=list)
     """Names (shell patterns, e.g. ``tb-*``) of the robots whose data we take: a robot that
     joins under a matching name needs no change on the others. Empty: no peers."""
-    connect: list[str] = Field(default_factory=list)
+    connect: list[Endpoint] = Field(default_factory=list)
     """Zenoh endpoints to dial (``tcp/10.0.0.1:7447``): the routers in client mode, or
     peers beyond multicast's reach in peer mode."""
-    listen: list[str] = Field(default_factory=list)
+    listen: list[Endpoint] = Field(default_factory=list)
     """Endpoints to listen on (peer mode; empty: Zenoh's default)."""
     scouting: bool = True
     """Multicast scouting in peer mode (off: only ``connect`` and gossip find peers)."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from robotd.config import RobotConfig
+from robotd.config import ConfigError, RobotConfig
 from robotd.net.wire.base import LEN_BYTES, SESSION_BYTES, Limits
 from robotd.net.wire.framing import encode_frame
 from robotd.net.wire.peer_bodies import Challenge, State
@@ -254,3 +255,48 @@ def test_a_session_key_is_bound_to_its_session() -> None:
     assert session_key(KEY, a) != session_key(KEY, b)
     assert session_key(KEY, a) != session_key(b"another fleet key, 32 bytes long", a)
     assert session_key(KEY, a) == session_key(KEY, a)
+
+
+@pytest.mark.parametrize(
+    ("field", "endpoint"),
+    [
+        ("connect", "garbage"),
+        ("connect", "tcp/10.0.0.1"),  # no port
+        ("connect", "tcp/10.0.0.1:99999"),
+        ("connect", "carrier-pigeon/10.0.0.1:7447"),
+        ("listen", "tcp/:7447"),
+        ("listen", "tcp/[::1:7447"),
+    ],
+)
+def test_a_malformed_endpoint_is_a_config_error_naming_it(
+    robot_config: Callable[..., RobotConfig], field: str, endpoint: str
+) -> None:
+    """It used to pass `config check` and crash the plugin at every start (Zenoh parses
+    endpoints only when the session opens)."""
+    net = {"transport": "zenoh", "zenoh": {"allow": ["*"], field: [endpoint]}}
+    with pytest.raises(ConfigError, match=rf"net\.zenoh\.{field}\[0\]: .*{re.escape(endpoint)}"):
+        robot_config(net=net)
+
+
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "tcp/127.0.0.1:7447",
+        "tcp/[::1]:0",
+        "udp/robot-7.local:7447",
+        "tcp/10.0.0.1:7447#iface=wlan0",
+        "unixsock-stream//run/robotd/zenoh.sock",
+    ],
+)
+def test_every_endpoint_the_config_takes_zenoh_takes(
+    robot_config: Callable[..., RobotConfig], key_file: Path, endpoint: str
+) -> None:
+    from robotd.net.peers import PeersPlugin
+    from robotd.net.zenoh import zenoh_config
+
+    net = {
+        "transport": "zenoh",
+        "key_file": str(key_file),
+        "zenoh": {"allow": ["*"], "connect": [endpoint]},
+    }
+    zenoh_config(PeersPlugin(robot_config(net=net)))
