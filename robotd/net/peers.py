@@ -65,7 +65,7 @@ from robotd.net.wire.base import (
     fleet_key_path,
     load_key,
 )
-from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map
+from robotd.net.wire.peer_bodies import CompressedMap, State, compressed
 from robotd.plugins import Plugin, PluginContext
 
 OFFLOAD_BYTES = 64 * 1024
@@ -217,9 +217,6 @@ class PeersPlugin(Plugin[NetConfig]):
         self.transport: Transport | None = None
         """The transport in use (robotd.net.tcp or robotd.net.zenoh), once running."""
         self._remotes: dict[str, _Remote] = {p.name: _Remote() for p in self.net.peers}
-        self._map_lock = asyncio.Lock()
-        self._map_src: OccupancyGrid | None = None
-        self._map_wire: CompressedMap | None = None
         self._key_error = ""
         self._refusals = Throttle(REFUSAL_LOG_S, max_keys=64)
         self._published: dict[str, dict[str, int]] = {}
@@ -470,9 +467,7 @@ class PeersPlugin(Plugin[NetConfig]):
         return True
 
     async def _compressed(self, ctx: PluginContext, grid: OccupancyGrid) -> CompressedMap:
-        """The wire form of ``grid``, compressed once (in a thread) for all peers."""
-        async with self._map_lock:
-            if self._map_wire is None or self._map_src is not grid:
-                self._map_wire = await ctx.in_thread(compress_map, grid, self.net.zlib_level)
-                self._map_src = grid
-            return self._map_wire
+        """The wire form of ``grid``, compressed once (in a thread) for all peers and the
+        stations."""
+        wire, _ = await ctx.in_thread(compressed, grid, self.net.zlib_level)
+        return wire

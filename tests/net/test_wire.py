@@ -37,7 +37,7 @@ from robotd.net.wire.base import (
     load_key,
 )
 from robotd.net.wire.framing import FrameDecoder, _tag
-from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map
+from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map, compressed
 from robotd.net.wire.sessions import InboundSession, OutboundSession
 
 KEY = b"0123456789abcdef0123456789abcdef"
@@ -307,6 +307,17 @@ def test_sender_refuses_what_the_receiver_would() -> None:
 def test_compressed_map_is_small_for_a_map_like_grid() -> None:
     cm: CompressedMap = compress_map(grid(300, 300))
     assert len(cm.zdata) < 300 * 300 // 10
+
+
+def test_a_map_sent_to_peers_and_stations_is_compressed_once() -> None:
+    first, second = grid(300, 300, version=3), grid(300, 300, version=4)
+    wire, cpu = compressed(first, 6)
+    assert cpu > 0.0
+    assert wire.zdata == compress_map(first, 6).zdata
+    assert compressed(first, 6) == (wire, 0.0)  # the other sender's call: no work
+    again, cpu = compressed(second, 6)  # a new map version
+    assert (again.version, cpu > 0.0) == (4, True)
+    assert compressed(second, 1)[0].zdata == compress_map(second, 1).zdata
 
 
 def test_load_key(tmp_path: Path) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import threading
+import time
 import zlib
 from dataclasses import dataclass
 from typing import Any
@@ -82,6 +84,25 @@ def compress_map(grid: OccupancyGrid, level: int = 6) -> CompressedMap:
         height=grid.height,
         zdata=zlib.compress(data.tobytes(), level),
     )
+
+
+_latest_lock = threading.Lock()
+_latest: tuple[OccupancyGrid, int, CompressedMap] | None = None
+
+
+def compressed(grid: OccupancyGrid, level: int) -> tuple[CompressedMap, float]:
+    """``compress_map(grid, level)`` and the CPU seconds it took, computed once for every
+    sender of this grid (the peers and the stations: a robot's map goes to both), 0 s for
+    all but the first. One entry, held with its grid so that its key stays unique; call it
+    in a worker thread."""
+    global _latest
+    with _latest_lock:
+        if _latest is not None and _latest[0] is grid and _latest[1] == level:
+            return _latest[2], 0.0
+        cpu = time.thread_time()
+        wire = compress_map(grid, level)
+        _latest = (grid, level, wire)
+        return wire, time.thread_time() - cpu
 
 
 def _merge_wire(m: MergeResult) -> list[Any]:
