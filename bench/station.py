@@ -18,7 +18,10 @@ an operator's Foxglove with the layout open would be. Prints:
   finished its circle or waits at a goal costs less CPU whatever the station does. A robot
   that finished is sent round again at the next attach (a click after a mission starts a
   new one). Per robot: the medians with and without, and the median of the paired
-  differences (each "on" window against the mean of its block's "off" ones);
+  differences (each "on" window against the mean of its block's "off" ones); and what the
+  robot itself counts it spent sending to the station (``robotd ctl status``: reports,
+  scans and maps built, compressed, sealed and written), which the window-to-window noise
+  of a whole daemon's CPU on a shared machine does not drown;
 - the clicks: ``--clicks`` per robot, each from rest (a stop to the fleet in between).
 
 Run: ``flock /work/locks/cpu .venv/bin/python bench/station.py [--robots 3] [--window-s 8]``
@@ -47,6 +50,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import yaml
 
+from robotd.config import load_config
+from robotd.nav.ctl.cli import call, socket_path
 from robotd.sim.emulators import start_emulators
 from robotd.sim.fleet_files import (
     admit_station,
@@ -207,11 +212,20 @@ def cpu_s(pid: int) -> float:
     return 0.0 if usage is None else usage[0]
 
 
+def send_cpu_s(control_socket: Path) -> float:
+    """The CPU seconds a robot spent sending to stations (its operator plugin's own count,
+    ``robotd ctl status``); 0 before any station attached."""
+    links = call(control_socket, {"cmd": "status"}).get("operator")
+    return 0.0 if not links else float(links["send_cpu_s"])
+
+
 @dataclass
 class Window:
     attached: bool
     robots: list[float]
     """Each daemon's CPU, % of a core."""
+    sending: list[float]
+    """Each daemon's CPU spent sending to the station (its own count), % of a core."""
     station: float | None
     moving: bool
     """Every robot moved through MOVING_SHARE of the window's steps."""
@@ -222,6 +236,8 @@ async def window(fleet: Fleet, seconds: float) -> Window:
     whether every robot kept moving meanwhile."""
     pids = [pid for r in fleet.runs if r.unit is not None and (pid := r.unit.pid)]
     station = fleet.station.pid if fleet.station is not None else None
+    sockets = [socket_path(load_config(r.config_path)) for r in fleet.runs]
+    sent = await asyncio.to_thread(lambda: [send_cpu_s(p) for p in sockets])
     before = [cpu_s(p) for p in pids]
     st0 = cpu_s(station) if station else 0.0
     t = time.monotonic()
@@ -234,9 +250,11 @@ async def window(fleet: Fleet, seconds: float) -> Window:
             steps[i] += fleet.moved_in(i, STEP_S)
     wall = time.monotonic() - t
     robots = [100 * (cpu_s(p) - b) / wall for p, b in zip(pids, before, strict=True)]
+    after = await asyncio.to_thread(lambda: [send_cpu_s(p) for p in sockets])
+    sending = [100 * (a - b) / wall for a, b in zip(after, sent, strict=True)]
     cpu = 100 * (cpu_s(station) - st0) / wall if station else None
     moving = all(k >= MOVING_SHARE * n for k in steps)
-    return Window(station is not None, robots, cpu, moving)
+    return Window(station is not None, robots, sending, cpu, moving)
 
 
 async def bench(args: argparse.Namespace, out: Path) -> None:
@@ -313,7 +331,8 @@ async def bench(args: argparse.Namespace, out: Path) -> None:
     )  # fmt: skip
     print(
         f"robot CPU, % of a core ({len(kept)} of {4 * len(windows)} windows with every robot "
-        "moving)\n  robot        with station   without   paired change (median)"
+        "moving)\n  robot        with station   without   paired change (median)   "
+        "sending to the station (own count)"
     )
     for i, run in enumerate(runs):
         on = [w.robots[i] for w in kept if w.attached]
@@ -326,9 +345,12 @@ async def bench(args: argparse.Namespace, out: Path) -> None:
                 paired += [w.robots[i] - base for w in block if w.moving and w.attached]
         change = statistics.median(paired) if paired else math.nan
         ref = statistics.median(off) if off else math.nan
+        sending = [w.sending[i] for w in kept if w.attached]
+        own = statistics.median(sending) if sending else math.nan
         print(f"  {run.name:10s}   {statistics.median(on) if on else math.nan:8.1f}"
               f"    {ref:8.1f}      {change:+5.2f} points ({100 * change / ref:+.1f} %,"
-              f" n={len(paired)})")  # fmt: skip
+              f" n={len(paired)})   {own:.2f} points ({100 * own / ref:.1f} % of its CPU"
+              f" without)")  # fmt: skip
 
 
 def main() -> None:

@@ -369,8 +369,23 @@ class Rejections:
     counts: dict[str, dict[str, int]]
 
 
+@dataclass(frozen=True, slots=True)
+class OperatorLinks:
+    """The operator link's state (``robotd ctl status``): the stations attached now, the
+    commands taken since the start by kind, and ``send_cpu_s``, the CPU seconds spent on
+    what the robot sends them (reports, scans, maps: built, compressed, sealed, written),
+    which is what a station costs the robot. Published on attach and detach, and each
+    second while a station is attached."""
+
+    stamp: float
+    stations: tuple[str, ...]
+    commands: dict[str, int]
+    send_cpu_s: float
+
+
 NAV_STOP: Topic[NavStop] = Topic("nav_stop", NavStop)
 SLAM_STATUS: Topic[SlamStatus] = Topic("slam_status", SlamStatus)
 PEERS_REJECTED: Topic[Rejections] = Topic("peers_rejected", Rejections)
 MERGE_REJECTED: Topic[Rejections] = Topic("merge_rejected", Rejections)
 MISSION: Topic[MissionStatus] = Topic("mission", MissionStatus)
+OPERATOR_LINKS: Topic[OperatorLinks] = Topic("operator_links", OperatorLinks)

@@ -17,7 +17,7 @@ its own key: a robot takes commands only from the operators its config names
   resuming a goal from wherever it was driven to. Every command but TELEOP is acknowledged.
 * out: a REPORT every ``status_period_s`` (state, (d, θ), centre, pose and depart point,
   SLAM updates, the merge in use, the mission, each peer's link age, faults); if
-  subscribed, each new map version (compressed once for all stations, off the loop) and the
+  subscribed, each new map version (compressed once for the stations and the peers, off the loop) and the
   latest scan every ``scan_period_s``, in the same write as a report. A station that stops
   reading is dropped after ``write_timeout_s``; nothing queues up behind it.
 """
@@ -51,6 +51,7 @@ from robotd.messages import (
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    OPERATOR_LINKS,
     PEER_STATE,
     SAFETY,
     SCAN,
@@ -60,6 +61,7 @@ from robotd.messages import (
     NavState,
     NavStop,
     OccupancyGrid,
+    OperatorLinks,
     PeerState,
     Scan,
     SceneCenter,
@@ -88,7 +90,7 @@ from robotd.net.wire.operator_bodies import (
     Subscribe,
     TeleopCommand,
 )
-from robotd.net.wire.peer_bodies import CompressedMap, compress_map
+from robotd.net.wire.peer_bodies import CompressedMap, compressed
 from robotd.net.wire.sessions import OperatorInbound
 from robotd.plugins import Plugin, PluginContext
 
@@ -97,6 +99,8 @@ KEY_RETRY_S = 5.0
 """How often an operator key not provisioned yet is looked for again."""
 REFUSAL_LOG_S = 60.0
 """A refusal of one reason is logged once per this, with the count held back."""
+LINKS_PERIOD_S = 1.0
+"""How often :class:`OperatorLinks` is published while a station is attached."""
 OPERATOR_GOAL_ID_BASE = 3 << 29
 """Goal ids of the station's goals: apart from the planner's (from 1) and ctl's (1 << 30)."""
 
@@ -267,19 +271,26 @@ class OperatorPlugin(Plugin[NetConfig]):
         self._seq = 0
         self._next_goal = OPERATOR_GOAL_ID_BASE
         self._teleop_last = -math.inf
-        self._map_lock = asyncio.Lock()
         self._map_wanted = asyncio.Event()
-        self._map_src: OccupancyGrid | None = None
-        self._map_wire: CompressedMap | None = None
         self._refusals = Throttle(REFUSAL_LOG_S)
         self._missing_logged: set[str] = set()
+        self.send_cpu_s = 0.0
+        """CPU seconds spent on what we send stations (:class:`OperatorLinks`)."""
 
     def snapshot(self) -> dict[str, Any]:
         return {
             "stations": sorted(s.operator for s in self._stations),
             "rejected": dict(self.rejected),
             "commands": dict(self.commands),
+            "send_cpu_s": self.send_cpu_s,
         }
+
+    def _publish_links(self, ctx: PluginContext) -> None:
+        stations = tuple(sorted(s.operator for s in self._stations))
+        ctx.bus.publish(
+            OPERATOR_LINKS,
+            OperatorLinks(time.monotonic(), stations, dict(self.commands), self.send_cpu_s),
+        )
 
     async def run(self, ctx: PluginContext) -> None:
         if not self.key_paths:
@@ -394,6 +405,7 @@ class OperatorPlugin(Plugin[NetConfig]):
             station = _Station(sess.operator, remote, writer, sess)
             writer.write(sess.welcome())
             self._stations.add(station)
+            self._publish_links(ctx)
             ctx.log.info("operator.connected", operator=station.operator, remote=remote)
             for env in envelopes[1:]:
                 self._command(ctx, station, env.body)
@@ -413,6 +425,7 @@ class OperatorPlugin(Plugin[NetConfig]):
             writer.close()
             if station is not None:
                 self._stations.discard(station)
+                self._publish_links(ctx)
                 ctx.log.info("operator.disconnected", operator=station.operator, remote=remote)
 
     # --- commands -----------------------------------------------------------------------
@@ -437,7 +450,7 @@ class OperatorPlugin(Plugin[NetConfig]):
             ack = Ack(body.seq, False, str(exc)[:200])
         else:
             ack = Ack(body.seq, True)
-        self._write(station, [station.sess.seal(ack)])
+        self._write({station: [station.sess.seal(ack)]})
 
     def _apply(
         self,
@@ -498,20 +511,25 @@ class OperatorPlugin(Plugin[NetConfig]):
 
     # --- sending ------------------------------------------------------------------------
 
-    def _write(self, station: _Station, frames: list[bytes]) -> None:
-        """Queue frames on a station's connection (``_drain`` bounds how much may wait)."""
-        if not frames or station.writer.is_closing():
-            return
-        payload = b"".join(frames)
-        station.writer.write(payload)
-        station.bytes_out += len(payload)
+    def _write(self, stations: Mapping[_Station, list[bytes]]) -> list[_Station]:
+        """Queue frames on each station's connection; the stations whose socket did not take
+        them all at once (``_drain`` waits for those)."""
+        backed_up = []
+        for station, frames in stations.items():
+            if not frames or station.writer.is_closing():
+                continue
+            payload = b"".join(frames)
+            station.writer.write(payload)
+            station.bytes_out += len(payload)
+            if station.writer.transport.get_write_buffer_size():
+                backed_up.append(station)
+        return backed_up
 
-    async def _drain(self, stations: Mapping[_Station, list[bytes]]) -> None:
-        """Write each station's frames and wait for them to leave; a station that takes
+    async def _drain(self, stations: list[_Station]) -> None:
+        """Wait for what waits in these stations' buffers to leave; a station that takes
         longer than ``write_timeout_s`` is dropped (its link redials)."""
 
-        async def one(station: _Station, frames: list[bytes]) -> None:
-            self._write(station, frames)
+        async def one(station: _Station) -> None:
             try:
                 async with asyncio.timeout(self.cfg.write_timeout_s):
                     await station.writer.drain()
@@ -519,7 +537,7 @@ class OperatorPlugin(Plugin[NetConfig]):
                 station.writer.close()
 
         if stations:
-            await asyncio.gather(*(one(s, f) for s, f in stations.items()))
+            await asyncio.gather(*(one(s) for s in stations))
 
     async def _report_loop(self, ctx: PluginContext) -> None:
         """A report to every station each ``status_period_s``; to those that asked for
@@ -530,12 +548,14 @@ class OperatorPlugin(Plugin[NetConfig]):
         timeout = self.robot.nav.safety.teleop_timeout_s
         deadline = loop.time()
         scan_seq, scan_due, last_scan = 0, 0.0, None
+        published = 0.0
         while True:
             now = time.monotonic()
             if self.view.teleop_since is not None and now - self._teleop_last > timeout:
                 ctx.log.info("operator teleop ended", held_s=round(now - self.view.teleop_since, 1))
                 self.view.teleop_since = None
             if self._stations:
+                cpu = time.thread_time()
                 self._seq += 1
                 report = robot_report(self._seq, ctx.bus, self.view, now)
                 scan: Scan | None = ctx.bus.latest(SCAN)
@@ -549,7 +569,12 @@ class OperatorPlugin(Plugin[NetConfig]):
                 for station, out in frames.items():
                     if extra is not None and station.scans:
                         out.append(station.sess.seal(extra))
-                await self._drain(frames)
+                backed_up = self._write(frames)
+                self.send_cpu_s += time.thread_time() - cpu
+                if now - published >= LINKS_PERIOD_S:
+                    self._publish_links(ctx)
+                    published = now
+                await self._drain(backed_up)
             deadline = max(deadline + period, loop.time())
             await asyncio.sleep(deadline - loop.time())
 
@@ -570,6 +595,7 @@ class OperatorPlugin(Plugin[NetConfig]):
             if grid is None or all(s.sent_map == grid.version for s in stations):
                 continue
             wire_map = await self._compressed(ctx, grid)
+            cpu = time.thread_time()
             frames: dict[_Station, list[bytes]] = {}
             for s in stations:
                 if s.sent_map == grid.version:
@@ -579,12 +605,13 @@ class OperatorPlugin(Plugin[NetConfig]):
                     frames[s] = [s.sess.seal(wire_map)]
                 except WireError as exc:
                     self._refuse(ctx, f"map_not_sent:{exc.reason}", s.remote, str(exc))
-            await self._drain(frames)
+            backed_up = self._write(frames)
+            self.send_cpu_s += time.thread_time() - cpu
+            await self._drain(backed_up)
 
     async def _compressed(self, ctx: PluginContext, grid: OccupancyGrid) -> CompressedMap:
-        """The wire form of ``grid``, compressed once (in a thread) for every station."""
-        async with self._map_lock:
-            if self._map_wire is None or self._map_src is not grid:
-                self._map_wire = await ctx.in_thread(compress_map, grid, self.robot.net.zlib_level)
-                self._map_src = grid
-            return self._map_wire
+        """The wire form of ``grid``, compressed once (in a thread) for every station and
+        the peers: its CPU counts here only if the peers did not compress it first."""
+        wire, cpu = await ctx.in_thread(compressed, grid, self.robot.net.zlib_level)
+        self.send_cpu_s += cpu
+        return wire

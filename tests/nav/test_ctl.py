@@ -33,12 +33,14 @@ from robotd.messages import (
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    OPERATOR_LINKS,
     PEERS_REJECTED,
     MergeResult,
     MissionStatus,
     NavState,
     NavStatus,
     OccupancyGrid,
+    OperatorLinks,
     Rejections,
 )
 from robotd.nav.ctl import cli as ctl
@@ -301,12 +303,13 @@ async def test_the_centre_and_goals_are_checked_against_the_robots_own_map(
     assert [(g.x, g.y) for g in got if g is not None] == [(11.0, -11.5), (5.5, -1.5)]
 
 
-async def test_status_shows_what_was_refused(
+async def test_status_shows_what_was_refused_and_the_stations_attached(
     robot: RobotConfig, make_ctx: Callable[..., PluginContext], capsys: pytest.CaptureFixture[str]
 ) -> None:
     ctx = make_ctx(robot, "ctl")
     ctx.bus.publish(PEERS_REJECTED, Rejections(0.0, {"unauthenticated": {"pending_full": 1200}}))
     ctx.bus.publish(MERGE_REJECTED, Rejections(0.0, {"auckland": {"center_outside_map": 3}}))
+    ctx.bus.publish(OPERATOR_LINKS, OperatorLinks(0.0, ("op",), {"StopCommand": 2}, 1.25))
     async with serving(robot, ctx) as (_, path):
         async with client(path) as c:
             status = await c.request({"cmd": "status"})
@@ -321,6 +324,7 @@ async def test_status_shows_what_was_refused(
     out = capsys.readouterr().out
     assert "refused peers: 1200 pending_full from unauthenticated" in out
     assert "refused merge: 3 center_outside_map from auckland" in out
+    assert "station op; 2 commands taken, 1.25 s CPU sending" in out
 
 
 async def test_the_cli_refuses_a_centre_10_km_away(

@@ -28,6 +28,7 @@ from robotd.messages import (
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    OPERATOR_LINKS,
     SCAN,
     Frames,
     MergeResult,
@@ -327,6 +328,31 @@ async def test_a_station_gets_reports_maps_and_scans_and_its_commands_act(
         assert zero.v == 0.0
     finally:
         await cancel_and_wait(task)
+
+
+async def test_the_stations_attached_and_what_sending_to_them_costs_are_published(
+    tmp_path: Path, robot: Robot
+) -> None:
+    """``ctl status`` shows them: what a station costs the robot, measured where it is spent
+    rather than guessed from the whole daemon's CPU on a shared machine."""
+    bus = robot.bus
+    bus.publish(MAP, grid(3))
+    links = bus.subscribe(OPERATOR_LINKS, "queue")
+    link, task, received = await open_link(tmp_path, robot, maps=True, scans=True)
+    try:
+        attached = await links.get()
+        assert attached.stations == ("op",)
+        await received.first(OccupancyGrid)
+        assert (await link.stop()).ok
+        later = await links.get()  # the next second's
+        assert later.stations == ("op",)
+        assert later.commands == {"StopCommand": 1}
+        assert later.send_cpu_s > attached.send_cpu_s  # a map and reports, compressed and sealed
+    finally:
+        await cancel_and_wait(task)
+    detached = await links.get()
+    assert detached.stations == ()
+    assert detached.send_cpu_s >= later.send_cpu_s
 
 
 async def test_a_station_with_a_wrong_key_gets_nothing_and_moves_nothing(

@@ -109,6 +109,13 @@ def _format(reply: dict[str, Any]) -> str:
     if event:
         state = "active" if event["active"] else "cleared"
         lines.append(f"safety  {event['kind']} {state}: {event['detail']}")
+    links = reply.get("operator")
+    if links:
+        who = ", ".join(links["stations"]) or "none attached"
+        taken = sum(links["commands"].values())
+        lines.append(
+            f"station {who}; {taken} commands taken, {links['send_cpu_s']:.2f} s CPU sending"
+        )
     for where, origins in (reply.get("rejected") or {}).items():
         for origin, reasons in sorted(origins.items()):
             counts = ", ".join(f"{n} {reason}" for reason, n in sorted(reasons.items()))

@@ -41,6 +41,7 @@ from robotd.messages import (
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
+    OPERATOR_LINKS,
     PEERS_REJECTED,
     SAFETY,
     SLAM_STATUS,
@@ -259,6 +260,16 @@ def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
         if merge is None or merge.current is None
         else {k: math.degrees(v) for k, v in merge.current.items()},
     }
+    links = bus.latest(OPERATOR_LINKS)
+    out["operator"] = (
+        None
+        if links is None
+        else {
+            "stations": list(links.stations),
+            "commands": links.commands,
+            "send_cpu_s": round(links.send_cpu_s, 4),
+        }
+    )
     peers, intake = bus.latest(PEERS_REJECTED), bus.latest(MERGE_REJECTED)
     out["rejected"] = {
         "peers": {} if peers is None else peers.counts,
