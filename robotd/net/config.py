@@ -31,9 +31,12 @@ class OperatorLinkConfig(Section):
 
     listen_host: str = "0.0.0.0"
     listen_port: int = Field(47200, gt=0, lt=65536)
-    status_period_s: float = Field(0.2, gt=0.0)
-    """How often a report (state, place on the circle, SLAM, merge, links, faults) goes out."""
-    scan_period_s: float = Field(0.2, gt=0.0)
+    status_period_s: float = Field(0.25, gt=0.0)
+    """How often a report (state, place on the circle, SLAM, merge, links, faults) goes out.
+    What a watching station costs a simulated robot (bench/station.py, the robot's own count
+    in ``ctl status``): 2.3–3.0 % of its CPU at 5 reports and 5 scans a second, 1.8–1.9 %
+    at these defaults (4 and 2)."""
+    scan_period_s: float = Field(0.5, gt=0.0)
     """How often a scan goes to a station that asked for scans (the latest one only, with a
     report: at most once per ``status_period_s``)."""
     max_clients: int = Field(4, gt=0)
