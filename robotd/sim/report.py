@@ -361,7 +361,7 @@ def score_run(out: Path) -> dict[str, Any]:
         },
         "robots": robots,
     }
-    from robotd.sim.faults import faults_section, render_faults
+    from robotd.sim.fault_scores import faults_section, render_faults
     from robotd.sim.supervisor import read_events
 
     report["supervision"] = faults_section(

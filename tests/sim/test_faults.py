@@ -15,15 +15,14 @@ import pytest
 from robotd.config import ConfigError
 from robotd.frames import Pose2D
 from robotd.messages import MergeResult, PoseStamped
-from robotd.sim.faults import (
+from robotd.sim.fault_scores import (
     Motion,
-    PeerLinks,
     faults_section,
     in_use_at,
-    load_faults,
     merge_timeline,
     render_faults,
 )
+from robotd.sim.faults import PeerLinks, load_faults
 from robotd.sim.world import Truth
 from tests.support import ROOT
 
