@@ -48,32 +48,24 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import yaml
 
 from robotd.config import load_config
 from robotd.nav.ctl.cli import call, socket_path
 from robotd.sim.emulators import start_emulators
-from robotd.sim.fleet_files import (
-    admit_station,
-    free_tcp_ports,
-    load_template,
-    robot_config,
-    station_config,
-    template_paths,
-    write_fleet_key,
-)
-from robotd.sim.launcher import (
-    Progress,
+from robotd.sim.fleet_files import free_tcp_ports, load_template, template_paths, write_fleet_files
+from robotd.sim.launcher import Progress
+from robotd.sim.report import read_proc_usage
+from robotd.sim.scene import load_scene
+from robotd.sim.supervisor import EventLog
+from robotd.sim.units import (
     RobotRun,
     first_ready,
-    make_unit,
+    fleet_runs,
     start_station,
+    start_units,
     stop_station,
     stop_units,
 )
-from robotd.sim.report import read_proc_usage
-from robotd.sim.scene import load_scene
-from robotd.sim.supervisor import EventLog, UnitSettings
 from robotd.sim.world import World, WorldParams
 from robotd.station.config import load_station_config
 from robotd.station.link import RobotLink
@@ -117,7 +109,7 @@ class Fleet:
             await self.client.close()
             self.client = None
         if self.station is not None:
-            await stop_station(self.station, Progress())
+            await stop_station(self.station, Progress().line)
             self.station = None
 
     def report(self, name: str) -> dict[str, Any]:
@@ -259,29 +251,13 @@ async def window(fleet: Fleet, seconds: float) -> Window:
 
 async def bench(args: argparse.Namespace, out: Path) -> None:
     world = await asyncio.to_thread(warm_world, args.scene, args.robots, args.seed)
-    ports = free_tcp_ports(2 * args.robots)
-    write_fleet_key(out / "fleet.key")
-    write_fleet_key(out / "operator.key")
-    runs = []
-    for i, name in enumerate(world.names):
-        directory = out / name
-        directory.mkdir()
-        runs.append(RobotRun(i, name, directory, ports[i]))
-    operator_ports = ports[args.robots :]
-    (out / "station.yaml").write_text(yaml.safe_dump(station_config(runs, operator_ports)))
+    runs = fleet_runs(out, world.names, free_tcp_ports(args.robots))
     templates = {n: load_template(p) for n, p in template_paths(world.names, None).items()}
-    for run in runs:
-        peers = [(r.name, r.port) for r in runs if r is not run]
-        cfg = robot_config(templates[run.name], run, peers, out / "fleet.key", record=False)
-        admit_station(cfg, out / "operator.key", operator_ports[run.index])
-        run.config_path.write_text(yaml.safe_dump(cfg))
+    write_fleet_files(out, runs, templates, record=False, station=True)
     await asyncio.to_thread(world.compile_kernels)
     emulators = await start_emulators(world, [r.directory for r in runs])
     events = EventLog(out / "events.jsonl")
-    settings = UnitSettings.shipped()
-    for run in runs:
-        run.unit = make_unit(run, settings, events)
-    tasks = [asyncio.create_task(r.unit.run(), name=f"unit:{r.name}") for r in runs if r.unit]
+    tasks = start_units(runs, events)
     fleet = Fleet(world, runs, out)
     try:
         await wait_ready(runs)
@@ -310,7 +286,7 @@ async def bench(args: argparse.Namespace, out: Path) -> None:
         acks, cli = await stop_all_acks(out, args.stops)
     finally:
         await fleet.detach()
-        await stop_units(runs, tasks, Progress())
+        await stop_units(runs, tasks, Progress().line)
         events.close()
         await emulators.stop()
         world.close()

@@ -11,14 +11,14 @@ import math
 import os
 import secrets
 import socket
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from robotd.config import DEFAULT_PIPELINE, ConfigError, parse_config
 
 if TYPE_CHECKING:
-    from robotd.sim.launcher import RobotRun
+    from robotd.sim.units import RobotRun
 
 
 SHIPPED_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -140,3 +140,34 @@ def write_fleet_key(path: Path) -> None:
 def default_duration(circle_radius_m: float, speed: float) -> float:
     """Time for one full circle at the controller's speed, plus turns and a margin."""
     return 2.0 * math.pi * circle_radius_m / speed * 1.25 + 30.0
+
+
+def write_fleet_files(
+    out: Path,
+    runs: Sequence[RobotRun],
+    templates: Mapping[str, Mapping[str, Any]],
+    record: bool,
+    station: bool,
+    dial: Callable[[RobotRun, RobotRun], int] | None = None,
+) -> None:
+    """Every file a fleet starts from, in ``out``: the fleet key, each robot's config
+    (checked as its daemon will read it: a broken one is a :class:`ConfigError` before
+    anything runs) and, with ``station``, the station's key and ``station.yaml``, each robot
+    admitting it on a port of its own. ``dial(run, peer)`` is the port ``run`` dials
+    ``peer`` on (default: the peer's own; the fault runner's proxies put theirs between)."""
+    import yaml
+
+    key_file = out / "fleet.key"
+    write_fleet_key(key_file)
+    operator_ports = free_tcp_ports(len(runs)) if station else []
+    if station:
+        write_fleet_key(out / "operator.key")
+        doc = yaml.safe_dump(station_config(list(runs), operator_ports), sort_keys=False)
+        (out / "station.yaml").write_text(doc)
+    for run in runs:
+        peers = [(p.name, p.port if dial is None else dial(run, p)) for p in runs if p is not run]
+        cfg = robot_config(templates[run.name], run, peers, key_file, record)
+        if station:
+            admit_station(cfg, out / "operator.key", operator_ports[run.index])
+        parse_config(copy.deepcopy(cfg), str(run.config_path), environ={})
+        run.config_path.write_text(yaml.safe_dump(cfg, sort_keys=False))

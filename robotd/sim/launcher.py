@@ -28,34 +28,35 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import copy
-import json
 import os
-import shutil
 import signal
 import sys
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from robotd.config import parse_config
 from robotd.sim.fleet_files import (
-    admit_station,
     default_duration,
     free_tcp_ports,
     load_template,
-    robot_config,
-    station_config,
     template_paths,
-    write_fleet_key,
+    write_fleet_files,
 )
-from robotd.sim.report import read_proc_usage
-from robotd.sim.supervisor import DaemonUnit, EventLog, UnitSettings, leftover_processes
-
-READY_TIMEOUT_S = 120.0
-"""First start compiles numba kernels; allow for it on a loaded 2-core machine."""
-
+from robotd.sim.supervisor import EventLog, leftover_processes
+from robotd.sim.units import (
+    READY_TIMEOUT_S,
+    RobotRun,
+    ctl_call,
+    first_ready,
+    fleet_runs,
+    start_station,
+    start_units,
+    stop_station,
+    stop_units,
+)
 
 TIMEOUT_FACTOR = 2.0
 """A mission not completed within this many times its nominal duration has failed."""
@@ -64,122 +65,6 @@ TIMEOUT_FACTOR = 2.0
 FAULT_RECOVERY_S = 10.0
 """After a fault schedule that outlasts the missions: how long its last robots get to come
 back before the run ends (a restart takes about 7 s here)."""
-
-
-STATION_STOP_TIMEOUT_S = 20.0
-
-
-@dataclass
-class RobotRun:
-    """One simulated robot: its files, its emulators and its daemon's unit."""
-
-    index: int
-    name: str
-    directory: Path
-    port: int
-    """The daemon's own listening port."""
-    config_path: Path = field(init=False)
-    log_path: Path = field(init=False)
-    unit: DaemonUnit | None = None
-    center_sent_at: float | None = None
-    status: dict[str, Any] = field(default_factory=dict)
-    devices: dict[str, float] = field(default_factory=dict)
-    """What the emulators delivered: lidar revolutions and base packets per second."""
-    cpu_by_pid: dict[int, float] = field(default_factory=dict)
-    peak_rss_mb: float = 0.0
-    exit_code: int | None = None
-
-    def __post_init__(self) -> None:
-        self.config_path = self.directory / "robotd.yaml"
-        self.log_path = self.directory / "daemon.log"
-
-    @property
-    def state_dir(self) -> Path:
-        return self.directory / "state"
-
-    @property
-    def ctl_socket(self) -> Path:
-        return self.state_dir / "robotd.sock"
-
-    @property
-    def cpu_s(self) -> float:
-        """CPU seconds of every incarnation of the daemon (sampled once a second)."""
-        return sum(self.cpu_by_pid.values())
-
-    def sample_usage(self) -> None:
-        pid = None if self.unit is None else self.unit.pid
-        usage = None if pid is None else read_proc_usage(pid)
-        if pid is not None and usage is not None:
-            self.cpu_by_pid[pid] = usage[0]
-            self.peak_rss_mb = max(self.peak_rss_mb, usage[1])
-
-    @property
-    def mission(self) -> dict[str, Any] | None:
-        """The mission as the daemon last reported it (``robotd ctl status``)."""
-        return mission_of(self.status)
-
-
-def mission_of(status: Mapping[str, Any]) -> dict[str, Any] | None:
-    """``status["mission"]`` (completed, goals_reached, goals_total, detours, gave_up,
-    time_s), or what the planner's progress says of it where a daemon has no mission key."""
-    mission = status.get("mission")
-    if isinstance(mission, dict):
-        return mission
-    planner = status.get("planner")
-    if not isinstance(planner, dict):
-        return None
-    return {
-        "completed": bool(planner.get("done")) and not planner.get("gave_up"),
-        "goals_reached": planner.get("reached"),
-        "goals_total": planner.get("total"),
-        "gave_up": planner.get("gave_up") or "",
-    }
-
-
-async def start_station(out: Path) -> tuple[asyncio.subprocess.Process, str]:
-    """``robotd station`` on ``out/station.yaml`` and the ``ws://`` address it printed."""
-    log = (out / "station.log").open("wb")
-    try:
-        proc = await asyncio.create_subprocess_exec(
-            sys.executable,
-            "-m",
-            "robotd",
-            "station",
-            "--config",
-            str(out / "station.yaml"),
-            stdin=asyncio.subprocess.DEVNULL,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=log,
-            start_new_session=True,
-        )
-    finally:
-        log.close()
-    assert proc.stdout is not None
-    try:
-        async with asyncio.timeout(READY_TIMEOUT_S):
-            line = (await proc.stdout.readline()).decode().strip()
-    except TimeoutError:
-        line = ""
-    if not line.startswith("ws://"):
-        proc.kill()
-        await proc.wait()
-        raise RuntimeError(f"the station did not start; see {out / 'station.log'}")
-    return proc, line
-
-
-async def stop_station(proc: asyncio.subprocess.Process, progress: Progress) -> None:
-    if proc.returncode is not None:
-        return
-    with contextlib.suppress(ProcessLookupError):
-        proc.send_signal(signal.SIGTERM)
-    try:
-        async with asyncio.timeout(STATION_STOP_TIMEOUT_S):
-            await proc.wait()
-    except TimeoutError:
-        progress.line(f"the station did not stop within {STATION_STOP_TIMEOUT_S:.0f} s: killing it")
-        with contextlib.suppress(ProcessLookupError):
-            proc.kill()
-        await proc.wait()
 
 
 class Progress:
@@ -243,21 +128,6 @@ def describe_status(run: RobotRun) -> str:
         f"{run.name:<9} {where}  {nav.get('state', '?'):<8} "
         f"slam {slam.get('updates', 0):>4} updates  {merge_text}"
     )
-
-
-async def ctl_call(path: Path, request: dict[str, Any]) -> dict[str, Any]:
-    """One JSON-lines request to a daemon's control socket."""
-    reader, writer = await asyncio.open_unix_connection(str(path))
-    try:
-        writer.write(json.dumps(request).encode() + b"\n")
-        await writer.drain()
-        line = await reader.readline()
-    finally:
-        writer.close()
-        with contextlib.suppress(OSError):
-            await writer.wait_closed()
-    reply = json.loads(line) if line else {"ok": False, "error": "no reply"}
-    return reply if isinstance(reply, dict) else {"ok": False, "error": "garbled reply"}
 
 
 @dataclass
@@ -332,18 +202,8 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     progress.line(f"robotd sim: scene {scene.name!r}, {spec.robots} robots, out {spec.out}")
     # Compile the world's kernels before any clock matters.
     await asyncio.to_thread(world.compile_kernels)
-    key_file = spec.out / "fleet.key"
-    write_fleet_key(key_file)
     ports = free_tcp_ports(spec.robots)
-    runs: list[RobotRun] = []
-    for i, name in enumerate(names):
-        directory = spec.out / name
-        directory.mkdir(exist_ok=True)
-        # A previous run in the same folder must not leak into this one: neither into its
-        # scoring nor into a daemon that would restore its centre, merge or map.
-        shutil.rmtree(directory / "state", ignore_errors=True)
-        runs.append(RobotRun(i, name, directory, ports[i]))
-        runs[-1].log_path.write_bytes(b"")
+    runs = fleet_runs(spec.out, names, ports)
     links = (
         PeerLinks({r.name: r.port for r in runs})
         if any(f.kind == "peers_cut" for f in faults)
@@ -351,30 +211,16 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     )
     if links is not None:
         await links.start()
-    import yaml
-
-    operator_ports = free_tcp_ports(spec.robots) if spec.station else []
-    if spec.station:
-        write_fleet_key(spec.out / "operator.key")
-        doc = yaml.safe_dump(station_config(runs, operator_ports), sort_keys=False)
-        (spec.out / "station.yaml").write_text(doc)
-    for run in runs:
-        peers = [
-            (p.name, p.port if links is None else links.port(run.name, p.name))
-            for p in runs
-            if p is not run
-        ]
-        cfg = robot_config(templates[run.name], run, peers, key_file, spec.record)
-        if spec.station:
-            admit_station(cfg, spec.out / "operator.key", operator_ports[run.index])
-        parse_config(copy.deepcopy(cfg), str(run.config_path), environ={})
-        run.config_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
-
+    write_fleet_files(
+        spec.out,
+        runs,
+        templates,
+        record=spec.record,
+        station=spec.station,
+        dial=None if links is None else (lambda run, peer: links.port(run.name, peer.name)),
+    )
     emulators = await start_emulators(world, [r.directory for r in runs])
     events = EventLog(spec.out / "events.jsonl")
-    settings = UnitSettings.shipped()
-    for run in runs:
-        run.unit = make_unit(run, settings, events)
     stop_requested = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -382,7 +228,7 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     started = time.monotonic()
     cpu_at_start = own_cpu_s()
     outcome = Outcome()
-    unit_tasks = [asyncio.create_task(r.unit.run(), name=f"unit:{r.name}") for r in runs if r.unit]
+    unit_tasks = start_units(runs, events)
     fault_task: asyncio.Task[None] | None = None
     devices: PtyDeviceFaults | None = None
     moving_since = time.monotonic()
@@ -423,8 +269,8 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
             fault_task.cancel()
             await asyncio.gather(fault_task, return_exceptions=True)
         if station is not None:
-            await stop_station(station, progress)
-        await stop_units(runs, unit_tasks, progress)
+            await stop_station(station, progress.line)
+        await stop_units(runs, unit_tasks, progress.line)
         left = leftover_processes(str(spec.out))
         events.write("*", "leftover_processes", pids=left)
         for pid in left:  # a bug to report; still, nothing of the run may stay
@@ -454,29 +300,6 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     return await asyncio.to_thread(
         write_report, spec.out, world, runs, wall_s, moving_since, motion_s, world_cpu_s
     )
-
-
-def make_unit(run: RobotRun, settings: UnitSettings, events: EventLog) -> DaemonUnit:
-    """The robot's daemon as deploy/robotd.service runs it, on the generated config."""
-    robotd = [sys.executable, "-m", "robotd"]
-    stop_post = [str(run.config_path) if a == settings.config else a for a in settings.stop_post]
-    return DaemonUnit(
-        run.name,
-        [*robotd, "--config", str(run.config_path)],
-        [*robotd, *stop_post],
-        directory=run.directory,
-        settings=settings,
-        events=events,
-    )
-
-
-async def first_ready(run: RobotRun) -> None:
-    """The daemon's first READY=1; RuntimeError if its unit failed before it."""
-    unit = run.unit
-    assert unit is not None
-    await unit.changes.wait_until(lambda: unit.ready.is_set() or bool(unit.failed))
-    if unit.failed:
-        raise RuntimeError(f"{run.name}: {unit.failed} before READY; see {run.log_path}")
 
 
 async def wait_ready_and_click(
@@ -620,20 +443,3 @@ def unfinished(runs: Sequence[RobotRun]) -> str:
                 f"{run.name} {m.get('goals_reached', '?')}/{m.get('goals_total', '?')} goals"
             )
     return ", ".join(parts) or "none"
-
-
-async def stop_units(
-    runs: Sequence[RobotRun], tasks: Sequence[asyncio.Task[None]], progress: Progress
-) -> None:
-    """``systemctl stop`` every daemon at once (SIGTERM, SIGKILL after TimeoutStopSec=,
-    then ``robotd base stop``) and wait for their units to end."""
-    for run in runs:
-        run.sample_usage()
-        if run.unit is not None:
-            await run.unit.stop()
-    results = await asyncio.gather(*tasks, return_exceptions=True)
-    for run, result in zip(runs, results, strict=False):
-        if isinstance(result, BaseException) and not isinstance(result, asyncio.CancelledError):
-            progress.line(f"{run.name}: supervisor failed: {result!r}")
-        if run.unit is not None:
-            run.exit_code = run.unit.exit_code

@@ -43,8 +43,8 @@ from robotd.sim.truth import rasterize, render_truth_png
 from robotd.sim.world import Truth, read_truth
 
 if TYPE_CHECKING:
-    from robotd.sim.launcher import RobotRun
     from robotd.sim.scene import Scene
+    from robotd.sim.units import RobotRun
     from robotd.sim.world import World
 
 MERGE_TOL_DEG = 2.0

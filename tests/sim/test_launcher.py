@@ -23,8 +23,9 @@ from robotd.sim.fleet_files import (
     robot_config,
     template_paths,
 )
-from robotd.sim.launcher import FAULT_RECOVERY_S, RobotRun, run_over
+from robotd.sim.launcher import FAULT_RECOVERY_S, run_over
 from robotd.sim.report import merge_stats, slam_errors
+from robotd.sim.units import RobotRun
 from robotd.sim.world import Truth
 from tests.support import ROOT
 
