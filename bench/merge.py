@@ -44,7 +44,7 @@ from robotd.merge.similarity import Candidate, Prepared
 from robotd.merge.verify import merge, warm_up
 from robotd.messages import OccupancyGrid, SceneCenter
 from robotd.record.reader import read_messages
-from robotd.sim.world import read_truth
+from robotd.sim.truth import read_truth
 
 TARBALL = Path("/work/shared/merge-cases/dev-cases.tar.gz")
 TOL_DEG = 2.0

@@ -87,8 +87,8 @@ from robotd.nav.safety.plugin import SafetyPlugin
 from robotd.plugins import PluginContext, get_logger
 from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.sources import BaseFeedback
+from robotd.sim.truth import read_truth
 from robotd.sim.unicycle import Unicycle, UnicycleNoise
-from robotd.sim.world import read_truth
 
 RADIUS = 1.5
 CENTER_IN_MAP = Pose2D(0.8, -0.4, 0.0)

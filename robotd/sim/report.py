@@ -39,8 +39,7 @@ from robotd.messages import (
 )
 from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.scene import SceneError, scene_from_json
-from robotd.sim.truth import rasterize, render_truth_png
-from robotd.sim.world import Truth, read_truth
+from robotd.sim.truth import Truth, rasterize, read_truth, render_truth_png
 
 if TYPE_CHECKING:
     from robotd.sim.scene import Scene

@@ -1,4 +1,8 @@
-"""Ground-truth occupancy raster of a scene and its PNG with the robots' trajectories.
+"""The ground truth of a simulated run, read back from its files: the truth log
+(:class:`Truth`, what :class:`robotd.sim.world.World` wrote to ``truth.jsonl``), the true
+merge angles, and the scene's ground-truth occupancy raster and its PNG with the robots'
+trajectories. Apart from the world, so that scoring a finished run folder needs neither
+its kernels nor a live :class:`~robotd.sim.world.World`.
 
 The raster is what a perfect lidar map would hold, in the ROS int8 convention of
 :class:`robotd.messages.OccupancyGrid`: 100 where a visible primitive's outline crosses the
@@ -10,6 +14,7 @@ Row r, column c covers ``origin + (c, r) · resolution``, rows going up in y.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -19,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from robotd.arrays import FloatArray, Int8Array
-from robotd.frames import Pose2D
+from robotd.frames import Pose2D, wrap_angle
 from robotd.messages import OccupancyGrid
 from robotd.sim.scene import Scene, compile_scene, start_poses
 
@@ -182,3 +187,94 @@ def render_truth_png(
         draw.line((x - 6, y, x + 6, y), fill=(255, 140, 0), width=2)
         draw.line((x, y - 6, x, y + 6), fill=(255, 140, 0), width=2)
     img.save(path)
+
+
+def true_merge_angle(ours_start: Pose2D, peer_start: Pose2D) -> float:
+    """The rotation about the centre that maps the peer's centre frame into ours (eq. 3.9).
+
+    Each robot's centre frame has its map's orientation (§3.2), and its map is its start
+    pose, so ``p_ours = R(θ_peer - θ_ours) p_peer`` (the sign of ``MergeResult.rotations``).
+    """
+    return wrap_angle(peer_start.theta - ours_start.theta)
+
+
+@dataclass(frozen=True, eq=False)
+class Truth:
+    """A truth log read back: header, pose times (T,), poses (T, n, 3), collisions."""
+
+    header: dict[str, object]
+    times: FloatArray
+    poses: FloatArray
+    collisions: list[dict[str, object]]
+
+    def pose_at(self, i: int, times: npt.ArrayLike) -> FloatArray:
+        """Robot ``i``'s true world poses (N, 3) at ``times``, interpolated linearly."""
+        t = np.asarray(times, dtype=np.float64)
+        th = np.unwrap(self.poses[:, i, 2])
+        out = np.stack(
+            [
+                np.interp(t, self.times, self.poses[:, i, 0]),
+                np.interp(t, self.times, self.poses[:, i, 1]),
+                np.interp(t, self.times, th),
+            ],
+            axis=-1,
+        )
+        out[..., 2] = (out[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        return out
+
+    @property
+    def names(self) -> list[str]:
+        """The robots' names, in the world's index order."""
+        robots = self.header.get("robots")
+        return [str(r["name"]) for r in robots] if isinstance(robots, list) else []
+
+    def start(self, i: int) -> Pose2D:
+        robots = self.header["robots"]
+        assert isinstance(robots, list)
+        return Pose2D(*robots[i]["start"])
+
+    def merge_angle(self, ours: int, peer: int) -> float:
+        """The true merge rotation of ``peer``'s map into ``ours`` (:func:`true_merge_angle`)."""
+        return true_merge_angle(self.start(ours), self.start(peer))
+
+    def in_map_frame(self, i: int, poses: FloatArray) -> FloatArray:
+        """World poses (N, 3) of robot ``i`` expressed in its SLAM map frame (its start pose).
+
+        SLAM's trajectory error is the difference between its poses and these.
+        """
+        start = self.start(i)
+        inv = start.inverse()
+        xy = inv.apply(poses[:, :2])
+        th = (poses[:, 2] - start.theta + np.pi) % (2 * np.pi) - np.pi
+        return np.column_stack([xy, th])
+
+
+def read_truth(path: Path) -> Truth:
+    """Read a truth JSON-lines file written by :class:`World` (a killed run's too: its last
+    line may be cut short)."""
+    header: dict[str, object] = {}
+    times: list[float] = []
+    poses: list[list[list[float]]] = []
+    collisions: list[dict[str, object]] = []
+    with path.open() as f:
+        lines = f.read().split("\n")
+    for k, line in enumerate(lines):
+        if not line:
+            continue
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            if k == len(lines) - 1:
+                break  # the line a killed run was writing
+            raise
+        kind = rec.get("type")
+        if kind == "header":
+            header = rec
+        elif kind == "poses":
+            times.append(rec["t"])
+            poses.append(rec["poses"])
+        elif kind == "collision":
+            collisions.append(rec)
+    robots = header.get("robots")
+    n = len(robots) if isinstance(robots, list) else 0
+    return Truth(header, np.array(times), np.array(poses).reshape(-1, n, 3), collisions)

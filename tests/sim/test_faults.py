@@ -23,7 +23,7 @@ from robotd.sim.fault_scores import (
     render_faults,
 )
 from robotd.sim.faults import PeerLinks, load_faults
-from robotd.sim.world import Truth
+from robotd.sim.truth import Truth
 from tests.support import ROOT
 
 NAMES = ["lyon", "nevers", "auckland"]

@@ -25,8 +25,8 @@ from robotd.sim.fleet_files import (
 )
 from robotd.sim.launcher import FAULT_RECOVERY_S, run_over
 from robotd.sim.report import merge_stats, slam_errors
+from robotd.sim.truth import Truth
 from robotd.sim.units import RobotRun
-from robotd.sim.world import Truth
 from tests.support import ROOT
 
 

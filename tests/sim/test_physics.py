@@ -15,7 +15,8 @@ from robotd.frames import Pose2D
 from robotd.sim import physics as ph
 from robotd.sim.raycast import disc_clearance
 from robotd.sim.scene import Arc, Circle, Polyline, Scene, Segment, load_scene, start_poses
-from robotd.sim.world import World, WorldParams, read_truth
+from robotd.sim.truth import read_truth
+from robotd.sim.world import World, WorldParams
 from tests.sim.support import QUIET, box_room
 
 TICKS_PER_M = 11724.41658

@@ -16,7 +16,7 @@ import pytest
 from robotd.messages import MergeResult, MissionStatus, NavState, NavStatus
 from robotd.sim.report import Recording, merge_stats, mission_stats, render_markdown
 from robotd.sim.suite import Case, case_row, render_table
-from robotd.sim.world import Truth
+from robotd.sim.truth import Truth
 from tests.support import ROOT
 
 
