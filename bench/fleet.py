@@ -155,7 +155,7 @@ async def run_member(robot: RobotConfig, m: GridMap, ready: Path, go: Path) -> d
     from robotd.center.plugin import CenterPlugin
     from robotd.daemon import Daemon
     from robotd.merge.worker import MergePlugin
-    from robotd.net.peers import PeersPlugin
+    from robotd.net.peers_plugin import PeersPlugin
 
     records: list[dict[str, Any]] = []
     classes = {

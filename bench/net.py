@@ -35,7 +35,7 @@ from robotd.bus import Bus
 from robotd.config import parse_config
 from robotd.frames import Pose2D
 from robotd.messages import PEER_STATE, MergeResult, OccupancyGrid
-from robotd.net.peers import PeersPlugin
+from robotd.net.peers_plugin import PeersPlugin
 from robotd.net.wire.base import Limits
 from robotd.net.wire.peer_bodies import CompressedMap, State, compress_map
 from robotd.net.wire.sessions import InboundSession, OutboundSession

@@ -8,7 +8,7 @@ this?" is answered once per connection by the authenticated hello (:mod:`robotd.
 not by which port it arrived on (the report used one receiving port per peer instead).
 
 * Outbound (one task per peer): connect, read the peer's challenge, answer with our hello,
-  then send cycles (:meth:`robotd.net.peers.PeersPlugin._send_cycles`; a new connection
+  then send cycles (:meth:`robotd.net.peers_plugin.PeersPlugin._send_cycles`; a new connection
   starts with the map). Writes have a timeout; at most one cycle is ever pending, so
   nothing queues up behind a peer that stopped reading. Failures redial with jittered
   exponential backoff.
@@ -33,7 +33,8 @@ from typing import Any
 
 from robotd.net.admission import PendingSlots, source_of
 from robotd.net.config import PeerAddress
-from robotd.net.peers import OFFLOAD_BYTES, LinkStats, PeersPlugin, Progress, backoff_delay
+from robotd.net.peers import OFFLOAD_BYTES, LinkStats, Progress, backoff_delay
+from robotd.net.peers_plugin import PeersPlugin
 from robotd.net.wire.base import NONCE_BYTES, WireError
 from robotd.net.wire.sessions import InboundSession, OutboundSession
 from robotd.plugins import PluginContext

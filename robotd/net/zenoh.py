@@ -49,7 +49,8 @@ from typing import Any
 import zenoh
 
 from robotd.messages import MergeResult, OccupancyGrid
-from robotd.net.peers import OFFLOAD_BYTES, LinkStats, Outgoing, PeersPlugin, Progress
+from robotd.net.peers import OFFLOAD_BYTES, LinkStats, Outgoing, Progress
+from robotd.net.peers_plugin import PeersPlugin
 from robotd.net.wire.base import (
     _NAME,
     HANDSHAKE_FRAME_BYTES,

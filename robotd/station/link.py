@@ -1,4 +1,5 @@
-"""The station's end of the operator link to one robot (the robot's is robotd/net/operator.py).
+"""The station's end of the operator link to one robot (the robot's is
+robotd/net/operator_plugin.py).
 
 A :class:`RobotLink` dials the robot's operator port, answers its challenge with a hello
 sealed with the operator's key (:class:`robotd.net.wire.OperatorOutbound`), waits for the

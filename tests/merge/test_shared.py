@@ -40,7 +40,7 @@ from robotd.messages import (
     PoseStamped,
     SceneCenter,
 )
-from robotd.net.peers import PeersPlugin
+from robotd.net.peers_plugin import PeersPlugin
 from robotd.plugins import Plugin, PluginContext
 
 NAMES = ("auckland", "lyon", "nevers")

@@ -30,7 +30,7 @@ from robotd.messages import (
     PeerState,
     SceneCenter,
 )
-from robotd.net.peers import PeersPlugin
+from robotd.net.peers_plugin import PeersPlugin
 from robotd.plugins import PluginContext
 
 KEY = b"fleet key for the loopback tests, 40 bytes"

@@ -38,12 +38,8 @@ from robotd.messages import (
     Scan,
     VelocitySource,
 )
-from robotd.net.operator import (
-    OPERATOR_CREDENTIALS,
-    OperatorPlugin,
-    operator_key_path,
-    scan_report,
-)
+from robotd.net.operator import OPERATOR_CREDENTIALS, operator_key_path, scan_report
+from robotd.net.operator_plugin import OperatorPlugin
 from robotd.net.wire.base import (
     PROTOCOL_VERSION,
     TAG_BYTES,

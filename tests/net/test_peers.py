@@ -33,8 +33,9 @@ from robotd.messages import (
     PeerState,
     SceneCenter,
 )
-from robotd.net import peers as peers_module
-from robotd.net.peers import OFFLOAD_BYTES, PeersPlugin, backoff_delay, local_state
+from robotd.net import peers_plugin as peers_module
+from robotd.net.peers import OFFLOAD_BYTES, backoff_delay, local_state
+from robotd.net.peers_plugin import PeersPlugin
 from robotd.net.wire.base import Limits, MsgType
 from robotd.net.wire.framing import FrameDecoder, _body_wire, _tag, encode_frame, open_frame
 from robotd.net.wire.peer_bodies import Challenge, Hello, compress_map

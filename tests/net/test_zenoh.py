@@ -238,7 +238,7 @@ def test_client_mode_needs_a_router(robot_config: Callable[..., RobotConfig]) ->
 def test_the_names_allowed_are_patterns_and_never_ourselves(
     robot_config: Callable[..., RobotConfig], key_file: Path
 ) -> None:
-    from robotd.net.peers import PeersPlugin
+    from robotd.net.peers_plugin import PeersPlugin
 
     net = {"transport": "zenoh", "key_file": str(key_file), "zenoh": {"allow": ["tb-*", "base"]}}
     plugin = PeersPlugin(robot_config(name="tb-01", net=net))

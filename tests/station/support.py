@@ -17,7 +17,7 @@ from robotd.bus import Bus
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.messages import OccupancyGrid
-from robotd.net.operator import OperatorPlugin
+from robotd.net.operator_plugin import OperatorPlugin
 from robotd.plugins import PluginContext
 from robotd.station.config import StationConfig, parse_station_config
 from robotd.station.link import RobotLink
