@@ -47,7 +47,7 @@ from robotd.messages import Odometry, Scan
 from robotd.slam.deskew import LidarMount, beam_delays, deskew
 from robotd.slam.grid import GridSnapshot
 from robotd.slam.likelihood import Beams
-from robotd.slam.mapio import GridMap
+from robotd.slam.mapio import MapServerMap
 from robotd.slam.rbpf import Rbpf, StepInfo
 from robotd.slam.scanmatch import relocalise
 
@@ -293,5 +293,5 @@ class SlamFrontEnd:
             self.session, grid, self.anchor.map_pose, self.anchor.odom_pose, self.epoch
         )
 
-    def grid_map(self) -> GridMap:
+    def grid_map(self) -> MapServerMap:
         return self.filter.grid_map()

@@ -21,8 +21,10 @@ OCCUPIED_PGM, FREE_PGM, UNKNOWN_PGM = 0, 254, 205
 
 
 @dataclass(frozen=True, slots=True)
-class GridMap:
-    """A ROS-convention grid (rows along +y) with its resolution and lower-left origin."""
+class MapServerMap:
+    """A map as map_server's files hold it: ROS-convention int8 cells (rows along +y), the
+    resolution and the lower-left origin (x, y, θ). Not :class:`robotd.merge.grid.GridMap`,
+    the merge's cell codes about a scene centre."""
 
     data: Int8Array
     resolution: float
@@ -39,7 +41,7 @@ def to_pgm_pixels(data: Int8Array) -> npt.NDArray[np.uint8]:
 
 
 def write_map(
-    grid: GridMap, stem: Path, center: tuple[float, float] | None = None
+    grid: MapServerMap, stem: Path, center: tuple[float, float] | None = None
 ) -> tuple[Path, Path]:
     """Write ``stem.pgm`` (binary P5) and ``stem.yaml``; returns both paths. ``center`` (the
     scene centre, map frame) goes in the YAML as ``center: [x, y]``, which ``robotd merge``
@@ -92,7 +94,7 @@ def _read_pgm(path: Path) -> npt.NDArray[np.uint8]:
     return pixels.reshape(h, w)
 
 
-def read_map(yaml_path: Path) -> GridMap:
+def read_map(yaml_path: Path) -> MapServerMap:
     """Read a map_server YAML + PGM back into a ROS int8 grid (trinary)."""
     meta = yaml.safe_load(yaml_path.read_text())
     if not isinstance(meta, dict) or not {"image", "resolution", "origin"} <= meta.keys():
@@ -103,11 +105,11 @@ def read_map(yaml_path: Path) -> GridMap:
     data[occ > float(meta.get("occupied_thresh", 0.65))] = 100
     data[occ < float(meta.get("free_thresh", 0.196))] = 0
     ox, oy, oth = (float(v) for v in meta["origin"])
-    return GridMap(np.ascontiguousarray(data[::-1]), float(meta["resolution"]), (ox, oy, oth))
+    return MapServerMap(np.ascontiguousarray(data[::-1]), float(meta["resolution"]), (ox, oy, oth))
 
 
 def write_png(
-    grid: GridMap, trajectory: FloatArray, path: Path, reference: FloatArray | None = None
+    grid: MapServerMap, trajectory: FloatArray, path: Path, reference: FloatArray | None = None
 ) -> None:
     """The map in map_server greys with the trajectory in red (and a reference in green)."""
     from PIL import Image, ImageDraw

@@ -31,7 +31,7 @@ from robotd.arrays import FloatArray, IndexArray
 from robotd.slam.config import SlamConfig
 from robotd.slam.grid import TILE, GridSnapshot, TiledGrids
 from robotd.slam.likelihood import Beams
-from robotd.slam.mapio import GridMap
+from robotd.slam.mapio import MapServerMap
 from robotd.slam.motion import compose, gyro_heading_sigma, motion_sigmas, relative
 from robotd.slam.scanmatch import propose, sample_offsets
 
@@ -136,7 +136,7 @@ class Rbpf:
     def best_pose(self) -> FloatArray:
         return np.asarray(self.poses[self.best].copy())
 
-    def grid_map(self, particle: int | None = None) -> GridMap:
+    def grid_map(self, particle: int | None = None) -> MapServerMap:
         """A particle's own map (the best one's by default), as slam_gmapping publishes it
         (every scan registered along that particle's path, with free space): the grids
         trace free space (``generate_map``), so it costs one export."""
@@ -277,16 +277,16 @@ class Rbpf:
         return compose(self.best_pose(), relative(self._update_odom, odom))
 
 
-def cropped_map(grids: TiledGrids, particle: int, config: SlamConfig) -> GridMap:
+def cropped_map(grids: TiledGrids, particle: int, config: SlamConfig) -> MapServerMap:
     """One particle's grid as a ROS map, cropped to the tiles it holds."""
     data = grids.occupancy(particle, config.occ_thresh)
     rows, cols = np.nonzero(grids.tables[particle] >= 0)
     if rows.size == 0:
-        return GridMap(data, grids.delta, (grids.ox, grids.oy, 0.0))
+        return MapServerMap(data, grids.delta, (grids.ox, grids.oy, 0.0))
     r0, r1 = rows.min() * TILE, (rows.max() + 1) * TILE
     c0, c1 = cols.min() * TILE, (cols.max() + 1) * TILE
     origin = (grids.ox + c0 * grids.delta, grids.oy + r0 * grids.delta, 0.0)
-    return GridMap(np.ascontiguousarray(data[r0:r1, c0:c1]), grids.delta, origin)
+    return MapServerMap(np.ascontiguousarray(data[r0:r1, c0:c1]), grids.delta, origin)
 
 
 def map_along_path(
@@ -294,7 +294,7 @@ def map_along_path(
     laser: FloatArray,
     path: FloatArray,
     scans: list[tuple[FloatArray, FloatArray]],
-) -> GridMap:
+) -> MapServerMap:
     """The map of ``scans`` (angles, ranges) registered with free space along ``path``
     [T, 3]: what a filter of endpoint maps (no ``generate_map``) publishes at the end."""
     cfg = config

@@ -249,7 +249,7 @@ async def save_maps(
     trinary), ready for ``robotd merge DIR/*.yaml`` (the report's offline protocol,
     Fig. 3.13)."""
     from robotd.messages import OccupancyGrid
-    from robotd.slam.mapio import GridMap, write_map
+    from robotd.slam.mapio import MapServerMap, write_map
 
     got: dict[str, OccupancyGrid] = {}
     links: dict[str, RobotLink] = {}
@@ -273,7 +273,7 @@ async def save_maps(
         o = grid.origin
         _, yml = await asyncio.to_thread(
             write_map,
-            GridMap(grid.data, grid.resolution, (o.x, o.y, o.theta)),
+            MapServerMap(grid.data, grid.resolution, (o.x, o.y, o.theta)),
             args.dir / link.name,
             report.center,
         )

@@ -30,8 +30,8 @@ from robotd.net.wire.framing import Envelope
 from robotd.net.wire.operator_bodies import (
     Ack,
     CenterCommand,
-    Command,
     GoalCommand,
+    OperatorCommand,
     Report,
     StopCommand,
     Subscribe,
@@ -179,12 +179,12 @@ class RobotLink:
         assert self.report is not None
         return self.report
 
-    def _send(self, body: Command) -> None:
+    def _send(self, body: OperatorCommand) -> None:
         if self._sess is None or self._writer is None or not self.ready.is_set():
             raise LinkDown(f"no link to {self.name} ({self.last_end or 'connecting'})")
         self._writer.write(self._sess.seal(body))
 
-    async def command(self, make: Callable[[int], Command]) -> Ack:
+    async def command(self, make: Callable[[int], OperatorCommand]) -> Ack:
         """Send the command ``make(seq)`` and wait for its acknowledgement, at most
         ``command_timeout_s`` (LinkDown or TimeoutError if none comes)."""
         async with asyncio.timeout(self.cfg.command_timeout_s):

@@ -13,7 +13,7 @@ from PIL import Image
 
 from robotd.slam import offline
 from robotd.slam.carmen import flaser_angles
-from robotd.slam.mapio import GridMap, MapFormatError, read_map, write_map, write_png
+from robotd.slam.mapio import MapFormatError, MapServerMap, read_map, write_map, write_png
 from tests.slam.support_world import cast, loop_path, noisy_odometry
 
 
@@ -21,7 +21,7 @@ def test_map_roundtrip(tmp_path: Path) -> None:
     data = np.full((5, 7), -1, np.int8)
     data[1, 2] = 100
     data[3, 4] = 0
-    grid = GridMap(data, 0.05, (-1.0, 2.0, 0.0))
+    grid = MapServerMap(data, 0.05, (-1.0, 2.0, 0.0))
     pgm, yml = write_map(grid, tmp_path / "m")
     back = read_map(yml)
     np.testing.assert_array_equal(back.data, data)

@@ -60,7 +60,10 @@ A base sends dock IR, cliff, current, raw gyro and GP input in every packet; the
 uses none of them but checks their lengths like the others'."""
 
 
-class Command(enum.IntEnum):
+class CommandId(enum.IntEnum):
+    """The sub-payload id of each command the host sends (protocols.md §2.6); not a command
+    itself (those are :class:`BaseControl`, ... as decoded, the ``encode_*`` bytes as sent)."""
+
     BASE_CONTROL = 0x01
     SOUND_SEQUENCE = 0x04
     REQUEST_EXTRA = 0x09
@@ -419,7 +422,7 @@ def decode_feedback(payload: bytes) -> FeedbackPacket:
 
 def encode_base_control(speed_mm_s: int, radius_mm: int) -> bytes:
     return encode_packet(
-        sub_payload(Command.BASE_CONTROL, struct.pack("<hh", speed_mm_s, radius_mm))
+        sub_payload(CommandId.BASE_CONTROL, struct.pack("<hh", speed_mm_s, radius_mm))
     )
 
 
@@ -427,11 +430,11 @@ STOP_FRAME = encode_base_control(0, 0)
 
 
 def encode_sound_sequence(sequence: int) -> bytes:
-    return encode_packet(sub_payload(Command.SOUND_SEQUENCE, bytes((sequence,))))
+    return encode_packet(sub_payload(CommandId.SOUND_SEQUENCE, bytes((sequence,))))
 
 
 def encode_request_extra(flags: int) -> bytes:
-    return encode_packet(sub_payload(Command.REQUEST_EXTRA, struct.pack("<H", flags)))
+    return encode_packet(sub_payload(CommandId.REQUEST_EXTRA, struct.pack("<H", flags)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -463,12 +466,12 @@ def decode_commands(payload: bytes) -> list[AnyCommand]:
     """Host→base sub-payloads, as the firmware (our emulator) reads them."""
     out: list[AnyCommand] = []
     for ident, data in split_sub_payloads(payload)[0]:
-        if ident == Command.BASE_CONTROL and len(data) == 4:
+        if ident == CommandId.BASE_CONTROL and len(data) == 4:
             speed, radius = struct.unpack("<hh", data)
             out.append(BaseControl(speed, radius))
-        elif ident == Command.SOUND_SEQUENCE and len(data) == 1:
+        elif ident == CommandId.SOUND_SEQUENCE and len(data) == 1:
             out.append(SoundSequence(data[0]))
-        elif ident == Command.REQUEST_EXTRA and len(data) == 2:
+        elif ident == CommandId.REQUEST_EXTRA and len(data) == 2:
             out.append(RequestExtra(struct.unpack("<H", data)[0]))
         else:
             out.append(OtherCommand(ident, bytes(data)))

@@ -38,8 +38,8 @@ from robotd.net.wire.operator_bodies import (
     _OPERATOR_DECODERS,
     Ack,
     CenterCommand,
-    Command,
     GoalCommand,
+    OperatorCommand,
     Report,
     RobotMessage,
     ScanReport,
@@ -77,7 +77,7 @@ Body = (
     | Report
     | ScanReport
     | Ack
-    | Command
+    | OperatorCommand
 )
 """What can be sealed (CompressedMap goes out) and opened (OccupancyGrid comes in)."""
 
@@ -90,7 +90,7 @@ class Envelope:
     sender: str
     recipient: str
     counter: int
-    body: Challenge | Hello | State | OccupancyGrid | MergeResult | RobotMessage | Command
+    body: Challenge | Hello | State | OccupancyGrid | MergeResult | RobotMessage | OperatorCommand
 
     @property
     def type(self) -> MsgType:

@@ -171,7 +171,7 @@ class TeleopCommand:
     omega: float
 
 
-Command = Subscribe | CenterCommand | GoalCommand | StopCommand | TeleopCommand
+OperatorCommand = Subscribe | CenterCommand | GoalCommand | StopCommand | TeleopCommand
 """What a station sends a robot after its hello."""
 RobotMessage = Welcome | Report | ScanReport | OccupancyGrid | Ack
 """What a robot sends a station (a map goes out as a CompressedMap)."""

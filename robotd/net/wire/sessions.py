@@ -21,7 +21,7 @@ from robotd.net.wire.operator_bodies import (
     COMMANDS,
     ROBOT_MESSAGES,
     Ack,
-    Command,
+    OperatorCommand,
     Report,
     ScanReport,
     Welcome,
@@ -293,7 +293,7 @@ class OperatorOutbound:
             operator_hello_key(self.key), self.me, self.robot, 0, hello, self.limits
         )
 
-    def seal(self, body: Command) -> bytes:
+    def seal(self, body: OperatorCommand) -> bytes:
         if self._link_key is None:
             raise ProtocolError("no challenge received yet")
         self._counter_out += 1
