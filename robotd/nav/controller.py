@@ -36,7 +36,16 @@ import enum
 import math
 from dataclasses import dataclass, replace
 
-from robotd.frames import Pose2D, circle_coordinates, wrap_angle
+from robotd.frames import (
+    BASE_LINK,
+    CENTER,
+    DEPART,
+    FrameError,
+    FrameTree,
+    Pose2D,
+    circle_coordinates,
+    wrap_angle,
+)
 from robotd.nav.config import ControllerConfig
 
 TWO_PI = 2.0 * math.pi
@@ -94,6 +103,18 @@ def observe(center_base: Pose2D, center_depart: Pose2D) -> Observation:
     xc, yc = (float(v) for v in center_base.inverse().apply((0.0, 0.0)))
     d, theta = circle_coordinates(center_base, center_depart)
     return Observation(d, theta, xc, yc, math.atan2(center_base.y, center_base.x))
+
+
+def observe_tree(tree: FrameTree) -> Observation | None:
+    """The observation from the frame tree, or None while the centre is unknown (or the
+    robot stands on it): what the controller and the planner both steer by."""
+    try:
+        center_base = tree.lookup(CENTER, BASE_LINK)
+        center_depart = tree.lookup(CENTER, DEPART)
+    except FrameError:
+        return None
+    obs = observe(center_base, center_depart)
+    return obs if obs.d > 1e-3 else None
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,7 +30,7 @@ from typing import Any
 
 from robotd.bus import Subscription
 from robotd.config import RobotConfig
-from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameError, FrameTree
+from robotd.frames import BASE_LINK, CENTER, MAP, FrameError
 from robotd.log import Throttle
 from robotd.messages import (
     CMD_VEL,
@@ -146,17 +146,6 @@ def motion_of(
     if state.phase is Phase.RADIUS:
         return Motion(x, y, True, -1 if state.inwards else 1, abs(target.d - obs.d))
     return None
-
-
-def observe_tree(tree: FrameTree) -> Observation | None:
-    """The controller's observation from the frame tree, or None while the centre is unknown."""
-    try:
-        center_base = tree.lookup(CENTER, BASE_LINK)
-        center_depart = tree.lookup(CENTER, DEPART)
-    except FrameError:
-        return None
-    obs = controller.observe(center_base, center_depart)
-    return obs if obs.d > 1e-3 else None
 
 
 class NavPlugin(Plugin[NavConfig]):
@@ -349,7 +338,7 @@ class NavPlugin(Plugin[NavConfig]):
     # -- one control period --------------------------------------------------------------
     def tick(self, now: float, dt: float) -> tuple[VelocityCommand, NavStatus]:
         """Velocities and status for this period (pure but for the plugin's own state)."""
-        obs = observe_tree(self.frames.tree) if self.frames is not None else None
+        obs = controller.observe_tree(self.frames.tree) if self.frames is not None else None
         d = obs.d if obs is not None else math.nan
         theta = obs.theta if obs is not None else math.nan
 

@@ -27,8 +27,8 @@ from robotd.messages import (
     SceneCenter,
 )
 from robotd.nav.config import NavConfig
+from robotd.nav.controller import observe_tree
 from robotd.nav.planner.core import OPERATOR_STOP, Planner, finite_number, plan_from_config
-from robotd.nav.plugin import observe_tree
 from robotd.plugins import Plugin, PluginContext
 from robotd.state import StateError
 
