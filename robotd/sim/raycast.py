@@ -26,7 +26,8 @@ NO_ARCS = np.zeros((0, 6))
 
 @njit(cache=True, nogil=True)
 def on_arc(arcs: FloatArray, j: int, px: float, py: float) -> bool:
-    """Whether the point (px, py) on arc ``j``'s circle lies within the arc's span."""
+    """Whether the point (px, py), metres, on arc ``j``'s circle lies within the arc's span;
+    ``arcs`` float64 ``(A, 6)`` in the module's layout."""
     phi = math.atan2(py - arcs[j, 1], px - arcs[j, 0])
     return bool((phi - arcs[j, 3]) % _TWO_PI <= arcs[j, 4])
 

@@ -51,7 +51,9 @@ def gyro_heading_sigma(dtheta: float, dt: float, gyro_stt: float, gyro_drift: fl
 
 @njit(cache=True, nogil=True)
 def relative(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a^-1 * b``: pose b in the frame of pose a, angle wrapped to [-pi, pi)."""
+    """``a^-1 * b``: pose b in the frame of pose a, angle wrapped to [-pi, pi).
+
+    Poses here are float64 ``(3,)`` arrays (x, y metres, θ radians); so is the result."""
     c, s = math.cos(a[2]), math.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
     return np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2])])
@@ -59,7 +61,8 @@ def relative(a: FloatArray, b: FloatArray) -> FloatArray:
 
 @njit(cache=True, nogil=True)
 def compose(a: FloatArray, d: FloatArray) -> FloatArray:
-    """``a * d``: the increment d (in a's frame) applied to pose a."""
+    """``a * d``: the increment d (in a's frame) applied to pose a; float64 ``(3,)`` each
+    (metres, radians), the angle wrapped to [-pi, pi)."""
     c, s = math.cos(a[2]), math.sin(a[2])
     return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], _wrap(a[2] + d[2])])
 
@@ -73,7 +76,10 @@ def _wrap(t: float) -> float:
 def sample_motion(
     prev: FloatArray, odom_delta: FloatArray, sigma: FloatArray, normals: FloatArray
 ) -> FloatArray:
-    """``prev * (u + sigma * normals)``: one draw from the motion model."""
+    """``prev * (u + sigma * normals)``: one draw from the motion model. ``prev``, the
+    increment ``odom_delta`` (u, in ``prev``'s frame) and its standard deviations ``sigma``
+    (metres, radians), ``normals`` (standard normal draws): float64 ``(3,)``; so is the
+    result."""
     return compose(prev, odom_delta + sigma * normals)
 
 
@@ -81,7 +87,8 @@ def sample_motion(
 def motion_log_density(
     prev: FloatArray, odom_delta: FloatArray, sigma: FloatArray, pose: FloatArray
 ) -> float:
-    """log p(pose | prev, u) up to a constant shared by all particles of one step."""
+    """log p(pose | prev, u) up to a constant shared by all particles of one step: the
+    arguments as for :func:`sample_motion`, ``pose`` float64 ``(3,)`` (metres, radians)."""
     c, s = math.cos(prev[2]), math.sin(prev[2])
     dx, dy = pose[0] - prev[0], pose[1] - prev[1]
     ex = c * dx + s * dy - odom_delta[0]

@@ -174,6 +174,13 @@ def fit_proposal(
 
     Writes mean and covariance; returns log eta. Weights are taken relative to their maximum
     so that the exponentials cannot underflow.
+
+    ``peak``, ``prev`` (the particle's pose before the step), ``odom_delta`` (the odometry
+    increment in ``prev``'s frame) and ``motion_sigma`` (its standard deviations) float64
+    ``(3,)``, metres and radians; ``offsets`` float64 ``(K, 3)`` (:func:`sample_offsets`);
+    ``lsigma`` (m²) divides each beam's squared error in the log likelihood; ``mean_out``
+    float64 ``(3,)`` and ``cov`` float64 ``(3, 3)`` (m², m·rad, rad²) are written in place;
+    the grid and beam arguments as for :func:`robotd.slam.likelihood.evaluate_poses`.
     """
     k = offsets.shape[0]
     xs = np.empty((k, 3))
@@ -208,7 +215,9 @@ def fit_proposal(
 @njit(cache=True, nogil=True, inline="always")
 def gaussian_draw(mu: FloatArray, cov: FloatArray, normals: FloatArray, out: FloatArray) -> None:
     """``mu + L normals`` with L the Cholesky factor of ``cov``; a pivot that is not
-    positive (a degenerate fit) contributes nothing along its axis."""
+    positive (a degenerate fit) contributes nothing along its axis. ``mu``, ``normals``
+    (standard normal draws) and ``out`` float64 ``(3,)``, ``cov`` float64 ``(3, 3)``; the
+    angle of ``out`` is wrapped to [-π, π)."""
     l00 = math.sqrt(max(cov[0, 0], 0.0))
     l10 = cov[1, 0] / l00 if l00 > 1e-12 else 0.0
     l20 = cov[2, 0] / l00 if l00 > 1e-12 else 0.0
@@ -256,6 +265,15 @@ def propose(
     ``copy_of[i]`` is an earlier particle with the same pose and map as particle i (or -1):
     its match and fit are reused. When the matcher finds nothing (score at most
     ``minimum_score``) the pose is drawn from the motion model alone.
+
+    For N particles: ``tables`` int32 ``(N, tiles_y, tiles_x)``, each particle's tile slots
+    in the shared pool ``mean`` float32 ``(slots, TILE, TILE, 2)``; ``poses`` float64
+    ``(N, 3)`` (metres, radians, in the map), replaced in place; ``copy_of`` int64 ``(N,)``;
+    ``draws`` float64 ``(N, 3)`` standard normal draws; ``log_eta`` float64 ``(N,)``,
+    written. ``odom_delta`` and ``motion_sigma`` as for :func:`fit_proposal`; ``sigma``
+    (the score's, m²), ``lstep``, ``astep``, ``iterations`` and the reliabilities as for
+    :func:`hill_climb`; ``lsigma`` and ``offsets`` as for :func:`fit_proposal`; the beam
+    arguments as for :func:`robotd.slam.likelihood.evaluate_poses`.
     """
     n = poses.shape[0]
     fits = np.empty((n, 3))
@@ -322,6 +340,9 @@ def relocalise(
 
     Poses on a grid over the window (a tenth of a metre, two degrees: the score is smooth
     on that scale) are scored, and the best few are refined by the hill climber.
+
+    ``predicted`` float64 ``(3,)`` (metres, radians, in the map); the grid arguments as for
+    :func:`robotd.slam.likelihood.evaluate_poses`. Returns the pose, float64 ``(3,)``.
     """
     steps = max(1, math.ceil(reach_xy / RELOCALISE_STEP_XY))
     turns = max(1, math.ceil(reach_theta / RELOCALISE_STEP_THETA))
@@ -360,7 +381,8 @@ def relocalise(
 def sample_offsets(
     llsamplerange: float, llsamplestep: float, lasamplerange: float, lasamplestep: float
 ) -> FloatArray:
-    """The K pose offsets of the proposal grid (x, y over the linear range, theta angular)."""
+    """The K pose offsets of the proposal grid (x, y over the linear range, theta angular):
+    float64 ``(K, 3)``, metres and radians; ranges and steps in the same units."""
     nl = round(llsamplerange / llsamplestep) if llsamplestep > 0 else 0
     na = round(lasamplerange / lasamplestep) if lasamplestep > 0 else 0
     lin = np.arange(-nl, nl + 1) * llsamplestep
