@@ -23,6 +23,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check robotd tests bench
 	$(VENV)/bin/ruff format --check robotd tests bench
 	$(VENV)/bin/mypy
+	$(VENV)/bin/mypy bench
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

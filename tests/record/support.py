@@ -27,6 +27,8 @@ from robotd import messages as m
 from robotd.bus import Bus, Topic
 from robotd.frames import FrameTree, Pose2D
 from robotd.plugins import ENTRY_POINT_GROUP, Plugin, PluginContext
+from robotd.section import Section
+from robotd.slam.config import SlamConfig
 from tests.support import ROOT
 
 SCAN_N = 360
@@ -112,9 +114,10 @@ def traffic_scan(i: int, stamp: float) -> m.Scan:
     return m.Scan(stamp, s.angles, s.ranges, s.valid, s.quality, 0.15, 12.0, 0.18)
 
 
-class TrafficPlugin(Plugin):
+class TrafficPlugin(Plugin[Section]):
     """Publishes scans, odometry, poses, maps and peer states at the daemon's rates, stamped
-    with ``time.monotonic()``, and prints ``scan I STAMP`` to stdout after each scan."""
+    with ``time.monotonic()``, and prints ``scan I STAMP`` to stdout after each scan. It has
+    no settings: its section (``plugins.traffic``) is the empty :class:`Section`."""
 
     name = "traffic"
 
@@ -206,13 +209,14 @@ def kill_mid_recording(directory: Path, after_scans: int, **record: Any) -> Kill
     return Killed(directory / "state", files, published, killed_at)
 
 
-class SeededSlam(Plugin):
+class SeededSlam(Plugin[SlamConfig]):
     """Stands in for SlamPlugin: pose = last odometry ∘ a seeded, scan-dependent nudge."""
 
     name = "slam"
+    section = "slam"
 
     async def run(self, ctx: PluginContext) -> None:
-        rng = np.random.default_rng(self.robot.slam.seed)
+        rng = np.random.default_rng(self.config.seed)
         scans = ctx.bus.subscribe(m.SCAN, "queue", maxsize=8)
         odoms = ctx.bus.subscribe(m.ODOM, "queue", maxsize=1000)
         last = Pose2D()
