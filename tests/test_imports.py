@@ -10,11 +10,14 @@ after every death of the daemon).
 
 from __future__ import annotations
 
+import ast
 import functools
 import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -43,18 +46,15 @@ print(json.dumps({"code": code, "modules": sorted({m.split('.')[0] for m in sys.
 """
 
 
+def module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
 def all_modules() -> list[str]:
     """Every module under robotd/ by its dotted name; ``__main__`` runs the CLI when
     imported, so it is checked by running it (:func:`test_python_m_robotd_runs`)."""
-    names = []
-    for path in sorted(PACKAGE.rglob("*.py")):
-        parts = path.relative_to(ROOT).with_suffix("").parts
-        if parts[-1] == "__main__":
-            continue
-        if parts[-1] == "__init__":
-            parts = parts[:-1]
-        names.append(".".join(parts))
-    return names
+    return [module_name(p) for p in sorted(PACKAGE.rglob("*.py")) if p.stem != "__main__"]
 
 
 def run_probe(code: str, *args: str) -> subprocess.CompletedProcess[str]:
@@ -131,3 +131,92 @@ def test_python_m_robotd_runs() -> None:
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith("robotd ")
+
+
+def import_time_statements(nodes: list[ast.stmt]) -> Iterator[ast.Import | ast.ImportFrom]:
+    """The imports a module runs when it is imported: not those inside a function (a lazy
+    import, run when called) nor under ``if TYPE_CHECKING:`` (never run)."""
+    for node in nodes:
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        elif isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            yield from import_time_statements(node.orelse)
+        else:
+            for field in ("body", "orelse", "finalbody", "handlers"):
+                children = getattr(node, field, None)
+                if isinstance(children, list):
+                    yield from import_time_statements(children)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Each robotd module and the robotd modules it imports at import time (``from P import
+    N`` is an import of the module P.N when there is one, else of P)."""
+    paths = {module_name(p): p for p in sorted(PACKAGE.rglob("*.py")) if p.stem != "__main__"}
+    graph: dict[str, set[str]] = {}
+    for name, path in paths.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        found: set[str] = set()
+        for node in import_time_statements(ast.parse(path.read_text(encoding="utf-8")).body):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names if a.name in paths}
+                continue
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*up, *([node.module] if node.module else [])])
+            for alias in node.names:
+                full = f"{base}.{alias.name}"
+                found |= {full} if full in paths else ({base} if base in paths else set())
+        graph[name] = found - {name}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while (w := stack.pop()) != v:
+                component.append(w)
+            if component:
+                found.append(sorted([v, *component]))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_cycles_finds_a_cycle() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert cycles(graph) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_the_import_graph_sees_robotd_imports() -> None:
+    graph = import_graph()
+    assert "robotd.bus" in graph["robotd.plugins"]
+    assert "robotd.frames" in graph["robotd.net.peers"]  # from robotd import frames as fr
+    assert "robotd.slam.likelihood" in graph["robotd.slam.scanmatch"]
+
+
+def test_no_import_cycle_among_robotd_modules() -> None:
+    """No module is part of an import-time cycle: in a cycle, which module works depends on
+    which one a program happened to import first. A lazy import (in a function) is how a
+    module reaches one that depends on it."""
+    assert cycles(import_graph()) == []
