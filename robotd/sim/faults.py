@@ -13,10 +13,11 @@ A fault file is a schedule per robot and time (seconds after the centre was clic
 
 The process faults go to the daemon under its :class:`~robotd.sim.supervisor.DaemonUnit`
 (which then does what systemd would); the device faults use the emulators' hooks
-(:class:`DeviceFaults`: an unplugged adapter vanishes with its link, line noise damages
-writes both ways); a robot's peer links run through :class:`PeerLinks`, loopback proxies that a
-cut stops dead in both directions (a partition: no byte flows, nothing is closed), as soon
-as the schedule has a ``peers_cut``. Every fault is written to the run's event log.
+(:class:`DeviceFaults`, which :class:`~robotd.sim.emulators.Emulators` is: an unplugged
+adapter vanishes with its link, line noise damages writes both ways); a robot's peer links
+run through :class:`PeerLinks`, loopback proxies that a cut stops dead in both directions
+(a partition: no byte flows, nothing is closed), as soon as the schedule has a
+``peers_cut``. Every fault is written to the run's event log.
 
 This module is the live half, which runs beside the daemons (asyncio, signals, sockets);
 :mod:`robotd.sim.fault_scores` is the pure half that scores a finished run's faults from its
@@ -31,17 +32,15 @@ import functools
 import os
 import signal
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robotd.config import ConfigError
-from robotd.sim.pty import PtyPort
 from robotd.sim.supervisor import DaemonUnit, EventLog
 
 FaultKind = Literal["kill", "stop", "lidar_unplug", "base_unplug", "peers_cut", "noise"]
@@ -124,55 +123,6 @@ class DeviceFaults(Protocol):
     def line_noise(
         self, robot: int, device: Device, seconds: float, rate: float = 0.2, seed: int = 0
     ) -> object: ...
-
-
-class PtyDeviceFaults:
-    """Minimal :class:`DeviceFaults` on the emulators' pty ports (found by their links,
-    ``DIR/rplidar`` and ``DIR/kobuki``), with the signatures of the hooks branch drivers
-    gives ``Emulators``: once those are in, pass the ``Emulators`` itself instead."""
-
-    def __init__(self, ports: Sequence[PtyPort], directories: Sequence[Path]) -> None:
-        by_link = {p.link: p for p in ports}
-        self._ports = [
-            {"lidar": by_link[d / "rplidar"], "base": by_link[d / "kobuki"]} for d in directories
-        ]
-        self._timers: list[asyncio.TimerHandle] = []
-
-    def _later(self, seconds: float, undo: Callable[[], None]) -> None:
-        self._timers.append(asyncio.get_running_loop().call_later(seconds, undo))
-
-    def unplug(self, robot: int, device: Device, seconds: float) -> None:
-        port = self._ports[robot][device]
-        port.vanish()
-        self._later(seconds, port.reappear)
-
-    def line_noise(
-        self, robot: int, device: Device, seconds: float, rate: float = 0.2, seed: int = 0
-    ) -> object:
-        """Both directions of the cable: a ``rate`` share of the writes gets one byte
-        replaced by a random one."""
-        port = self._ports[robot][device]
-        rng = np.random.default_rng(seed)
-
-        def noise(data: bytes) -> bytes:
-            if not data or rng.random() >= rate:
-                return data
-            raw = bytearray(data)
-            raw[int(rng.integers(len(raw)))] = int(rng.integers(256))
-            return bytes(raw)
-
-        port.corrupt_out = port.corrupt_in = noise
-
-        def clean() -> None:
-            if port.corrupt_out is noise:
-                port.corrupt_out = port.corrupt_in = None
-
-        self._later(seconds, clean)
-        return noise
-
-    def close(self) -> None:
-        for timer in self._timers:
-            timer.cancel()
 
 
 @dataclass

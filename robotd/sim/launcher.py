@@ -168,7 +168,6 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         FaultRunner,
         FaultTargets,
         PeerLinks,
-        PtyDeviceFaults,
         load_faults,
     )
     from robotd.sim.report import own_cpu_s, write_report
@@ -230,7 +229,6 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
     outcome = Outcome()
     unit_tasks = start_units(runs, events)
     fault_task: asyncio.Task[None] | None = None
-    devices: PtyDeviceFaults | None = None
     moving_since = time.monotonic()
     station: asyncio.subprocess.Process | None = None
     try:
@@ -243,11 +241,10 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
         await wait_ready_and_click(runs, world, progress, stop_requested)
         moving_since = time.monotonic()
         if faults:
-            devices = PtyDeviceFaults(emulators.ports, [r.directory for r in runs])
             targets = FaultTargets(
                 names=names,
                 units={r.name: r.unit for r in runs if r.unit is not None},
-                devices=devices,
+                devices=emulators,
                 links=links,
                 seed=spec.seed,
             )
@@ -286,8 +283,6 @@ async def run_mission(spec: MissionSpec, progress: Progress) -> dict[str, Any]:
                 "lidar_hz": emulators.lidars[run.index].revolutions_sent / elapsed,
                 "base_hz": emulators.bases[run.index].packets_sent / elapsed,
             }
-        if devices is not None:
-            devices.close()
         await emulators.stop()
         if links is not None:
             await links.close()
