@@ -291,7 +291,7 @@ def test_a_malformed_endpoint_is_a_config_error_naming_it(
 def test_every_endpoint_the_config_takes_zenoh_takes(
     robot_config: Callable[..., RobotConfig], key_file: Path, endpoint: str
 ) -> None:
-    from robotd.net.peers import PeersPlugin
+    from robotd.net.peers_plugin import PeersPlugin
     from robotd.net.zenoh import zenoh_config
 
     net = {
