@@ -137,8 +137,13 @@ class Plugin(Generic[ConfigT]):
         super().__init_subclass__(**kwargs)
         for base in cls.__dict__.get("__orig_bases__", ()):
             args = get_args(base)
-            if get_origin(base) is Plugin and args and isinstance(args[0], type):
-                cls.config_model = args[0]
+            if get_origin(base) is not Plugin or not args or args[0] is Any:
+                continue  # Plugin[Any]: no settings (Any is a type on 3.11+)
+            model = args[0]
+            if isinstance(model, type):
+                if not issubclass(model, BaseModel):
+                    raise TypeError(f"{cls.__name__}: Plugin[{model.__name__}] is not a model")
+                cls.config_model = model
 
     def __init__(self, robot: RobotConfig) -> None:
         self.robot = robot

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import operator
+from typing import Any
 
 import pytest
 from pydantic import BaseModel
@@ -42,11 +43,26 @@ def test_the_model_comes_from_the_type_parameter() -> None:
         async def run(self, ctx: PluginContext) -> None:
             raise NotImplementedError
 
-    robot = RobotConfig(name="r", plugins={"typed": {"rate": 5}})
+    class Loose(Plugin[Any]):  # Any is a type on 3.11+: it was taken for the model
+        name = "loose"
+
+        async def run(self, ctx: PluginContext) -> None:
+            raise NotImplementedError
+
+    robot = RobotConfig(name="r", plugins={"typed": {"rate": 5}, "loose": {"x": 1}})
     assert Typed.config_model is Settings
     assert Typed(robot).config == Settings(rate=5)
     assert Bare.config_model is None
     assert Bare(robot).config is None
+    assert Loose.config_model is None
+    assert Loose(robot).config is None
+
+
+def test_a_type_parameter_that_is_not_a_model_is_refused_at_once() -> None:
+    with pytest.raises(TypeError, match=r"Plugin\[int\] is not a model"):
+
+        class Numbered(Plugin[int]):  # type: ignore[type-var]
+            name = "numbered"
 
 
 def test_a_section_of_another_type_is_a_programming_error() -> None:

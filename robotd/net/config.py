@@ -27,7 +27,7 @@ class OperatorAccess(Section):
 
 
 class OperatorLinkConfig(Section):
-    """The robot's end of the operator link (robotd/net/operator.py)."""
+    """The robot's end of the operator link (robotd/net/operator_plugin.py)."""
 
     listen_host: str = "0.0.0.0"
     listen_port: int = Field(47200, gt=0, lt=65536)
