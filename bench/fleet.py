@@ -154,7 +154,7 @@ async def wait_for_go(go: Path) -> tuple[float, float]:
 async def run_member(robot: RobotConfig, m: GridMap, ready: Path, go: Path) -> dict[str, Any]:
     from robotd.center.plugin import CenterPlugin
     from robotd.daemon import Daemon
-    from robotd.merge.worker import MergePlugin
+    from robotd.merge.plugin import MergePlugin
     from robotd.net.peers_plugin import PeersPlugin
 
     records: list[dict[str, Any]] = []

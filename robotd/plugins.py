@@ -51,7 +51,7 @@ BUILTIN: dict[str, str] = {
     "ctl": "robotd.nav.ctl.plugin:ControlSocketPlugin",
     "peers": "robotd.net.peers_plugin:PeersPlugin",
     "operator": "robotd.net.operator_plugin:OperatorPlugin",
-    "merge": "robotd.merge.worker:MergePlugin",
+    "merge": "robotd.merge.plugin:MergePlugin",
     "record": "robotd.record.plugin:RecordPlugin",
     "live": "robotd.record.plugin:LivePlugin",
 }

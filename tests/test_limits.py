@@ -28,8 +28,9 @@ from robotd.limits import (
 from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.merger import Merger
 from robotd.merge.params import params_from
+from robotd.merge.plugin import MergePlugin
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.worker import MergePlugin, intake, merge_window
+from robotd.merge.worker import intake, merge_window
 from robotd.messages import (
     CENTER,
     MAP,

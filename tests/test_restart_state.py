@@ -15,8 +15,8 @@ from robotd.center.plugin import CenterPlugin
 from robotd.config import RobotConfig
 from robotd.frames import CENTER as CENTER_FRAME
 from robotd.frames import DEPART, Pose2D
+from robotd.merge.plugin import MergePlugin
 from robotd.merge.synthetic import robot_map, room
-from robotd.merge.worker import MergePlugin
 from robotd.messages import (
     CENTER,
     FRAMES,

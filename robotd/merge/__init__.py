@@ -6,7 +6,9 @@
 - ``evidence``: the scene's rotational symmetry read off the maps, and the
   symmetry-breaking votes deciding θ against each symmetric rival θ + 360°k/n.
 - ``verify``: the merge orders (eq. 3.10), whole-map checks (eq. 3.12), N robots.
-- ``worker``: the ``merge`` plugin; ``offline``: ``robotd merge`` on map_server files;
+- ``worker``: the merge cycle and the merge in use (tracker, shared merges);
+  ``plugin``: the ``merge`` plugin; ``offline``: ``robotd merge`` on map_server files;
   ``mapfile``: map_server files; ``synthetic``: rooms of any symmetry for tests/bench;
-  ``cases``: merge cases (folders + truth) from buildings' logs and synthetic rooms.
+  ``cases``: merge cases (folders + truth) from buildings' logs (``buildings``) and
+  synthetic rooms.
 """

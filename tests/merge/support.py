@@ -8,7 +8,7 @@ import numpy as np
 
 from robotd.frames import Pose2D
 from robotd.merge.grid import FREE, OCC, GridMap
-from robotd.merge.worker import MergePlugin
+from robotd.merge.plugin import MergePlugin
 from robotd.messages import MergeResult, OccupancyGrid, PeerState
 
 

@@ -24,9 +24,10 @@ from robotd.frames import CENTER as CENTER_FRAME
 from robotd.frames import DEPART, FrameError, Pose2D, wrap_angle
 from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.params import MergeParams
+from robotd.merge.plugin import MergePlugin
 from robotd.merge.synthetic import robot_map, room
 from robotd.merge.verify import merge
-from robotd.merge.worker import MergePlugin, Shared, in_our_frame, leader, news
+from robotd.merge.worker import Shared, in_our_frame, leader, news
 from robotd.messages import (
     CENTER,
     FRAMES,
