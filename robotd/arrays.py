@@ -6,6 +6,8 @@ else. Shapes and units are documented where the arrays are used.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
@@ -18,3 +20,5 @@ Int64Array = npt.NDArray[np.int64]
 IndexArray = npt.NDArray[np.intp]
 """Indices into another array (numpy's ``intp``)."""
 BoolArray = npt.NDArray[np.bool_]
+Points = npt.NDArray[np.floating[Any]]
+"""(n, 2) points, metres (float32 or float64: the kernels take either)."""

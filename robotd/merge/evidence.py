@@ -28,17 +28,12 @@ symmetry; static objects elsewhere still do.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 from numba import njit
 
-from robotd.arrays import BoolArray, FloatArray, UInt8Array
+from robotd.arrays import BoolArray, FloatArray, Int64Array, Points, UInt8Array
 from robotd.merge.grid import FREE, OCC, GridMap
-
-Points = npt.NDArray[np.floating[Any]]
-"""Centre-relative points, metres (float32 or float64)."""
 
 NEAR, CLEAR = 1, 2
 """Bits of :attr:`Evidence.marks`: occupied within the tolerance; free all around."""
@@ -64,7 +59,7 @@ def outside_band(pts: Points, band: Band | None) -> BoolArray:
     return np.asarray((r < band[0]) | (r > band[1]), np.bool_)
 
 
-def window_count(mask: BoolArray, r: int) -> npt.NDArray[np.int64]:
+def window_count(mask: BoolArray, r: int) -> Int64Array:
     """Number of True cells in the (2r+1)² window about each cell (zero padding);
     the reference of :func:`tolerance_marks`."""
     padded = np.pad(mask.astype(np.int64), r + 1)

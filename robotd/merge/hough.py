@@ -12,16 +12,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 from numba import njit
 
-from robotd.arrays import FloatArray
+from robotd.arrays import FloatArray, Points
 from robotd.merge.similarity import Candidate, Prepared, circular_peaks, omega, refine
 
-Points = npt.NDArray[np.floating[Any]]
 """Centre-relative points, metres (float32 or float64)."""
 
 N_THETA = 180

@@ -26,8 +26,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import numpy.typing as npt
 
+from robotd.arrays import Int64Array
 from robotd.frames import wrap_angle
 from robotd.merge import hough
 from robotd.merge.evidence import Band, Evidence, rival_margin, symmetry_order
@@ -45,8 +45,6 @@ from robotd.merge.similarity import (
     scan_poses,
     shift_grid,
 )
-
-IntArray = npt.NDArray[np.int64]
 
 TWO_PI = 2.0 * math.pi
 POLISH_SLACK_NU = 0.15
@@ -142,7 +140,7 @@ class Merger:
         self.searched = 0
         """Alignments searched this cycle (the cost that :func:`verified_pairs` bounds)."""
         self._fits: dict[tuple[int, int, int], tuple[int, int, tuple[float, float]]] = {}
-        self._margins: dict[tuple[int, int, int], tuple[IntArray, IntArray]] = {}
+        self._margins: dict[tuple[int, int, int], tuple[Int64Array, Int64Array]] = {}
         shifts = shift_grid(params.translation, params.translation_step)
         self.shift_poses = np.array([(0.0, tx, ty) for tx, ty in shifts])
         """(0, tx, ty) for every shift of the translation search; a pair fills in its angle."""
@@ -267,7 +265,7 @@ class Merger:
     def fit_key(i: int, j: int, delta: float) -> tuple[int, int, int]:
         return (i, j, round(math.degrees(wrap_angle(delta)) * 10.0))
 
-    def margins(self, i: int, j: int, delta: float) -> tuple[IntArray, IntArray]:
+    def margins(self, i: int, j: int, delta: float) -> tuple[Int64Array, Int64Array]:
         """Evidence margins among the symmetric states of map j rotated into map i by
         delta: M[a, b] = margin of delta + ψ_a over delta + ψ_b (ψ_k = 2πk/order), each at
         its own best shift, antisymmetric; and the votes cast in each comparison."""
@@ -352,13 +350,13 @@ class Merger:
         h.flip_margin = worst
         return h
 
-    def climb(self, n: int, relative: list[tuple[int, int, IntArray]]) -> IntArray:
+    def climb(self, n: int, relative: list[tuple[int, int, Int64Array]]) -> Int64Array:
         """The symmetric variant (a state per map, map 0's 0) reached from the hypothesis
         itself by turning one map at a time to its best-supported state, until none moves:
         :meth:`resolve_flips` beyond EXHAUSTIVE_VARIANTS, each sweep linear in the pairs."""
         order = self.order
         states = np.arange(order)
-        touching: list[list[tuple[int, int, IntArray]]] = [[] for _ in range(n)]
+        touching: list[list[tuple[int, int, Int64Array]]] = [[] for _ in range(n)]
         for i, j, margin in relative:
             touching[i].append((i, j, margin))
             touching[j].append((i, j, margin))
@@ -379,7 +377,7 @@ class Merger:
                 break
         return state
 
-    def turns_of(self, state: IntArray) -> IntArray:
+    def turns_of(self, state: Int64Array) -> Int64Array:
         """``state`` first, then every variant that turns one more map (map 0 too: all the
         others turned back), and the hypothesis itself: the rivals its margin is over."""
         order, n = self.order, len(state)

@@ -5,14 +5,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import Float32Array, UInt8Array
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 from robotd.merge.similarity import Prepared
-
-UInt8Array = npt.NDArray[np.uint8]
-F32Array = npt.NDArray[np.float32]
 
 
 @njit(cache=True, nogil=True)
@@ -85,7 +82,7 @@ def superpose_kernel(
     s: float,
     tx: float,
     ty: float,
-) -> tuple[UInt8Array, F32Array]:
+) -> tuple[UInt8Array, Float32Array]:
     """A and B (rotated by (c, s), shifted by t) superposed on the disc inscribed in an
     n x n canvas centred on the centre, in one pass: the rule of :func:`superpose_codes`;
     and the occupied cells' centres about the centre (metres, row-major order).
@@ -120,7 +117,7 @@ def superpose_kernel(
 
 def superpose(
     a: Prepared, b: Prepared, theta: float, t: tuple[float, float], half_side: float
-) -> tuple[GridMap, F32Array]:
+) -> tuple[GridMap, Float32Array]:
     """B rotated into A and superposed with A on the disc of radius ``half_side`` about the
     centre, on a square canvas centred on it (whose cell coordinates are then exactly the
     canvas middle; cells outside the disc are unknown), and its occupied offsets."""

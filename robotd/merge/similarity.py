@@ -21,15 +21,8 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from robotd.arrays import Float32Array, FloatArray, Int64Array, UInt8Array
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
-
-FloatArray = npt.NDArray[np.float64]
-Points = npt.NDArray[np.floating[Any]]
-"""Centre-relative points, metres (float32 or float64)."""
-IntArray = npt.NDArray[np.int64]
-F32Array = npt.NDArray[np.float32]
-UInt8Array = npt.NDArray[np.uint8]
-
 
 WHOLE = 1e9
 """``half`` of a whole-map scan: no square limits the counting."""
@@ -37,13 +30,13 @@ WHOLE = 1e9
 
 @njit(cache=True, nogil=True)
 def scan_agreement(
-    pa: F32Array,
+    pa: Float32Array,
     flat_b: UInt8Array,
     width_b: int,
     ob_x: float,
     ob_y: float,
     inv_res_b: float,
-    pb: F32Array,
+    pb: Float32Array,
     flat_a: UInt8Array,
     width_a: int,
     oa_x: float,
@@ -52,7 +45,7 @@ def scan_agreement(
     half: float,
     poses: FloatArray,
     weight_b: int,
-) -> tuple[IntArray, IntArray]:
+) -> tuple[Int64Array, Int64Array]:
     """(agr, dis) of eq. 3.11 for B brought into A by each pose (θ, tx, ty) of ``poses``.
 
     ``pa``/``pb`` are occupied cells relative to each centre (metres); ``flat_*`` are padded
@@ -189,8 +182,8 @@ is the larger one (the ROI's circumcircle against its square; a room's walls).""
 
 @njit(cache=True, nogil=True)
 def split_points(
-    occ: F32Array, half: float, reach: float, every_roi: int, every_reach: int
-) -> tuple[F32Array, F32Array, F32Array, F32Array, float, float]:
+    occ: Float32Array, half: float, reach: float, every_roi: int, every_reach: int
+) -> tuple[Float32Array, Float32Array, Float32Array, Float32Array, float, float]:
     """From a map's occupied offsets, in one pass: those in the square ROI of half side
     ``half``, those within ``reach`` of the centre, every ``every_*``-th of each (the
     coarse search's subsets), and the largest distance from the centre of all and of the
@@ -244,11 +237,11 @@ class Prepared:
     oy: float
     inv_res: float
     radius: float
-    occ: F32Array
-    roi: F32Array
-    reach: F32Array
-    roi_coarse: F32Array
-    reach_coarse: F32Array
+    occ: Float32Array
+    roi: Float32Array
+    reach: Float32Array
+    roi_coarse: Float32Array
+    reach_coarse: Float32Array
     half: float
     occ_r: float
     reach_r: float
@@ -262,7 +255,7 @@ class Prepared:
         return cls.of_raster(m, raster.ravel(), raster.shape[1], ox, oy, radius, occ, roi_size)
 
     @classmethod
-    def of_canvas(cls, m: GridMap, roi_size: float, occ: F32Array) -> Prepared:
+    def of_canvas(cls, m: GridMap, roi_size: float, occ: Float32Array) -> Prepared:
         """A square canvas centred on its centre (a superposition) used as its own raster:
         only its ROI is ever looked up, so it needs no padded copy. ``occ``: its occupied
         offsets, which the superposition kernel hands over as it draws."""
@@ -281,7 +274,7 @@ class Prepared:
         ox: float,
         oy: float,
         radius: float,
-        occ: F32Array,
+        occ: Float32Array,
         roi_size: float,
     ) -> Prepared:
         half = 0.5 * roi_size
@@ -297,7 +290,7 @@ class Prepared:
 
 def scan_poses(
     a: Prepared, b: Prepared, poses: FloatArray, *, roi: bool, coarse: bool = False
-) -> tuple[IntArray, IntArray]:
+) -> tuple[Int64Array, Int64Array]:
     """(agr, dis) of B brought into A by each (θ, tx, ty), on A's ROI or the whole maps;
     ``coarse``: on A's ROI, with the subset of cells of the coarse search."""
     poses = np.ascontiguousarray(poses, np.float64).reshape(-1, 3)
@@ -339,7 +332,7 @@ def scan(
     t: tuple[float, float] = (0.0, 0.0),
     *,
     coarse: bool = False,
-) -> tuple[IntArray, IntArray]:
+) -> tuple[Int64Array, Int64Array]:
     """(agr, dis) on A's ROI for each angle (the brute-force search)."""
     return scan_poses(a, b, poses_of(angles, t), roi=True, coarse=coarse)
 

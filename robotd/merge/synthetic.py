@@ -15,14 +15,12 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-import numpy.typing as npt
 from numba import njit
 
-from robotd.arrays import FloatArray, UInt8Array
+from robotd.arrays import BoolArray, FloatArray, UInt8Array
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
 
 RES = 0.05
-BoolGrid = npt.NDArray[np.bool_]
 Point = tuple[float, float]
 
 
@@ -33,7 +31,7 @@ DEFAULT_OBJECTS: tuple[Box, ...] = ((-0.9, 0.55, 0.4, 0.3), (0.2, -0.9, 0.2, 0.6
 """A small box and an overturned chair, off-centre (scene 3 + 4 of Table 3.1)."""
 
 
-def room(objects: bool | Sequence[Box] = True, size: tuple[float, float] = (7.0, 6.0)) -> BoolGrid:
+def room(objects: bool | Sequence[Box] = True, size: tuple[float, float] = (7.0, 6.0)) -> BoolArray:
     """World occupancy of the report's room, centre at the grid centre: walls, two pillars
     symmetric about the centre, and objects (True: :data:`DEFAULT_OBJECTS`)."""
     n = 160
@@ -60,7 +58,7 @@ def rotate(p: Point, angle: float) -> Point:
     return (c * p[0] - s * p[1], s * p[0] + c * p[1])
 
 
-def draw_polyline(occ: BoolGrid, points: Sequence[Point], closed: bool = True) -> None:
+def draw_polyline(occ: BoolArray, points: Sequence[Point], closed: bool = True) -> None:
     """Mark the cells a polyline (metres about the grid centre) passes through, sampled at
     a quarter cell, so that no ray slips between two marked cells."""
     n = occ.shape[0]
@@ -76,7 +74,7 @@ def draw_polyline(occ: BoolGrid, points: Sequence[Point], closed: bool = True) -
         occ[row[ok][1:], col[ok][:-1]] = True
 
 
-def draw_box(occ: BoolGrid, center: Point, size: Point, angle: float = 0.0) -> None:
+def draw_box(occ: BoolArray, center: Point, size: Point, angle: float = 0.0) -> None:
     """The outline of a rotated rectangle (what a lidar sees of a box)."""
     hx, hy = size[0] / 2, size[1] / 2
     corners = [rotate(p, angle) for p in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy))]
@@ -95,7 +93,7 @@ def symmetric_room(
     pillar: Point = (2.4, 1.0),
     pillar_size: float = 0.35,
     half_side: float = 8.0,
-) -> BoolGrid:
+) -> BoolArray:
     """A room whose walls and pillars have ``order``-fold rotational symmetry about the
     centre, plus asymmetric ``objects`` (boxes). The pillars are ``order`` copies of one
     off-axis pillar turned by 360°/order, so the room has no more symmetry than that: a
@@ -125,7 +123,7 @@ def hall(
     objects: Sequence[Box] = (),
     pillars: Sequence[Point] = (),
     half_side: float = 9.0,
-) -> BoolGrid:
+) -> BoolArray:
     """A room of any outline (metres about the scene centre, which need not be its middle),
     with square pillars and box objects."""
     n = round(2 * half_side / RES)
@@ -207,7 +205,7 @@ def cast_rays(
     return out
 
 
-def world_codes(world: BoolGrid | UInt8Array) -> UInt8Array:
+def world_codes(world: BoolArray | UInt8Array) -> UInt8Array:
     """A boolean occupancy as codes (free where not occupied); codes as they are."""
     if world.dtype == np.bool_:
         return np.where(world, OCC, FREE).astype(np.uint8)
@@ -215,7 +213,7 @@ def world_codes(world: BoolGrid | UInt8Array) -> UInt8Array:
 
 
 def observe(
-    world: BoolGrid | UInt8Array,
+    world: BoolArray | UInt8Array,
     poses: Sequence[Point],
     max_range: float = 4.5,
     n_rays: int = 720,
@@ -230,7 +228,7 @@ def observe(
 
 
 def observe_py(
-    world: BoolGrid, poses: Sequence[Point], max_range: float = 4.5, n_rays: int = 720
+    world: BoolArray, poses: Sequence[Point], max_range: float = 4.5, n_rays: int = 720
 ) -> UInt8Array:
     """Numpy reference of :func:`observe` without range noise on a boolean world: cells
     along each ray free up to the first occupied one, which is marked occupied."""
@@ -278,7 +276,7 @@ def in_frame(seen: UInt8Array, frame_deg: float) -> UInt8Array:
 
 
 def robot_map(
-    world: BoolGrid | UInt8Array,
+    world: BoolArray | UInt8Array,
     start_deg: float,
     arc_deg: float,
     radius: float,
@@ -312,7 +310,7 @@ def fleet_maps(n: int, seed: int, arc_deg: float = 30.0) -> tuple[list[GridMap],
 
 
 def fleet_in_view(
-    world: BoolGrid,
+    world: BoolArray,
     frames: Sequence[float],
     radius: float = 1.5,
     arc_deg: float = 10.0,

@@ -9,14 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robotd.merge.cases import (
-    Building,
-    accumulate_scans,
-    accumulate_scans_py,
-    building_cases,
-    load_cases,
-    write_case,
-)
+from robotd.merge.buildings import Building, accumulate_scans, accumulate_scans_py
+from robotd.merge.cases import WINDOW_M, building_cases, load_cases, write_case
 from robotd.merge.evidence import rotation_images, rotation_images_py
 from robotd.merge.grid import FREE, OCC
 from robotd.merge.params import MergeParams
@@ -111,7 +105,7 @@ def test_building_cases_from_a_log_merge_correctly(tmp_path: Path) -> None:
     write_log(log)
     building = Building.from_log(log)
     assert building.site == "lshape"
-    window = building.window((0.5, 0.0))
+    window = building.window((0.5, 0.0), WINDOW_M)
     assert np.count_nonzero(window == OCC) > 300
     assert np.count_nonzero(window == FREE) > 5000
     cases = building_cases(building, seed=2, centres=1, robot_counts=(3,))
