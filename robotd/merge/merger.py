@@ -408,9 +408,10 @@ class Merger:
         (:meth:`resolve_flips`), and the polish moves each angle by a few degrees at most.
         """
         thetas = list(h.thetas)
+        settled = [k == 0 for k in range(len(thetas))]
         converged = False
         for _ in range(POLISH_PASSES):
-            moved = self.polish_pass(thetas)
+            moved = self.polish_pass(thetas, settled)
             converged = all(
                 abs(a - b) < 1.5 * self.p.fine_step for a, b in zip(moved, thetas, strict=True)
             )
@@ -423,13 +424,19 @@ class Merger:
             pairs[(i, j)] = Pair(omega_of(g, d), g + d, before.flip, before.votes, t)
         return Hypothesis(tuple(thetas), h.order, pairs, h.flip_margin, converged=converged)
 
-    def polish_pass(self, thetas: list[float]) -> list[float]:
+    def polish_pass(self, thetas: list[float], settled: list[bool]) -> list[float]:
+        """One pass of :meth:`polish`: each map in turn to its best angle within ±fine_span
+        of its own, against its neighbours' angles as they are. ``settled[k]`` (updated):
+        map k stayed put and no neighbour moved since, so the same scans would keep it
+        there again and they are skipped (a pass over settled maps changes nothing)."""
         p = self.p
         n = len(thetas)
         thetas = list(thetas)
         steps = round(p.fine_span / p.fine_step)
         offsets = p.fine_step * np.arange(-steps, steps + 1)
         for k in range(1, n):
+            if settled[k]:
+                continue
             agr_sum = np.zeros(len(offsets))
             n_sum = np.zeros(len(offsets))
             for j in self.neighbours[k]:
@@ -441,7 +448,12 @@ class Merger:
                 agr, dis = scan_poses(self.prep[a], self.prep[b], poses_of(angles, t), roi=False)
                 agr_sum += agr
                 n_sum += agr + dis
-            thetas[k] += float(offsets[int(np.argmax(omega(agr_sum, n_sum - agr_sum)))])
+            best = int(np.argmax(omega(agr_sum, n_sum - agr_sum)))
+            settled[k] = best == steps
+            if best != steps:
+                thetas[k] += float(offsets[best])
+                for j in self.neighbours[k]:
+                    settled[j] = j == 0
         return thetas
 
     def distinct(self, hyps: list[Hypothesis]) -> list[Hypothesis]:

@@ -8,7 +8,13 @@ import math
 import pytest
 
 from robotd.merge.grid import GridMap
-from robotd.merge.merger import EXHAUSTIVE_VARIANTS, Merger, verified_pairs
+from robotd.merge.merger import (
+    EXHAUSTIVE_VARIANTS,
+    POLISH_PASSES,
+    Hypothesis,
+    Merger,
+    verified_pairs,
+)
 from robotd.merge.params import MergeParams
 from robotd.merge.synthetic import fleet_maps
 from robotd.merge.verify import merge, verify_merge
@@ -80,3 +86,26 @@ def test_a_map_weak_in_the_star_is_placed_through_the_chain() -> None:
     link = [1.0, 1.0, 1.0]  # map k+1 is 1 rad from map k
     assert Merger.repaired(star, link, {2, 3}) == [0.0, 1.0, 2.0, 3.0, 4.0]
     assert Merger.repaired(star, link, {1}) == [0.0, 8.0, 9.0, 9.0, 4.0]  # from map 2
+
+
+def test_the_polish_skips_only_maps_whose_scans_would_not_change(
+    sixteen: tuple[list[GridMap], list[float]],
+) -> None:
+    """Skipping settled maps is exact: the polish ends where passes over every map end."""
+    maps, _ = sixteen
+    params = MergeParams()
+    m = Merger(maps, params)
+    found = m.resolve_flips(m.hypotheses()[0])
+    # every other map 1.5° off: their neighbours move as they come back
+    off = [math.radians(1.5) * (k % 2) for k in range(len(maps))]
+    h = Hypothesis(tuple(t + o for t, o in zip(found.thetas, off, strict=True)), "off")
+    thetas = list(h.thetas)
+    passes, done = 0, False
+    while not done and passes < POLISH_PASSES:
+        moved = m.polish_pass(thetas, [False] * len(thetas))
+        done = all(abs(a - b) < 1.5 * params.fine_step for a, b in zip(moved, thetas, strict=True))
+        thetas, passes = moved, passes + 1
+    assert passes > 2  # the maps moved each other for a while
+    polished = m.polish(h)
+    assert polished.converged
+    assert list(polished.thetas) == thetas
