@@ -50,6 +50,10 @@ class MergeConfig(Section):
     peer, or a rotation contradicting it."""
     flip_switch: int = Field(12, ge=0)
     """Symmetry-breaking votes a change turning a merged peer by 180° must win by."""
+    confirm_hold_s: float = Field(5.0, gt=0.0)
+    """A first merge or new peers accepted once, whose inputs then stay the same this long
+    (robots stopped: SLAM and the peers publish no new map), are computed again on them:
+    cycles run on new inputs, so a static scene would leave them pending for ever."""
     share: bool = True
     """Use the peers' merges (issue 18): verify a peer's merge in use on our maps and adopt
     it, and follow the first robot by name whose merge covers ours instead of searching.

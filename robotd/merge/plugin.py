@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import dataclasses
 import math
 import time
@@ -287,9 +288,21 @@ class MergePlugin(Plugin[MergeConfig]):
             return
         self._saved = dict(current)
 
+    async def _next_input(self) -> None:
+        """Until an input changes; or, while a first merge or new peers wait for their
+        confirmation (:attr:`MergeTracker.extending`), until ``confirm_hold_s`` passed
+        without one: the cycle then runs again on the same maps (and the robot band as it
+        is now). A contradicting merge is not: changing the merge in use takes new maps."""
+        if not self.tracker.extending:
+            await self._dirty.wait()
+            return
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(self.cfg.confirm_hold_s):
+                await self._dirty.wait()
+
     async def _compute(self, ctx: PluginContext) -> None:
         while True:
-            await self._dirty.wait()
+            await self._next_input()
             self._dirty.clear()
             got = self.inputs(ctx)
             if got is None:

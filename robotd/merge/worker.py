@@ -227,6 +227,12 @@ class MergeTracker:
             self.pending, self.pending_wins = None, 0
         return self.current
 
+    @property
+    def extending(self) -> bool:
+        """An accept waits for its confirmation and contradicts nothing in use: a first
+        merge, or new peers."""
+        return self.pending is not None and agree(self.current or {}, self.pending)
+
     def adopt(self, rotations: dict[str, float]) -> dict[str, float]:
         """Take a verified shared merge (:func:`news`: it agrees with the merge in use)."""
         self.current = {**(self.current or {}), **rotations}

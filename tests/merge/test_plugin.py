@@ -159,3 +159,35 @@ async def test_worker_bands_the_robots_from_our_pose_and_the_peers(
         assert plugin.band == pytest.approx((1.5 - ROBOT_BODY_M, 1.9 + ROBOT_BODY_M))
     finally:
         await cancel_and_wait(task)
+
+
+async def test_a_merge_of_static_maps_is_confirmed(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    room_maps: dict[str, GridMap],
+) -> None:
+    """Robots that stopped publish no new map: the first accept is computed again on the
+    same maps once they stayed the same ``confirm_hold_s``, and confirmed."""
+    robot = robot_config(merge={"confirm_hold_s": 0.1})
+    ctx = make_ctx(robot, "merge")
+    plugin = MergePlugin(robot)
+    lyon, nevers = room_maps["lyon"], room_maps["nevers"]
+    results = ctx.bus.subscribe(MERGE, mode="queue")
+    task = asyncio.create_task(plugin.run(ctx), name="merge-under-test")
+    try:
+        ctx.bus.publish(CENTER, SceneCenter(0.0, *lyon.center))
+        ctx.bus.publish(MAP, grid_of(lyon, 1))
+        ctx.bus.publish(PEER_STATE, peer("nevers", nevers, 1))
+        first = await next_merge(results, plugin, plugin._revision)
+        assert first.accepted
+        assert first.current is None  # waits for its confirmation
+        revision = plugin._revision
+        again = await next_merge(results, plugin, revision)  # no new input
+        assert plugin._revision == revision
+        assert list(plugin.cycles) == [revision, revision]
+        assert again.accepted
+        assert again.current == again.rotations
+        assert not plugin.tracker.extending  # nothing waits: the next cycle waits for input
+    finally:
+        await cancel_and_wait(task)
+        results.close()

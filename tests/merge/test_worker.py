@@ -61,3 +61,18 @@ def test_only_changes_that_matter_are_news() -> None:
     assert change_of({"b": 1.0}, {"b": 1.1}) == "rotation"
     assert change_of({"b": 1.0}, {"b": 1.0, "c": 2.0}) == "peers"
     assert change_of({"b": 1.0}, None) is None
+
+
+def test_only_a_first_merge_or_new_peers_wait_extending_the_merge_in_use() -> None:
+    t = MergeTracker(confirmations=2, flip_switch=12)
+    assert not t.extending
+    t.update(True, {"b": 1.0})
+    assert t.extending  # a first merge waits
+    t.update(True, {"b": 1.0})
+    assert not t.extending  # in use
+    t.update(True, {"b": 1.0, "c": 0.5})
+    assert t.extending  # a new peer waits
+    t.update(True, {"b": 1.0, "c": 0.5})
+    t.update(True, {"b": 2.0})
+    assert t.pending is not None
+    assert not t.extending  # a contradiction takes new maps
