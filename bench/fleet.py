@@ -52,6 +52,7 @@ from robotd.merge.grid import FREE, OCC, GridMap
 from robotd.merge.worker import AGREE_TOL, in_our_frame
 from robotd.messages import CENTER, MAP, MERGE, POSE, OccupancyGrid, PoseStamped, SceneCenter
 from robotd.plugins import Plugin, PluginContext
+from robotd.section import Section
 
 ROOT = Path(__file__).resolve().parents[1]
 MAP_PERIOD_S = 1.0
@@ -91,8 +92,10 @@ def proc_cpu_s(pid: int) -> float:
 # --- one robot (a member process) ------------------------------------------------------------
 
 
-def feeder(m: GridMap, ready: Path, go: Path, records: list[dict[str, Any]]) -> type[Plugin]:
-    class Feed(Plugin):
+def feeder(
+    m: GridMap, ready: Path, go: Path, records: list[dict[str, Any]]
+) -> type[Plugin[Section]]:
+    class Feed(Plugin[Section]):
         """SLAM's and the drivers' stand-in: centre, pose at 5 Hz, map every second; and
         the merge results, recorded."""
 
@@ -276,7 +279,7 @@ def router_main(args: argparse.Namespace) -> int:
     cpu = (own1.ru_utime + own1.ru_stime) - (own0.ru_utime + own0.ru_stime)
     clients = len(list(session.info.peers_zid()))
     Path(args.report).write_text(json.dumps({"cpu_pct": 100.0 * cpu / (t1 - t0), "zids": clients}))
-    session.close()
+    session.close()  # type: ignore[no-untyped-call]  # zenoh's stubs leave close() untyped
     return 0
 
 
