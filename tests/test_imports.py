@@ -133,32 +133,31 @@ def test_python_m_robotd_runs() -> None:
     assert result.stdout.startswith("robotd ")
 
 
-def import_time_statements(nodes: list[ast.stmt]) -> Iterator[ast.Import | ast.ImportFrom]:
-    """The imports a module runs when it is imported: not those inside a function (a lazy
-    import, run when called) nor under ``if TYPE_CHECKING:`` (never run)."""
+def runtime_imports(nodes: list[ast.stmt]) -> Iterator[ast.Import | ast.ImportFrom]:
+    """The imports a module can run: at import time and inside its functions (a lazy
+    import is still a dependency, run when called), not those under ``if TYPE_CHECKING:``
+    (never run: types only)."""
     for node in nodes:
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             yield node
-        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            continue
         elif isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            yield from import_time_statements(node.orelse)
+            yield from runtime_imports(node.orelse)
         else:
             for field in ("body", "orelse", "finalbody", "handlers"):
                 children = getattr(node, field, None)
                 if isinstance(children, list):
-                    yield from import_time_statements(children)
+                    yield from runtime_imports(children)
 
 
 def import_graph() -> dict[str, set[str]]:
-    """Each robotd module and the robotd modules it imports at import time (``from P import
+    """Each robotd module and the robotd modules it imports at run time (``from P import
     N`` is an import of the module P.N when there is one, else of P)."""
     paths = {module_name(p): p for p in sorted(PACKAGE.rglob("*.py")) if p.stem != "__main__"}
     graph: dict[str, set[str]] = {}
     for name, path in paths.items():
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
         found: set[str] = set()
-        for node in import_time_statements(ast.parse(path.read_text(encoding="utf-8")).body):
+        for node in runtime_imports(ast.parse(path.read_text(encoding="utf-8")).body):
             if isinstance(node, ast.Import):
                 found |= {a.name for a in node.names if a.name in paths}
                 continue
@@ -213,10 +212,14 @@ def test_the_import_graph_sees_robotd_imports() -> None:
     assert "robotd.bus" in graph["robotd.plugins"]
     assert "robotd.frames" in graph["robotd.net.peers"]  # from robotd import frames as fr
     assert "robotd.slam.likelihood" in graph["robotd.slam.scanmatch"]
+    assert "robotd.net.tcp" in graph["robotd.net.peers_plugin"]  # lazy, in a method
+    assert "robotd.net.peers_plugin" not in graph["robotd.net.tcp"]  # under TYPE_CHECKING
 
 
 def test_no_import_cycle_among_robotd_modules() -> None:
-    """No module is part of an import-time cycle: in a cycle, which module works depends on
-    which one a program happened to import first. A lazy import (in a function) is how a
-    module reaches one that depends on it."""
+    """No module is part of a run-time import cycle. At import time, which module of a
+    cycle works depends on which one a program happened to import first; through a lazy
+    import (in a function) the cycle still binds two modules that cannot be read, tested or
+    moved one without the other. A type-only import (``if TYPE_CHECKING:``) is the way to
+    name a caller's type."""
     assert cycles(import_graph()) == []

@@ -29,15 +29,18 @@ import os
 import random
 import socket
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from robotd.net.admission import PendingSlots, source_of
 from robotd.net.config import PeerAddress
 from robotd.net.peers import OFFLOAD_BYTES, LinkStats, Progress, backoff_delay
-from robotd.net.peers_plugin import PeersPlugin
 from robotd.net.wire.base import NONCE_BYTES, WireError
 from robotd.net.wire.sessions import InboundSession, OutboundSession
 from robotd.plugins import PluginContext
+
+if TYPE_CHECKING:
+    # the plugin owns its transport, which calls back into it: for the types only
+    from robotd.net.peers_plugin import PeersPlugin
 
 READ_CHUNK = 64 * 1024
 PENDING_MIN_AGE = 0.25

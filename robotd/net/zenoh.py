@@ -44,13 +44,12 @@ import json
 import os
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from robotd.messages import MergeResult, OccupancyGrid
 from robotd.net.peers import OFFLOAD_BYTES, LinkStats, Outgoing, Progress
-from robotd.net.peers_plugin import PeersPlugin
 from robotd.net.wire.base import (
     _NAME,
     HANDSHAKE_FRAME_BYTES,
@@ -66,6 +65,10 @@ from robotd.net.wire.base import (
 from robotd.net.wire.framing import Envelope, encode_frame, open_frame
 from robotd.net.wire.peer_bodies import Challenge, Hello, State
 from robotd.plugins import PluginContext
+
+if TYPE_CHECKING:
+    # the plugin owns its transport, which calls back into it: for the types only
+    from robotd.net.peers_plugin import PeersPlugin
 
 RX_SLACK_BYTES = 64 * 1024
 """Zenoh's reassembly cap is this much above ``max_frame_bytes + SESSION_BYTES``."""

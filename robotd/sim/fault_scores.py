@@ -20,8 +20,7 @@ import numpy.typing as npt
 
 from robotd.arrays import FloatArray
 from robotd.messages import MergeResult, PoseStamped
-from robotd.sim.report import MERGE_TOL_DEG, merge_errors_deg, slam_errors
-from robotd.sim.truth import Truth
+from robotd.sim.truth import MERGE_TOL_DEG, Truth, merge_errors_deg, slam_errors
 
 STILL_SPEED_M_S = 0.01
 STILL_TURN_DEG_S = 1.0

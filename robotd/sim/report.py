@@ -23,10 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from robotd.config import ConfigError, load_config
-from robotd.frames import wrap_angle
 from robotd.messages import (
     MergeResult,
     MissionStatus,
@@ -39,14 +36,21 @@ from robotd.messages import (
 )
 from robotd.record.reader import RecordingError, read_messages
 from robotd.sim.scene import SceneError, scene_from_json
-from robotd.sim.truth import Truth, rasterize, read_truth, render_truth_png
+from robotd.sim.truth import (
+    MERGE_TOL_DEG,
+    Truth,
+    merge_errors_deg,
+    rasterize,
+    read_truth,
+    render_truth_png,
+    slam_errors,
+)
 
 if TYPE_CHECKING:
     from robotd.sim.scene import Scene
     from robotd.sim.units import RobotRun
     from robotd.sim.world import World
 
-MERGE_TOL_DEG = 2.0
 RUN_FILE = "run.json"
 """What the launcher measured live, beside truth.jsonl (module docstring)."""
 
@@ -116,42 +120,6 @@ def read_recording(state_dir: Path) -> Recording:
         rec.error = str(exc)
     rec.recovered = stream.damage()
     return rec
-
-
-def slam_errors(truth: Truth, i: int, poses: Sequence[PoseStamped]) -> dict[str, Any]:
-    """Trajectory error of robot i's SLAM poses against the truth, in its map frame."""
-    if not poses:
-        return {"poses": 0}
-    t = np.array([p.stamp for p in poses])
-    inside = (t >= truth.times[0]) & (t <= truth.times[-1])
-    t = t[inside]
-    est = np.array([[p.pose.x, p.pose.y, p.pose.theta] for p in poses])[inside]
-    if len(t) == 0:
-        return {"poses": 0}
-    ref = truth.in_map_frame(i, truth.pose_at(i, t))
-    dxy = np.hypot(est[:, 0] - ref[:, 0], est[:, 1] - ref[:, 1])
-    dth = np.degrees(np.abs((est[:, 2] - ref[:, 2] + np.pi) % (2 * np.pi) - np.pi))
-    return {
-        "poses": len(t),
-        "trans_mean_m": float(dxy.mean()),
-        "trans_rms_m": float(np.sqrt((dxy**2).mean())),
-        "trans_max_m": float(dxy.max()),
-        "trans_final_m": float(dxy[-1]),
-        "rot_mean_deg": float(dth.mean()),
-        "rot_max_deg": float(dth.max()),
-        "rot_final_deg": float(dth[-1]),
-    }
-
-
-def merge_errors_deg(
-    truth: Truth, i: int, names: Sequence[str], rotations: dict[str, float]
-) -> dict[str, float]:
-    out = {}
-    for peer, angle in rotations.items():
-        if peer in names:
-            true = truth.merge_angle(i, names.index(peer))
-            out[peer] = abs(math.degrees(wrap_angle(angle - true)))
-    return out
 
 
 def merge_stats(

@@ -1,8 +1,9 @@
 """The ground truth of a simulated run, read back from its files: the truth log
 (:class:`Truth`, what :class:`robotd.sim.world.World` wrote to ``truth.jsonl``), the true
-merge angles, and the scene's ground-truth occupancy raster and its PNG with the robots'
-trajectories. Apart from the world, so that scoring a finished run folder needs neither
-its kernels nor a live :class:`~robotd.sim.world.World`.
+merge angles and how far a robot's SLAM poses and merge rotations are from them, and the
+scene's ground-truth occupancy raster and its PNG with the robots' trajectories. Apart
+from the world, so that scoring a finished run folder needs neither its kernels nor a
+live :class:`~robotd.sim.world.World`.
 
 The raster is what a perfect lidar map would hold, in the ROS int8 convention of
 :class:`robotd.messages.OccupancyGrid`: 100 where a visible primitive's outline crosses the
@@ -19,13 +20,14 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from robotd.arrays import FloatArray, Int8Array
 from robotd.frames import Pose2D, wrap_angle
-from robotd.messages import OccupancyGrid
+from robotd.messages import OccupancyGrid, PoseStamped
 from robotd.sim.scene import Scene, compile_scene, start_poses
 
 OCCUPIED, FREE, UNKNOWN = 100, 0, -1
@@ -278,3 +280,45 @@ def read_truth(path: Path) -> Truth:
     robots = header.get("robots")
     n = len(robots) if isinstance(robots, list) else 0
     return Truth(header, np.array(times), np.array(poses).reshape(-1, n, 3), collisions)
+
+
+MERGE_TOL_DEG = 2.0
+"""A merge is correct when every rotation is within this of the true one (the merge cases'
+criterion)."""
+
+
+def slam_errors(truth: Truth, i: int, poses: Sequence[PoseStamped]) -> dict[str, Any]:
+    """Trajectory error of robot i's SLAM poses against the truth, in its map frame."""
+    if not poses:
+        return {"poses": 0}
+    t = np.array([p.stamp for p in poses])
+    inside = (t >= truth.times[0]) & (t <= truth.times[-1])
+    t = t[inside]
+    est = np.array([[p.pose.x, p.pose.y, p.pose.theta] for p in poses])[inside]
+    if len(t) == 0:
+        return {"poses": 0}
+    ref = truth.in_map_frame(i, truth.pose_at(i, t))
+    dxy = np.hypot(est[:, 0] - ref[:, 0], est[:, 1] - ref[:, 1])
+    dth = np.degrees(np.abs((est[:, 2] - ref[:, 2] + np.pi) % (2 * np.pi) - np.pi))
+    return {
+        "poses": len(t),
+        "trans_mean_m": float(dxy.mean()),
+        "trans_rms_m": float(np.sqrt((dxy**2).mean())),
+        "trans_max_m": float(dxy.max()),
+        "trans_final_m": float(dxy[-1]),
+        "rot_mean_deg": float(dth.mean()),
+        "rot_max_deg": float(dth.max()),
+        "rot_final_deg": float(dth[-1]),
+    }
+
+
+def merge_errors_deg(
+    truth: Truth, i: int, names: Sequence[str], rotations: dict[str, float]
+) -> dict[str, float]:
+    """How far (degrees) each of robot i's rotations of a named peer is from the true one."""
+    out = {}
+    for peer, angle in rotations.items():
+        if peer in names:
+            true = truth.merge_angle(i, names.index(peer))
+            out[peer] = abs(math.degrees(wrap_angle(angle - true)))
+    return out

@@ -24,8 +24,8 @@ from robotd.sim.fleet_files import (
     template_paths,
 )
 from robotd.sim.launcher import FAULT_RECOVERY_S, run_over
-from robotd.sim.report import merge_stats, slam_errors
-from robotd.sim.truth import Truth
+from robotd.sim.report import merge_stats
+from robotd.sim.truth import Truth, slam_errors
 from robotd.sim.units import RobotRun
 from tests.support import ROOT
 
