@@ -4,7 +4,7 @@ A simulated robot (robotd.sim's world read through the drivers' codecs, tests/sl
 drives ``--laps`` circles of a room once; every scan, prepared as the SLAM plugin prepares
 it (odometry pose, motion-compensated beams), is kept: that is the recording. The
 recording is then looped, its stamps and odometry carried on from pass to pass (odometry
-stays continuous, as on one long mission), into the filter with the simulator's SLAM
+stays continuous, as on one long mission), into the filter with ``SIM_SLAM``'s
 settings. Every ``map_update_interval`` of robot time comes what the plugin does at a map
 update: export the best particle's map and encode its state for a restart.
 
@@ -53,7 +53,10 @@ SIM_SLAM = {
     "xmax": 6.0,
     "ymax": 6.0,
 }
-"""What ``robotd sim`` writes into its robots' configs (robotd/sim/fleet_files.py)."""
+"""The settings the simulator's robots had when this bench was written, kept so that soak
+figures compare from stop to stop. They are harsher than the shipped configs' (which the
+simulator now uses): updates every 0.15 m and 0.15 rad, not 1.0 m and 0.5 rad, so several
+times more filter updates per robot hour."""
 
 
 def record(scene: str, laps: int, seed: int) -> list[PreparedScan]:
