@@ -3,7 +3,6 @@ unicycle for the base. Tests know the ground truth of both exactly."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -11,7 +10,9 @@ import numpy.typing as npt
 
 from robotd.arrays import FloatArray
 from robotd.drivers.kobuki.protocol import METRES_PER_TICK, WHEEL_BASE_M
+from robotd.frames import Pose2D
 from robotd.sim.sources import BaseFeedback, LidarRevolution
+from robotd.sim.unicycle import arc_step
 
 
 @dataclass
@@ -87,16 +88,9 @@ class UnicycleBase:
         self._t = t
         v = 0.5 * (self.left_m_s + self.right_m_s)
         omega = (self.right_m_s - self.left_m_s) / self.wheel_base_m
-        # Exact arc integration, so the truth does not depend on the call rate.
-        if abs(omega) > 1e-12:
-            r = v / omega
-            h1 = self.heading + omega * dt
-            self.x += r * (math.sin(h1) - math.sin(self.heading))
-            self.y -= r * (math.cos(h1) - math.cos(self.heading))
-            self.heading = h1
-        else:
-            self.x += v * dt * math.cos(self.heading)
-            self.y += v * dt * math.sin(self.heading)
+        # Exact arcs, so the truth does not depend on the call rate.
+        pose = Pose2D(self.x, self.y, self.heading) @ arc_step(v, omega, dt)
+        self.x, self.y, self.heading = pose.x, pose.y, pose.theta
         self.left_m += self.left_m_s * dt
         self.right_m += self.right_m_s * dt
 

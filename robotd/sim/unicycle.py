@@ -76,7 +76,7 @@ class Unicycle:
             vl, vr = self.left * self._gain[0], self.right * self._gain[1]
             self._dist_l += vl * dt
             self._dist_r += vr * dt
-            self.pose = self.pose @ _arc((vl + vr) / 2.0, (vr - vl) / WHEEL_BASE_M, dt)
+            self.pose = self.pose @ arc_step((vl + vr) / 2.0, (vr - vl) / WHEEL_BASE_M, dt)
             self.t += dt
 
     def observed_pose(self) -> Pose2D:
@@ -107,8 +107,9 @@ class Unicycle:
         )
 
 
-def _arc(v: float, omega: float, dt: float) -> Pose2D:
-    """The body-frame displacement of a unicycle at constant (v, ω) for dt."""
+def arc_step(v: float, omega: float, dt: float) -> Pose2D:
+    """The body-frame displacement of a unicycle at constant (v, ω) for dt: an exact arc
+    (both unicycles, this noisy one and :class:`robotd.sim.scripted.UnicycleBase`)."""
     dth = omega * dt
     if abs(dth) < 1e-9:
         return Pose2D(v * dt, 0.0, 0.0)
