@@ -24,8 +24,9 @@ robot's SLAM fed exactly as the plugin feeds it (:class:`~robotd.slam.frontend.S
 faster than real time. Per robot: the error of the pose SLAM published at every scan
 against the truth (mean and max, translation and heading, as ``robotd sim``'s report),
 and the filter's CPU time per update; then medians over robots and seeds per scene.
-``--settings sim`` uses the SLAM settings ``robotd sim`` writes into its robots' configs,
-``shipped`` those of configs/lyon.yaml.
+``--settings sim`` uses the benches' SLAM settings (``BENCH_SLAM`` in
+tests/slam/support_world.py), ``shipped`` those of configs/lyon.yaml; ``--set KEY=VALUE``
+changes one of them (a SlamConfig field, its value read as YAML).
 
     .venv/bin/python bench/slam.py --sim --scenes chair_and_box square4 --sim-seeds 1 2
 """
@@ -178,25 +179,14 @@ def fmt_pair(mean: float, std: float) -> str:
     return f"{mean:.3f}±{std:.3f}"
 
 
-# What ``robotd sim`` writes into its robots' configs (robotd/sim/fleet_files.py).
-SIM_SETTINGS: dict[str, Any] = {
-    "particles": 30,
-    "maxUrange": 5.5,
-    "maxRange": 12.0,
-    "linearUpdate": 0.15,
-    "angularUpdate": 0.15,
-    "map_update_interval": 2.0,
-    "xmin": -6.0,
-    "ymin": -6.0,
-    "xmax": 6.0,
-    "ymax": 6.0,
-}
 SIM_SCENES = ["chair_and_box", "chair_and_box_symmetric", "room", "dense", "square4", "round_box"]
 
 
 def slam_settings(which: str) -> dict[str, Any]:
     if which == "sim":
-        return dict(SIM_SETTINGS)
+        from tests.slam.support_world import BENCH_SLAM
+
+        return {"particles": 30, **BENCH_SLAM}
     shipped: dict[str, Any] = yaml.safe_load((ROOT / "configs" / "lyon.yaml").read_text())["slam"]
     return shipped
 
@@ -232,6 +222,9 @@ def run_sim(
 
 def main_sim(args: argparse.Namespace) -> int:
     settings = slam_settings(args.settings)
+    for item in args.set:
+        key, _, value = item.partition("=")
+        settings[key] = yaml.safe_load(value)
     if args.particles is not None:
         settings["particles"] = args.particles
     print(f"# robotd slam bench, simulated rooms, settings {args.settings}: {settings}")
@@ -420,6 +413,13 @@ def main() -> int:
     parser.add_argument("--scenes", nargs="+", default=SIM_SCENES)
     parser.add_argument("--sim-seeds", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--settings", choices=("sim", "shipped"), default="sim")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change one SLAM setting of --sim (repeatable)",
+    )
     parser.add_argument("--robots", type=int, default=3)
     parser.add_argument("--duration", type=float, default=110.0, help="robot seconds")
     args = parser.parse_args()

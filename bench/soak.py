@@ -4,9 +4,10 @@ A simulated robot (robotd.sim's world read through the drivers' codecs, tests/sl
 drives ``--laps`` circles of a room once; every scan, prepared as the SLAM plugin prepares
 it (odometry pose, motion-compensated beams), is kept: that is the recording. The
 recording is then looped, its stamps and odometry carried on from pass to pass (odometry
-stays continuous, as on one long mission), into the filter with ``SIM_SLAM``'s
-settings. Every ``map_update_interval`` of robot time comes what the plugin does at a map
-update: export the best particle's map and encode its state for a restart.
+stays continuous, as on one long mission), into the filter with the benches' SLAM
+settings (``BENCH_SLAM``, tests/slam/support_world.py). Every ``map_update_interval`` of
+robot time comes what the plugin does at a map update: export the best particle's map and
+encode its state for a restart.
 
 At each checkpoint (robot hours, default 1 4 24) it prints the process's RSS, the tiles of
 the particles' maps, and the median CPU milliseconds per filter update and per map update
@@ -40,23 +41,7 @@ from robotd.config import RobotConfig  # noqa: E402
 from robotd.messages import Odometry  # noqa: E402
 from robotd.slam.config import SlamConfig  # noqa: E402
 from robotd.slam.frontend import PreparedScan, SavedSlam, SlamFrontEnd  # noqa: E402
-from tests.slam.support_world import WorldRobots  # noqa: E402
-
-SIM_SLAM = {
-    "maxUrange": 5.5,
-    "maxRange": 12.0,
-    "linearUpdate": 0.15,
-    "angularUpdate": 0.15,
-    "map_update_interval": 2.0,
-    "xmin": -6.0,
-    "ymin": -6.0,
-    "xmax": 6.0,
-    "ymax": 6.0,
-}
-"""The settings the simulator's robots had when this bench was written, kept so that soak
-figures compare from stop to stop. They are harsher than the shipped configs' (which the
-simulator now uses): updates every 0.15 m and 0.15 rad, not 1.0 m and 0.5 rad, so several
-times more filter updates per robot hour."""
+from tests.slam.support_world import BENCH_SLAM, WorldRobots  # noqa: E402
 
 
 def record(scene: str, laps: int, seed: int) -> list[PreparedScan]:
@@ -161,7 +146,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=20, help="turns of the side-by-side encode")
     args = parser.parse_args()
     hours = sorted(args.hours)
-    cfg = SlamConfig(**SIM_SLAM, particles=args.particles, seed=args.seed)
+    cfg = SlamConfig(**BENCH_SLAM, particles=args.particles, seed=args.seed)
     t0 = time.perf_counter()
     scans = record(args.scene, args.laps, args.seed)
     lap_s = (scans[-1].stamp - scans[0].stamp) / args.laps

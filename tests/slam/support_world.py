@@ -127,6 +127,23 @@ SCAN_LATENCY_S = 0.01
 measured it; a Kobuki packet arrives as it is sent."""
 
 
+BENCH_SLAM: dict[str, float] = {
+    "maxUrange": 5.5,
+    "maxRange": 12.0,
+    "linearUpdate": 0.15,
+    "angularUpdate": 0.15,
+    "map_update_interval": 2.0,
+    "xmin": -6.0,
+    "ymin": -6.0,
+    "xmax": 6.0,
+    "ymax": 6.0,
+}
+"""The SLAM settings the benches give a simulated robot (bench/slam.py ``--settings sim``,
+bench/soak.py): what the simulator's robots had when the benches were written, kept so that
+figures compare from stop to stop. Harsher than the shipped configs (which the simulator
+now uses): a filter update every 0.15 m or 0.15 rad, not 1.0 m or 0.5 rad."""
+
+
 @dataclass
 class _Leg:
     """What a robot does now: drive along its arc to ``until`` (radians about the centre,
