@@ -362,7 +362,10 @@ def run_fleet(
         time.sleep(0.2)
     boot_s = time.time() - t0
     start_at = time.time() + 1.0
-    go.write_text(json.dumps([start_at, start_at + duration]))
+    # Written whole, then renamed: a member polling for the file must never read it empty.
+    pending = go.with_suffix(".tmp")
+    pending.write_text(json.dumps([start_at, start_at + duration]))
+    os.replace(pending, go)
     codes = [p.wait() for p in procs]
     if any(codes):
         raise SystemExit(f"members failed: {codes} (logs in {out})")
