@@ -53,6 +53,7 @@ from robotd.merge.worker import AGREE_TOL, in_our_frame
 from robotd.messages import CENTER, MAP, MERGE, POSE, OccupancyGrid, PoseStamped, SceneCenter
 from robotd.plugins import Plugin, PluginContext
 from robotd.section import Section
+from robotd.state import write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 MAP_PERIOD_S = 1.0
@@ -362,10 +363,8 @@ def run_fleet(
         time.sleep(0.2)
     boot_s = time.time() - t0
     start_at = time.time() + 1.0
-    # Written whole, then renamed: a member polling for the file must never read it empty.
-    pending = go.with_suffix(".tmp")
-    pending.write_text(json.dumps([start_at, start_at + duration]))
-    os.replace(pending, go)
+    # Whole or not at all: a member polling for the file must never read it empty.
+    write_atomic(go, json.dumps([start_at, start_at + duration]).encode(), durable=False)
     codes = [p.wait() for p in procs]
     if any(codes):
         raise SystemExit(f"members failed: {codes} (logs in {out})")
