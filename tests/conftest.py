@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import gc
+import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
@@ -34,25 +36,55 @@ async def no_blocking_loop(monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Non
 
     Every callback (task steps included) runs through ``Handle._run``; timing it with the
     thread's CPU clock tells a loop that computes from one that was merely preempted, or
-    waited for the GIL behind a worker thread (neither costs this thread CPU time).
+    waited for the GIL behind a worker thread (neither costs this thread CPU time). The
+    garbage collector's passes on the loop's thread are not the callback's work either: late
+    in the suite the heap holds what a thousand tests left, and one full pass over it took
+    0.55 s of CPU inside a callback that computes nothing (CI, Python 3.12 and 3.13).
     """
     loop = asyncio.get_running_loop()
     loop.set_debug(True)  # asyncio's other checks (e.g. calls from the wrong thread)
     loop.slow_callback_duration = BLOCKED_S
     blocked: list[str] = []
     run = asyncio.events.Handle._run
+    collecting = CollectorClock(threading.get_ident())
 
     def timed(handle: asyncio.Handle) -> None:
-        wall, cpu = time.monotonic(), time.thread_time()
+        wall, cpu, collected = time.monotonic(), time.thread_time(), collecting.cpu_s
         run(handle)
         wall, cpu = time.monotonic() - wall, time.thread_time() - cpu
-        if cpu > SLOW_CALLBACK_CPU_S or wall > BLOCKED_S:
-            blocked.append(f"{handle!r} took {wall:.3f} s ({cpu:.3f} s of CPU)")
+        collected = collecting.cpu_s - collected
+        if cpu - collected > SLOW_CALLBACK_CPU_S or wall > BLOCKED_S:
+            blocked.append(
+                f"{handle!r} took {wall:.3f} s ({cpu:.3f} s of CPU, "
+                f"{collected:.3f} s of it collecting garbage)"
+            )
 
     monkeypatch.setattr(asyncio.events.Handle, "_run", timed)
-    yield
+    gc.callbacks.append(collecting.on_gc)
+    try:
+        yield
+    finally:
+        gc.callbacks.remove(collecting.on_gc)
     if blocked:
         pytest.fail("event loop blocked:\n" + "\n".join(blocked))
+
+
+class CollectorClock:
+    """The CPU time the garbage collector spends on one thread (``gc.callbacks`` run on the
+    thread that collects)."""
+
+    def __init__(self, thread: int) -> None:
+        self.thread = thread
+        self.cpu_s = 0.0
+        self._started = 0.0
+
+    def on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if threading.get_ident() != self.thread:
+            return
+        if phase == "start":
+            self._started = time.thread_time()
+        else:
+            self.cpu_s += time.thread_time() - self._started
 
 
 @pytest.fixture

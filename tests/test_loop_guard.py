@@ -1,5 +1,6 @@
 """The suite's guard against a blocked event loop (tests/conftest.py), run on tests of its
-own: computing on the loop fails, being preempted or waiting does not."""
+own: computing on the loop fails; being preempted, waiting or the garbage collector's pass
+does not."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ pytest_plugins = ["pytester"]
 
 INNER = """
 import asyncio
+import gc
 import threading
 import time
 
@@ -36,6 +38,19 @@ async def test_waits_and_lets_a_thread_compute():
     await asyncio.to_thread(worker.join)
 
 
+async def test_the_collector_takes_long_on_the_loop():
+    # a callback of the collector's that spins stands in for a full pass over a large heap
+    def slow_pass(phase, info):
+        if phase == "start":
+            spin(0.7)
+
+    gc.callbacks.append(slow_pass)
+    try:
+        gc.collect()
+    finally:
+        gc.callbacks.remove(slow_pass)
+
+
 async def test_short_computations_between_awaits():
     for _ in range(5):
         spin(0.1)
@@ -50,7 +65,7 @@ def test_the_guard_fails_a_loop_that_computes_or_blocks(pytester: pytest.Pyteste
     )
     pytester.makepyfile(test_inner=INNER)
     result = pytester.runpytest_subprocess("-p", "no:cacheprovider")
-    result.assert_outcomes(passed=4, errors=2)  # the calls pass; the guard fails two at teardown
+    result.assert_outcomes(passed=5, errors=2)  # the calls pass; the guard fails two at teardown
     result.stdout.fnmatch_lines(
         [
             "*ERROR at teardown of test_computes_on_the_loop*",
