@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 
@@ -14,3 +15,45 @@ async def cancel_and_wait(*tasks: asyncio.Task[Any]) -> None:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+class ConnectionTasks:
+    """The handler tasks of a stream server's connections, owned by the plugin that serves
+    them (referenced, named, cancelled when it stops), not by asyncio's stream protocol.
+
+    Each connection's writer is closed when its task ends, even one cancelled before its
+    first step (whose own cleanup never runs); a connection the server had accepted but not
+    yet handed over when the plugin stopped is closed at once. Either way no socket is left
+    for the garbage collector.
+    """
+
+    def __init__(self) -> None:
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._stopped = False
+
+    def __len__(self) -> int:
+        return len(self._tasks)
+
+    def spawn(
+        self,
+        writer: asyncio.StreamWriter,
+        handler: Callable[[], Coroutine[Any, Any, None]],
+        name: str,
+    ) -> None:
+        """Serve one connection with ``handler()`` in a task of its own (or close it, if
+        stopped)."""
+        if self._stopped:
+            writer.close()
+            return
+        task = asyncio.get_running_loop().create_task(handler(), name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(lambda _task: writer.close())
+
+    async def stop(self) -> None:
+        """Cancel every connection's task and wait for them; later connections are closed."""
+        self._stopped = True
+        for task in self._tasks:
+            task.cancel()
+        if self._tasks:
+            await asyncio.wait(self._tasks)

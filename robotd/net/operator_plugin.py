@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from robotd.aio import ConnectionTasks
 from robotd.bus import Subscription, select
 from robotd.config import ConfigError, RobotConfig
 from robotd.limits import OutOfBounds, check_operator_center, check_operator_goal
@@ -150,7 +151,7 @@ class OperatorPlugin(Plugin[NetConfig]):
         self.commands: collections.Counter[str] = collections.Counter()
         self.view = RobotView()
         self._stations: set[_Station] = set()
-        self._tasks: set[asyncio.Task[Any]] = set()
+        self._connections = ConnectionTasks()
         self._seq = 0
         self._next_goal = OPERATOR_GOAL_ID_BASE
         self._teleop_last = -math.inf
@@ -207,10 +208,7 @@ class OperatorPlugin(Plugin[NetConfig]):
                     tg.create_task(self._key_loop(ctx), name="operator.keys")
         finally:
             server.close()
-            for task in self._tasks:
-                task.cancel()
-            if self._tasks:
-                await asyncio.wait(self._tasks)
+            await self._connections.stop()
             for sub in (peers, devices, maps):
                 sub.close()
             await server.wait_closed()
@@ -254,16 +252,13 @@ class OperatorPlugin(Plugin[NetConfig]):
         self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
         remote = str(writer.get_extra_info("peername"))
-        if len(self._tasks) >= self.cfg.max_clients:
+        if len(self._connections) >= self.cfg.max_clients:
             self._refuse(ctx, "too_many_connections", remote, "")
             writer.close()
             return
-        task = asyncio.get_running_loop().create_task(
-            self._serve(ctx, reader, writer, remote), name=f"operator.conn.{remote}"
+        self._connections.spawn(
+            writer, lambda: self._serve(ctx, reader, writer, remote), f"operator.conn.{remote}"
         )
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
-        task.add_done_callback(lambda _task: writer.close())
 
     async def _serve(
         self,

@@ -29,8 +29,9 @@ import os
 import random
 import socket
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+from robotd.aio import ConnectionTasks
 from robotd.net.admission import PendingSlots, source_of
 from robotd.net.config import PeerAddress
 from robotd.net.peers import OFFLOAD_BYTES, LinkStats, Progress, backoff_delay
@@ -59,7 +60,7 @@ class TcpTransport:
             self.net.max_pending_per_source,
             PENDING_MIN_AGE * self.net.handshake_timeout_s,
         )
-        self._inbound: set[asyncio.Task[Any]] = set()
+        self._inbound = ConnectionTasks()
 
     def counters(self) -> dict[str, int]:
         return {"pending": len(self.pending)}
@@ -83,10 +84,7 @@ class TcpTransport:
                     tg.create_task(self._dial_loop(ctx, peer), name=f"peers.dial.{peer.name}")
         finally:
             server.close()
-            for task in self._inbound:
-                task.cancel()
-            if self._inbound:
-                await asyncio.wait(self._inbound)
+            await self._inbound.stop()
             await server.wait_closed()
 
     async def _peer_addresses(self) -> frozenset[str]:
@@ -106,8 +104,7 @@ class TcpTransport:
         self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
         """A new inbound connection: it takes a pending slot (or is refused, or another
-        connection is evicted for it), and its handler is a task of ours (referenced, named
-        and cancelled at shutdown), not one the stream protocol owns."""
+        connection is evicted for it), and its handler is one of our connection tasks."""
         peername = writer.get_extra_info("peername")
         remote, source = str(peername), source_of(peername)
         admission = self.pending.admit(source, writer, time.monotonic())
@@ -118,13 +115,11 @@ class TcpTransport:
             self.plugin._reject(ctx, "pending_full", None, source, "no pending slot free")
             writer.close()
             return
-        task = asyncio.get_running_loop().create_task(
-            self._receive(ctx, reader, writer, remote, source), name=f"peers.inbound.{remote}"
+        self._inbound.spawn(
+            writer,
+            lambda: self._receive(ctx, reader, writer, remote, source),
+            f"peers.inbound.{remote}",
         )
-        self._inbound.add(task)
-        task.add_done_callback(self._inbound.discard)
-        # A task cancelled before its first step never runs its own cleanup: close here too.
-        task.add_done_callback(lambda _task: writer.close())
 
     async def _receive(
         self,

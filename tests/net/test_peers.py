@@ -418,6 +418,51 @@ async def test_connection_flood_is_capped(
         await f.stop()
 
 
+async def test_connections_arriving_while_it_stops_are_closed_not_leaked(
+    robot_config: Callable[..., RobotConfig],
+    make_ctx: Callable[..., PluginContext],
+    ports: dict[str, int],
+    key_file: Path,
+) -> None:
+    """Clients keep connecting while lyon's plugin stops: every connection it accepted ends
+    (EOF or reset) when it stops, none is left open for the garbage collector to find."""
+    f = Fleet(robot_config, make_ctx, ports, key_file, handshake_timeout_s=30.0)
+    lyon = f.start("lyon", 0)
+    writers: list[asyncio.StreamWriter] = []
+    ended: list[bool] = []
+
+    async def connect_and_wait_for_the_end() -> None:
+        try:
+            reader, writer = await asyncio.open_connection("127.0.0.1", ports["lyon"])
+        except OSError:
+            return  # refused: the listening socket was closed first
+        writers.append(writer)
+        with contextlib.suppress(ConnectionError):
+            while await reader.read(4096):
+                pass
+        ended.append(True)
+
+    try:
+        async with asyncio.timeout(30):
+            await lyon.plugin.listening.wait()
+        clients = []
+        for _ in range(40):
+            clients.append(asyncio.create_task(connect_and_wait_for_the_end()))
+            await asyncio.sleep(0.002)
+        stopping = asyncio.create_task(lyon.stop())
+        for _ in range(40):  # and more while it stops
+            clients.append(asyncio.create_task(connect_and_wait_for_the_end()))
+            await asyncio.sleep(0)
+        await stopping
+        _, pending = await asyncio.wait(clients, timeout=5.0)
+        assert not pending, f"{len(pending)} of {len(writers)} accepted connections left open"
+        assert len(ended) == len(writers)
+    finally:
+        for writer in writers:
+            writer.close()
+        await f.stop()
+
+
 async def test_big_map_is_decoded_off_the_loop(
     robot_config: Callable[..., RobotConfig],
     make_ctx: Callable[..., PluginContext],
