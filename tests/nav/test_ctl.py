@@ -45,7 +45,7 @@ from robotd.messages import (
 )
 from robotd.nav.ctl import cli as ctl
 from robotd.nav.ctl import plugin as ctl_server
-from robotd.nav.ctl.plugin import ControlSocketPlugin
+from robotd.nav.ctl.plugin import IDLE_TIMEOUT_S, ControlSocketPlugin
 from robotd.plugins import PluginContext
 from tests.support import ROOT
 
@@ -219,6 +219,25 @@ async def test_deeply_nested_json_within_the_limit_is_refused_cleanly(
         assert reply["ok"] is False
         # The same connection keeps working after an in-limit bad line.
         assert (await c.request({"cmd": "status"}))["ok"]
+
+
+async def test_the_plugin_stops_at_once_with_a_client_connected(
+    robot: RobotConfig, make_ctx: Callable[..., PluginContext]
+) -> None:
+    """A client idling on the socket does not hold the plugin (and the daemon's stop) for
+    its idle timeout: since Python 3.12 a server's ``wait_closed`` waits for every
+    connection to end, so the plugin ends them itself."""
+    ctx = make_ctx(robot, "ctl")
+    async with serving(robot, ctx) as (_, path):
+        reader, writer = await asyncio.open_unix_connection(str(path))
+        assert (await Client(reader, writer).request({"cmd": "status"}))["ok"]
+        stop_asked = time.monotonic()
+    stopped_in = time.monotonic() - stop_asked
+    try:
+        assert stopped_in < IDLE_TIMEOUT_S / 4, stopped_in
+        assert await reader.read() == b""  # the client is told
+    finally:
+        writer.close()
 
 
 async def test_stale_socket_is_replaced_and_a_foreign_file_is_not(

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from robotd.aio import ConnectionTasks
 from robotd.config import RobotConfig
 from robotd.frames import BASE_LINK, MAP, FrameError
 from robotd.limits import OutOfBounds, check_operator_center, check_operator_goal
@@ -86,32 +87,32 @@ class ControlSocketPlugin(Plugin[NavConfig]):
         super().__init__(robot)
         self.path = socket_path(robot)
         self._next_goal = CTL_GOAL_ID_BASE
-        self._writers: set[asyncio.StreamWriter] = set()
+        self._clients = ConnectionTasks()
         self._errors = Throttle(ERROR_LOG_S)
 
     async def run(self, ctx: PluginContext) -> None:
         sock = _bind_owner_only(self.path)
         server = await asyncio.start_unix_server(
-            lambda r, w: self._client(ctx, r, w), sock=sock, limit=MAX_LINE
+            lambda r, w: self._clients.spawn(w, lambda: self._client(ctx, r, w), "ctl.client"),
+            sock=sock,
+            limit=MAX_LINE,
         )
         ctx.log.info("control socket", path=str(self.path))
-        try:
-            async with server:
-                await server.serve_forever()
+        try:  # not serve_forever: cancelled, it waits for every client to leave (3.12+)
+            await asyncio.get_running_loop().create_future()
         finally:
-            for writer in list(self._writers):
-                writer.close()
+            server.close()
+            await self._clients.stop()
+            await server.wait_closed()
             with contextlib.suppress(FileNotFoundError):
                 self.path.unlink()
 
     async def _client(
         self, ctx: PluginContext, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
-        if len(self._writers) >= MAX_CLIENTS:
+        if len(self._clients) > MAX_CLIENTS:  # this one counts
             await _reply(writer, {"ok": False, "error": "too many clients"})
-            writer.close()
             return
-        self._writers.add(writer)
         try:
             while True:
                 try:
@@ -129,9 +130,6 @@ class ControlSocketPlugin(Plugin[NavConfig]):
                 await _reply(writer, self.serve(ctx, line))
         except ConnectionError:
             return
-        finally:
-            self._writers.discard(writer)
-            writer.close()
 
     def serve(self, ctx: PluginContext, line: bytes) -> dict[str, Any]:
         """The reply to one request line. A bug met while serving it costs that request
