@@ -30,6 +30,7 @@ import numpy as np
 from robotd.arrays import FloatArray, IndexArray
 from robotd.slam.config import SlamConfig
 from robotd.slam.grid import TILE, GridSnapshot, TiledGrids
+from robotd.slam.heading import scan_heading_constraint
 from robotd.slam.likelihood import Beams
 from robotd.slam.mapio import MapServerMap
 from robotd.slam.motion import compose, gyro_heading_sigma, motion_sigmas, relative
@@ -231,13 +232,19 @@ class Rbpf:
             sigma[2] = gyro_heading_sigma(u[2], dt, cfg.gyro_stt, cfg.gyro_drift)
         draws = self.rng.standard_normal((self.n, 3))
         beams = Beams.prepare(angles, ranges, cfg.maxUrange, cfg.lskip)
+        information, valley = -1.0, np.zeros(2)
+        if self.gyro_heading and cfg.heading_point_sigma > 0.0:
+            information, valley = scan_heading_constraint(
+                self.laser, beams.ca, beams.sa, beams.ranges, beams.use, cfg.heading_point_sigma
+            )
         g = self.grids
         log_eta = np.empty(self.n)
         matched = propose(
             g.tables, g.mean, g.ox, g.oy, g.delta, self.poses, self._copy_of, u, sigma, draws,
             self.laser, beams.ca, beams.sa, beams.ranges, beams.use, cfg.kernelSize, cfg.sigma,
             cfg.lsigma, cfg.lstep, cfg.astep, cfg.iterations, cfg.angularOdometryReliability,
-            cfg.linearOdometryReliability, cfg.minimumScore, self.offsets, log_eta,
+            cfg.linearOdometryReliability, cfg.minimumScore, self.offsets, information, valley,
+            log_eta,
         )  # fmt: skip
         self.log_weights += log_eta
         self.weight_sum += log_eta

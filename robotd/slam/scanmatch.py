@@ -33,6 +33,7 @@ import numpy.typing as npt
 from numba import njit
 
 from robotd.arrays import Float32Array, FloatArray, IndexArray, Int32Array
+from robotd.slam.heading import pull_heading
 from robotd.slam.likelihood import Beams, beam_errors, evaluate_poses
 from robotd.slam.motion import compose, motion_log_density, sample_motion
 
@@ -257,6 +258,8 @@ def propose(
     linear_reliability: float,
     minimum_score: float,
     offsets: FloatArray,
+    heading_information: float,
+    valley: FloatArray,
     log_eta: FloatArray,
 ) -> int:
     """Steps 1-5 for every particle: ``poses`` are replaced by the new poses, ``log_eta``
@@ -273,7 +276,10 @@ def propose(
     written. ``odom_delta`` and ``motion_sigma`` as for :func:`fit_proposal`; ``sigma``
     (the score's, m²), ``lstep``, ``astep``, ``iterations`` and the reliabilities as for
     :func:`hill_climb`; ``lsigma`` and ``offsets`` as for :func:`fit_proposal`; the beam
-    arguments as for :func:`robotd.slam.likelihood.evaluate_poses`.
+    arguments as for :func:`robotd.slam.likelihood.evaluate_poses`. With
+    ``heading_information`` at least 0 each fit's mean is pulled towards the odometry's
+    heading by :func:`robotd.slam.heading.pull_heading` (``valley`` float64 ``(2,)``); a
+    negative value leaves the fits as gmapping's.
     """
     n = poses.shape[0]
     fits = np.empty((n, 3))
@@ -304,6 +310,10 @@ def propose(
                     table, mean, ox, oy, delta, peak, laser, ca, sa, ranges, use, kernel,
                     lsigma, offsets, prev, odom_delta, motion_sigma, fits[i], covs[i],
                 )  # fmt: skip
+                if heading_information >= 0.0:
+                    pull_heading(
+                        fits[i], guess[2], motion_sigma[2], heading_information, valley
+                    )
                 matched_fit[i] = True
         if matched_fit[i]:
             matched += 1
