@@ -54,11 +54,12 @@ class SlamConfig(Section):
     (off, as in slam_gmapping)."""
     linearOdometryReliability: float = Field(0.0, ge=0.0)
     """The same for the distance from the odometry's position (off)."""
-    heading_point_sigma: float = Field(0.0, ge=0.0)
+    heading_point_sigma: float = Field(0.2, ge=0.0)
     """The matching noise of one scan endpoint (m) by which a scan's hold on rotation is
     weighed against the gyro's heading (robotd/slam/heading.py): where the scan holds
     little (a round room), the heading follows the gyro. Only when the odometry's heading
-    is the gyro's (``devices.base.use_gyro_heading``); 0: off, as in gmapping."""
+    is the gyro's (``devices.base.use_gyro_heading``); 0: off, as in gmapping. 0.2 was
+    chosen on the simulator's tuning scenes (docs/slam.md)."""
     gyro_stt: float = Field(0.01, ge=0.0)
     """Heading noise per radian turned when the odometry's heading is the gyro's
     (``devices.base.use_gyro_heading``); replaces stt and srt, which model wheel slip."""

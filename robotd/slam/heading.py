@@ -31,6 +31,8 @@ from robotd.arrays import FloatArray
 NEIGHBOUR_GAP_BEAMS = 4.0
 """Neighbours farther apart than this many beam spacings (at their range), plus 2 cm, lie
 on different surfaces: that endpoint gets no normal."""
+FREE_TRANSLATION = 0.05
+"""A translation held by less than this share of the best-held one counts as free."""
 MIN_NORMALS = 10
 """Fewer endpoints with a normal than this: the scan says nothing of its rotation."""
 
@@ -68,8 +70,12 @@ def scan_heading_constraint(
     px, py = x[1:-1][ok], y[1:-1][ok]
     g = np.stack([nx, ny, px * ny - py * nx], axis=1)
     info = g.T @ g / (point_sigma * point_sigma)
-    tt = info[:2, :2] + 1e-9 * np.trace(info) * np.eye(2)
-    follow = -np.linalg.solve(tt, info[:2, 2])
+    # J_tt's pseudo-inverse: a translation the scan hardly holds (along a corridor) is not
+    # one a turn is followed by; its noise would otherwise be divided by almost nothing.
+    values, vectors = np.linalg.eigh(info[:2, :2])
+    kept = values > FREE_TRANSLATION * values[-1]
+    inverse = (vectors[:, kept] / values[kept]) @ vectors[:, kept].T
+    follow = -inverse @ info[:2, 2]
     rotation = float(info[2, 2] + info[2, :2] @ follow)
     return max(rotation, 0.0), follow
 

@@ -311,9 +311,7 @@ def propose(
                     lsigma, offsets, prev, odom_delta, motion_sigma, fits[i], covs[i],
                 )  # fmt: skip
                 if heading_information >= 0.0:
-                    pull_heading(
-                        fits[i], guess[2], motion_sigma[2], heading_information, valley
-                    )
+                    pull_heading(fits[i], guess[2], motion_sigma[2], heading_information, valley)
                 matched_fit[i] = True
         if matched_fit[i]:
             matched += 1

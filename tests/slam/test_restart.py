@@ -33,6 +33,7 @@ SLAM = {
     "linearUpdate": 0.0,
     "angularUpdate": 0.0,
     "maxUrange": 10.0,
+    "heading_point_sigma": 0.0,  # the made-up odometry turns 4 % too far: no gyro to trust
 }
 
 
