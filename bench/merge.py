@@ -248,6 +248,7 @@ def profiles() -> dict[str, MergeParams]:
         "robotd, no translation": replace(ours, translation=0.0),
         "robotd, no polish": replace(ours, polish=False),
         "robotd, no symmetry vote": replace(ours, symmetry_vote=False),
+        "robotd, no local rivals": replace(ours, local_rivals=False),
         "robotd, hough": replace(ours, method="hough"),
     }
 
@@ -325,7 +326,7 @@ def main() -> int:
         )
         print_timing(f"sim    : {run.name} ({cells:.0f} occupied cells per case)", sim, params,
                      args.repeats)  # fmt: skip
-        for name in ("robotd", "report"):
+        for name in ("robotd", "robotd, no local rivals", "report"):
             print(line(f"sim {run.name} [{name}]", evaluate(sim, variants[name])))
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 

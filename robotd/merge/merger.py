@@ -14,6 +14,8 @@ every cycle by construction; its checks are:
 * and no pair's own evidence is against its relative angle by ``pair_dissent`` votes or
   more: when the pairs disagree, one map's evidence is not to be trusted (a corrupted map's
   ghost walls look like symmetry-breaking objects), and outvoting it is a guess;
+* no map turned by 9-15° is as well supported (:meth:`Merger.local_margin`): in a round
+  room the symmetry rivals are 30° apart and a merge a few degrees off beats them all;
 * the best hypothesis must beat every distinct accepted rival by a margin in Σν.
 
 Angles are radians in the grids' axes here; :func:`merge` reports map-frame angles.
@@ -23,7 +25,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -32,6 +33,7 @@ from robotd.frames import wrap_angle
 from robotd.merge import hough
 from robotd.merge.evidence import Band, Evidence, rival_margin, symmetry_order
 from robotd.merge.grid import GridMap
+from robotd.merge.hypothesis import Hypothesis, Pair, verified_pairs
 from robotd.merge.params import MergeParams
 from robotd.merge.raster import superpose
 from robotd.merge.similarity import (
@@ -56,48 +58,11 @@ PRECISION_SPAN = math.radians(3.0)
 EXHAUSTIVE_VARIANTS = 4096
 """:meth:`Merger.resolve_flips` weighs every symmetric variant of a hypothesis up to this
 many (order^(n-1)); beyond, it climbs to the best one map at a time."""
-
-
-def verified_pairs(n: int) -> list[tuple[int, int]]:
-    """The pairs of n maps a hypothesis is searched and verified on: all three for three
-    maps (eq. 3.10); beyond, a star about map 0 and a chain through the others, 2n - 3
-    pairs instead of n(n-1)/2 (issue 18). Every map is in two pairs at least, and each
-    chain link closes a triangle with the star (0, k, k+1): turning one map by a wrong
-    angle spoils two pairs, as around the cycle of eq. 3.10."""
-    if n <= 3:
-        return [(i, j) for i in range(n) for j in range(i + 1, n)]
-    return [(0, k) for k in range(1, n)] + [(k, k + 1) for k in range(1, n - 1)]
-
-
-@dataclass
-class Pair:
-    """Whole-map verification of one pair at one relative angle (eq. 3.12); ``flip`` is
-    the pair's own evidence margin over its strongest symmetric rival, ``votes`` the votes
-    cast in that comparison."""
-
-    nu: float
-    n: int
-    flip: int
-    votes: int
-    t: tuple[float, float] = (0.0, 0.0)
-
-
-@dataclass
-class Hypothesis:
-    """A rotation for every map into map 0's grid frame, and how it was found."""
-
-    thetas: tuple[float, ...]
-    order: str
-    pairs: dict[tuple[int, int], Pair] = field(default_factory=dict)
-    flip_margin: int = 0
-    converged: bool = True
-    """False for a polish stopped while it still moved the angles (:meth:`Merger.polish`)."""
-    accepted: bool = False
-    reason: str = ""
-
-    @property
-    def nu_sum(self) -> float:
-        return sum(p.nu for p in self.pairs.values())
+LOCAL_TURNS = tuple(math.radians(sign * deg) for deg in (9.0, 12.0, 15.0) for sign in (1, -1))
+"""The turns of one map by which :meth:`Merger.local_margin` tries the near rivals of a
+merge: up to half the finest symmetry rivals' spacing (30° in a round room). Not finer:
+at 6° a pillar 2.5 m out moves by 26 cm, a few cells of evidence, and in synthetic round
+rooms with one pillar a 6° turn refused 42 of 60 merges, most of them right (9°: 11)."""
 
 
 class Merger:
@@ -514,8 +479,45 @@ class Merger:
             h.accepted, h.reason = False, f"{self.ambiguity}: pair {i}{j} dissents by {-v.flip}"
         elif len(h.thetas) == 2 and (sharp := self.sharpness(h)) < p.precision_margin:
             h.accepted, h.reason = False, f"imprecise: nu 2° away within {sharp:.3f}"
+        elif p.local_rivals and (near := self.local_margin(h))[0] < p.flip_min:
+            margin, k, turn = near
+            h.accepted, h.reason = (
+                False,
+                (
+                    f"imprecise: map {k} turned {math.degrees(turn):+.0f}° is as well supported "
+                    f"(margin {margin})"
+                ),
+            )
         else:
             h.accepted, h.reason = True, "ok"
+
+    def local_margin(self, h: Hypothesis) -> tuple[int, int, float]:
+        """The least evidence margin of h over h with one map turned by a LOCAL_TURNS angle
+        (summed over that map's verified pairs, each at its own best shift), the map and
+        the turn.
+
+        The symmetric rivals are the scene's symmetry angles apart; in a round room the
+        walls fit at every angle and the rivals are 30° apart, so a map turned by 11° (the
+        few features that tell being a pillar) would beat no rival and fit well: its
+        accept must beat the turns in between too. A map whose rotation no cell outside
+        the robot band pins down is not merged, rather than merged off."""
+        n = len(h.thetas)
+        worst = (np.iinfo(np.int64).max, 0, 0.0)
+        for k in range(1 if n == 2 else 0, n):  # two maps: turning either is the same
+            for turn in LOCAL_TURNS:
+                total = 0
+                for (i, j), pair in h.pairs.items():
+                    if k not in (i, j):
+                        continue
+                    delta = h.thetas[j] - h.thetas[i]
+                    turned = delta + (turn if k == j else -turn)
+                    margin, _ = rival_margin(
+                        self.evidence[i], self.evidence[j], delta, pair.t,
+                        turned, self.fit(i, j, turned)[2],
+                    )  # fmt: skip
+                    total += margin
+                worst = min(worst, (total, k, turn), key=lambda w: w[0])
+        return worst
 
     def sharpness(self, h: Hypothesis) -> float:
         """How much better two maps fit at h's angle than at any angle ``same_tol`` to

@@ -36,6 +36,9 @@ class MergeParams:
     polish: bool = True
     coarse_subset: bool = True
     symmetry_vote: bool = True
+    local_rivals: bool = True
+    """An accept must also beat each map turned by a few degrees (:meth:`Merger.local_margin`;
+    with the symmetry vote only)."""
 
 
 def params_from(
@@ -64,6 +67,6 @@ def params_from(
     if cfg.profile == "report":
         params = replace(
             params, translation=0.0 if translation is None else translation, polish=False,
-            coarse_subset=False, symmetry_vote=False, sum_margin=0.0,
+            coarse_subset=False, symmetry_vote=False, local_rivals=False, sum_margin=0.0,
         )  # fmt: skip
     return params

@@ -15,7 +15,8 @@ import numpy as np
 from robotd.frames import wrap_angle
 from robotd.merge.evidence import Band
 from robotd.merge.grid import FREE, OCC, GridMap
-from robotd.merge.merger import Hypothesis, Merger
+from robotd.merge.hypothesis import Hypothesis
+from robotd.merge.merger import Merger
 from robotd.merge.params import MergeParams
 
 PAIR_SCORES = 12

@@ -19,7 +19,8 @@ from robotd.merge.evidence import (
     tolerance_marks_py,
 )
 from robotd.merge.grid import FREE, OCC, UNKNOWN, GridMap
-from robotd.merge.merger import Hypothesis, Merger, Pair
+from robotd.merge.hypothesis import Hypothesis, Pair
+from robotd.merge.merger import Merger
 from robotd.merge.params import MergeParams, params_from
 from robotd.merge.raster import on_canvas, superpose, superpose_codes
 from robotd.merge.similarity import Prepared, agreement_counts_py, counts, omega, scan
@@ -273,7 +274,9 @@ def test_rival_margin_kernel_matches_reference(
 
 
 def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
-    merger = Merger(maps(True, 2), MergeParams())
+    # made-up hypotheses at made-up angles: the maps' own evidence (the local rivals) is
+    # not what this checks
+    merger = Merger(maps(True, 2), MergeParams(local_rivals=False))
 
     def hyp(deg: float, nu: float, margin: int) -> Hypothesis:
         pairs = {(0, 1): Pair(nu, 900, 0, 0)}
@@ -291,7 +294,7 @@ def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
 
 
 def test_a_pair_whose_evidence_dissents_refuses_the_merge() -> None:
-    merger = Merger(maps(True, 3), MergeParams(pair_dissent=2))
+    merger = Merger(maps(True, 3), MergeParams(pair_dissent=2, local_rivals=False))
 
     def hyp(flips: tuple[int, int, int]) -> Hypothesis:
         pairs = {

@@ -8,13 +8,8 @@ import math
 import pytest
 
 from robotd.merge.grid import GridMap
-from robotd.merge.merger import (
-    EXHAUSTIVE_VARIANTS,
-    POLISH_PASSES,
-    Hypothesis,
-    Merger,
-    verified_pairs,
-)
+from robotd.merge.hypothesis import Hypothesis, verified_pairs
+from robotd.merge.merger import EXHAUSTIVE_VARIANTS, POLISH_PASSES, Merger
 from robotd.merge.params import MergeParams
 from robotd.merge.synthetic import fleet_maps
 from robotd.merge.verify import merge, verify_merge

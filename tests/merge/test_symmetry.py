@@ -4,6 +4,7 @@ symmetric rival beaten by the evidence margin (rooms with 90°, 120° and 180° 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from robotd.merge.cases import Case, room_cases
 from robotd.merge.evidence import ROBOT_BODY_M, Evidence, outside_band, symmetry_order, widen_band
 from robotd.merge.params import MergeParams
 from robotd.merge.similarity import Prepared
-from robotd.merge.synthetic import fleet_in_view, regular_polygon, symmetric_room
+from robotd.merge.synthetic import draw_box, fleet_in_view, hall, regular_polygon, symmetric_room
 from robotd.merge.verify import merge
 
 
@@ -110,3 +111,36 @@ def test_robot_band_holds_every_robot_and_its_body() -> None:
     pts = np.array([[1.0, 0.0], [0.0, 1.6], [-2.0, -1.8], [2.0, 0.0]])
     assert outside_band(pts, band).tolist() == [True, False, True, False]
     assert outside_band(pts, None).all()
+
+
+def round_room(pillar: tuple[float, float], size: float) -> np.ndarray:
+    """A round room 3 m in radius (its walls fit at every angle) with one square pillar."""
+    occ = hall(regular_polygon(90, 3.0))
+    draw_box(occ, pillar, (size, size))
+    return occ
+
+
+@pytest.mark.parametrize(("pillar", "seed"), [((0.3, -2.5), 3), ((2.2, 0.6), 4)])
+def test_a_round_rooms_merge_off_by_a_few_degrees_is_refused(
+    pillar: tuple[float, float], seed: int
+) -> None:
+    # one pillar is all that pins the rotation; its few cells let a merge 4-5° off beat
+    # every 30° rival (round_small in the sim: 11° off), not the map turned back by 9°
+    frames = [float(f) for f in np.random.default_rng(seed).uniform(-180.0, 180.0, 2)]
+    maps = fleet_in_view(round_room(pillar, 0.15), frames, arc_deg=20.0)
+    band = widen_band(None, 1.5)
+    blind = merge(maps, replace(MergeParams(), local_rivals=False), band)
+    assert blind.accepted  # the fault
+    assert fleet_error_deg(blind.rotations, frames) > 2.0
+    out = merge(maps, MergeParams(), band)
+    assert not out.accepted
+    assert "turned" in out.reason
+
+
+@pytest.mark.parametrize("robots", [2, 3])
+def test_a_round_room_with_a_pillar_in_view_still_merges(robots: int) -> None:
+    frames = [float(f) for f in np.random.default_rng(2).uniform(-180.0, 180.0, robots)]
+    maps = fleet_in_view(round_room((0.3, -2.5), 0.15), frames, arc_deg=20.0)
+    out = merge(maps, MergeParams(), widen_band(None, 1.5))
+    assert out.accepted, out.reason
+    assert fleet_error_deg(out.rotations, frames) <= 0.5
