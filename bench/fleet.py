@@ -430,22 +430,28 @@ def show(s: dict[str, Any]) -> str:
 
 def merge_costs(sizes: list[int], repeats: int) -> None:
     """The merge alone, in this process (no fleet around it): search and verification of
-    n maps, medians over ``repeats``, with the pairs searched and verified."""
+    n maps, medians over ``repeats``, with the pairs searched and verified; and the search
+    without the local-rivals check, the two taking turns."""
+    from dataclasses import replace
+
     from robotd.merge.params import MergeParams
     from robotd.merge.synthetic import fleet_maps
     from robotd.merge.verify import merge, verify_merge, warm_up
 
     params = MergeParams()
+    no_local = replace(params, local_rivals=False)
     warm_up(params)
     for n in sizes:
         maps, _ = fleet_maps(n, seed=n)
-        search, verify = [], []
+        search, verify, search_no_local = [], [], []
         for _ in range(repeats):
             out = merge(maps, params)
             search.append(out.compute_ms)
             verify.append(verify_merge(maps, out.rotations, params).compute_ms)
+            search_no_local.append(merge(maps, no_local).compute_ms)
         print(
             f"merge N={n:>2}: search {statistics.median(search):6.1f} ms "
+            f"(without local rivals {statistics.median(search_no_local):6.1f}) "
             f"verify {statistics.median(verify):5.1f} ms accepted={out.accepted} | pairs "
             f"searched {out.scores['searched']:.0f} verified {out.scores['verified']:.0f} "
             f"(all pairs: {n * (n - 1) // 2})",

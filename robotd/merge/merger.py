@@ -14,8 +14,9 @@ every cycle by construction; its checks are:
 * and no pair's own evidence is against its relative angle by ``pair_dissent`` votes or
   more: when the pairs disagree, one map's evidence is not to be trusted (a corrupted map's
   ghost walls look like symmetry-breaking objects), and outvoting it is a guess;
-* no map turned by 9-15° is as well supported (:meth:`Merger.local_margin`): in a round
-  room the symmetry rivals are 30° apart and a merge a few degrees off beats them all;
+* in a round room, no map turned by 9-15° is as well supported
+  (:meth:`Merger.local_margin`): the symmetry rivals are 30° apart there and a merge a few
+  degrees off beats them all;
 * the best hypothesis must beat every distinct accepted rival by a margin in Σν.
 
 Angles are radians in the grids' axes here; :func:`merge` reports map-frame angles.
@@ -31,7 +32,7 @@ import numpy as np
 from robotd.arrays import Int64Array
 from robotd.frames import wrap_angle
 from robotd.merge import hough
-from robotd.merge.evidence import Band, Evidence, rival_margin, symmetry_order
+from robotd.merge.evidence import MAX_ORDER, Band, Evidence, rival_margin, symmetry_order
 from robotd.merge.grid import GridMap
 from robotd.merge.hypothesis import Hypothesis, Pair, verified_pairs
 from robotd.merge.params import MergeParams
@@ -97,6 +98,10 @@ class Merger:
         """The scene's rotational symmetry: every hypothesis has order - 1 symmetric rivals
         θ + 2πk/order for each map (none without the symmetry vote)."""
         self.rivals = [TWO_PI * k / self.order for k in range(self.order)]
+        self.round_room = params.local_rivals and self.order >= MAX_ORDER
+        """Whether the scene is symmetric under more angles than its rivals cover (a round
+        room): only then can a merge a few degrees off fit the walls, and
+        :meth:`local_margin` is asked (a square's or a hexagon's walls misfit at 9°)."""
         self.pairs = verified_pairs(len(maps))
         self.neighbours = [
             sorted({j for p in self.pairs if k in p for j in p} - {k}) for k in range(len(maps))
@@ -479,7 +484,7 @@ class Merger:
             h.accepted, h.reason = False, f"{self.ambiguity}: pair {i}{j} dissents by {-v.flip}"
         elif len(h.thetas) == 2 and (sharp := self.sharpness(h)) < p.precision_margin:
             h.accepted, h.reason = False, f"imprecise: nu 2° away within {sharp:.3f}"
-        elif p.local_rivals and (near := self.local_margin(h))[0] < p.flip_min:
+        elif self.round_room and (near := self.local_margin(h))[0] < p.flip_min:
             margin, k, turn = near
             h.accepted, h.reason = (
                 False,

@@ -37,8 +37,8 @@ class MergeParams:
     coarse_subset: bool = True
     symmetry_vote: bool = True
     local_rivals: bool = True
-    """An accept must also beat each map turned by a few degrees (:meth:`Merger.local_margin`;
-    with the symmetry vote only)."""
+    """In a round room, an accept must also beat each map turned by a few degrees
+    (:meth:`Merger.local_margin`; with the symmetry vote only)."""
 
 
 def params_from(

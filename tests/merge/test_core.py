@@ -274,9 +274,7 @@ def test_rival_margin_kernel_matches_reference(
 
 
 def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
-    # made-up hypotheses at made-up angles: the maps' own evidence (the local rivals) is
-    # not what this checks
-    merger = Merger(maps(True, 2), MergeParams(local_rivals=False))
+    merger = Merger(maps(True, 2), MergeParams())
 
     def hyp(deg: float, nu: float, margin: int) -> Hypothesis:
         pairs = {(0, 1): Pair(nu, 900, 0, 0)}
@@ -294,7 +292,7 @@ def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
 
 
 def test_a_pair_whose_evidence_dissents_refuses_the_merge() -> None:
-    merger = Merger(maps(True, 3), MergeParams(pair_dissent=2, local_rivals=False))
+    merger = Merger(maps(True, 3), MergeParams(pair_dissent=2))
 
     def hyp(flips: tuple[int, int, int]) -> Hypothesis:
         pairs = {
