@@ -57,3 +57,20 @@ class ConnectionTasks:
             task.cancel()
         if self._tasks:
             await asyncio.wait(self._tasks)
+
+    async def close(self, server: asyncio.Server) -> None:
+        """Close ``server`` and end every connection it gave us, leaking none.
+
+        A connection asyncio has just accepted becomes a transport one loop step later, and
+        closing the server in between fails that transport's construction
+        (``Server._attach`` asserts the server is open) and leaves its socket to the garbage
+        collector: on Python 3.13 every connection in flight, measured. So the listening
+        sockets stop being read first, one step lets those in flight become transports,
+        and only then is the server closed and its connections ended."""
+        loop = asyncio.get_running_loop()
+        for sock in server.sockets:
+            loop.remove_reader(sock.fileno())
+        await asyncio.sleep(0)
+        server.close()
+        await self.stop()
+        await server.wait_closed()

@@ -207,11 +207,9 @@ class OperatorPlugin(Plugin[NetConfig]):
                 if len(self.keys) < len(self.key_paths):
                     tg.create_task(self._key_loop(ctx), name="operator.keys")
         finally:
-            server.close()
-            await self._connections.stop()
+            await self._connections.close(server)
             for sub in (peers, devices, maps):
                 sub.close()
-            await server.wait_closed()
 
     async def _key_loop(self, ctx: PluginContext) -> None:
         """Operators whose key file is not there yet: say so once, look again every few s."""

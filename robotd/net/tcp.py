@@ -83,9 +83,7 @@ class TcpTransport:
                 for peer in self.net.peers:
                     tg.create_task(self._dial_loop(ctx, peer), name=f"peers.dial.{peer.name}")
         finally:
-            server.close()
-            await self._inbound.stop()
-            await server.wait_closed()
+            await self._inbound.close(server)
 
     async def _peer_addresses(self) -> frozenset[str]:
         """The configured peers' addresses (spared by the pending slots' evictions); a name

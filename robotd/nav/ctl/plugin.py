@@ -101,9 +101,7 @@ class ControlSocketPlugin(Plugin[NavConfig]):
         try:  # not serve_forever: cancelled, it waits for every client to leave (3.12+)
             await asyncio.get_running_loop().create_future()
         finally:
-            server.close()
-            await self._clients.stop()
-            await server.wait_closed()
+            await self._clients.close(server)
             with contextlib.suppress(FileNotFoundError):
                 self.path.unlink()
 
