@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume, example, given
 from hypothesis import strategies as st
 from structlog.testing import capture_logs
 
@@ -217,6 +217,7 @@ SENTINELS = [bytes((0x20, 1, i)) for i in range(40)]  # 40 × 7 bytes > the long
 
 @pytest.mark.parametrize("rescan", [True, False])
 @given(payloads=clean_payloads, where=st.integers(0, 10_000), bit=st.integers(0, 7))
+@example(payloads=[bytes(3), bytes(3), bytes(8)], where=1360, bit=5)  # CI found it
 def test_a_damaged_packet_costs_only_itself_or_what_its_len_covers(
     rescan: bool, payloads: list[bytes], where: int, bit: int
 ) -> None:
@@ -228,14 +229,17 @@ def test_a_damaged_packet_costs_only_itself_or_what_its_len_covers(
     wire = b"".join([*frames[:i], bytes(damaged), *frames[i + 1 :], *map(encode_packet, SENTINELS)])
     got = finder.feed(wire)
     assert finder.bad_checksum + finder.bad_length + finder.bytes_skipped > 0
-    if rescan:
+    # A damaged LEN whose span's XOR comes out right by chance (1 in 256: the protocol's
+    # 8-bit checksum cannot tell) makes one wrong packet, which costs what that LEN covers.
+    bogus = [p for p in got if p not in payloads and p not in SENTINELS]
+    assert len(bogus) <= 1
+    if rescan and not bogus:
         # Only the damaged packet is lost.
         assert got == payloads[:i] + payloads[i + 1 :] + SENTINELS
     else:
         # kobuki_core: also whatever the damaged LEN swallowed, never more than 256 bytes.
         assert got[:i] == payloads[:i]
         assert got[-20:] == SENTINELS[-20:]
-        assert set(got) <= set(payloads) | set(SENTINELS)
 
 
 # ------------------------------------------------------------------ (v, ω) <-> Base Control
