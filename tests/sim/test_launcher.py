@@ -231,7 +231,10 @@ def test_killed_and_frozen_daemons_are_stopped_restarted_and_back_on_their_circl
     robots = supervision["robots"]
     assert robots["lyon"]["deaths"][0] == "killed by SIGKILL"
     assert robots["nevers"]["watchdog_timeouts"] == 1
-    assert robots["nevers"]["deaths"][0] == "killed by SIGABRT"
+    # The abort comes with SIGCONT (sim/supervisor.py), so the daemon's threads run again
+    # while faulthandler (PYTHONFAULTHANDLER=1, as in the unit) prints their stacks; walking
+    # a stack that changes meanwhile can end the dump in a segfault (CI saw it once)
+    assert robots["nevers"]["deaths"][0] in {"killed by SIGABRT", "killed by SIGSEGV"}
     for name in ("lyon", "nevers"):
         row = rows[name]
         assert robots[name]["starts"] == 2, name
