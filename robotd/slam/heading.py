@@ -21,12 +21,11 @@ scan's own geometry says how much it constrains rotation, and the gyro weighs in
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
 from robotd.arrays import FloatArray
+from robotd.slam.motion import compose, wrap
 
 NEIGHBOUR_GAP_BEAMS = 4.0
 """Neighbours farther apart than this many beam spacings (at their range), plus 2 cm, lie
@@ -88,9 +87,5 @@ def pull_heading(
     ``odom_theta`` (rad, σ ``odom_sigma``) by the weight the scan's ``information`` (rad⁻²)
     leaves it, along the ``valley`` (m/rad, robot frame) of :func:`scan_heading_constraint`."""
     prior = 1.0 / max(odom_sigma * odom_sigma, 1e-12)
-    turn = (odom_theta - pose[2] + math.pi) % (2.0 * math.pi) - math.pi
-    turn *= prior / (information + prior)
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    pose[0] += (c * valley[0] - s * valley[1]) * turn
-    pose[1] += (s * valley[0] + c * valley[1]) * turn
-    pose[2] = (pose[2] + turn + math.pi) % (2.0 * math.pi) - math.pi
+    turn = wrap(odom_theta - pose[2]) * prior / (information + prior)
+    pose[:] = compose(pose, np.array([valley[0] * turn, valley[1] * turn, turn]))

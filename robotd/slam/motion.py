@@ -56,7 +56,7 @@ def relative(a: FloatArray, b: FloatArray) -> FloatArray:
     Poses here are float64 ``(3,)`` arrays (x, y metres, θ radians); so is the result."""
     c, s = math.cos(a[2]), math.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2])])
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap(b[2] - a[2])])
 
 
 @njit(cache=True, nogil=True)
@@ -64,11 +64,12 @@ def compose(a: FloatArray, d: FloatArray) -> FloatArray:
     """``a * d``: the increment d (in a's frame) applied to pose a; float64 ``(3,)`` each
     (metres, radians), the angle wrapped to [-pi, pi)."""
     c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], _wrap(a[2] + d[2])])
+    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], wrap(a[2] + d[2])])
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _wrap(t: float) -> float:
+def wrap(t: float) -> float:
+    """:func:`robotd.frames.wrap_angle` for numba kernels (rad, to [-pi, pi))."""
     return (t + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -103,5 +104,5 @@ def motion_log_density_reference(
 ) -> float:
     """Plain-Python :func:`motion_log_density`."""
     e = relative(prev, pose) - odom_delta
-    e[2] = _wrap(float(e[2]))
+    e[2] = wrap(float(e[2]))
     return float(-0.5 * np.sum((e / sigma) ** 2))

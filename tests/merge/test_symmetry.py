@@ -13,7 +13,7 @@ from robotd.merge.cases import Case, room_cases
 from robotd.merge.evidence import ROBOT_BODY_M, Evidence, outside_band, symmetry_order, widen_band
 from robotd.merge.params import MergeParams
 from robotd.merge.similarity import Prepared
-from robotd.merge.synthetic import draw_box, fleet_in_view, hall, regular_polygon, symmetric_room
+from robotd.merge.synthetic import fleet_in_view, hall, regular_polygon, symmetric_room
 from robotd.merge.verify import merge
 
 
@@ -115,9 +115,7 @@ def test_robot_band_holds_every_robot_and_its_body() -> None:
 
 def round_room(pillar: tuple[float, float], size: float) -> np.ndarray:
     """A round room 3 m in radius (its walls fit at every angle) with one square pillar."""
-    occ = hall(regular_polygon(90, 3.0))
-    draw_box(occ, pillar, (size, size))
-    return occ
+    return hall(regular_polygon(90, 3.0), [(*pillar, size, size)])
 
 
 @pytest.mark.parametrize(("pillar", "seed"), [((0.3, -2.5), 3), ((2.2, 0.6), 4)])
