@@ -509,11 +509,10 @@ class Merger:
         n = len(h.thetas)
         worst = (np.iinfo(np.int64).max, 0, 0.0)
         for k in range(1 if n == 2 else 0, n):  # two maps: turning either is the same
+            its_pairs = [(i, j, pair) for (i, j), pair in h.pairs.items() if k in (i, j)]
             for turn in LOCAL_TURNS:
                 total = 0
-                for (i, j), pair in h.pairs.items():
-                    if k not in (i, j):
-                        continue
+                for i, j, pair in its_pairs:
                     delta = h.thetas[j] - h.thetas[i]
                     turned = delta + (turn if k == j else -turn)
                     margin, _ = rival_margin(
