@@ -45,8 +45,9 @@ from robotd.messages import (
 )
 from robotd.nav.ctl import cli as ctl
 from robotd.nav.ctl import plugin as ctl_server
-from robotd.nav.ctl.plugin import IDLE_TIMEOUT_S, ControlSocketPlugin
+from robotd.nav.ctl.plugin import IDLE_TIMEOUT_S, MAX_CLIENTS, ControlSocketPlugin
 from robotd.plugins import PluginContext
+from tests.net.support import until
 from tests.support import ROOT
 
 
@@ -219,6 +220,28 @@ async def test_deeply_nested_json_within_the_limit_is_refused_cleanly(
         assert reply["ok"] is False
         # The same connection keeps working after an in-limit bad line.
         assert (await c.request({"cmd": "status"}))["ok"]
+
+
+async def test_clients_past_the_cap_are_refused_and_a_freed_slot_is_served(
+    robot: RobotConfig, make_ctx: Callable[..., PluginContext]
+) -> None:
+    """MAX_CLIENTS clients idling on the socket hold their slots; one more is told "too
+    many clients" and closed; once one of them leaves, a newcomer is served again."""
+    ctx = make_ctx(robot, "ctl")
+    async with serving(robot, ctx) as (plugin, path), contextlib.AsyncExitStack() as stack:
+        holders = [await stack.enter_async_context(client(path)) for _ in range(MAX_CLIENTS)]
+        for c in holders:  # each one has its slot (served, not only accepted)
+            assert (await c.request({"cmd": "status"}))["ok"]
+        async with client(path) as extra:
+            assert await extra.request({"cmd": "status"}) == {
+                "ok": False,
+                "error": "too many clients",
+            }
+            assert await extra.reader.read() == b""
+        holders[0].writer.close()
+        await until(lambda: len(plugin._clients) < MAX_CLIENTS, "the first client's slot freed")
+        async with client(path) as newcomer:
+            assert (await newcomer.request({"cmd": "status"}))["ok"]
 
 
 async def test_the_plugin_stops_at_once_with_a_client_connected(
