@@ -60,6 +60,11 @@ class SlamConfig(Section):
     little (a round room), the heading follows the gyro. Only when the odometry's heading
     is the gyro's (``devices.base.use_gyro_heading``); 0: off, as in gmapping. 0.2 was
     chosen on the simulator's tuning scenes (docs/slam.md)."""
+    match_gate: float = Field(4.0, ge=0.0)
+    """A scan match that moves the position farther from the odometry's than this many of
+    the motion model's standard deviations (srr, srt, str, stt) is not believed: that
+    particle's pose is drawn from the motion model, as when the matcher finds nothing
+    (robotd/slam/scanmatch.py ``strays``). 0: off, as in gmapping."""
     gyro_stt: float = Field(0.01, ge=0.0)
     """Heading noise per radian turned when the odometry's heading is the gyro's
     (``devices.base.use_gyro_heading``); replaces stt and srt, which model wheel slip."""

@@ -114,6 +114,7 @@ def main(args: argparse.Namespace) -> int:
     processed_scans: list[tuple[Any, Any]] = []
     log = CarmenLog(args.log)
     scans = 0
+    strayed = 0
     busy = 0.0
     for reading in log:
         if not isinstance(reading, LaserReading):
@@ -123,6 +124,7 @@ def main(args: argparse.Namespace) -> int:
         busy += time.perf_counter() - t0
         if info.processed:
             processed_scans.append((reading.angles, reading.ranges))
+            strayed += info.strayed > 0
         scans += 1
         ms = 1000.0 * busy / max(slam.processed, 1)
         progress.update(scans, f"{ms:.0f} ms/scan neff {info.neff:.1f}")
@@ -143,6 +145,7 @@ def main(args: argparse.Namespace) -> int:
         "scans": scans,
         "processed": slam.processed,
         "resamples": slam.resamples,
+        "strayed_updates": strayed,
         "particles": cfg.particles,
         "seed": cfg.seed,
         "ms_per_processed_scan": 1000.0 * busy / slam.processed,

@@ -40,6 +40,8 @@ SAVED_MAP = "slam-map.npz"
 SAVED_POSE = "slam-pose"
 """The newest pose in that map (at every filter update; it only has to outlive the process)."""
 SAVE_WARNING_S = 300.0
+STRAYED_LOG_S = 60.0
+"""Updates whose matches strayed from the odometry are told at most once per this."""
 
 
 def load_saved(store: StateStore) -> tuple[SavedSlam | None, str]:
@@ -83,6 +85,9 @@ class SlamPlugin(Plugin[SlamConfig]):
         self._map_stamp = 0.0
         self._filter_lock = asyncio.Lock()
         self._save_warning = Throttle(SAVE_WARNING_S)
+        self._strayed_log = Throttle(STRAYED_LOG_S)
+        self.strayed_updates = 0
+        """Filter updates where some particle's match was refused (``slam.match_gate``)."""
         self._last_save_error = ""
         self._failures_reported = 0
 
@@ -144,6 +149,14 @@ class SlamPlugin(Plugin[SlamConfig]):
             if info.processed:
                 self.updates += 1
                 self._changed = True
+                if info.strayed:
+                    self.strayed_updates += 1
+                    if (held := self._strayed_log.allow()) is not None:
+                        ctx.log.info(
+                            "scan matches strayed from the odometry: poses drawn from it",
+                            particles=info.strayed, of=self.slam.filter.n,
+                            updates=self.strayed_updates, suppressed=held,
+                        )  # fmt: skip
                 self._map_stamp = scan.stamp
                 if first:
                     ctx.bus.publish(POSE, PoseStamped(scan.stamp, pose))

@@ -7,7 +7,8 @@ matching on the particle's own map; (3) K samples around the peak and the Gaussi
 eqs. 2.14-2.16; (4) the new pose drawn from that Gaussian; (5) the weight multiplied by eta
 (eq. 2.17); (6) the map update; (7) resampling only when N_eff < resampleThreshold * N
 (eq. 2.18). When the matcher finds nothing (score at most minimumScore) the pose is drawn
-from the motion model alone, as the report says.
+from the motion model alone, as the report says; so it is when the match strays from the
+odometry by more than ``match_gate`` standard deviations of the motion model.
 
 Every particle's map also traces free space, so the published map is the best particle's
 own (slam_gmapping runs the filter on endpoint maps and re-registers every scan along the
@@ -86,6 +87,8 @@ class StepInfo:
     neff: float = 0.0
     resampled: bool = False
     matched: int = 0
+    strayed: int = 0
+    """Particles whose match was refused for straying from the odometry (``match_gate``)."""
 
 
 class Rbpf:
@@ -206,7 +209,7 @@ class Rbpf:
         dt = stamp - self._update_stamp
         self._update_odom, self._update_stamp = odom, stamp
         self._linear = self._angular = 0.0
-        matched = self._propose(u, dt, angles, ranges)
+        matched, strayed = self._propose(u, dt, angles, ranges)
         weights = normalized_weights(self.log_weights, self.cfg.ogain)
         self.neff = effective_sample_size(weights)
         resampled = self.neff < self.cfg.resampleThreshold * self.n
@@ -222,10 +225,13 @@ class Rbpf:
         self.weight_sum -= self.weight_sum.max()
         self._integrate(idx, angles, ranges)
         self._record(stamp, idx)
-        return StepInfo(True, self.neff, resampled, matched)
+        return StepInfo(True, self.neff, resampled, matched, strayed)
 
-    def _propose(self, u: FloatArray, dt: float, angles: FloatArray, ranges: FloatArray) -> int:
-        """Steps 1-5 for every particle; returns how many scan matches succeeded."""
+    def _propose(
+        self, u: FloatArray, dt: float, angles: FloatArray, ranges: FloatArray
+    ) -> tuple[int, int]:
+        """Steps 1-5 for every particle; returns how many scan matches succeeded and how
+        many strayed from the odometry (``match_gate``)."""
         cfg = self.cfg
         sigma = motion_sigmas(u, cfg.srr, cfg.srt, cfg.rot_trans, cfg.stt)
         if self.gyro_heading:
@@ -239,16 +245,16 @@ class Rbpf:
             )
         g = self.grids
         log_eta = np.empty(self.n)
-        matched = propose(
+        matched, strayed = propose(
             g.tables, g.mean, g.ox, g.oy, g.delta, self.poses, self._copy_of, u, sigma, draws,
             self.laser, beams.ca, beams.sa, beams.ranges, beams.use, cfg.kernelSize, cfg.sigma,
             cfg.lsigma, cfg.lstep, cfg.astep, cfg.iterations, cfg.angularOdometryReliability,
             cfg.linearOdometryReliability, cfg.minimumScore, self.offsets, information, valley,
-            log_eta,
+            cfg.match_gate, log_eta,
         )  # fmt: skip
         self.log_weights += log_eta
         self.weight_sum += log_eta
-        return int(matched)
+        return int(matched), int(strayed)
 
     def _integrate(self, idx: IndexArray, angles: FloatArray, ranges: FloatArray) -> None:
         """Step 6 once per surviving ancestor, then share its tiles among its copies (which

@@ -16,7 +16,10 @@ the particle's weight factor (eq. 2.17).
 
 ``propose`` runs steps 1-5 of the report for every particle in one call; copies of one
 particle (just resampled: the same pose on the same map) share the match and the fit and
-differ only in their draw.
+differ only in their draw. A match that strays from the odometry's guess by more than
+``match_gate`` standard deviations of the motion model (``strays``; not in gmapping) is
+treated as no match: the pose is drawn from the motion model, weighed by the likelihood at
+the guess.
 
 numba's on-disk cache is checked against each function's own file only: after editing
 likelihood.py, motion.py or grid.py, delete robotd/slam/__pycache__/*.nb[ic] or these
@@ -40,6 +43,10 @@ from robotd.slam.motion import compose, motion_log_density, sample_motion
 RELOCALISE_STEP_XY = 0.1
 RELOCALISE_STEP_THETA = math.radians(2.0)
 RELOCALISE_REFINED = 5
+STRAY_FLOOR_M = 0.1
+"""A match within this of the odometry's guess never strays (:func:`strays`): updated at
+every scan (the log benchmarks), the motion model's deviations are millimetres, less than
+what the lidar's noise alone moves a match by."""
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -55,6 +62,31 @@ def _odometry_gain(
         dx, dy = pose[0] - init[0], pose[1] - init[1]
         gain *= math.exp(-linear_reliability * (dx * dx + dy * dy))
     return gain
+
+
+@njit(cache=True, nogil=True, inline="always")
+def strays(
+    prev: FloatArray, guess: FloatArray, peak: FloatArray, motion_sigma: FloatArray, gate: float
+) -> bool:
+    """Whether a match moved the position from the odometry's ``guess`` by more than
+    ``gate`` of the motion model's standard deviations (x, y in the frame of ``prev``, the
+    pose before the step, where ``motion_sigma`` holds) and by more than STRAY_FLOOR_M;
+    ``gate`` <= 0: never.
+
+    Where the map holds the position along one axis only (a wall in a hall whose far
+    walls are out of range or not yet mapped), the hill climb may walk along that axis on
+    the few beams that newly overlap the map: 0.73 m back in 1 m on hall_large
+    (docs/slam.md). A match that far from what the wheels say is not believed.
+    """
+    if gate <= 0.0:
+        return False
+    dx, dy = peak[0] - guess[0], peak[1] - guess[1]
+    if dx * dx + dy * dy <= STRAY_FLOOR_M * STRAY_FLOOR_M:
+        return False
+    c, s = math.cos(prev[2]), math.sin(prev[2])
+    along = (c * dx + s * dy) / motion_sigma[0]
+    across = (-s * dx + c * dy) / motion_sigma[1]
+    return bool(along * along + across * across > gate * gate)
 
 
 @njit(cache=True, nogil=True)
@@ -260,14 +292,17 @@ def propose(
     offsets: FloatArray,
     heading_information: float,
     valley: FloatArray,
+    gate: float,
     log_eta: FloatArray,
-) -> int:
+) -> tuple[int, int]:
     """Steps 1-5 for every particle: ``poses`` are replaced by the new poses, ``log_eta``
-    receives the weight factors; returns how many scan matches succeeded.
+    receives the weight factors; returns how many scan matches succeeded, and how many
+    were refused because they strayed from the odometry (:func:`strays`, ``gate``).
 
     ``copy_of[i]`` is an earlier particle with the same pose and map as particle i (or -1):
     its match and fit are reused. When the matcher finds nothing (score at most
-    ``minimum_score``) the pose is drawn from the motion model alone.
+    ``minimum_score``) or its peak strays from the odometry by more than ``gate`` standard
+    deviations, the pose is drawn from the motion model alone.
 
     For N particles: ``tables`` int32 ``(N, tiles_y, tiles_x)``, each particle's tile slots
     in the shared pool ``mean`` float32 ``(slots, TILE, TILE, 2)``; ``poses`` float64
@@ -285,6 +320,7 @@ def propose(
     fits = np.empty((n, 3))
     covs = np.empty((n, 3, 3))
     matched_fit = np.zeros(n, np.bool_)
+    strayed = np.zeros(n, np.bool_)
     peak = np.empty(3)
     work = np.empty((1, 3))
     lik = np.empty(1)
@@ -293,11 +329,12 @@ def propose(
     for i in range(n):
         prev = poses[i].copy()
         j = copy_of[i]
-        if j >= 0 and matched_fit[j]:
+        if j >= 0 and (matched_fit[j] or strayed[j]):
             fits[i] = fits[j]
             covs[i] = covs[j]
             log_eta[i] = log_eta[j]
-            matched_fit[i] = True
+            matched_fit[i] = matched_fit[j]
+            strayed[i] = strayed[j]
         else:
             guess = compose(prev, odom_delta)
             table = tables[i]
@@ -306,16 +343,30 @@ def propose(
                 lstep, astep, iterations, angular_reliability, linear_reliability, peak,
             )  # fmt: skip
             if score > minimum_score:
-                log_eta[i] = fit_proposal(
-                    table, mean, ox, oy, delta, peak, laser, ca, sa, ranges, use, kernel,
-                    lsigma, offsets, prev, odom_delta, motion_sigma, fits[i], covs[i],
-                )  # fmt: skip
-                if heading_information >= 0.0:
-                    pull_heading(fits[i], guess[2], motion_sigma[2], heading_information, valley)
-                matched_fit[i] = True
+                if strays(prev, guess, peak, motion_sigma, gate):
+                    # weighed where the wheels say, not at a draw the biased map would pick
+                    strayed[i] = True
+                    work[0] = guess
+                    evaluate_poses(
+                        table, mean, ox, oy, delta, work, 1, laser, ca, sa, ranges, use,
+                        kernel, lsigma, True, lik,
+                    )  # fmt: skip
+                    log_eta[i] = lik[0] + motion_log_density(prev, odom_delta, motion_sigma, guess)
+                else:
+                    log_eta[i] = fit_proposal(
+                        table, mean, ox, oy, delta, peak, laser, ca, sa, ranges, use, kernel,
+                        lsigma, offsets, prev, odom_delta, motion_sigma, fits[i], covs[i],
+                    )  # fmt: skip
+                    if heading_information >= 0.0:
+                        pull_heading(
+                            fits[i], guess[2], motion_sigma[2], heading_information, valley
+                        )
+                    matched_fit[i] = True
         if matched_fit[i]:
             matched += 1
             gaussian_draw(fits[i], covs[i], draws[i], new)
+        elif strayed[i]:
+            new[:] = sample_motion(prev, odom_delta, motion_sigma, draws[i])
         else:
             new[:] = sample_motion(prev, odom_delta, motion_sigma, draws[i])
             work[0] = new
@@ -325,7 +376,7 @@ def propose(
             )  # fmt: skip
             log_eta[i] = lik[0] + motion_log_density(prev, odom_delta, motion_sigma, new)
         poses[i] = new
-    return matched
+    return matched, int(strayed.sum())
 
 
 def relocalise(
