@@ -136,11 +136,11 @@ def make_bench(shared: Path, name: str, odom: str, work: Path) -> Path:
     return clf
 
 
-def run_slam(clf: Path, out: Path, particles: int, seed: int) -> dict[str, Any]:
+def run_slam(clf: Path, out: Path, particles: int, seed: int, params: list[str]) -> dict[str, Any]:
     """Run the offline SLAM in a child process; wall time and peak RSS of that process."""
     cmd = [sys.executable, "-m", "robotd.slam.offline", "--log", str(clf), "--out", str(out),
            "--particles", str(particles), "--seed", str(seed), "--no-progress"]  # fmt: skip
-    for p in PARAMS:
+    for p in params:
         cmd += ["--param", p]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     t0 = time.perf_counter()
@@ -278,7 +278,13 @@ def odom_loop_error(shared: Path, clf: Path) -> float:
 
 
 def log_run(
-    shared: Path, clf: Path, particles: int, seed: int, work: Path, reuse: bool
+    shared: Path,
+    clf: Path,
+    particles: int,
+    seed: int,
+    work: Path,
+    reuse: bool,
+    params: list[str],
 ) -> dict[str, Any]:
     """One filter run on a benchmark log, scored; saved as run.json beside its outputs.
 
@@ -292,7 +298,7 @@ def log_run(
         run["reused"] = True
         return run
     before = loadavg()
-    summary = run_slam(clf, out, particles, seed)
+    summary = run_slam(clf, out, particles, seed, params)
     scores = evaluate(shared, out / "trajectory.txt", clf.with_suffix(".relations"))
     run = {
         "summary": summary,
@@ -325,7 +331,8 @@ def main_logs(args: argparse.Namespace) -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     odoms = [f"{p}:{s}" for p, s in args.odom + args.where_cpp]
     where_cpp = {f"{p}:{s}" for p, s in args.where_cpp}
-    print(f"# robotd slam bench, {args.particles} particles, params {' '.join(PARAMS)}")
+    params = PARAMS + args.set
+    print(f"# robotd slam bench, {args.particles} particles, params {' '.join(params)}")
     print(f"# logs {' '.join(args.logs)}; odometry {' '.join(odoms)}; filter seeds "
           f"{' '.join(map(str, args.seeds))}; commit {git_state()}")  # fmt: skip
     print(f"# {os.cpu_count()} CPUs shared with other users; load average (1/5/15 min) per run")
@@ -337,13 +344,14 @@ def main_logs(args: argparse.Namespace) -> int:
             clf = make_bench(shared, name, odom, args.work)
             runs = []
             for seed in args.seeds:
-                run = log_run(shared, clf, args.particles, seed, args.work, args.reuse)
+                run = log_run(shared, clf, args.particles, seed, args.work, args.reuse, params)
                 s = run["summary"]
                 print(
                     f"{name} {odom} filter seed {seed}: trans local/loop/all"
                     f" {trans(run, 'local'):.3f}/{trans(run, 'loop'):.3f}/{trans(run, 'all'):.3f}"
                     f" m, {run['ms']:.0f} ms/scan (process wall), {run['cpu_ms']:.0f} (CPU),"
                     f" {s['ms_per_processed_scan']:.0f} (filter), {s['child_peak_rss_mb']:.0f} MB,"
+                    f" {s.get('strayed_updates', '-')} updates with strayed matches,"
                     f" load {run['load'][0]} -> {run['load'][1]}, commit {run['commit']}"
                     + (" (saved run)" if run["reused"] else ""),
                     flush=True,
@@ -418,7 +426,7 @@ def main() -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="change one SLAM setting of --sim (repeatable)",
+        help="change one SLAM setting (repeatable; with the logs, give each variant its --work)",
     )
     parser.add_argument("--robots", type=int, default=3)
     parser.add_argument("--duration", type=float, default=110.0, help="robot seconds")
