@@ -32,7 +32,7 @@ import numpy as np
 from robotd.arrays import Int64Array
 from robotd.frames import wrap_angle
 from robotd.merge import hough
-from robotd.merge.evidence import MAX_ORDER, Band, Evidence, rival_margin, symmetry_order
+from robotd.merge.evidence import Band, Evidence, rival_margin, symmetry_order
 from robotd.merge.grid import GridMap
 from robotd.merge.hypothesis import Hypothesis, Pair, verified_pairs
 from robotd.merge.params import MergeParams
@@ -59,11 +59,14 @@ PRECISION_SPAN = math.radians(3.0)
 EXHAUSTIVE_VARIANTS = 4096
 """:meth:`Merger.resolve_flips` weighs every symmetric variant of a hypothesis up to this
 many (order^(n-1)); beyond, it climbs to the best one map at a time."""
-LOCAL_TURNS = tuple(math.radians(sign * deg) for deg in (9.0, 12.0, 15.0) for sign in (1, -1))
+LOCAL_TURNS = tuple(math.radians(sign * deg) for deg in (6.0, 9.0, 12.0, 15.0) for sign in (1, -1))
 """The turns of one map by which :meth:`Merger.local_margin` tries the near rivals of a
-merge: up to half the finest symmetry rivals' spacing (30° in a round room). Not finer:
-at 6° a pillar 2.5 m out moves by 26 cm, a few cells of evidence, and in synthetic round
-rooms with one pillar a 6° turn refused 42 of 60 merges, most of them right (9°: 11)."""
+merge: from just past the precision a merge is held to (2°, with the maps' own heading
+errors of 1-3°) up to half the finest symmetry rivals' spacing (30° in a round room).
+6° was chosen on the tune scene round_hall (real time: 1492 → 103 cycles with a wrong merge
+in use); it refuses right merges of perfect maps of rooms whose rotation only a small pillar
+pins down (synthetic round rooms: 24 of 48 off-centre, 42 of 60 centred; 9°: 16 and 11).
+"""
 
 
 class Merger:
@@ -98,10 +101,6 @@ class Merger:
         """The scene's rotational symmetry: every hypothesis has order - 1 symmetric rivals
         θ + 2πk/order for each map (none without the symmetry vote)."""
         self.rivals = [TWO_PI * k / self.order for k in range(self.order)]
-        self.round_room = params.local_rivals and self.order >= MAX_ORDER
-        """Whether the scene is symmetric under more angles than its rivals cover (a round
-        room): only then can a merge a few degrees off fit the walls, and
-        :meth:`local_margin` is asked (a square's or a hexagon's walls misfit at 9°)."""
         self.pairs = verified_pairs(len(maps))
         self.neighbours = [
             sorted({j for p in self.pairs if k in p for j in p} - {k}) for k in range(len(maps))
@@ -484,7 +483,7 @@ class Merger:
             h.accepted, h.reason = False, f"{self.ambiguity}: pair {i}{j} dissents by {-v.flip}"
         elif len(h.thetas) == 2 and (sharp := self.sharpness(h)) < p.precision_margin:
             h.accepted, h.reason = False, f"imprecise: nu 2° away within {sharp:.3f}"
-        elif self.round_room and (near := self.local_margin(h))[0] < p.flip_min:
+        elif p.local_rivals and (near := self.local_margin(h))[0] < p.flip_min:
             margin, k, turn = near
             h.accepted, h.reason = (
                 False,
@@ -504,8 +503,10 @@ class Merger:
         The symmetric rivals are the scene's symmetry angles apart; in a round room the
         walls fit at every angle and the rivals are 30° apart, so a map turned by 11° (the
         few features that tell being a pillar) would beat no rival and fit well: its
-        accept must beat the turns in between too. A map whose rotation no cell outside
-        the robot band pins down is not merged, rather than merged off."""
+        accept must beat the turns in between too. It is asked in every room: a round wall
+        whose centre is off the scene centre shows no symmetry about it, yet fits every
+        turn once the translation search shifts it (round_hall). A map whose rotation no
+        cell outside the robot band pins down is not merged, rather than merged off."""
         n = len(h.thetas)
         worst = (np.iinfo(np.int64).max, 0, 0.0)
         for k in range(1 if n == 2 else 0, n):  # two maps: turning either is the same

@@ -37,7 +37,7 @@ class MergeParams:
     coarse_subset: bool = True
     symmetry_vote: bool = True
     local_rivals: bool = True
-    """In a round room, an accept must also beat each map turned by a few degrees
+    """An accept must also beat each map turned by 6-15° by the evidence margin
     (:meth:`Merger.local_margin`; with the symmetry vote only)."""
 
 

@@ -274,7 +274,8 @@ def test_rival_margin_kernel_matches_reference(
 
 
 def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
-    merger = Merger(maps(True, 2), MergeParams())
+    # made-up hypotheses: the local rivals (the maps turned a few degrees) are not theirs
+    merger = Merger(maps(True, 2), MergeParams(local_rivals=False))
 
     def hyp(deg: float, nu: float, margin: int) -> Hypothesis:
         pairs = {(0, 1): Pair(nu, 900, 0, 0)}
@@ -292,7 +293,7 @@ def test_worse_fit_of_an_ambiguous_merge_is_refused() -> None:
 
 
 def test_a_pair_whose_evidence_dissents_refuses_the_merge() -> None:
-    merger = Merger(maps(True, 3), MergeParams(pair_dissent=2))
+    merger = Merger(maps(True, 3), MergeParams(pair_dissent=2, local_rivals=False))
 
     def hyp(flips: tuple[int, int, int]) -> Hypothesis:
         pairs = {

@@ -5,12 +5,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from robotd.merge.cases import Case, room_cases
-from robotd.merge.evidence import ROBOT_BODY_M, Evidence, outside_band, symmetry_order, widen_band
+from robotd.merge.evidence import (
+    MAX_ORDER,
+    ROBOT_BODY_M,
+    Evidence,
+    outside_band,
+    symmetry_order,
+    widen_band,
+)
+from robotd.merge.grid import GridMap
 from robotd.merge.params import MergeParams
 from robotd.merge.similarity import Prepared
 from robotd.merge.synthetic import fleet_in_view, hall, regular_polygon, symmetric_room
@@ -142,3 +151,34 @@ def test_a_round_room_with_a_pillar_in_view_still_merges(robots: int) -> None:
     out = merge(maps, MergeParams(), widen_band(None, 1.5))
     assert out.accepted, out.reason
     assert fleet_error_deg(out.rotations, frames) <= 0.5
+
+
+def round_hall_maps() -> tuple[list[GridMap], dict[str, float]]:
+    """Six robots' maps of the tune scene round_hall (``robotd sim --suite
+    round_hall-6r-s9``, the first robot's second map set, as bench/merge.py ``--sim`` reads
+    them) and the true rotations into the first (degrees)."""
+    data = np.load(Path(__file__).parent / "data" / "round_hall_six_maps.npz")
+    names = [str(n) for n in data["names"]]
+    maps = []
+    for k, name in enumerate(names):
+        res, ox, oy, cx, cy, yaw = (float(v) for v in data[f"meta{k}"])
+        maps.append(GridMap(data[f"codes{k}"], res, (ox, oy), (cx, cy), yaw, name))
+    return maps, dict(zip(names[1:], (float(v) for v in data["truth"]), strict=True))
+
+
+def test_a_round_hall_off_its_centre_is_not_read_as_round_and_still_gets_the_check() -> None:
+    """The circle's centre is 0.7 m from the round wall's: no turn about it maps the walls
+    onto themselves, so the maps show no symmetry finer than 180°; but a turn plus the
+    centre's shift (the translation search) does, and the merge of SLAM-drawn maps came out
+    12° off. The local rivals are asked in every room."""
+    maps, truth = round_hall_maps()
+    ev = [Evidence(m, Prepared.of(m, 5.7).occ, 2, 3) for m in maps]
+    assert symmetry_order(ev, MergeParams().symmetry_min) < MAX_ORDER
+    blind = merge(maps, replace(MergeParams(), local_rivals=False))
+    assert blind.accepted  # the fault
+    off = max(abs((math.degrees(blind.rotations[k]) - v + 180.0) % 360.0 - 180.0)
+              for k, v in truth.items())  # fmt: skip
+    assert off > 2.0
+    out = merge(maps, MergeParams())
+    assert not out.accepted
+    assert "turned" in out.reason
