@@ -11,13 +11,20 @@ along the wall, and SLAM stayed 0.7 m off for the rest of the mission.
 
 from __future__ import annotations
 
+import asyncio
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from robotd.config import RobotConfig
+from robotd.frames import Pose2D
+from robotd.messages import ODOM, SCAN, SLAM_STATUS, Odometry, Scan
+from robotd.plugins import PluginContext
 from robotd.slam.config import SlamConfig
+from robotd.slam.plugin import SlamPlugin
 from robotd.slam.rbpf import Rbpf
 from robotd.slam.scanmatch import STRAY_FLOOR_M, strays
 from tests.slam.support_world import cast, loop_path, noisy_odometry, scan_angles
@@ -98,3 +105,33 @@ def test_a_correction_within_the_floor_never_strays() -> None:
     beyond[0] += STRAY_FLOOR_M + 0.01
     assert not strays(prev, guess, inside, sigma, 4.0)
     assert strays(prev, guess, beyond, sigma, 4.0)
+
+
+async def test_the_plugin_counts_the_updates_whose_matches_strayed(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    """The hall's two scans through the SLAM plugin, as the drivers publish them: the
+    second update's matches stray, and the plugin counts (and logs) it."""
+    data = np.load(FIXTURE)
+    robot = robot_config(slam={"particles": 30, "maxUrange": 5.0, "maxRange": 12.0})
+    ctx = make_ctx(robot, "slam")
+    plugin = SlamPlugin(robot)
+    statuses = ctx.bus.subscribe(SLAM_STATUS, mode="queue", maxsize=16)
+    task = asyncio.create_task(plugin.run(ctx), name="slam-under-test")
+    await asyncio.sleep(0)
+    try:
+        for k, stamp in enumerate(data["stamps"].tolist()):
+            ranges = data[f"ranges{k}"]
+            quality = np.full(ranges.shape, 47, np.uint8)
+            # scan_time 0: the fixture is deskewed already
+            scan = Scan(stamp, data[f"angles{k}"], ranges, ranges > 0.0, quality, 0.15, 12.0, 0.0)
+            ctx.bus.publish(ODOM, Odometry(stamp, Pose2D(*data["odom"][k].tolist()), 0.0, 0.0))
+            ctx.bus.publish(SCAN, scan)
+            async with asyncio.timeout(120):  # the first scan compiles the kernels
+                while (await statuses.get()).stamp != stamp:
+                    pass
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    assert plugin.updates == 2
+    assert plugin.strayed_updates == 1
