@@ -56,7 +56,8 @@ def test_with_the_gate_the_hall_pose_stays_with_the_wheels() -> None:
 
 def test_where_the_room_holds_the_pose_no_match_is_refused() -> None:
     """A room with corners and odometry 3 % long and 4 % over-turned (the filter tests'
-    loop): every match is within the gate, however far it corrects the odometry."""
+    loop, whose odometry drifts over half a metre in one lap): every match the filter
+    makes to correct it is within the gate."""
     truth = loop_path(64)
     odom = noisy_odometry(truth, 3)
     angles = scan_angles(180)
