@@ -329,12 +329,13 @@ def propose(
     for i in range(n):
         prev = poses[i].copy()
         j = copy_of[i]
-        if j >= 0 and (matched_fit[j] or strayed[j]):
+        if j >= 0 and matched_fit[j]:
             fits[i] = fits[j]
             covs[i] = covs[j]
             log_eta[i] = log_eta[j]
-            matched_fit[i] = matched_fit[j]
-            strayed[i] = strayed[j]
+            matched_fit[i] = True
+        elif j >= 0 and strayed[j]:
+            strayed[i] = True
         else:
             guess = compose(prev, odom_delta)
             table = tables[i]
@@ -344,14 +345,7 @@ def propose(
             )  # fmt: skip
             if score > minimum_score:
                 if strays(prev, guess, peak, motion_sigma, gate):
-                    # weighed where the wheels say, not at a draw the biased map would pick
                     strayed[i] = True
-                    work[0] = guess
-                    evaluate_poses(
-                        table, mean, ox, oy, delta, work, 1, laser, ca, sa, ranges, use,
-                        kernel, lsigma, True, lik,
-                    )  # fmt: skip
-                    log_eta[i] = lik[0] + motion_log_density(prev, odom_delta, motion_sigma, guess)
                 else:
                     log_eta[i] = fit_proposal(
                         table, mean, ox, oy, delta, peak, laser, ca, sa, ranges, use, kernel,
@@ -365,16 +359,16 @@ def propose(
         if matched_fit[i]:
             matched += 1
             gaussian_draw(fits[i], covs[i], draws[i], new)
-        elif strayed[i]:
-            new[:] = sample_motion(prev, odom_delta, motion_sigma, draws[i])
         else:
             new[:] = sample_motion(prev, odom_delta, motion_sigma, draws[i])
-            work[0] = new
+            # a strayed match is weighed where the wheels say, not at a draw the same
+            # biased map would pick
+            work[0] = compose(prev, odom_delta) if strayed[i] else new
             evaluate_poses(
                 tables[i], mean, ox, oy, delta, work, 1, laser, ca, sa, ranges, use, kernel,
                 lsigma, True, lik,
             )  # fmt: skip
-            log_eta[i] = lik[0] + motion_log_density(prev, odom_delta, motion_sigma, new)
+            log_eta[i] = lik[0] + motion_log_density(prev, odom_delta, motion_sigma, work[0])
         poses[i] = new
     return matched, int(strayed.sum())
 
