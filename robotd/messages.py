@@ -383,9 +383,23 @@ class OperatorLinks:
     send_cpu_s: float
 
 
+@dataclass(frozen=True, slots=True)
+class GyroStatus:
+    """The base's gyro bias, learned while its wheels stand (robotd/drivers/kobuki/gyro.py):
+    ``learned_s`` seconds of standing behind it, ``calibrated`` once that reached the base's
+    ``gyro_calibration_s`` (a mission departs only then). Published on each change of
+    ``calibrated`` and every second."""
+
+    stamp: float
+    bias_rad_s: float
+    learned_s: float
+    calibrated: bool
+
+
 NAV_STOP: Topic[NavStop] = Topic("nav_stop", NavStop)
 SLAM_STATUS: Topic[SlamStatus] = Topic("slam_status", SlamStatus)
 PEERS_REJECTED: Topic[Rejections] = Topic("peers_rejected", Rejections)
 MERGE_REJECTED: Topic[Rejections] = Topic("merge_rejected", Rejections)
 MISSION: Topic[MissionStatus] = Topic("mission", MissionStatus)
 OPERATOR_LINKS: Topic[OperatorLinks] = Topic("operator_links", OperatorLinks)
+GYRO: Topic[GyroStatus] = Topic("gyro", GyroStatus)

@@ -21,6 +21,10 @@ class BaseConfig(Section):
     max_v: float = Field(0.7, gt=0.0)
     max_omega: float = Field(math.pi, gt=0.0)
     use_gyro_heading: bool = True
+    gyro_calibration_s: float = Field(10.0, ge=0.0, le=300.0)
+    """Seconds the wheels must have stood, with the gyro's bias measured, before a mission
+    departs (robotd/drivers/kobuki/gyro.py); 0: depart at once. Only with the gyro's
+    heading. The base also learns from every later stand."""
     reconnect_max_s: float = Field(5.0, gt=0.0)
     limit_acceleration: bool = True
     """Ramp velocity commands like kobuki_core's limiter; a full stop and the safety layer's

@@ -19,8 +19,9 @@ a death), and 2.8 m take four seconds at full speed. Anything else starts a new 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from robotd.drivers.kobuki.gyro import GyroBias
 from robotd.drivers.kobuki.protocol import (
     FEEDBACK_HZ,
     MAX_SPEED_M_S,
@@ -125,7 +126,9 @@ class BaseClock:
 class DiffDriveOdometry:
     """kobuki_core's dead reckoning (§2.8): wheel increments from 16-bit encoder deltas,
     an Euler step with the heading before the step, and (kobuki_node's default) the
-    heading replaced by the gyro's, zeroed at its first reading of the frame.
+    heading turned by the gyro's, from its first reading of the frame. Unlike kobuki_node,
+    the gyro's bias is learned and taken out, and the heading held, while the wheels stand
+    (:mod:`robotd.drivers.kobuki.gyro`).
 
     ``epoch`` names the odom frame (``Odometry.epoch``); :meth:`restart` begins a new one
     where the pose is, :meth:`restore` takes one up again after a restart.
@@ -134,6 +137,7 @@ class DiffDriveOdometry:
     wheel_base_m: float = WHEEL_BASE_M
     wheel_radius_m: float = WHEEL_RADIUS_M
     use_gyro_heading: bool = True
+    gyro_bias: GyroBias = field(default_factory=GyroBias)
     x: float = 0.0
     y: float = 0.0
     theta: float = 0.0
@@ -153,7 +157,8 @@ class DiffDriveOdometry:
 
     @property
     def gyro_offset(self) -> float | None:
-        """The gyro angle (rad) that reads as heading 0 in this frame."""
+        """The gyro angle minus the heading at the last packet (rad): where the next
+        packet's gyro turn is measured from."""
         return self._gyro_offset
 
     def restart(self, epoch: int) -> None:
@@ -162,36 +167,48 @@ class DiffDriveOdometry:
         self.epoch = epoch
         self._last = None
         self._gyro_offset = None
+        self.gyro_bias = GyroBias(self.gyro_bias.calibration_s)
 
-    def restore(self, pose: Pose2D, epoch: int, last: Reading, gyro_offset: float | None) -> None:
-        """Take up frame ``epoch`` as a previous run left it (the caller checks the first
-        packet against ``last`` with :func:`continuity_break`)."""
+    def restore(
+        self,
+        pose: Pose2D,
+        epoch: int,
+        last: Reading,
+        gyro_offset: float | None,
+        gyro_bias: tuple[float, float],
+    ) -> None:
+        """Take up frame ``epoch`` as a previous run left it, with its gyro bias (rad/s, and
+        the seconds of standing behind it); the caller checks the first packet against
+        ``last`` with :func:`continuity_break`."""
         self.x, self.y, self.theta = pose.x, pose.y, pose.theta
         self.v = self.omega = 0.0
         self.epoch = epoch
         self._last = last
         self._gyro_offset = gyro_offset
+        self.gyro_bias.restore(*gyro_bias)
 
     def update(self, core: CoreSensors, inertia: Inertia | None) -> bool:
         """Advance by one feedback packet; False for the first packet (baseline only)."""
-        gyro = None
+        gyro_turn = None
         if self.use_gyro_heading and inertia is not None:
             if self._gyro_offset is None:
                 self._gyro_offset = inertia.angle_rad - self.theta
-            gyro = wrap_angle(inertia.angle_rad - self._gyro_offset)
+            gyro_turn = wrap_angle(inertia.angle_rad - self._gyro_offset - self.theta)
         last = self._last
         self._last = Reading.of(core)
         if last is None:
             return False
-        d_left = delta16(core.left_encoder, last.left) * TICK_TO_RAD
-        d_right = delta16(core.right_encoder, last.right) * TICK_TO_RAD
+        ticks_left = delta16(core.left_encoder, last.left)
+        ticks_right = delta16(core.right_encoder, last.right)
+        d_left, d_right = ticks_left * TICK_TO_RAD, ticks_right * TICK_TO_RAD
         dt = delta16(core.timestamp_ms, last.timestamp_ms) / 1000.0
         ds = self.wheel_radius_m * (d_left + d_right) / 2.0
         d_theta = self.wheel_radius_m * (d_right - d_left) / self.wheel_base_m
-        if gyro is not None:
+        if gyro_turn is not None:
             assert inertia is not None
-            d_theta = wrap_angle(gyro - self.theta)
-            omega = inertia.rate_rad_s
+            still = ticks_left == 0 and ticks_right == 0
+            d_theta = self.gyro_bias.step(dt, gyro_turn, still)
+            omega = inertia.rate_rad_s - self.gyro_bias.rate
         else:
             omega = d_theta / dt if dt > 0 else self.omega
         if dt > ARC_AFTER_S and abs(d_theta) > 1e-9:
@@ -201,7 +218,10 @@ class DiffDriveOdometry:
             chord, heading = ds, self.theta
         self.x += chord * math.cos(heading)
         self.y += chord * math.sin(heading)
-        self.theta = gyro if gyro is not None else wrap_angle(self.theta + d_theta)
+        self.theta = wrap_angle(self.theta + d_theta)
+        if gyro_turn is not None:
+            assert inertia is not None
+            self._gyro_offset = inertia.angle_rad - self.theta
         if dt > 0:
             self.v = ds / dt
             self.omega = omega

@@ -13,7 +13,10 @@ Control command. On top of that:
   never driven) instead of being driven anyway;
 - the odom frame survives a reopened link and a restarted daemon (module doc of
   :mod:`robotd.drivers.kobuki.motion`): the last raw counters, the pose and the epoch are
-  saved to the state piece ``kobuki_odometry`` a few times a second.
+  saved to the state piece ``kobuki_odometry`` a few times a second;
+- the gyro's bias is learned while the wheels stand and taken out of the heading
+  (:mod:`robotd.drivers.kobuki.gyro`), saved with the odom frame; ``gyro`` reports it once a
+  second, and the planner departs only once it says calibrated.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.drivers.kobuki.client import KobukiClient, KobukiStats
 from robotd.drivers.kobuki.config import BaseConfig
+from robotd.drivers.kobuki.gyro import MAX_BIAS_RAD_S, GyroBias
 from robotd.drivers.kobuki.motion import (
     AccelerationLimiter,
     BaseClock,
@@ -59,10 +63,12 @@ from robotd.log import Throttle
 from robotd.messages import (
     BASE_CMD,
     BUMPER,
+    GYRO,
     ODOM,
     Bumper,
     BumperBits,
     CliffBits,
+    GyroStatus,
     Odometry,
     VelocityCommand,
     VelocitySource,
@@ -88,7 +94,7 @@ def boot_id() -> str:
 class OdomSnapshot:
     """What a restarted daemon needs to continue the odom frame: the last packet's raw
     counters and when it was produced (host monotonic time of this boot), the pose, the
-    gyro offset and the epoch."""
+    gyro offset, the epoch and the gyro's bias (rad/s, seconds of standing behind it)."""
 
     boot: str
     produced_at: float
@@ -96,6 +102,7 @@ class OdomSnapshot:
     pose: Pose2D
     gyro_offset: float | None
     epoch: int
+    gyro_bias: tuple[float, float] = (0.0, 0.0)
 
     def to_json(self) -> dict[str, Any]:
         r, p = self.reading, self.pose
@@ -106,6 +113,7 @@ class OdomSnapshot:
             "pose": [p.x, p.y, p.theta],
             "gyro_offset": self.gyro_offset,
             "epoch": self.epoch,
+            "gyro_bias": list(self.gyro_bias),
         }
 
     @classmethod
@@ -132,6 +140,12 @@ class OdomSnapshot:
             raise ValueError("boot is not a string")
         if isinstance(epoch, bool) or not isinstance(epoch, int):
             raise ValueError("epoch is not an integer")
+        bias = value.get("gyro_bias", [0.0, 0.0])  # files saved before the bias was learned
+        if not (isinstance(bias, list) and len(bias) == 2):
+            raise ValueError("gyro_bias is not [rad_s, learned_s]")
+        rate, learned = number(bias[0], "gyro_bias[0]"), number(bias[1], "gyro_bias[1]")
+        if abs(rate) > MAX_BIAS_RAD_S or learned < 0.0:
+            raise ValueError(f"gyro_bias {bias} is no gyro's bias")
         return cls(
             boot,
             number(value.get("produced_at"), "produced_at"),
@@ -139,13 +153,14 @@ class OdomSnapshot:
             Pose2D(*(number(x, f"pose[{i}]") for i, x in enumerate(pose))),
             None if offset is None else number(offset, "gyro_offset"),
             epoch,
+            (rate, learned),
         )
 
 
 class KobukiPlugin(Plugin[BaseConfig]):
     """The Kobuki base's link: velocities to the base, odometry and bumpers from it.
 
-    Reads ``base_cmd``. Publishes ``odom``, ``bumper``, ``device`` (``base``).
+    Reads ``base_cmd``. Publishes ``odom``, ``bumper``, ``gyro``, ``device`` (``base``).
     """
 
     name = "kobuki"
@@ -162,7 +177,12 @@ class KobukiPlugin(Plugin[BaseConfig]):
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
         self.stats = KobukiStats()
-        self.odometry = DiffDriveOdometry(use_gyro_heading=self.config.use_gyro_heading)
+        self.odometry = DiffDriveOdometry(
+            use_gyro_heading=self.config.use_gyro_heading,
+            gyro_bias=GyroBias(self.config.gyro_calibration_s),
+        )
+        self._gyro_reported: tuple[float, bool] = (-math.inf, False)
+        """When the last GyroStatus went out, and whether it said calibrated."""
         self.clock = BaseClock()
         self.limiter = AccelerationLimiter(
             self.config.linear_accel,
@@ -363,6 +383,8 @@ class KobukiPlugin(Plugin[BaseConfig]):
         if self.odometry.update(core, inertia):
             o = self.odometry
             ctx.bus.publish(ODOM, Odometry(now, o.pose, o.v, o.omega, o.epoch))
+            if inertia is not None and self.config.use_gyro_heading:
+                self._report_gyro(ctx, now)
         # Every packet: the safety layer must see a press within one 20 ms packet.
         ctx.bus.publish(
             BUMPER,
@@ -373,6 +395,20 @@ class KobukiPlugin(Plugin[BaseConfig]):
                 WheelDropBits(core.wheel_drop & 0x03),
             ),
         )
+
+    def _report_gyro(self, ctx: PluginContext, now: float) -> None:
+        bias = self.odometry.gyro_bias
+        last_at, said_calibrated = self._gyro_reported
+        if bias.calibrated == said_calibrated and now - last_at < 1.0:
+            return
+        if bias.calibrated and not said_calibrated:
+            ctx.log.info(
+                "gyro calibrated",
+                bias_deg_min=round(math.degrees(bias.rate) * 60.0, 3),
+                learned_s=round(bias.learned_s, 1),
+            )
+        self._gyro_reported = (now, bias.calibrated)
+        ctx.bus.publish(GYRO, GyroStatus(now, bias.rate, bias.learned_s, bias.calibrated))
 
     # -- the odom frame across restarts -------------------------------------------------
 
@@ -399,7 +435,13 @@ class KobukiPlugin(Plugin[BaseConfig]):
         if not snapshot.boot or snapshot.boot != self._boot:
             self._new_frame(ctx, "saved odometry is from another boot")
             return
-        self.odometry.restore(snapshot.pose, snapshot.epoch, snapshot.reading, snapshot.gyro_offset)
+        self.odometry.restore(
+            snapshot.pose,
+            snapshot.epoch,
+            snapshot.reading,
+            snapshot.gyro_offset,
+            snapshot.gyro_bias,
+        )
         self.clock.anchor(snapshot.reading.timestamp_ms, snapshot.produced_at)
         self._gap_from = (snapshot.reading, snapshot.produced_at)
 
@@ -408,7 +450,8 @@ class KobukiPlugin(Plugin[BaseConfig]):
         if last is None or produced is None:
             return
         o = self.odometry
-        snapshot = OdomSnapshot(self._boot, produced, last, o.pose, o.gyro_offset, o.epoch)
+        bias = (o.gyro_bias.rate, o.gyro_bias.learned_s)
+        snapshot = OdomSnapshot(self._boot, produced, last, o.pose, o.gyro_offset, o.epoch, bias)
         self._saved_at = time.monotonic()
         try:
             # Not synced to disk: it only has to outlive the process (after a power cut
