@@ -38,6 +38,7 @@ class RecordConfig(Section):
             "nav_status",
             "mission",
             "safety",
+            "gyro",
         ]
     )
     """Bus topics to record (names of robotd.messages' topics); log lines always are."""

@@ -78,7 +78,8 @@ async def mission(
         critical=["safety", "kobuki"],
         devices={
             "lidar": {"port": str(directory / "rplidar")},
-            "base": {"port": str(directory / "kobuki")},
+            # A short calibration stand: the mission still waits for it, not for long.
+            "base": {"port": str(directory / "kobuki"), "gyro_calibration_s": 1.0},
         },
         slam={"particles": 5, "linearUpdate": 0.15, "angularUpdate": 0.15},
         nav={"center": list(world.center_in_map(0)), "circle_steps": 8, **nav},

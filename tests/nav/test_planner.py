@@ -16,11 +16,13 @@ from robotd.frames import BASE_LINK, CENTER, DEPART, MAP, FrameTree, Pose2D, dep
 from robotd.messages import CENTER as CENTER_TOPIC
 from robotd.messages import (
     FRAMES,
+    GYRO,
     MISSION,
     NAV_GOAL,
     NAV_STATUS,
     NAV_STOP,
     Frames,
+    GyroStatus,
     MissionStatus,
     NavGoal,
     NavState,
@@ -307,6 +309,9 @@ def test_plans_from_config(robot_config: Callable[..., RobotConfig]) -> None:
 
 # -- the plugin on a bus ------------------------------------------------------------------
 
+GYRO_NOT_AWAITED = {"base": {"gyro_calibration_s": 0.0}}
+"""The tests below drive no base: their missions depart without a gyro calibration."""
+
 
 def frames_at(
     d: float, theta: float, depart_at: float = 0.0, center_at: tuple[float, float] = (0.5, 0.5)
@@ -329,7 +334,7 @@ def frames_at(
 async def test_plugin_starts_the_circle_when_the_centre_is_known_and_yields_to_the_operator(
     robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
 ) -> None:
-    robot = robot_config(nav={"circle_steps": 8})
+    robot = robot_config(nav={"circle_steps": 8}, devices=GYRO_NOT_AWAITED)
     ctx = make_ctx(robot, "planner")
     goals = ctx.bus.subscribe(NAV_GOAL, "queue")
     missions = ctx.bus.subscribe(MISSION, "queue")
@@ -378,7 +383,7 @@ async def test_plugin_sends_nothing_when_the_depart_point_is_adopted(
     robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
 ) -> None:
     """The goal under way was pinned to its depart bearing: nothing to re-send, no lap."""
-    robot = robot_config(nav={"circle_steps": 4})
+    robot = robot_config(nav={"circle_steps": 4}, devices=GYRO_NOT_AWAITED)
     ctx = make_ctx(robot, "planner")
     goals = ctx.bus.subscribe(NAV_GOAL, "queue")
     task = asyncio.create_task(PlannerPlugin(robot).run(ctx), name="test.planner")
@@ -408,7 +413,7 @@ async def test_the_operators_centre_after_a_stop_or_elsewhere_starts_a_new_circl
     planner started its circle on the first centre only). A centre clicked after the mission
     ended, or one clicked elsewhere, starts a new circle about it; the same centre clicked
     again while circling leaves the mission alone."""
-    robot = robot_config(nav={"circle_steps": 4})
+    robot = robot_config(nav={"circle_steps": 4}, devices=GYRO_NOT_AWAITED)
     ctx = make_ctx(robot, "planner")
     goals = ctx.bus.subscribe(NAV_GOAL, "queue")
     missions = ctx.bus.subscribe(MISSION, "queue")
@@ -451,7 +456,7 @@ async def test_the_operators_centre_after_a_stop_or_elsewhere_starts_a_new_circl
 async def test_a_restarted_planner_resumes_its_saved_mission(
     robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
 ) -> None:
-    robot = robot_config(nav={"circle_steps": 4})
+    robot = robot_config(nav={"circle_steps": 4}, devices=GYRO_NOT_AWAITED)
     for attempt in ("first", "restarted"):
         ctx = make_ctx(robot, "planner")
         goals = ctx.bus.subscribe(NAV_GOAL, "queue")
@@ -484,7 +489,7 @@ async def test_giving_up_is_one_line_and_a_stop_ends_it(
 ) -> None:
     """Issue 14: "cannot get around the obstacle" came at 10 Hz (1,943 lines in 194 s),
     once for every BLOCKED status navigation repeats, and `robotd ctl stop` did not end it."""
-    robot = robot_config(nav={"circle_steps": 4})
+    robot = robot_config(nav={"circle_steps": 4}, devices=GYRO_NOT_AWAITED)
     ctx = make_ctx(robot, "planner")
     goals = ctx.bus.subscribe(NAV_GOAL, "queue")
     missions = ctx.bus.subscribe(MISSION, "queue")
@@ -516,3 +521,31 @@ async def test_giving_up_is_one_line_and_a_stop_ends_it(
     last: MissionStatus | None = ctx.bus.latest(MISSION)
     assert last is not None
     assert (last.detours, last.gave_up, last.completed) == (2, OPERATOR_STOP, False)
+
+
+async def test_a_new_mission_departs_once_the_gyro_is_calibrated_not_before(
+    robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
+) -> None:
+    """round_hall: robots set off a second after start, their gyro's bias unmeasured, and
+    turned their maps by it all the way round. The centre is known, but the mission waits
+    while the base stands and measures it."""
+    robot = robot_config(nav={"circle_steps": 4})
+    ctx = make_ctx(robot, "planner")
+    goals = ctx.bus.subscribe(NAV_GOAL, "queue")
+    missions = ctx.bus.subscribe(MISSION, "queue")
+    task = asyncio.create_task(PlannerPlugin(robot).run(ctx), name="test.planner")
+    try:
+        for calibrated in (False, True):
+            ctx.bus.publish(GYRO, GyroStatus(0.0, 2e-4, 4.0, calibrated))
+            for _ in range(5):
+                ctx.bus.publish(FRAMES, frames_at(1.5, 0.0))
+                await asyncio.sleep(0.02)
+            if not calibrated:
+                assert goals.get_nowait() is None
+                assert missions.get_nowait() is None
+        async with asyncio.timeout(5):
+            first = await goals.get()
+            assert (await missions.get()).goals_total == 4
+        assert first.theta == pytest.approx(math.pi / 2)
+    finally:
+        await cancel_and_wait(task)

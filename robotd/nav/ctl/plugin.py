@@ -36,6 +36,7 @@ from robotd.log import Throttle
 from robotd.messages import (
     CENTER,
     FRAMES,
+    GYRO,
     MERGE,
     MERGE_REJECTED,
     MISSION,
@@ -240,6 +241,16 @@ def status_snapshot(ctx: PluginContext, now: float) -> dict[str, Any]:
             "detours": mission.detours,
             "gave_up": mission.gave_up,
             "time_s": None if time_s is None else round(time_s, 3),
+        }
+    )
+    gyro = bus.latest(GYRO)
+    out["gyro"] = (
+        None
+        if gyro is None
+        else {
+            "bias_deg_min": round(math.degrees(gyro.bias_rad_s) * 60.0, 4),
+            "learned_s": round(gyro.learned_s, 1),
+            "calibrated": gyro.calibrated,
         }
     )
     slam = bus.latest(SLAM_STATUS)

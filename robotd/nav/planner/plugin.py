@@ -16,6 +16,7 @@ from robotd.log import Throttle
 from robotd.messages import CENTER as CENTER_TOPIC
 from robotd.messages import (
     FRAMES,
+    GYRO,
     MISSION,
     NAV_GOAL,
     NAV_STATUS,
@@ -52,8 +53,12 @@ class PlannerPlugin(Plugin[NavConfig]):
     """The mission: the configured or operator's goals in order, detours, resuming after a
     restart.
 
-    Reads ``frames`` (latest), ``nav_goal``, ``nav_status``, ``nav_stop``, ``center``. Publishes
-    ``nav_goal``, ``mission``.
+    Reads ``frames`` (latest), ``gyro`` (latest), ``nav_goal``, ``nav_status``, ``nav_stop``,
+    ``center``. Publishes ``nav_goal``, ``mission``.
+
+    A new mission departs only once the base's gyro is calibrated (``gyro``), if the
+    pipeline drives a base whose heading is the gyro's: a robot that sets off with its
+    bias unmeasured turns its map by it all the way round.
     """
 
     name = "planner"
@@ -78,6 +83,12 @@ class PlannerPlugin(Plugin[NavConfig]):
         self._new_center: tuple[float, float] | None = None
         """The operator's centre a new mission waits for, until the frames show it."""
         self._gave_up_log = Throttle(GAVE_UP_LOG_S)
+        base = robot.devices.base
+        self._gyro_ready = not (
+            "kobuki" in robot.pipeline and base.use_gyro_heading and base.gyro_calibration_s > 0
+        )
+        """The gyro's bias is measured, or nothing waits for it."""
+        self._told_waiting = False
 
     async def run(self, ctx: PluginContext) -> None:
         bus = ctx.bus
@@ -88,11 +99,14 @@ class PlannerPlugin(Plugin[NavConfig]):
         stops = bus.subscribe(NAV_STOP, "queue", maxsize=16, name="planner.stop")
         centers = bus.subscribe(CENTER_TOPIC, "queue", maxsize=8, name="planner.center")
         frames = bus.subscribe(FRAMES, "latest", name="planner.frames", replay_latest=True)
-        subs: tuple[Subscription[Any], ...] = (frames, goals, stops, centers, status)
+        gyro = bus.subscribe(GYRO, "latest", name="planner.gyro", replay_latest=True)
+        subs: tuple[Subscription[Any], ...] = (frames, gyro, goals, stops, centers, status)
         try:
             async for sub, msg in select(*subs):
                 if sub is frames:
                     self._on_frames(ctx, msg)
+                elif sub is gyro:
+                    self._gyro_ready = self._gyro_ready or msg.calibrated
                 elif sub is goals:
                     self._on_goal(ctx, msg)
                 elif sub is stops:
@@ -131,6 +145,11 @@ class PlannerPlugin(Plugin[NavConfig]):
             if not _near(here, self._new_center):
                 return  # the centre broadcaster has not moved the centre yet
             self._new_center = None
+        if not self._gyro_ready:
+            if not self._told_waiting:
+                self._told_waiting = True
+                ctx.log.info("mission waits for the gyro's calibration (the robot stands)")
+            return
         self.started = True
         now = time.monotonic()
         if self._saved is not None and self._resume(ctx, self._saved, now):
