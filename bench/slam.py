@@ -182,6 +182,13 @@ def fmt_pair(mean: float, std: float) -> str:
 SIM_SCENES = ["chair_and_box", "chair_and_box_symmetric", "room", "dense", "square4", "round_box"]
 
 
+def shipped_calibration_s() -> float:
+    """How long the shipped base stands to calibrate its gyro before a mission departs."""
+    from robotd.config import load_config
+
+    return load_config(ROOT / "configs" / "lyon.yaml").devices.base.gyro_calibration_s
+
+
 def slam_settings(which: str) -> dict[str, Any]:
     if which == "sim":
         from tests.slam.support_world import BENCH_SLAM
@@ -192,15 +199,16 @@ def slam_settings(which: str) -> dict[str, Any]:
 
 
 def run_sim(
-    scene: str, seed: int, settings: dict[str, Any], robots: int, duration: float
+    scene: str, seed: int, settings: dict[str, Any], robots: int, duration: float, stand: float
 ) -> list[dict[str, float]]:
-    """One simulated mission; per robot the SLAM pose errors and the filter's CPU time."""
+    """One simulated mission, departing after ``stand`` s; per robot the SLAM pose errors
+    and the filter's CPU time."""
     from robotd.config import RobotConfig
     from robotd.slam.config import SlamConfig
     from robotd.slam.frontend import SlamFrontEnd
     from tests.slam.support_world import WorldRobots, run_slam
 
-    world = WorldRobots(scene, robots, seed=seed)
+    world = WorldRobots(scene, robots, seed=seed, stand_s=stand)
     fronts = [
         SlamFrontEnd(RobotConfig(name=name, slam=SlamConfig(**settings, seed=seed)))
         for name in world.world.names
@@ -228,14 +236,17 @@ def main_sim(args: argparse.Namespace) -> int:
     if args.particles is not None:
         settings["particles"] = args.particles
     print(f"# robotd slam bench, simulated rooms, settings {args.settings}: {settings}")
-    print(f"# {args.robots} robots, {args.duration:.0f} s of robot time per mission")
+    print(
+        f"# {args.robots} robots, {args.duration:.0f} s of robot time per mission, "
+        f"departing after {args.stand:g} s standing"
+    )
     keys = ("trans_mean", "trans_max", "rot_mean", "rot_max", "ms_per_update")
     print(f"{'scene':<24} {'seed':>4} {'robot':>5} " + " ".join(f"{k:>13}" for k in keys))
     per_scene: dict[str, list[dict[str, float]]] = {}
     for scene in args.scenes:
         for seed in args.sim_seeds:
             before = loadavg()
-            rows = run_sim(scene, seed, settings, args.robots, args.duration)
+            rows = run_sim(scene, seed, settings, args.robots, args.duration, args.stand)
             for i, row in enumerate(rows):
                 print(
                     f"{scene:<24} {seed:>4} {i:>5} "
@@ -430,8 +441,18 @@ def main() -> int:
     )
     parser.add_argument("--robots", type=int, default=3)
     parser.add_argument("--duration", type=float, default=110.0, help="robot seconds")
+    parser.add_argument(
+        "--stand",
+        type=float,
+        default=None,
+        help="seconds the robots stand before they depart (default: the shipped base's "
+        "gyro_calibration_s, plus the second the gyro's bias takes to settle and fill its "
+        "last block, as the daemon's planner waits; 0: depart at once, as before 23 Dec 2026)",
+    )
     args = parser.parse_args()
     if args.sim:
+        if args.stand is None:
+            args.stand = shipped_calibration_s() + 1.0
         return main_sim(args)
     if args.particles is None:
         args.particles = 30

@@ -157,7 +157,8 @@ class _Leg:
 class MissionDriver:
     """The circle mission on the true pose: arcs of ``goals`` steps, and at each goal (with
     ``face_centre``) a turn to face the centre and back, at the controller's speed and turn
-    rate; the mission goes on, lap after lap."""
+    rate; the mission goes on, lap after lap. It departs after standing ``stand_s``, as the
+    daemon's planner waits for the gyro's calibration."""
 
     def __init__(
         self,
@@ -166,8 +167,10 @@ class MissionDriver:
         speed: float = 0.15,
         max_omega: float = 1.5,
         face_centre: bool = True,
+        stand_s: float = 0.0,
     ) -> None:
         self.world = world
+        self.stand_s = stand_s
         self.goals = goals
         self.face_centre = face_centre
         self.speed = speed
@@ -185,6 +188,9 @@ class MissionDriver:
         return (self._goal[i] - 1) // self.goals
 
     def command(self, i: int, t: float) -> None:
+        if t < self.stand_s:
+            self.world.command(i, t, 0.0, 0.0)
+            return
         pose = self.world.pose_at(i, t)
         cx, cy = self.world.scene.center
         phase = math.atan2(pose.y - cy, pose.x - cx)
@@ -233,11 +239,12 @@ class WorldRobots:
         goals: int = 8,
         params: WorldParams | None = None,
         face_centre: bool = True,
+        stand_s: float = 0.0,
     ) -> None:
         if not isinstance(scene, Scene):
             scene = scene_named(str(scene))
         self.world = World(scene, robots, seed=seed, params=params)
-        self.driver = MissionDriver(self.world, goals, face_centre=face_centre)
+        self.driver = MissionDriver(self.world, goals, face_centre=face_centre, stand_s=stand_s)
         n = len(self.world.names)
         self._bases = [KobukiEmulator(self.world.base(i), clock=lambda: 0.0) for i in range(n)]
         self._finders = [PacketFinder() for _ in range(n)]
@@ -372,9 +379,11 @@ class SlamRun:
 
 def run_slam(world: WorldRobots, fronts: list[SlamFrontEnd], duration_s: float) -> list[SlamRun]:
     """Feed every robot's front end as the plugin does (odometry, then each scan: its pose
-    from the last update, then the filter step) for ``duration_s`` of robot time."""
+    from the last update, then the filter step) for ``duration_s`` of robot time after the
+    robots' stand (not scored: the pose of a robot standing still is no test)."""
     runs = [SlamRun([], []) for _ in fronts]
-    for i, msg in world.events(duration_s):
+    stand_s = world.driver.stand_s
+    for i, msg in world.events(stand_s + duration_s):
         front = fronts[i]
         if isinstance(msg, Odometry):
             front.add_odometry(msg)
@@ -383,7 +392,7 @@ def run_slam(world: WorldRobots, fronts: list[SlamFrontEnd], duration_s: float) 
         if scan is None:
             continue
         est = front.pose(scan.odom)
-        if est is not None:
+        if est is not None and msg.stamp >= stand_s:
             truth = world.truth_in_map(i, msg.stamp)
             runs[i].trans.append(math.hypot(est.x - truth.x, est.y - truth.y))
             runs[i].rot_deg.append(abs(math.degrees(_wrap(est.theta - truth.theta))))
