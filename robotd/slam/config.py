@@ -68,5 +68,7 @@ class SlamConfig(Section):
     gyro_stt: float = Field(0.01, ge=0.0)
     """Heading noise per radian turned when the odometry's heading is the gyro's
     (``devices.base.use_gyro_heading``); replaces stt and srt, which model wheel slip."""
-    gyro_drift: float = Field(0.001, ge=0.0)
-    """Heading drift of that gyro, radians per second (standard deviation)."""
+    gyro_drift: float = Field(0.0003, ge=0.0)
+    """Heading drift of that gyro, radians per second (standard deviation): what is left of
+    its bias once learned standing (robotd/drivers/kobuki/gyro.py), and its wandering since.
+    0.001 before the bias was learned (docs/slam.md, "The gyro's bias")."""
