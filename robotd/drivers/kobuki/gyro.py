@@ -6,12 +6,12 @@ heading by a degree or two a minute (the sim's gyro: σ 1°/min, wandering). Not
 corrects it in a round or bare room, where a scan does not pin the rotation, so merges there
 are off by what the robots' headings drifted apart. The only time the bias shows alone is
 when the wheels do not turn: then the base is not rotating, and whatever the gyro reads is
-its bias. So each stand (every packet without an encoder tick, for :data:`SETTLE_S` and
-more) is a measurement of it, and while standing the heading is held instead of drifting.
+its bias. So each stand (no encoder tick for :data:`SETTLE_S` and more) measures it, block
+by block (:data:`BLOCK_S`), and while standing the heading is held instead of drifting.
 
-A stand in which the gyro turned more than a bias explains (someone lifted the robot and
+A block in which the gyro turned more than a bias explains (someone lifted the robot and
 turned it, or it skidded on the spot) is not a measurement: the heading takes up that turn
-and follows the gyro again. Old stands count less (:data:`MEMORY_S`), as the bias wanders
+and the stand settles afresh. Old stands count less (:data:`MEMORY_S`), as the bias wanders
 with temperature.
 """
 
@@ -62,7 +62,7 @@ class GyroBias:
 
     @property
     def calibrated(self) -> bool:
-        """Enough stand seen once (it stays so: the estimate only improves)."""
+        """Enough stand measured once (it stays so for as long as the odom frame lasts)."""
         return self._calibrated or self.calibration_s <= 0.0
 
     def step(self, dt: float, gyro_turn: float, still: bool) -> float:
@@ -74,7 +74,7 @@ class GyroBias:
         self._angle *= decay
         self._seconds *= decay
         if not still:
-            held = self._end_block(final=True)
+            held = self._end_block(early=True)
             self._still_s = 0.0
             return held + gyro_turn - self.rate * dt
         self._still_s += dt
@@ -83,10 +83,10 @@ class GyroBias:
         self._block_angle += gyro_turn
         self._block_s += dt
         if abs(self._block_angle - self.rate * self._block_s) > TURNED_RAD:
-            return self._end_block(final=True)
-        return self._end_block(final=False) if self._block_s >= BLOCK_S else 0.0
+            return self._end_block(early=True)
+        return self._end_block(early=False) if self._block_s >= BLOCK_S else 0.0
 
-    def _end_block(self, final: bool) -> float:
+    def _end_block(self, early: bool) -> float:
         """Close the block (at its full length, or early: the wheels moved, or it turned):
         a measurement if it turned no faster than a bias, else the turn the held heading
         missed, returned (and the stand settles afresh)."""
@@ -98,7 +98,7 @@ class GyroBias:
         if abs(unexplained) > MAX_BIAS_RAD_S * max(seconds, BLOCK_S):
             self._still_s = 0.0
             return unexplained
-        if final and seconds < BLOCK_S:
+        if early and seconds < BLOCK_S:
             return 0.0  # too short to weigh; what it held is a bias's share of a second
         self._angle += angle
         self._seconds += seconds
