@@ -138,11 +138,12 @@ def test_the_heading_through_the_gyros_wrap_at_180_degrees() -> None:
 
 def test_a_restored_estimate_counts_as_calibrated() -> None:
     bias = GyroBias(calibration_s=10.0)
-    bias.restore(BIAS, 12.0)
+    bias.restore(BIAS, 9.5, 10.0)  # measured 10 s, which count 9.5 s by now
     assert bias.calibrated
     assert bias.rate == pytest.approx(BIAS)
+    assert (bias.weight_s, bias.learned_s) == (9.5, 10.0)
     short = GyroBias(calibration_s=10.0)
-    short.restore(BIAS, 3.0)
+    short.restore(BIAS, 3.0, 3.0)
     assert not short.calibrated
     assert GyroBias(calibration_s=0.0).calibrated
 
@@ -170,38 +171,40 @@ async def test_the_standing_base_reports_its_gyro_calibrated_and_a_restart_keeps
     tmp_path: Path, robot_config: Callable[..., RobotConfig], make_ctx: Callable[..., PluginContext]
 ) -> None:
     port = PtyPort(tmp_path / "kobuki")
-    emu = KobukiEmulator(DriftingBase(bias=math.radians(3.0) / 60.0))  # 3°/min
-    robot = robot_config(devices={"base": {"port": port.path, "gyro_calibration_s": 1.0}})
+    drift = math.radians(10.0) / 60.0  # 10°/min: 17 of the gyro's 0.01° steps a second
+    emu = KobukiEmulator(DriftingBase(bias=drift))
+    robot = robot_config(devices={"base": {"port": port.path, "gyro_calibration_s": 2.0}})
     ctx = make_ctx(robot)
     gyro = ctx.bus.subscribe(GYRO, maxsize=1024)
-    async with running(emu.serve(port), KobukiPlugin(robot).run(ctx)):
-        async with asyncio.timeout(WAIT_S):
-            first = await gyro.get()
-            while not (status := await gyro.get()).calibrated:
-                pass
-        await asyncio.sleep(2 * KobukiPlugin.SAVE_EVERY_S)
+    async with running(emu.serve(port)):  # the base stays powered throughout
+        async with running(KobukiPlugin(robot).run(ctx)):
+            async with asyncio.timeout(WAIT_S):
+                first = await gyro.get()
+                while not (status := await gyro.get()).calibrated:
+                    pass
+            await asyncio.sleep(2 * KobukiPlugin.SAVE_EVERY_S)
+        saved = OdomSnapshot.from_json(StateStore(robot.state_dir / "state").load_json(STATE_NAME))
+        # The daemon restarts on the same base: calibrated from its first report.
+        ctx = make_ctx(robot, "restarted")
+        gyro = ctx.bus.subscribe(GYRO, maxsize=1024)
+        async with running(KobukiPlugin(robot).run(ctx)):
+            async with asyncio.timeout(WAIT_S):
+                again = await gyro.get()
     assert not first.calibrated
-    # Quantised to 0.01° per packet, 3°/min is 0.05° a second: the estimate within 10 %.
-    assert status.bias_rad_s == pytest.approx(math.radians(3.0) / 60.0, rel=0.1)
-    assert status.learned_s >= 1.0
-    saved = OdomSnapshot.from_json(StateStore(robot.state_dir / "state").load_json(STATE_NAME))
+    assert status.bias_rad_s == pytest.approx(drift, rel=0.1)
+    assert status.learned_s >= 2.0
     assert saved.gyro_bias[0] == pytest.approx(status.bias_rad_s, rel=0.1)
-    # The daemon restarts on the same base: calibrated from its first report.
-    ctx = make_ctx(robot, "restarted")
-    gyro = ctx.bus.subscribe(GYRO, maxsize=1024)
-    async with running(emu.serve(port), KobukiPlugin(robot).run(ctx)):
-        async with asyncio.timeout(WAIT_S):
-            again = await gyro.get()
     assert again.calibrated
     port.close()
 
 
 def test_a_saved_bias_no_gyro_has_is_refused_and_an_old_file_has_none() -> None:
-    saved = OdomSnapshot("boot", 1.0, Reading(0, 0, 0), Pose2D(0.0, 0.0, 0.0), 0.0, 7, (BIAS, 12.0))
+    bias = (BIAS, 11.5, 12.0)
+    saved = OdomSnapshot("boot", 1.0, Reading(0, 0, 0), Pose2D(0.0, 0.0, 0.0), 0.0, 7, bias)
     assert OdomSnapshot.from_json(saved.to_json()) == saved
     old = saved.to_json()
     del old["gyro_bias"]
-    assert OdomSnapshot.from_json(old).gyro_bias == (0.0, 0.0)
-    for bad in ([1.0, 12.0], [BIAS, -1.0], [BIAS], "fast"):
+    assert OdomSnapshot.from_json(old).gyro_bias == (0.0, 0.0, 0.0)
+    for bad in ([1.0, 12.0, 12.0], [BIAS, -1.0, 1.0], [BIAS, 1.0, -1.0], [BIAS, 12.0], "fast"):
         with pytest.raises(ValueError, match="gyro_bias"):
             OdomSnapshot.from_json({**saved.to_json(), "gyro_bias": bad})

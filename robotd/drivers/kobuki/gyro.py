@@ -43,12 +43,13 @@ class GyroBias:
     _angle: float = 0.0
     """Gyro turn summed over the blocks of past stands and this one (decayed), rad."""
     _seconds: float = 0.0
-    """Their duration (decayed), s."""
+    """Their duration (decayed), s: the estimate's weight."""
+    _measured_s: float = 0.0
+    """Their duration, not decayed: what calibration counts."""
     _still_s: float = 0.0
     """How long the wheels have not turned (settling included), or since the last turn."""
     _block_angle: float = 0.0
     _block_s: float = 0.0
-    _calibrated: bool = False
 
     @property
     def rate(self) -> float:
@@ -57,13 +58,18 @@ class GyroBias:
 
     @property
     def learned_s(self) -> float:
-        """Seconds of stand behind :attr:`rate` (decayed)."""
+        """Seconds of stand measured in this odom frame."""
+        return self._measured_s
+
+    @property
+    def weight_s(self) -> float:
+        """Seconds of stand behind :attr:`rate`, older ones counting less."""
         return self._seconds
 
     @property
     def calibrated(self) -> bool:
-        """Enough stand measured once (it stays so for as long as the odom frame lasts)."""
-        return self._calibrated or self.calibration_s <= 0.0
+        """Enough stand measured (it stays so for as long as the odom frame lasts)."""
+        return self._measured_s >= self.calibration_s
 
     def step(self, dt: float, gyro_turn: float, still: bool) -> float:
         """The heading change for one packet: ``gyro_turn`` (rad) less the bias over ``dt``,
@@ -102,13 +108,12 @@ class GyroBias:
             return 0.0  # too short to weigh; what it held is a bias's share of a second
         self._angle += angle
         self._seconds += seconds
-        if self._seconds >= self.calibration_s:
-            self._calibrated = True
+        self._measured_s += seconds
         return 0.0
 
-    def restore(self, rate: float, learned_s: float) -> None:
+    def restore(self, rate: float, weight_s: float, learned_s: float) -> None:
         """Take up an estimate a previous run saved (the same base, not power-cycled)."""
         self._block_angle = self._block_s = self._still_s = 0.0
-        self._seconds = max(0.0, learned_s)
+        self._seconds = max(0.0, weight_s)
         self._angle = rate * self._seconds
-        self._calibrated = self._seconds >= self.calibration_s
+        self._measured_s = max(0.0, learned_s)

@@ -175,11 +175,11 @@ class DiffDriveOdometry:
         epoch: int,
         last: Reading,
         gyro_offset: float | None,
-        gyro_bias: tuple[float, float],
+        gyro_bias: tuple[float, float, float],
     ) -> None:
-        """Take up frame ``epoch`` as a previous run left it, with its gyro bias (rad/s, and
-        the seconds of standing behind it); the caller checks the first packet against
-        ``last`` with :func:`continuity_break`."""
+        """Take up frame ``epoch`` as a previous run left it, with its gyro bias (rad/s, its
+        weight and the seconds measured, as :class:`GyroBias` has them); the caller checks
+        the first packet against ``last`` with :func:`continuity_break`."""
         self.x, self.y, self.theta = pose.x, pose.y, pose.theta
         self.v = self.omega = 0.0
         self.epoch = epoch

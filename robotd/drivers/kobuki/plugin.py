@@ -94,7 +94,8 @@ def boot_id() -> str:
 class OdomSnapshot:
     """What a restarted daemon needs to continue the odom frame: the last packet's raw
     counters and when it was produced (host monotonic time of this boot), the pose, the
-    gyro offset, the epoch and the gyro's bias (rad/s, seconds of standing behind it)."""
+    gyro offset, the epoch and the gyro's bias (rad/s, its weight and the seconds of
+    standing measured, s)."""
 
     boot: str
     produced_at: float
@@ -102,7 +103,7 @@ class OdomSnapshot:
     pose: Pose2D
     gyro_offset: float | None
     epoch: int
-    gyro_bias: tuple[float, float] = (0.0, 0.0)
+    gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def to_json(self) -> dict[str, Any]:
         r, p = self.reading, self.pose
@@ -140,11 +141,11 @@ class OdomSnapshot:
             raise ValueError("boot is not a string")
         if isinstance(epoch, bool) or not isinstance(epoch, int):
             raise ValueError("epoch is not an integer")
-        bias = value.get("gyro_bias", [0.0, 0.0])  # files saved before the bias was learned
-        if not (isinstance(bias, list) and len(bias) == 2):
-            raise ValueError("gyro_bias is not [rad_s, learned_s]")
-        rate, learned = number(bias[0], "gyro_bias[0]"), number(bias[1], "gyro_bias[1]")
-        if abs(rate) > MAX_BIAS_RAD_S or learned < 0.0:
+        bias = value.get("gyro_bias", [0.0, 0.0, 0.0])  # files saved before it was learned
+        if not (isinstance(bias, list) and len(bias) == 3):
+            raise ValueError("gyro_bias is not [rad_s, weight_s, learned_s]")
+        rate, weight, learned = (number(x, f"gyro_bias[{i}]") for i, x in enumerate(bias))
+        if abs(rate) > MAX_BIAS_RAD_S or weight < 0.0 or learned < 0.0:
             raise ValueError(f"gyro_bias {bias} is no gyro's bias")
         return cls(
             boot,
@@ -153,7 +154,7 @@ class OdomSnapshot:
             Pose2D(*(number(x, f"pose[{i}]") for i, x in enumerate(pose))),
             None if offset is None else number(offset, "gyro_offset"),
             epoch,
-            (rate, learned),
+            (rate, weight, learned),
         )
 
 
@@ -450,7 +451,7 @@ class KobukiPlugin(Plugin[BaseConfig]):
         if last is None or produced is None:
             return
         o = self.odometry
-        bias = (o.gyro_bias.rate, o.gyro_bias.learned_s)
+        bias = (o.gyro_bias.rate, o.gyro_bias.weight_s, o.gyro_bias.learned_s)
         snapshot = OdomSnapshot(self._boot, produced, last, o.pose, o.gyro_offset, o.epoch, bias)
         self._saved_at = time.monotonic()
         try:
