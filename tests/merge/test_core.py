@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from robotd.merge import hough
@@ -42,16 +42,25 @@ def random_map(seed: int, shape: tuple[int, int] = (60, 70)) -> GridMap:
     ty=st.floats(-0.1, 0.1),
     roi=st.booleans(),
 )
+@example(seed=433, theta=0.0, tx=0.075, ty=0.0, roi=False)
 def test_agreement_kernel_matches_reference(
     seed: int, theta: float, tx: float, ty: float, roi: bool
 ) -> None:
     a, b = random_map(seed), random_map(seed + 1, (50, 80))
     pa, pb = Prepared.of(a, 2.0, 4.0), Prepared.of(b, 2.0, 4.0)
     agr, dis = counts(pa, pb, theta, roi=roi, t=(tx, ty))
-    ref_agr, ref_dis = agreement_counts_py(a, b, theta, 1.0 if roi else 0.0, (tx, ty))
-    # the kernel computes in float32: a lookup exactly on a cell border may fall either way
-    assert abs(agr - ref_agr) <= 2 + 0.01 * ref_agr
-    assert abs(dis - ref_dis) <= 2 + 0.01 * ref_dis
+    # The kernel computes in float32: a lookup exactly on a cell border may fall either way.
+    # A shift of a cell and a half at 0° puts every lookup on one (seed 433, tx 0.075 m), so
+    # the reference is also taken a hair to each side, and the kernel lies between.
+    half = 1.0 if roi else 0.0
+    hair = 1e-5
+    refs = [
+        agreement_counts_py(a, b, theta, half, (tx + dx, ty + dy))
+        for dx in (-hair, 0.0, hair)
+        for dy in (-hair, 0.0, hair)
+    ]
+    for got, ref in ((agr, [r[0] for r in refs]), (dis, [r[1] for r in refs])):
+        assert min(ref) - 2 - 0.01 * ref[4] <= got <= max(ref) + 2 + 0.01 * ref[4]
 
 
 def test_scan_is_counts_at_each_angle() -> None:
