@@ -111,8 +111,15 @@ class GyroBias:
         self._measured_s += seconds
         return 0.0
 
+    @property
+    def saved(self) -> tuple[float, float, float]:
+        """What a restarted daemon needs (:meth:`restore`): the rate, its weight and the
+        seconds measured."""
+        return (self.rate, self._seconds, self._measured_s)
+
     def restore(self, rate: float, weight_s: float, learned_s: float) -> None:
-        """Take up an estimate a previous run saved (the same base, not power-cycled)."""
+        """Take up an estimate a previous run saved (:attr:`saved`; the same base, not
+        power-cycled)."""
         self._block_angle = self._block_s = self._still_s = 0.0
         self._seconds = max(0.0, weight_s)
         self._angle = rate * self._seconds

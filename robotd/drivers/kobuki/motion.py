@@ -177,9 +177,9 @@ class DiffDriveOdometry:
         gyro_offset: float | None,
         gyro_bias: tuple[float, float, float],
     ) -> None:
-        """Take up frame ``epoch`` as a previous run left it, with its gyro bias (rad/s, its
-        weight and the seconds measured, as :class:`GyroBias` has them); the caller checks
-        the first packet against ``last`` with :func:`continuity_break`."""
+        """Take up frame ``epoch`` as a previous run left it, with its gyro bias
+        (:attr:`GyroBias.saved`); the caller checks the first packet against ``last`` with
+        :func:`continuity_break`."""
         self.x, self.y, self.theta = pose.x, pose.y, pose.theta
         self.v = self.omega = 0.0
         self.epoch = epoch
@@ -189,11 +189,9 @@ class DiffDriveOdometry:
 
     def update(self, core: CoreSensors, inertia: Inertia | None) -> bool:
         """Advance by one feedback packet; False for the first packet (baseline only)."""
-        gyro_turn = None
-        if self.use_gyro_heading and inertia is not None:
-            if self._gyro_offset is None:
-                self._gyro_offset = inertia.angle_rad - self.theta
-            gyro_turn = wrap_angle(inertia.angle_rad - self._gyro_offset - self.theta)
+        gyro = inertia if self.use_gyro_heading else None
+        if gyro is not None and self._gyro_offset is None:
+            self._gyro_offset = gyro.angle_rad - self.theta
         last = self._last
         self._last = Reading.of(core)
         if last is None:
@@ -204,11 +202,11 @@ class DiffDriveOdometry:
         dt = delta16(core.timestamp_ms, last.timestamp_ms) / 1000.0
         ds = self.wheel_radius_m * (d_left + d_right) / 2.0
         d_theta = self.wheel_radius_m * (d_right - d_left) / self.wheel_base_m
-        if gyro_turn is not None:
-            assert inertia is not None
+        if gyro is not None and self._gyro_offset is not None:  # set above
+            gyro_turn = wrap_angle(gyro.angle_rad - self._gyro_offset - self.theta)
             still = ticks_left == 0 and ticks_right == 0
             d_theta = self.gyro_bias.step(dt, gyro_turn, still)
-            omega = inertia.rate_rad_s - self.gyro_bias.rate
+            omega = gyro.rate_rad_s - self.gyro_bias.rate
         else:
             omega = d_theta / dt if dt > 0 else self.omega
         if dt > ARC_AFTER_S and abs(d_theta) > 1e-9:
@@ -219,9 +217,8 @@ class DiffDriveOdometry:
         self.x += chord * math.cos(heading)
         self.y += chord * math.sin(heading)
         self.theta = wrap_angle(self.theta + d_theta)
-        if gyro_turn is not None:
-            assert inertia is not None
-            self._gyro_offset = inertia.angle_rad - self.theta
+        if gyro is not None:
+            self._gyro_offset = gyro.angle_rad - self.theta
         if dt > 0:
             self.v = ds / dt
             self.omega = omega

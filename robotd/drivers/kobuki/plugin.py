@@ -94,8 +94,7 @@ def boot_id() -> str:
 class OdomSnapshot:
     """What a restarted daemon needs to continue the odom frame: the last packet's raw
     counters and when it was produced (host monotonic time of this boot), the pose, the
-    gyro offset, the epoch and the gyro's bias (rad/s, its weight and the seconds of
-    standing measured, s)."""
+    gyro offset, the epoch and the gyro's bias (:attr:`GyroBias.saved`)."""
 
     boot: str
     produced_at: float
@@ -451,8 +450,9 @@ class KobukiPlugin(Plugin[BaseConfig]):
         if last is None or produced is None:
             return
         o = self.odometry
-        bias = (o.gyro_bias.rate, o.gyro_bias.weight_s, o.gyro_bias.learned_s)
-        snapshot = OdomSnapshot(self._boot, produced, last, o.pose, o.gyro_offset, o.epoch, bias)
+        snapshot = OdomSnapshot(
+            self._boot, produced, last, o.pose, o.gyro_offset, o.epoch, o.gyro_bias.saved
+        )
         self._saved_at = time.monotonic()
         try:
             # Not synced to disk: it only has to outlive the process (after a power cut
