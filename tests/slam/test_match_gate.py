@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from robotd.aio import cancel_and_wait
 from robotd.config import RobotConfig
 from robotd.frames import Pose2D
 from robotd.messages import ODOM, SCAN, SLAM_STATUS, Odometry, Scan
@@ -132,7 +133,6 @@ async def test_the_plugin_counts_the_updates_whose_matches_strayed(
                 while (await statuses.get()).stamp != stamp:
                     pass
     finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+        await cancel_and_wait(task)
     assert plugin.updates == 2
     assert plugin.strayed_updates == 1

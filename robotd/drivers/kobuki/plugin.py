@@ -173,6 +173,8 @@ class KobukiPlugin(Plugin[BaseConfig]):
     EXTRA_EVERY = 10
     """Re-ask for versions/UDID every this many packets until they came (kobuki_core)."""
     SAVE_EVERY_S = 0.25
+    GYRO_REPORT_S = 1.0
+    """``gyro`` goes out this often, and at once when it becomes calibrated."""
 
     def __init__(self, robot: RobotConfig) -> None:
         super().__init__(robot)
@@ -399,7 +401,7 @@ class KobukiPlugin(Plugin[BaseConfig]):
     def _report_gyro(self, ctx: PluginContext, now: float) -> None:
         bias = self.odometry.gyro_bias
         last_at, said_calibrated = self._gyro_reported
-        if bias.calibrated == said_calibrated and now - last_at < 1.0:
+        if bias.calibrated == said_calibrated and now - last_at < self.GYRO_REPORT_S:
             return
         if bias.calibrated and not said_calibrated:
             ctx.log.info(
